@@ -1,0 +1,304 @@
+"""Saved policies: safetensors weights plus JSON metadata, written atomically.
+
+An artifact is a folder::
+
+    policy/
+      metadata.json                     # what it is, for which env, how it was trained
+      actor-1a2b3c4d.safetensors        # weights; the name carries a hash of the content
+
+``metadata.json`` lists each weights file with its SHA-256. Weights files are written
+first under content-derived names, then the metadata is replaced atomically, then files
+the new metadata no longer names are removed; a crash at any point leaves either the old
+or the new artifact intact, never a mix. Loading checks the format, the version, every
+hash, and every tensor's shape against the metadata, and fails with a message that says
+which of these went wrong.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load as st_load
+from safetensors.torch import save as st_save
+
+import dimctrl
+from dimctrl import atomic
+from dimctrl.agents.actor import TanhGaussianActor
+from dimctrl.errors import ArtifactError, ObservationError
+
+FORMAT = "dimctrl-policy"
+FORMAT_VERSION = 1
+METADATA = "metadata.json"
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def save_artifact(
+    directory: str | os.PathLike[str],
+    weights: Mapping[str, Mapping[str, torch.Tensor]],
+    metadata: Mapping[str, Any],
+) -> Path:
+    """Write an artifact folder atomically.
+
+    Parameters
+    ----------
+    directory : path
+        The artifact folder (created if missing; an existing artifact is replaced).
+    weights : mapping
+        ``{part: state_dict}``, e.g. ``{"actor": actor.state_dict()}``; one safetensors
+        file per part.
+    metadata : mapping
+        JSON-serialisable description; ``format``, versions, file list and shapes are
+        added here.
+
+    Returns
+    -------
+    Path
+        The artifact folder.
+    """
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    files: dict[str, Any] = {}
+    for part, state in weights.items():
+        tensors = {k: v.detach().cpu().contiguous() for k, v in state.items()}
+        blob = st_save(tensors)
+        digest = _sha256(blob)
+        name = f"{part}-{digest[:8]}.safetensors"
+        if not (directory / name).exists():
+            atomic.write_bytes(directory / name, blob)
+        files[part] = {
+            "file": name,
+            "sha256": digest,
+            "shapes": {k: list(v.shape) for k, v in tensors.items()},
+        }
+    meta = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "dimctrl_version": dimctrl.__version__,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        **metadata,
+        "files": files,
+    }
+    atomic.write_json(directory / METADATA, meta)
+    keep = {f["file"] for f in files.values()}
+    for stale in directory.glob("*.safetensors"):
+        if stale.name not in keep:
+            stale.unlink(missing_ok=True)
+    return directory
+
+
+def read_metadata(directory: str | os.PathLike[str]) -> dict[str, Any]:
+    """Read and check an artifact's ``metadata.json`` (format and version only).
+
+    Raises
+    ------
+    ArtifactError
+        If the folder or file is missing, is not JSON, or is not a dimctrl artifact of a
+        version this library reads.
+    """
+    path = Path(directory) / METADATA
+    if not Path(directory).is_dir():
+        raise ArtifactError(f"{directory}: no such artifact folder")
+    try:
+        meta = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise ArtifactError(f"{directory}: not an artifact (no {METADATA})") from exc
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ArtifactError(f"{path}: corrupt metadata ({exc})") from exc
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise ArtifactError(f"{path}: not a {FORMAT} artifact (format = {meta.get('format')!r})")
+    version = meta.get("format_version")
+    if not isinstance(version, int) or version > FORMAT_VERSION:
+        raise ArtifactError(
+            f"{path}: artifact format version {version!r} is newer than this dimctrl "
+            f"({dimctrl.__version__}) reads (<= {FORMAT_VERSION}); upgrade dimctrl"
+        )
+    if not isinstance(meta.get("files"), dict):
+        raise ArtifactError(f"{path}: metadata lists no weights files")
+    return meta
+
+
+def load_weights(directory: str | os.PathLike[str], part: str, meta: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+    """Load one part's tensors, checking its hash and the shapes the metadata records.
+
+    Raises
+    ------
+    ArtifactError
+        If the file is missing, truncated, altered, or holds other tensors than recorded.
+    """
+    entry = meta["files"].get(part)
+    if entry is None:
+        raise ArtifactError(f"{directory}: artifact has no '{part}' weights (has: {', '.join(meta['files'])})")
+    path = Path(directory) / entry["file"]
+    try:
+        blob = path.read_bytes()
+    except OSError as exc:
+        raise ArtifactError(f"{path}: cannot read weights file ({exc.strerror or exc})") from exc
+    if _sha256(blob) != entry["sha256"]:
+        raise ArtifactError(
+            f"{path}: checksum mismatch ({len(blob)} bytes); the file is truncated or was changed after saving"
+        )
+    try:
+        tensors = st_load(blob)
+    except (SafetensorError, ValueError) as exc:  # pragma: no cover - the hash catches corruption first
+        raise ArtifactError(f"{path}: not a valid safetensors file ({exc})") from exc
+    shapes = {k: list(v.shape) for k, v in tensors.items()}
+    if shapes != entry["shapes"]:
+        raise ArtifactError(f"{path}: tensor shapes {shapes} do not match the metadata {entry['shapes']}")
+    return tensors
+
+
+@dataclass(frozen=True)
+class BoxSpec:
+    """Shape and bounds of an observation or action box, as stored in metadata."""
+
+    shape: tuple[int, ...]
+    low: np.ndarray
+    high: np.ndarray
+
+    @classmethod
+    def from_space(cls, space: Any) -> BoxSpec:
+        return cls(tuple(space.shape), np.asarray(space.low, np.float64), np.asarray(space.high, np.float64))
+
+    def to_dict(self) -> dict[str, Any]:
+        finite = lambda a: [float(x) if np.isfinite(x) else None for x in a.ravel()]  # noqa: E731
+        return {"shape": list(self.shape), "low": finite(self.low), "high": finite(self.high)}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> BoxSpec:
+        def arr(values: list[float | None], fill: float) -> np.ndarray:
+            return np.array([fill if v is None else v for v in values], dtype=np.float64).reshape(d["shape"])
+
+        return cls(tuple(d["shape"]), arr(d["low"], -np.inf), arr(d["high"], np.inf))
+
+
+def check_observation(obs: Any, obs_dim: int, who: str) -> np.ndarray:
+    """Return ``obs`` as a float32 array of shape ``(obs_dim,)`` or ``(B, obs_dim)``.
+
+    Raises
+    ------
+    ObservationError
+        If the shape is wrong or any entry is NaN or infinite.
+    """
+    x = np.asarray(obs, dtype=np.float32)
+    if x.ndim not in (1, 2) or x.shape[-1] != obs_dim:
+        raise ObservationError(f"{who} expects observations of shape ({obs_dim},) or (B, {obs_dim}), got {x.shape}")
+    if not np.all(np.isfinite(x)):
+        bad = np.argwhere(~np.isfinite(x)).tolist()[:5]
+        raise ObservationError(f"{who} got a non-finite observation (NaN or inf at index {bad})")
+    return x
+
+
+class Policy:
+    """A pretrained policy loaded from an artifact: ``act(obs) -> action``.
+
+    The action is deterministic (the mode of the squashed Gaussian), in environment
+    units, and always inside the action box. Use :func:`load_policy` to create one.
+    """
+
+    def __init__(self, actor: TanhGaussianActor, obs_spec: BoxSpec, action_spec: BoxSpec, metadata: dict[str, Any]):
+        self.actor = actor.eval()
+        self.observation_spec = obs_spec
+        self.action_spec = action_spec
+        self.metadata = metadata
+        self.env_id: str = metadata["env_id"]
+        self._low = action_spec.low.astype(np.float32)
+        self._high = action_spec.high.astype(np.float32)
+
+    @property
+    def obs_dim(self) -> int:
+        return int(self.observation_spec.shape[0])
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.action_spec.shape[0])
+
+    @torch.inference_mode()
+    def act(self, obs: Any) -> np.ndarray:
+        """Deterministic action for one observation ``(obs_dim,)`` or a batch ``(B, obs_dim)``."""
+        x = check_observation(obs, self.obs_dim, f"policy for {self.env_id}")
+        squashed = self.actor.deterministic(torch.from_numpy(x)).numpy()
+        action = self._low + (squashed + 1.0) * 0.5 * (self._high - self._low)
+        return np.clip(action, self._low, self._high)
+
+    __call__ = act
+
+
+def save_policy(
+    directory: str | os.PathLike[str],
+    actor: TanhGaussianActor,
+    env_id: str,
+    observation_space: Any,
+    action_space: Any,
+    algo: str,
+    config: Mapping[str, Any],
+    training: Mapping[str, Any],
+    extra_weights: Mapping[str, Mapping[str, torch.Tensor]] | None = None,
+) -> Path:
+    """Save a trained actor (and optional further parts, e.g. a model) as an artifact."""
+    metadata = {
+        "kind": "policy",
+        "env_id": env_id,
+        "algo": algo,
+        "observation": BoxSpec.from_space(observation_space).to_dict(),
+        "action": BoxSpec.from_space(action_space).to_dict(),
+        "actor": {
+            "class": "TanhGaussianActor",
+            "hidden": list(actor.hidden),
+            "log_std_bounds": list(actor.log_std_bounds),
+        },
+        "config": dict(config),
+        "training": dict(training),
+    }
+    return save_artifact(directory, {"actor": actor.state_dict(), **(extra_weights or {})}, metadata)
+
+
+def load_policy(directory: str | os.PathLike[str], env_id: str | None = None) -> Policy:
+    """Load a policy artifact.
+
+    Parameters
+    ----------
+    directory : path
+        The artifact folder (or a training run folder holding ``policy/``).
+    env_id : str, optional
+        If given, the artifact must have been trained for this environment.
+
+    Raises
+    ------
+    ArtifactError
+        If the artifact is missing, corrupt, of an unknown version, for another
+        environment, or its weights do not fit the recorded architecture.
+    """
+    directory = Path(directory)
+    if not (directory / METADATA).exists() and (directory / "policy" / METADATA).exists():
+        directory = directory / "policy"
+    meta = read_metadata(directory)
+    try:
+        obs_spec = BoxSpec.from_dict(meta["observation"])
+        action_spec = BoxSpec.from_dict(meta["action"])
+        arch = meta["actor"]
+        hidden, bounds = tuple(int(h) for h in arch["hidden"]), tuple(float(b) for b in arch["log_std_bounds"])
+        artifact_env = str(meta["env_id"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ArtifactError(f"{directory / METADATA}: incomplete policy metadata ({exc!r})") from exc
+    if env_id is not None and env_id != artifact_env:
+        raise ArtifactError(f"{directory}: policy was trained for {artifact_env}, not for {env_id}")
+    actor = TanhGaussianActor(obs_spec.shape[0], action_spec.shape[0], hidden, bounds)  # type: ignore[arg-type]
+    state = load_weights(directory, "actor", meta)
+    try:
+        actor.load_state_dict(state)
+    except RuntimeError as exc:
+        raise ArtifactError(f"{directory}: actor weights do not fit the recorded architecture ({exc})") from exc
+    return Policy(actor, obs_spec, action_spec, meta)

@@ -1,0 +1,149 @@
+"""Benchmark: gradient updates per second of dimctrl's SAC against Stable-Baselines3's.
+
+Both agents get the same sizes (Hopper-v5 shapes: 11-d observations, 3-d actions; two
+hidden layers of 256; batch 256; twin critics; automatic entropy tuning), a replay buffer
+filled with the same random transitions, and the same number of threads. Timing rounds
+alternate between the two in one process, so machine noise hits both alike; the report
+gives medians over rounds and the ratio of the medians.
+
+    dimctrl bench sac-throughput --json sac_throughput.json
+"""
+
+from __future__ import annotations
+
+import platform
+import statistics
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+import dimctrl
+from dimctrl.agents.sac import SAC
+from dimctrl.config import SACConfig
+from dimctrl.training.buffer import ReplayBuffer
+
+OBS_DIM, ACTION_DIM = 11, 3  # Hopper-v5
+
+
+@dataclass(frozen=True)
+class ThroughputConfig:
+    """Settings of the SAC throughput benchmark."""
+
+    rounds: int = 15
+    """Timing rounds per implementation (alternating)."""
+    updates_per_round: int = 40
+    """Gradient updates timed in each round."""
+    warmup: int = 50
+    """Untimed updates before the first round."""
+    batch_size: int = 256
+    """Transitions per update."""
+    buffer_fill: int = 10_000
+    """Random transitions put into each replay buffer."""
+    include_sb3: bool = True
+    """Time Stable-Baselines3's SAC too (needs the `bench` extra)."""
+    seed: int = 0
+    """Seed of the random transitions and both agents."""
+
+
+def _random_transitions(n: int, seed: int) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return {
+        "obs": rng.normal(size=(n, OBS_DIM)).astype(np.float32),
+        "next_obs": rng.normal(size=(n, OBS_DIM)).astype(np.float32),
+        "action": rng.uniform(-1, 1, size=(n, ACTION_DIM)).astype(np.float32),
+        "reward": rng.normal(size=n).astype(np.float32),
+        "terminated": (rng.uniform(size=n) < 0.01),
+    }
+
+
+def _ours(cfg: ThroughputConfig, data: dict[str, np.ndarray]) -> Callable[[int], None]:
+    agent = SAC(OBS_DIM, -np.ones(ACTION_DIM), np.ones(ACTION_DIM), SACConfig(batch_size=cfg.batch_size), cfg.seed)
+    buffer = ReplayBuffer(OBS_DIM, ACTION_DIM, cfg.buffer_fill)
+    zero = np.zeros(ACTION_DIM, dtype=np.float32)
+    for i in range(cfg.buffer_fill):
+        buffer.add(
+            data["obs"][i], data["action"][i], data["reward"][i], data["next_obs"][i], data["terminated"][i], zero
+        )
+    generator = torch.Generator().manual_seed(cfg.seed)
+
+    def run(n: int) -> None:
+        for _ in range(n):
+            agent.update(buffer.sample(cfg.batch_size, generator))
+
+    return run
+
+
+def _sb3(cfg: ThroughputConfig, data: dict[str, np.ndarray]) -> Callable[[int], None]:
+    try:
+        import gymnasium as gym
+        from stable_baselines3 import SAC as SB3SAC
+    except ImportError as exc:  # pragma: no cover - depends on the optional extra
+        raise RuntimeError(
+            "Stable-Baselines3 is not installed; install the benchmark extra (pip install -e '.[bench]') "
+            "or pass --no-sb3"
+        ) from exc
+
+    env = gym.make("Hopper-v5")
+    model = SB3SAC("MlpPolicy", env, batch_size=cfg.batch_size, learning_starts=0, device="cpu", seed=cfg.seed)
+    for i in range(cfg.buffer_fill):
+        model.replay_buffer.add(  # type: ignore[union-attr]
+            data["obs"][i][None],
+            data["next_obs"][i][None],
+            data["action"][i][None],
+            data["reward"][i : i + 1],
+            data["terminated"][i : i + 1],
+            [{}],
+        )
+    model._setup_learn(total_timesteps=1)
+
+    def run(n: int) -> None:
+        model.train(gradient_steps=n, batch_size=cfg.batch_size)
+
+    return run
+
+
+def run_benchmark(cfg: ThroughputConfig, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Time both implementations in alternating rounds and return the summary dict."""
+    data = _random_transitions(cfg.buffer_fill, cfg.seed)
+    runners: dict[str, Callable[[int], None]] = {"dimctrl": _ours(cfg, data)}
+    if cfg.include_sb3:
+        runners["sb3"] = _sb3(cfg, data)
+    for run in runners.values():
+        run(cfg.warmup)
+    times: dict[str, list[float]] = {name: [] for name in runners}
+    for r in range(cfg.rounds):
+        order = list(runners) if r % 2 == 0 else list(reversed(runners))
+        for name in order:
+            start = time.perf_counter()
+            runners[name](cfg.updates_per_round)
+            times[name].append((time.perf_counter() - start) / cfg.updates_per_round)
+        if progress:
+            progress(f"round {r + 1}/{cfg.rounds}")
+    result: dict[str, Any] = {
+        "benchmark": "sac-throughput",
+        "shapes": {"obs_dim": OBS_DIM, "action_dim": ACTION_DIM, "hidden": [256, 256], "batch_size": cfg.batch_size},
+        "config": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
+        "machine": {
+            "processor": platform.processor() or platform.machine(),
+            "torch": torch.__version__,
+            "threads": torch.get_num_threads(),
+            "dimctrl": dimctrl.__version__,
+        },
+    }
+    for name, ts in times.items():
+        med = statistics.median(ts)
+        result[name] = {
+            "ms_per_update_median": med * 1e3,
+            "ms_per_update_min": min(ts) * 1e3,
+            "updates_per_s": 1.0 / med,
+            "rounds_ms": [t * 1e3 for t in ts],
+        }
+    if "sb3" in times:
+        result["ratio_vs_sb3"] = result["sb3"]["ms_per_update_median"] / result["dimctrl"]["ms_per_update_median"]
+        paired = [s / o for s, o in zip(times["sb3"], times["dimctrl"], strict=True)]
+        result["ratio_vs_sb3_paired_median"] = statistics.median(paired)
+    return result

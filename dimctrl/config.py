@@ -1,0 +1,155 @@
+"""Configuration: one frozen dataclass per component.
+
+The CLI builds these at the edge and passes them down; nothing below the CLI mutates a
+config or writes derived values back into one. Every field carries a one-line docstring
+(the string literal after it), which the CLI uses as help text.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import inspect
+import itertools
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """Soft actor-critic hyperparameters (defaults follow Haarnoja et al. 2018 and SB3)."""
+
+    hidden: tuple[int, ...] = (256, 256)
+    """Hidden layer widths of the actor and of each critic."""
+    lr: float = 3e-4
+    """Adam learning rate of actor, critics and temperature (one fused optimiser step)."""
+    gamma: float = 0.99
+    """Discount factor."""
+    tau: float = 0.005
+    """Polyak factor of the target critics (target <- (1 - tau) target + tau online)."""
+    batch_size: int = 256
+    """Transitions per gradient update."""
+    init_alpha: float = 1.0
+    """Initial entropy temperature."""
+    target_entropy: float | None = None
+    """Entropy target; None means -action_dim."""
+    log_std_bounds: tuple[float, float] = (-5.0, 2.0)
+    """Bounds of the actor's log standard deviation."""
+    fast_matmul: bool = True
+    """Use oneDNN's fp32 kernels where they are fp32-accurate on this machine (dimctrl.fastmath)."""
+
+    def __post_init__(self) -> None:
+        _require(all(h > 0 for h in self.hidden) and len(self.hidden) > 0, "hidden", "positive widths")
+        for name in ("lr", "init_alpha"):
+            _require(getattr(self, name) > 0, name, "a positive number")
+        _require(0.0 <= self.gamma <= 1.0, "gamma", "a number in [0, 1]")
+        _require(0.0 < self.tau <= 1.0, "tau", "a number in (0, 1]")
+        _require(self.batch_size > 0, "batch_size", "a positive integer")
+        _require(self.log_std_bounds[0] < self.log_std_bounds[1], "log_std_bounds", "(low, high) with low < high")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Settings of one training run (environment interaction, evaluation, checkpoints)."""
+
+    env_id: str = "InvertedPendulum-v5"
+    """Environment id (Gymnasium id, or dmc:DOMAIN-TASK for the dm_control suite)."""
+    algo: str = "sac"
+    """Training algorithm."""
+    steps: int = 20_000
+    """Environment steps to train for."""
+    seed: int = 0
+    """Seed of the environment, the networks and the replay sampling."""
+    learning_starts: int = 1_000
+    """Steps of uniform random actions before learning begins."""
+    updates_per_step: int = 1
+    """Gradient updates per environment step (update-to-data ratio)."""
+    buffer_size: int = 1_000_000
+    """Replay buffer capacity (capped at the number of steps)."""
+    eval_every: int = 1_000
+    """Evaluate the deterministic policy every this many steps (0 disables)."""
+    eval_episodes: int = 5
+    """Episodes per evaluation."""
+    checkpoint_every: int = 5_000
+    """Write a resumable checkpoint every this many steps (0: only at the end or on interrupt)."""
+    log_every: int = 250
+    """Write training metrics every this many steps."""
+    device: str = "auto"
+    """Torch device: auto, cpu or cuda."""
+    scenario: str | None = None
+    """Train on a perturbed scenario (name or TOML path) instead of the nominal task."""
+    sac: SACConfig = field(default_factory=SACConfig)
+    """SAC hyperparameters."""
+
+    def __post_init__(self) -> None:
+        _require(self.steps > 0, "steps", "a positive integer")
+        _require(self.learning_starts >= 0, "learning_starts", "a non-negative integer")
+        _require(self.updates_per_step >= 1, "updates_per_step", "an integer >= 1")
+        _require(self.buffer_size > 0, "buffer_size", "a positive integer")
+        _require(self.eval_every >= 0, "eval_every", "a non-negative integer")
+        _require(self.eval_episodes >= 1, "eval_episodes", "an integer >= 1")
+        _require(self.checkpoint_every >= 0, "checkpoint_every", "a non-negative integer")
+        _require(self.log_every >= 1, "log_every", "an integer >= 1")
+        _require(self.device in ("auto", "cpu", "cuda"), "device", "one of auto, cpu, cuda")
+        _require(self.algo in ALGOS, "algo", f"one of {', '.join(ALGOS)}")
+
+
+ALGOS = ("sac",)
+"""Training algorithms `dimctrl pretrain` knows."""
+
+
+def _require(ok: bool, name: str, expected: str) -> None:
+    if not ok:
+        raise ValueError(f"config field {name!r} must be {expected}")
+
+
+def to_dict(config: Any) -> dict[str, Any]:
+    """A JSON-ready dict of a (nested) config dataclass; tuples become lists."""
+    return dataclasses.asdict(config)
+
+
+def from_dict(cls: type, data: dict[str, Any]) -> Any:
+    """Rebuild a config dataclass from :func:`to_dict` output, checking field names.
+
+    Raises
+    ------
+    ValueError
+        If ``data`` holds a key that is not a field of ``cls``.
+    """
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} field(s): {', '.join(unknown)}; valid: {', '.join(fields)}")
+    kwargs: dict[str, Any] = {}
+    for name, value in data.items():
+        default = getattr(cls(), name) if _has_default(fields[name]) else None
+        if dataclasses.is_dataclass(default) and isinstance(value, dict):
+            value = from_dict(type(default), value)
+        elif isinstance(default, tuple) and isinstance(value, list):
+            value = tuple(value)
+        kwargs[name] = value
+    return cls(**kwargs)
+
+
+def _has_default(f: dataclasses.Field[Any]) -> bool:
+    return f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstring under each field of a dataclass, read from its source."""
+    try:
+        tree = ast.parse(inspect.getsource(cls))
+    except (OSError, TypeError):
+        return {}
+    docs: dict[str, str] = {}
+    body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
+    for prev, node in itertools.pairwise(body):
+        if (
+            isinstance(prev, ast.AnnAssign)
+            and isinstance(prev.target, ast.Name)
+            and isinstance(node, ast.Expr)
+            and isinstance(node.value, ast.Constant)
+            and isinstance(node.value.value, str)
+        ):
+            docs[prev.target.id] = node.value.value
+    return docs

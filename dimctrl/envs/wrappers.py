@@ -1,0 +1,86 @@
+"""The Gymnasium wrapper that turns a nominal task into a perturbed "real" robot."""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from dimctrl.scenarios import ModelPerturber, Range, Scenario
+
+
+class ScenarioWrapper(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray]):
+    """Applies a :class:`~dimctrl.scenarios.Scenario` to a MuJoCo environment.
+
+    The scenario is applied at construction; on every ``reset`` values given as ranges
+    are drawn anew and the compiled model is set to nominal-changed-by-them before the
+    inner reset. Actions reach
+    the robot ``action_delay`` steps late (zeros fill the first steps); observations get
+    Gaussian noise. ``info["scenario"]`` carries the values in force.
+
+    Parameters
+    ----------
+    env : gymnasium.Env
+        A MuJoCo environment whose ``unwrapped`` has ``model`` and ``data``.
+    scenario : Scenario
+        The perturbation.
+    env_id : str
+        For error messages.
+    seed : int, optional
+        Seed of the per-episode draws and the observation noise; a seed passed to
+        ``reset`` re-seeds them.
+    """
+
+    def __init__(self, env: gym.Env[Any, Any], scenario: Scenario, env_id: str = "", seed: int | None = None) -> None:
+        super().__init__(env)
+        model, data = env.unwrapped.model, env.unwrapped.data  # type: ignore[attr-defined]
+        box = env.action_space
+        if not isinstance(box, gym.spaces.Box):
+            raise TypeError(f"scenarios need a Box action space, got {box}")
+        self._zero_action = np.zeros(box.shape, dtype=box.dtype)
+        self.scenario = scenario
+        self.perturber = ModelPerturber(model, data, scenario, env_id)
+        self._rng = self._make_rng(seed)
+        self._randomised = any(isinstance(c.value, Range) for c in scenario.changes)
+        self.values = scenario.sample(self._rng)
+        self.perturber.apply(self.values)  # in force from the start, not only after reset
+        self._queue: deque[np.ndarray] = deque()
+
+    @staticmethod
+    def _make_rng(seed: int | None) -> np.random.Generator:
+        # A stream of its own, so scenario draws do not mirror the env's initial-state noise.
+        return np.random.default_rng(None if seed is None else [seed, 0x5CE7A810])
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        if seed is not None:
+            self._rng = self._make_rng(seed)
+        values = self.scenario.sample(self._rng)
+        if self._randomised:
+            self.values = values
+            self.perturber.apply(values)
+        else:  # constant changes stay applied; only the noise level is (re)drawn
+            self.values = {**self.values, "observation_noise": values["observation_noise"]}
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._queue = deque([self._zero_action] * self.scenario.action_delay)
+        info["scenario"] = dict(self.values)
+        return self._noisy(obs), info
+
+    def step(self, action: np.ndarray) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        if self.scenario.action_delay:
+            self._queue.append(np.array(action, copy=True))
+            action = self._queue.popleft()
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        info["scenario"] = self.values
+        return self._noisy(obs), float(reward), terminated, truncated, info
+
+    def _noisy(self, obs: np.ndarray) -> np.ndarray:
+        std = self.values.get("observation_noise", 0.0)
+        if std <= 0:
+            return obs
+        return obs + self._rng.normal(0.0, std, size=np.shape(obs)).astype(np.asarray(obs).dtype)
+
+    def close(self) -> None:
+        self.perturber.restore()
+        super().close()

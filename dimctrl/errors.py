@@ -1,0 +1,29 @@
+"""Exceptions raised for bad input, each naming what was wrong."""
+
+from __future__ import annotations
+
+
+class DimctrlError(Exception):
+    """Base class of the library's own errors; the CLI prints these without a traceback."""
+
+
+class ScenarioError(DimctrlError, ValueError):
+    """A scenario file is malformed or does not fit the environment it is applied to."""
+
+
+class ArtifactError(DimctrlError, ValueError):
+    """A saved policy or checkpoint is missing, corrupt, or does not match what is asked."""
+
+
+class ObservationError(DimctrlError, ValueError):
+    """An observation given to a policy or controller has the wrong shape or is not finite."""
+
+
+class UnknownNameError(DimctrlError, KeyError):
+    """An environment, scenario or algorithm name is not known.
+
+    Subclasses ``KeyError`` for callers that look names up, but prints its message plainly.
+    """
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""

@@ -1,0 +1,461 @@
+"""Perturbation scenarios: the "real" robots that a nominal policy is taken to.
+
+A scenario is a TOML file, validated into a :class:`Scenario`. It changes the compiled
+MuJoCo model by MuJoCo names and can delay actions or add observation noise::
+
+    name = "ip-heavy-pole"                # optional; defaults to the file name
+    env = "InvertedPendulum-v5"           # optional; the environment it is written for
+    description = "Pole five times heavier."
+
+    [body_mass]                           # inertia is scaled with the mass
+    pole = 5.0                            # a number is a scale factor
+    cart = { add = 2.0 }                  # or add a constant (kg)
+
+    [geom_friction]                       # sliding friction coefficient
+    "*" = { scale = [0.5, 1.5] }          # "*" is every element; [low, high] is drawn per episode
+
+    [joint_damping]
+    hinge = { scale = [0.5, 2.0], dist = "loguniform" }
+
+    [actuator_gear]                       # actuator strength
+    slide = 0.5                           # unnamed actuators go by the joint they drive
+
+    [action]
+    delay = 1                             # the robot applies the action of k steps ago
+
+    [observation]
+    noise_std = 0.01                      # Gaussian sensor noise; a number or [low, high]
+
+Scale factors and offsets act on nominal values stored once (:class:`ModelPerturber`), so
+repeated application never compounds. A range is drawn once per episode, shared by all
+elements its entry names.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import mujoco
+import numpy as np
+
+from dimctrl.errors import ScenarioError, UnknownNameError
+
+FIELDS = ("body_mass", "geom_friction", "joint_damping", "actuator_gear")
+"""Model quantities a scenario can change, as TOML table names."""
+
+_TOP_KEYS = {"name", "env", "description", *FIELDS, "action", "observation"}
+Distribution = Literal["uniform", "loguniform"]
+
+
+@dataclass(frozen=True)
+class Range:
+    """A value drawn per episode from ``[low, high]``."""
+
+    low: float
+    high: float
+    dist: Distribution = "uniform"
+
+    def draw(self, rng: np.random.Generator) -> float:
+        """One draw from the range."""
+        if self.dist == "loguniform":
+            return float(math.exp(rng.uniform(math.log(self.low), math.log(self.high))))
+        return float(rng.uniform(self.low, self.high))
+
+    def describe(self) -> str:
+        return f"[{self.low:g}, {self.high:g}]" + (" log-uniform" if self.dist == "loguniform" else "")
+
+
+Value = float | Range
+
+
+def _draw(value: Value, rng: np.random.Generator) -> float:
+    return value.draw(rng) if isinstance(value, Range) else float(value)
+
+
+def _describe(value: Value) -> str:
+    return value.describe() if isinstance(value, Range) else f"{value:g}"
+
+
+@dataclass(frozen=True)
+class Change:
+    """One entry of a model table: ``field[target] (scale | add) value``."""
+
+    field: str
+    target: str
+    op: Literal["scale", "add"]
+    value: Value
+
+    def describe(self) -> str:
+        verb = "x" if self.op == "scale" else "+"
+        return f"{self.field}[{self.target}] {verb}{_describe(self.value)}"
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated perturbation scenario.
+
+    Attributes
+    ----------
+    name : str
+        Scenario name (file name unless the file says otherwise).
+    env : str or None
+        Environment id the scenario is written for; None means any.
+    description : str
+        One line for humans.
+    changes : tuple of Change
+        Model changes, applied in order.
+    action_delay : int
+        Steps by which actions reach the robot late (0: none).
+    observation_noise : float or Range
+        Standard deviation of additive Gaussian observation noise.
+    source : Path or None
+        The file it was loaded from.
+    """
+
+    name: str
+    env: str | None = None
+    description: str = ""
+    changes: tuple[Change, ...] = ()
+    action_delay: int = 0
+    observation_noise: Value = 0.0
+    source: Path | None = field(default=None, compare=False)
+
+    @property
+    def is_nominal(self) -> bool:
+        """True when the scenario changes nothing."""
+        noise = self.observation_noise
+        no_noise = not isinstance(noise, Range) and noise == 0.0
+        return not self.changes and self.action_delay == 0 and no_noise
+
+    def sample(self, rng: np.random.Generator) -> dict[str, float]:
+        """Draw this episode's values: one per change, plus the noise level.
+
+        Returns
+        -------
+        dict
+            Keys are :meth:`Change.describe`-style labels ``field[target]`` and
+            ``observation_noise``; values are the factors / offsets / std in force.
+        """
+        values = {f"{c.field}[{c.target}]": _draw(c.value, rng) for c in self.changes}
+        values["observation_noise"] = _draw(self.observation_noise, rng)
+        return values
+
+    def describe(self) -> list[str]:
+        """Human-readable lines, one per effect."""
+        lines = [c.describe() for c in self.changes]
+        if self.action_delay:
+            lines.append(f"action delay {self.action_delay} step(s)")
+        if isinstance(self.observation_noise, Range) or self.observation_noise:
+            lines.append(f"observation noise std {_describe(self.observation_noise)}")
+        return lines or ["nominal (no change)"]
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready summary (for metadata and ``--json``)."""
+        return {
+            "name": self.name,
+            "env": self.env,
+            "description": self.description,
+            "effects": self.describe(),
+            "source": str(self.source) if self.source else None,
+        }
+
+
+# -- loading and validation ---------------------------------------------------------------
+
+
+def _fail(where: str, key: str, expected: str, got: Any) -> ScenarioError:
+    return ScenarioError(f"{where}: {key}: expected {expected}, got {got!r}")
+
+
+def _number(x: Any) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _parse_value(where: str, key: str, raw: Any, positive: bool, dist: Any = "uniform") -> Value:
+    sign = "positive " if positive else ""
+    if dist not in ("uniform", "loguniform"):
+        raise _fail(where, key, "dist = 'uniform' or 'loguniform'", dist)
+    if _number(raw):
+        if positive and raw <= 0:
+            raise _fail(where, key, f"a {sign}number", raw)
+        return float(raw)
+    if isinstance(raw, list) and len(raw) == 2 and all(_number(x) for x in raw):
+        low, high = float(raw[0]), float(raw[1])
+        if low > high or (positive and low <= 0) or (dist == "loguniform" and low <= 0):
+            raise _fail(where, key, f"a range [low, high] of {sign}numbers with low <= high", raw)
+        return Range(low, high, dist)
+    raise _fail(where, key, f"a {sign}number or a range [low, high]", raw)
+
+
+def _parse_change(where: str, table: str, target: str, raw: Any) -> Change:
+    key = f"[{table}].{target}"
+    if isinstance(raw, dict):
+        ops = [k for k in ("scale", "add") if k in raw]
+        extra = sorted(set(raw) - {"scale", "add", "dist"})
+        if len(ops) != 1 or extra:
+            raise _fail(where, key, "a table with exactly one of 'scale' or 'add' (and optionally 'dist')", raw)
+        op = ops[0]
+        value = _parse_value(where, f"{key}.{op}", raw[op], positive=op == "scale", dist=raw.get("dist", "uniform"))
+        return Change(table, target, op, value)  # type: ignore[arg-type]
+    return Change(table, target, "scale", _parse_value(where, key, raw, positive=True))
+
+
+def parse_scenario(data: Mapping[str, Any], where: str, default_name: str) -> Scenario:
+    """Validate the parsed TOML of a scenario file.
+
+    Parameters
+    ----------
+    data : mapping
+        The parsed TOML document.
+    where : str
+        Where it came from, for error messages (a file path).
+    default_name : str
+        Name used when the document has no ``name`` key.
+
+    Raises
+    ------
+    ScenarioError
+        Naming the file, the key and what was expected.
+    """
+    unknown = sorted(set(data) - _TOP_KEYS)
+    if unknown:
+        raise ScenarioError(f"{where}: unknown key(s) {', '.join(unknown)}; valid keys: {', '.join(sorted(_TOP_KEYS))}")
+    for key in ("name", "env", "description"):
+        if key in data and not isinstance(data[key], str):
+            raise _fail(where, key, "a string", data[key])
+    changes: list[Change] = []
+    for table in FIELDS:
+        entries = data.get(table, {})
+        if not isinstance(entries, dict):
+            raise _fail(where, f"[{table}]", "a table of MuJoCo name = value", entries)
+        for target, raw in entries.items():
+            changes.append(_parse_change(where, table, target, raw))
+    action = data.get("action", {})
+    if not isinstance(action, dict) or set(action) - {"delay"}:
+        raise _fail(where, "[action]", "a table with the key 'delay'", action)
+    delay = action.get("delay", 0)
+    if not isinstance(delay, int) or isinstance(delay, bool) or not 0 <= delay <= 100:
+        raise _fail(where, "[action].delay", "an integer number of steps in [0, 100]", delay)
+    observation = data.get("observation", {})
+    if not isinstance(observation, dict) or set(observation) - {"noise_std"}:
+        raise _fail(where, "[observation]", "a table with the key 'noise_std'", observation)
+    noise_raw = observation.get("noise_std", 0.0)
+    noise = _parse_value(where, "[observation].noise_std", noise_raw, positive=False)
+    if (isinstance(noise, Range) and noise.low < 0) or (not isinstance(noise, Range) and noise < 0):
+        raise _fail(where, "[observation].noise_std", "a non-negative number or range", noise_raw)
+    return Scenario(
+        name=data.get("name", default_name),
+        env=data.get("env"),
+        description=data.get("description", ""),
+        changes=tuple(changes),
+        action_delay=delay,
+        observation_noise=noise,
+    )
+
+
+def load_scenario(path: str | os.PathLike[str]) -> Scenario:
+    """Load and validate one scenario file.
+
+    Raises
+    ------
+    ScenarioError
+        If the file is missing, is not valid TOML, or fails validation.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot read scenario file ({exc.strerror or exc})") from exc
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid TOML: {exc}") from exc
+    scenario = parse_scenario(data, str(path), path.stem)
+    return Scenario(**{**scenario.__dict__, "source": path})
+
+
+# -- registry -------------------------------------------------------------------------------
+
+
+def scenario_dirs() -> list[Path]:
+    """Folders searched for scenario files, in order.
+
+    ``$DIMCTRL_SCENARIO_PATH`` (``os.pathsep``-separated) first, then the ``scenarios/``
+    folder shipped beside the package.
+    """
+    dirs = [Path(p) for p in os.environ.get("DIMCTRL_SCENARIO_PATH", "").split(os.pathsep) if p]
+    dirs.append(Path(__file__).resolve().parent.parent / "scenarios")
+    return [d for d in dirs if d.is_dir()]
+
+
+def _scenario_files() -> Iterator[Path]:
+    seen: set[str] = set()
+    for d in scenario_dirs():
+        for path in sorted(d.glob("*.toml")):
+            if path.stem not in seen:
+                seen.add(path.stem)
+                yield path
+
+
+def list_scenarios(env: str | None = None) -> list[Scenario]:
+    """Every scenario on the search path (optionally only those written for ``env``)."""
+    scenarios = [load_scenario(p) for p in _scenario_files()]
+    return [s for s in scenarios if env is None or s.env in (None, env)]
+
+
+def get_scenario(name_or_path: str | os.PathLike[str] | Scenario) -> Scenario:
+    """Resolve a scenario by registry name or file path.
+
+    Raises
+    ------
+    UnknownNameError
+        If it is neither a known name nor an existing file; lists the known names.
+    """
+    if isinstance(name_or_path, Scenario):
+        return name_or_path
+    text = str(name_or_path)
+    path = Path(text)
+    if path.suffix == ".toml" or path.exists():
+        return load_scenario(path)
+    files = {p.stem: p for p in _scenario_files()}
+    by_name = {s.name: s for s in (load_scenario(p) for p in files.values())}
+    if text in by_name:
+        return by_name[text]
+    if text in files:
+        return load_scenario(files[text])
+    known = ", ".join(sorted(by_name)) or "(none found)"
+    raise UnknownNameError(f"unknown scenario {text!r}; known scenarios: {known}")
+
+
+# -- applying to a compiled model ------------------------------------------------------------
+
+
+def _names(model: mujoco.MjModel, obj: mujoco.mjtObj, count: int) -> list[str | None]:
+    return [mujoco.mj_id2name(model, obj, i) for i in range(count)]
+
+
+def _index(model: mujoco.MjModel, table: str) -> dict[str, list[int]]:
+    """Map every addressable name of ``table``'s elements to the array rows it changes."""
+    if table == "body_mass":
+        names = _names(model, mujoco.mjtObj.mjOBJ_BODY, model.nbody)
+        return {n: [i] for i, n in enumerate(names) if n and i > 0}  # the world body has no mass
+    if table == "geom_friction":
+        names = _names(model, mujoco.mjtObj.mjOBJ_GEOM, model.ngeom)
+        return {n: [i] for i, n in enumerate(names) if n}
+    if table == "joint_damping":
+        index: dict[str, list[int]] = {}
+        for j, n in enumerate(_names(model, mujoco.mjtObj.mjOBJ_JOINT, model.njnt)):
+            if n:
+                start = int(model.jnt_dofadr[j])
+                width = {0: 6, 1: 3}.get(int(model.jnt_type[j]), 1)  # free, ball, slide/hinge
+                index[n] = list(range(start, start + width))
+        return index
+    if table == "actuator_gear":
+        index = {}
+        joints = _names(model, mujoco.mjtObj.mjOBJ_JOINT, model.njnt)
+        for a, n in enumerate(_names(model, mujoco.mjtObj.mjOBJ_ACTUATOR, model.nu)):
+            if n:
+                index.setdefault(n, []).append(a)
+            if int(model.actuator_trntype[a]) == int(mujoco.mjtTrn.mjTRN_JOINT):
+                joint = joints[int(model.actuator_trnid[a, 0])]
+                if joint:
+                    index.setdefault(joint, []).append(a)
+        return index
+    raise ValueError(f"unknown model table {table!r}")
+
+
+_ELEMENT = {
+    "body_mass": "bodies",
+    "geom_friction": "geoms",
+    "joint_damping": "joints",
+    "actuator_gear": "actuators (or the joints they drive)",
+}
+
+
+class ModelPerturber:
+    """Applies a scenario's model changes to one compiled MuJoCo model.
+
+    The nominal values of every quantity a scenario can touch are copied once at
+    construction; :meth:`apply` always starts from them, so values never compound, and
+    :meth:`restore` puts them back.
+
+    Parameters
+    ----------
+    model, data : mujoco.MjModel, mujoco.MjData
+        The compiled model to perturb and its data (needed by ``mj_setConst``).
+    scenario : Scenario
+        Whose changes to apply. Every name is resolved here, so an unknown MuJoCo name
+        fails at construction with the list of valid names.
+    env_id : str
+        For error messages.
+    """
+
+    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, scenario: Scenario, env_id: str = "") -> None:
+        self.model, self.data, self.scenario = model, data, scenario
+        self.nominal = {
+            "body_mass": model.body_mass.copy(),
+            "body_inertia": model.body_inertia.copy(),
+            "geom_friction": model.geom_friction.copy(),
+            "joint_damping": model.dof_damping.copy(),
+            "actuator_gear": model.actuator_gear.copy(),
+        }
+        self._rows: list[tuple[Change, list[int]]] = []
+        where = f"scenario {scenario.name!r}" + (f" ({scenario.source})" if scenario.source else "")
+        for change in scenario.changes:
+            index = _index(model, change.field)
+            if change.target == "*":
+                rows = sorted({r for rs in index.values() for r in rs})
+            elif change.target in index:
+                rows = index[change.target]
+            else:
+                valid = ", ".join(sorted(index)) or "(none)"
+                raise ScenarioError(
+                    f"{where}: [{change.field}] names {change.target!r}, which {env_id or 'this model'} does not "
+                    f"have; valid {_ELEMENT[change.field]}: {valid}, or '*' for all"
+                )
+            self._rows.append((change, rows))
+
+    def apply(self, values: Mapping[str, float]) -> None:
+        """Set the model to nominal changed by ``values`` (from :meth:`Scenario.sample`).
+
+        Call before ``reset``: ``mj_setConst`` (run when masses change) resets ``qpos``.
+        """
+        m, nom = self.model, self.nominal
+        mass = nom["body_mass"].copy()
+        friction = nom["geom_friction"].copy()
+        damping = nom["joint_damping"].copy()
+        gear = nom["actuator_gear"].copy()
+        arrays = {"body_mass": mass, "geom_friction": friction, "joint_damping": damping, "actuator_gear": gear}
+        for change, rows in self._rows:
+            v = values[f"{change.field}[{change.target}]"]
+            arr = arrays[change.field]
+            view = arr[:, 0] if arr.ndim == 2 else arr  # friction: sliding; gear: first component
+            view[rows] = view[rows] * v if change.op == "scale" else view[rows] + v
+        if np.any(mass[1:] <= 0) or np.any(friction[:, 0] < 0) or np.any(damping < 0):
+            raise ScenarioError(
+                f"scenario {self.scenario.name!r} drives a mass to <= 0 or a friction/damping below 0 "
+                f"(values {dict(values)})"
+            )
+        m.body_mass[:] = mass
+        ratio = np.divide(mass, nom["body_mass"], out=np.ones_like(mass), where=nom["body_mass"] > 0)
+        m.body_inertia[:] = nom["body_inertia"] * ratio[:, None]
+        m.geom_friction[:] = friction
+        m.dof_damping[:] = damping
+        m.actuator_gear[:] = gear
+        mujoco.mj_setConst(m, self.data)
+
+    def restore(self) -> None:
+        """Put every nominal value back."""
+        m, nom = self.model, self.nominal
+        m.body_mass[:] = nom["body_mass"]
+        m.body_inertia[:] = nom["body_inertia"]
+        m.geom_friction[:] = nom["geom_friction"]
+        m.dof_damping[:] = nom["joint_damping"]
+        m.actuator_gear[:] = nom["actuator_gear"]
+        mujoco.mj_setConst(m, self.data)

@@ -1,0 +1,45 @@
+"""Deterministic policy evaluation over seeded episodes."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+
+def run_episodes(
+    act: Callable[[np.ndarray], np.ndarray],
+    env: gym.Env[Any, Any],
+    episodes: int,
+    seed: int,
+) -> dict[str, Any]:
+    """Run ``episodes`` episodes with ``act`` and summarise the returns.
+
+    Episode ``i`` starts from ``env.reset(seed=seed + i)``, so evaluations at different
+    points of training see the same initial states.
+
+    Returns
+    -------
+    dict
+        ``return_mean``, ``return_std``, ``length_mean``, ``returns`` and ``lengths``.
+    """
+    returns, lengths = [], []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        total, steps, done = 0.0, 0, False
+        while not done:
+            obs, reward, terminated, truncated, _ = env.step(act(obs))
+            total += float(reward)
+            steps += 1
+            done = terminated or truncated
+        returns.append(total)
+        lengths.append(steps)
+    return {
+        "return_mean": float(np.mean(returns)),
+        "return_std": float(np.std(returns)),
+        "length_mean": float(np.mean(lengths)),
+        "returns": returns,
+        "lengths": lengths,
+    }

@@ -1,0 +1,376 @@
+"""The training loop of `dimctrl pretrain`: environment + agent + replay buffer + logger.
+
+A run folder holds everything about one run::
+
+    RUN/
+      run.json          config and status (running / interrupted / finished)
+      train.csv         training metrics every `log_every` steps
+      eval.csv          deterministic evaluations every `eval_every` steps
+      tb/               TensorBoard events
+      checkpoint.pt     agent, optimiser, replay buffer, RNG states, progress
+      policy/           the saved policy artifact (see dimctrl.artifacts)
+      summary.json      the final summary
+      learning_curve.png  evaluation return against environment steps
+
+Ctrl-C or SIGTERM writes a checkpoint at the current step and stops; :meth:`Trainer.resume`
+continues from the last checkpoint (after a SIGKILL that is the last periodic one). The
+environment starts a fresh episode on resume; transitions already in the buffer are kept,
+and the networks, optimiser and random generators continue exactly where they were.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import signal
+import time
+from collections import deque
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from dimctrl import atomic
+from dimctrl.agents.sac import SAC
+from dimctrl.artifacts import save_policy
+from dimctrl.config import TrainConfig, from_dict, to_dict
+from dimctrl.envs import make_env
+from dimctrl.errors import ArtifactError, DimctrlError
+from dimctrl.training.buffer import ReplayBuffer
+from dimctrl.training.evaluate import run_episodes
+from dimctrl.training.logger import RunLogger
+from dimctrl.training.plots import plot_learning_curve
+
+CHECKPOINT = "checkpoint.pt"
+CHECKPOINT_FORMAT = "dimctrl-checkpoint"
+CHECKPOINT_VERSION = 1
+EVAL_SEED_OFFSET = 10_000
+FINAL_EVAL_EPISODES = 10
+
+
+class TrainingInterrupted(DimctrlError):
+    """Training stopped on a signal after writing a checkpoint; resume to continue."""
+
+    def __init__(self, run_dir: Path, step: int) -> None:
+        super().__init__(f"interrupted at step {step}; checkpoint written, continue with --resume {run_dir}")
+        self.run_dir, self.step = run_dir, step
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` -> CUDA when available, else CPU; ``cuda`` fails clearly without a GPU."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise DimctrlError("--device cuda was asked for, but PyTorch sees no CUDA device")
+    return torch.device(name)
+
+
+@dataclass
+class Progress:
+    """Counters that a checkpoint carries across a resume."""
+
+    step: int = 0
+    episodes: int = 0
+    wall_s: float = 0.0
+    curve: list[list[float]] = field(default_factory=list)
+    recent_returns: list[float] = field(default_factory=list)
+
+
+@contextlib.contextmanager
+def _stop_on_signals() -> Iterator[Callable[[], bool]]:
+    """Turn SIGINT/SIGTERM into a flag the loop polls, so it can checkpoint and stop."""
+    flag = {"stop": False}
+
+    def handler(signum: int, frame: object) -> None:
+        flag["stop"] = True
+
+    previous = {}
+    with contextlib.suppress(ValueError):  # not the main thread: leave signals alone
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, handler)
+    try:
+        yield lambda: flag["stop"]
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+
+class Trainer:
+    """Trains an agent in one environment and writes a run folder.
+
+    Parameters
+    ----------
+    config : TrainConfig
+        What to train and how.
+    run_dir : Path
+        The run folder; it must not hold a run yet (see :meth:`resume` for that).
+    show_progress : bool
+        Show a progress bar (rich) with the current return.
+    """
+
+    def __init__(
+        self,
+        config: TrainConfig,
+        run_dir: str | Path,
+        show_progress: bool = True,
+        _checkpoint: dict[str, Any] | None = None,
+    ) -> None:
+        self.run_dir = Path(run_dir)
+        self.show_progress = show_progress
+        if _checkpoint is None and ((self.run_dir / "run.json").exists() or (self.run_dir / CHECKPOINT).exists()):
+            raise DimctrlError(
+                f"{self.run_dir} already holds a run; pass --resume {self.run_dir} to continue it, "
+                "or choose another --out"
+            )
+        self.config = config
+        self.device = resolve_device(config.device)
+        torch.manual_seed(config.seed)
+        self.env = make_env(config.env_id, scenario=config.scenario, seed=config.seed)
+        self.eval_env = make_env(config.env_id, scenario=config.scenario, seed=config.seed + EVAL_SEED_OFFSET)
+        obs_space, act_space = self.env.observation_space, self.env.action_space
+        if not (isinstance(obs_space, gym.spaces.Box) and isinstance(act_space, gym.spaces.Box)):
+            raise DimctrlError(f"{config.env_id}: dimctrl needs Box observation and action spaces")
+        self.obs_dim, self.action_dim = int(np.prod(obs_space.shape)), int(np.prod(act_space.shape))
+        self.agent = SAC(self.obs_dim, act_space.low, act_space.high, config.sac, config.seed, self.device)
+        self.buffer = ReplayBuffer(self.obs_dim, self.action_dim, min(config.buffer_size, config.steps), self.device)
+        self.sampler = torch.Generator(device=self.device).manual_seed(config.seed + 2)
+        self.progress = Progress()
+        if _checkpoint is not None:
+            self._restore(_checkpoint)
+
+    @classmethod
+    def resume(cls, run_dir: str | Path, steps: int | None = None, show_progress: bool = True) -> Trainer:
+        """Continue the run in ``run_dir`` from its checkpoint.
+
+        Parameters
+        ----------
+        run_dir : path
+            A run folder with ``checkpoint.pt``.
+        steps : int, optional
+            A new, larger step budget (to extend a finished run); by default the saved one.
+        """
+        checkpoint = load_checkpoint(run_dir)
+        saved = from_dict(TrainConfig, checkpoint["config"])
+        if steps is not None and steps < checkpoint["progress"]["step"]:
+            raise DimctrlError(f"--steps {steps} is below the {checkpoint['progress']['step']} steps already done")
+        config = dataclasses.replace(saved, steps=steps) if steps is not None else saved
+        return cls(config, run_dir, show_progress=show_progress, _checkpoint=checkpoint)
+
+    # -- checkpoints -------------------------------------------------------------------
+
+    def _restore(self, ckpt: dict[str, Any]) -> None:
+        self.agent.load_state_dict(ckpt["agent"])
+        self.buffer.load_state_dict(ckpt["buffer"])
+        self.sampler.set_state(ckpt["rng"]["sampler"])
+        torch.set_rng_state(ckpt["rng"]["torch"])
+        self.env.action_space.np_random.bit_generator.state = ckpt["rng"]["action_space"]
+        self.progress = Progress(**ckpt["progress"])
+
+    def save_checkpoint(self) -> Path:
+        """Write ``checkpoint.pt`` atomically (agent, buffer, RNG states, progress)."""
+        state = {
+            "format": CHECKPOINT_FORMAT,
+            "version": CHECKPOINT_VERSION,
+            "config": to_dict(self.config),
+            "agent": self.agent.state_dict(),
+            "buffer": self.buffer.state_dict(),
+            "rng": {
+                "sampler": self.sampler.get_state(),
+                "torch": torch.get_rng_state(),
+                "action_space": self.env.action_space.np_random.bit_generator.state,
+            },
+            "progress": self.progress.__dict__,
+        }
+        path = self.run_dir / CHECKPOINT
+        atomic.write_with(path, lambda f: torch.save(state, f))
+        return path
+
+    def _write_status(self, status: str) -> None:
+        atomic.write_json(
+            self.run_dir / "run.json",
+            {"status": status, "step": self.progress.step, "config": to_dict(self.config)},
+        )
+
+    # -- the loop ----------------------------------------------------------------------
+
+    def evaluate(self, episodes: int) -> dict[str, Any]:
+        """Deterministic evaluation on the same seeded initial states every time."""
+        return run_episodes(
+            lambda o: self.agent.act(o, deterministic=True),
+            self.eval_env,
+            episodes,
+            self.config.seed + EVAL_SEED_OFFSET,
+        )
+
+    def run(self) -> dict[str, Any]:
+        """Train to ``config.steps`` and return the summary (also written to summary.json)."""
+        cfg, prog = self.config, self.progress
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        resume_step = prog.step if prog.step > 0 else None
+        logger = RunLogger(self.run_dir, list(SAC.metric_keys), resume_step=resume_step)
+        self._write_status("running")
+        start_wall = time.perf_counter() - prog.wall_s
+        obs, _ = self.env.reset(seed=cfg.seed + prog.step)
+        prev_action = np.zeros(self.action_dim, dtype=np.float32)
+        episode_return, last_return = 0.0, (prog.recent_returns[-1] if prog.recent_returns else None)
+        recent = deque(prog.recent_returns, maxlen=20)
+        metrics: dict[str, torch.Tensor] = {}
+        bar = _ProgressBar(cfg.steps, prog.step, enabled=self.show_progress, label=f"{cfg.algo} {cfg.env_id}")
+        try:
+            with _stop_on_signals() as stop_requested, bar:
+                while prog.step < cfg.steps:
+                    if prog.step < cfg.learning_starts:
+                        action = self.env.action_space.sample()
+                    else:
+                        action = self.agent.act(obs, deterministic=False)
+                    next_obs, reward, terminated, truncated, _ = self.env.step(action)
+                    self.buffer.add(obs, action, float(reward), next_obs, terminated, prev_action)
+                    episode_return += float(reward)
+                    prog.step += 1
+                    if terminated or truncated:
+                        prog.episodes += 1
+                        last_return = episode_return
+                        recent.append(episode_return)
+                        prog.recent_returns = list(recent)
+                        episode_return = 0.0
+                        obs, _ = self.env.reset()
+                        prev_action = np.zeros(self.action_dim, dtype=np.float32)
+                    else:
+                        obs, prev_action = next_obs, np.asarray(action, dtype=np.float32)
+
+                    if prog.step >= cfg.learning_starts:
+                        for _ in range(cfg.updates_per_step):
+                            metrics = self.agent.update(self.buffer.sample(cfg.sac.batch_size, self.sampler))
+
+                    prog.wall_s = time.perf_counter() - start_wall
+                    if prog.step % cfg.log_every == 0:
+                        values = {k: float(v) for k, v in metrics.items()}
+                        logger.log_train(prog.step, prog.wall_s, prog.episodes, last_return, values)
+                    if cfg.eval_every and prog.step % cfg.eval_every == 0:
+                        stats = self.evaluate(cfg.eval_episodes)
+                        prog.curve.append([prog.step, stats["return_mean"]])
+                        logger.log_eval(prog.step, prog.wall_s, stats)
+                        bar.eval_return = stats["return_mean"]
+                    bar.update(prog.step, float(np.mean(recent)) if recent else None)
+                    if stop_requested():
+                        self.save_checkpoint()
+                        self._write_status("interrupted")
+                        raise TrainingInterrupted(self.run_dir, prog.step)
+                    if cfg.checkpoint_every and prog.step % cfg.checkpoint_every == 0 and prog.step < cfg.steps:
+                        self.save_checkpoint()
+        finally:
+            logger.close()
+        return self._finish()
+
+    def _finish(self) -> dict[str, Any]:
+        cfg, prog = self.config, self.progress
+        final = self.evaluate(FINAL_EVAL_EPISODES)
+        if not prog.curve or prog.curve[-1][0] != prog.step:
+            prog.curve.append([prog.step, final["return_mean"]])
+        self.save_checkpoint()
+        summary = {
+            "env": cfg.env_id,
+            "algo": cfg.algo,
+            "steps": prog.step,
+            "seed": cfg.seed,
+            "scenario": cfg.scenario,
+            "eval_return_mean": final["return_mean"],
+            "eval_return_std": final["return_std"],
+            "eval_episodes": FINAL_EVAL_EPISODES,
+            "eval_returns": final["returns"],
+            "learning_curve": prog.curve,
+            "episodes": prog.episodes,
+            "updates": self.agent.updates,
+            "wall_s": round(prog.wall_s, 2),
+            "device": str(self.device),
+            "run_dir": str(self.run_dir),
+            "policy": str(self.run_dir / "policy"),
+        }
+        save_policy(
+            self.run_dir / "policy",
+            self.agent.actor,
+            cfg.env_id,
+            self.env.observation_space,
+            self.env.action_space,
+            cfg.algo,
+            to_dict(cfg),
+            {k: summary[k] for k in ("steps", "eval_return_mean", "eval_return_std", "learning_curve", "wall_s")},
+        )
+        plot_learning_curve(
+            prog.curve, self.run_dir / "learning_curve.png", f"{cfg.algo} on {cfg.env_id}, seed {cfg.seed}"
+        )
+        atomic.write_json(self.run_dir / "summary.json", summary)
+        self._write_status("finished")
+        return summary
+
+
+def load_checkpoint(run_dir: str | Path) -> dict[str, Any]:
+    """Load and check ``RUN/checkpoint.pt`` (tensors and plain data only; no pickled code).
+
+    Raises
+    ------
+    ArtifactError
+        If the checkpoint is missing, truncated or of another format.
+    """
+    path = Path(run_dir) / CHECKPOINT
+    if not path.exists():
+        raise ArtifactError(f"{run_dir}: no {CHECKPOINT} to resume from")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises several types for a damaged zip/pickle
+        raise ArtifactError(f"{path}: corrupt checkpoint ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise ArtifactError(f"{path}: not a dimctrl checkpoint")
+    if ckpt.get("version") != CHECKPOINT_VERSION:
+        raise ArtifactError(f"{path}: checkpoint version {ckpt.get('version')} is not {CHECKPOINT_VERSION}")
+    return ckpt
+
+
+class _ProgressBar:
+    """A rich progress bar showing steps/s, recent training return and last eval return."""
+
+    def __init__(self, total: int, start: int, enabled: bool, label: str) -> None:
+        self.enabled, self.total, self.start, self.label = enabled, total, start, label
+        self.eval_return: float | None = None
+        self._last = time.perf_counter()
+        self._progress: Any = None
+
+    def __enter__(self) -> _ProgressBar:
+        if self.enabled:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+            self._progress = Progress(
+                TextColumn("[bold]{task.description}"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TextColumn("{task.fields[info]}"),
+                TimeRemainingColumn(),
+            )
+            self._progress.__enter__()
+            self._task = self._progress.add_task(self.label, total=self.total, completed=self.start, info="")
+        return self
+
+    def update(self, step: int, train_return: float | None) -> None:
+        if self._progress is None or (time.perf_counter() - self._last < 0.2 and step < self.total):
+            return
+        self._last = time.perf_counter()
+        info = []
+        if train_return is not None:
+            info.append(f"return {train_return:8.1f}")
+        if self.eval_return is not None:
+            info.append(f"eval {self.eval_return:8.1f}")
+        self._progress.update(self._task, completed=step, info="  ".join(info))
+
+    def __exit__(self, *exc: object) -> None:
+        if self._progress is not None:
+            self._progress.__exit__(None, None, None)
+
+
+def read_summary(run_dir: str | Path) -> dict[str, Any]:
+    """The ``summary.json`` of a finished run."""
+    return json.loads((Path(run_dir) / "summary.json").read_text())

@@ -1,0 +1,36 @@
+import pytest
+
+from dimctrl.config import SACConfig, TrainConfig, field_docs, from_dict, to_dict
+
+
+def test_round_trip_through_dict():
+    cfg = TrainConfig(steps=123, sac=SACConfig(hidden=(64, 32), lr=1e-3))
+    assert from_dict(TrainConfig, to_dict(cfg)) == cfg
+
+
+def test_unknown_field_is_named():
+    with pytest.raises(ValueError, match=r"unknown TrainConfig field.*bogus"):
+        from_dict(TrainConfig, {"bogus": 1})
+
+
+@pytest.mark.parametrize(
+    ("cls", "kwargs", "field"),
+    [
+        (TrainConfig, {"steps": 0}, "steps"),
+        (TrainConfig, {"device": "tpu"}, "device"),
+        (TrainConfig, {"algo": "ppo"}, "algo"),
+        (SACConfig, {"gamma": 1.5}, "gamma"),
+        (SACConfig, {"tau": 0.0}, "tau"),
+        (SACConfig, {"lr": -1.0}, "lr"),
+    ],
+)
+def test_invalid_values_name_the_field(cls, kwargs, field):
+    with pytest.raises(ValueError, match=f"'{field}'"):
+        cls(**kwargs)
+
+
+def test_every_field_is_documented():
+    for cls in (TrainConfig, SACConfig):
+        docs = field_docs(cls)
+        missing = [f for f in cls.__dataclass_fields__ if f not in docs]
+        assert not missing, f"{cls.__name__} fields without docstring: {missing}"

@@ -1,0 +1,169 @@
+import mujoco
+import numpy as np
+import pytest
+
+from dimctrl.envs import make_env, mujoco_handles
+from dimctrl.errors import ScenarioError, UnknownNameError
+from dimctrl.scenarios import ModelPerturber, Range, get_scenario, list_scenarios, load_scenario
+
+from .conftest import SCENARIO_DIR
+
+SHIPPED = sorted(SCENARIO_DIR.glob("*.toml"))
+
+
+def test_a_set_ships_for_each_task():
+    envs = {load_scenario(p).env for p in SHIPPED}
+    assert {"InvertedPendulum-v5", "InvertedDoublePendulum-v5", "Hopper-v5", "Reacher-v5"} <= envs
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)
+def test_every_shipped_scenario_loads_applies_and_restores(path):
+    scenario = load_scenario(path)
+    assert scenario.env and scenario.description and not scenario.is_nominal
+    env = make_env(scenario.env)
+    model, data = mujoco_handles(env)
+    before = {k: getattr(model, k).copy() for k in ("body_mass", "geom_friction", "dof_damping", "actuator_gear")}
+    perturber = ModelPerturber(model, data, scenario, scenario.env)
+    perturber.apply(scenario.sample(np.random.default_rng(0)))
+    changed = [k for k, v in before.items() if not np.array_equal(getattr(model, k), v)]
+    model_changes = bool(scenario.changes)
+    assert bool(changed) == model_changes, f"{path.name}: model changed {changed}"
+    perturber.restore()
+    for k, v in before.items():
+        np.testing.assert_array_equal(getattr(model, k), v)
+
+
+def test_scale_factors_do_not_compound():
+    scenario = get_scenario("ip-heavy-pole")
+    env = make_env("InvertedPendulum-v5")
+    model, data = mujoco_handles(env)
+    pole = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "pole")
+    nominal_mass, nominal_inertia = model.body_mass[pole], model.body_inertia[pole].copy()
+    perturber = ModelPerturber(model, data, scenario)
+    for _ in range(3):
+        perturber.apply(scenario.sample(np.random.default_rng(0)))
+    assert model.body_mass[pole] == pytest.approx(3 * nominal_mass)
+    np.testing.assert_allclose(model.body_inertia[pole], 3 * nominal_inertia)
+    # mj_setConst ran: the derived subtree mass of the cart includes the heavier pole.
+    cart = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "cart")
+    assert model.body_subtreemass[cart] == pytest.approx(model.body_mass[cart] + 3 * nominal_mass)
+
+
+def test_add_and_joint_and_unnamed_actuator_addressing(write_toml):
+    path = write_toml("[joint_damping]\nthigh_joint = { add = 2.5 }\n[actuator_gear]\nfoot_joint = 0.5\n")
+    scenario = load_scenario(path)
+    env = make_env("Hopper-v5", scenario=scenario)
+    env.reset(seed=0)
+    model, _ = mujoco_handles(env)
+    jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "thigh_joint")
+    assert model.dof_damping[model.jnt_dofadr[jid]] == pytest.approx(1.0 + 2.5)
+    np.testing.assert_allclose(model.actuator_gear[:, 0], [200, 200, 100])
+
+
+def test_friction_scales_the_sliding_coefficient_only(write_toml):
+    env = make_env("Hopper-v5", scenario=load_scenario(write_toml("[geom_friction]\nfoot_geom = 2.0\n")))
+    model, _ = mujoco_handles(env)
+    gid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "foot_geom")
+    nominal = make_env("Hopper-v5").unwrapped.model.geom_friction[gid]
+    np.testing.assert_allclose(model.geom_friction[gid], [2 * nominal[0], nominal[1], nominal[2]])
+
+
+def test_ranges_are_drawn_per_episode_and_reproducible():
+    env = make_env("InvertedPendulum-v5", scenario="ip-randomized", seed=3)
+    draws = [env.reset()[1]["scenario"]["body_mass[pole]"] for _ in range(5)]
+    assert len(set(draws)) == 5 and all(0.5 <= d <= 3.0 for d in draws)
+    env2 = make_env("InvertedPendulum-v5", scenario="ip-randomized", seed=3)
+    assert [env2.reset()[1]["scenario"]["body_mass[pole]"] for _ in range(5)] == draws
+
+
+def test_action_delay_shifts_actions(write_toml):
+    scenario = load_scenario(write_toml("[action]\ndelay = 2\n"))
+    env = make_env("InvertedPendulum-v5", scenario=scenario, seed=0)
+    env.reset(seed=0)
+    applied = []
+    for a in (1.0, 2.0, 3.0, -1.0):
+        env.step(np.array([a], dtype=np.float32))
+        applied.append(float(env.unwrapped.data.ctrl[0]))
+    assert applied == [0.0, 0.0, 1.0, 2.0]
+
+
+def test_observation_noise_changes_observations_not_state(write_toml):
+    scenario = load_scenario(write_toml("[observation]\nnoise_std = 0.1\n"))
+    env = make_env("InvertedPendulum-v5", scenario=scenario, seed=0)
+    obs, _ = env.reset(seed=0)
+    data = env.unwrapped.data
+    true = np.concatenate([data.qpos, data.qvel])
+    assert 0.01 < np.abs(obs - true).max() < 1.0
+
+
+def test_the_scenario_measurably_changes_the_dynamics():
+    """Same state, same action: the heavy pole moves differently from the nominal one."""
+
+    def step_from_reset(scenario):
+        env = make_env("InvertedPendulum-v5", scenario=scenario)
+        env.reset(seed=0)
+        obs = None
+        for _ in range(10):
+            obs, *_ = env.step(np.array([1.0], dtype=np.float32))
+        return obs
+
+    assert np.abs(step_from_reset("ip-heavy-pole") - step_from_reset(None)).max() > 1e-3
+
+
+# -- bad input -------------------------------------------------------------------------------
+
+BAD = [
+    ("[body_mass\npole = 2", "not valid TOML"),
+    ("colour = 'red'", r"unknown key\(s\) colour"),
+    ("[body_mass]\npole = -1.0", r"\[body_mass\]\.pole: expected a positive number"),
+    ("[body_mass]\npole = 'heavy'", r"\[body_mass\]\.pole: expected a positive number or a range"),
+    ("[body_mass]\npole = [2.0, 1.0]", r"low <= high"),
+    ("[body_mass]\npole = { scale = 2, add = 1 }", "exactly one of 'scale' or 'add'"),
+    ("[body_mass]\npole = { scale = [0.5, 2], dist = 'normal' }", "dist = 'uniform' or 'loguniform'"),
+    ("[action]\ndelay = 1.5", r"\[action\]\.delay: expected an integer"),
+    ("[action]\nlag = 1", r"\[action\]: expected a table with the key 'delay'"),
+    ("[observation]\nnoise_std = -0.1", r"\[observation\]\.noise_std"),
+    ("body_mass = 3", r"\[body_mass\]: expected a table"),
+    ("name = 3", "name: expected a string"),
+]
+
+
+@pytest.mark.parametrize(("text", "message"), BAD, ids=[m for _, m in BAD])
+def test_malformed_files_name_file_key_and_expectation(write_toml, text, message):
+    path = write_toml(text, "broken.toml")
+    with pytest.raises(ScenarioError, match=message) as info:
+        load_scenario(path)
+    assert "broken.toml" in str(info.value)
+
+
+def test_unknown_mujoco_name_lists_the_valid_ones(write_toml):
+    scenario = load_scenario(write_toml("[body_mass]\npolee = 2.0\n"))
+    with pytest.raises(ScenarioError, match=r"'polee'.*valid bodies: cart, pole, or '\*'"):
+        make_env("InvertedPendulum-v5", scenario=scenario)
+
+
+def test_scenario_for_another_env_is_refused():
+    with pytest.raises(ScenarioError, match="written for Hopper-v5"):
+        make_env("InvertedPendulum-v5", scenario="hopper-heavy-torso")
+
+
+def test_unknown_scenario_name_lists_known_ones():
+    with pytest.raises(UnknownNameError, match=r"unknown scenario 'nope'.*ip-heavy-pole"):
+        get_scenario("nope")
+
+
+def test_missing_file_is_named(tmp_path):
+    with pytest.raises(ScenarioError, match=r"missing\.toml: cannot read"):
+        load_scenario(tmp_path / "missing.toml")
+
+
+def test_registry_filters_by_env():
+    names = {s.name for s in list_scenarios(env="Reacher-v5")}
+    assert names and all(n.startswith("reacher-") for n in names)
+
+
+def test_loguniform_range_stays_in_bounds():
+    r = Range(0.5, 2.0, "loguniform")
+    draws = [r.draw(np.random.default_rng(i)) for i in range(200)]
+    assert min(draws) >= 0.5 and max(draws) <= 2.0
+    assert abs(np.median(np.log(draws))) < 0.2  # log-symmetric around 1
