@@ -9,7 +9,7 @@ import gymnasium as gym
 import mujoco
 
 from dimctrl.envs.wrappers import ScenarioWrapper
-from dimctrl.errors import DimctrlError, UnknownNameError
+from dimctrl.errors import DimctrlError, ScenarioError, UnknownNameError
 from dimctrl.scenarios import Scenario, get_scenario
 
 GYMNASIUM_TASKS = (
@@ -94,8 +94,6 @@ def make_env(
     if scenario is not None:
         spec = get_scenario(scenario)
         if spec.env is not None and spec.env != env_id:
-            from dimctrl.errors import ScenarioError
-
             raise ScenarioError(f"scenario {spec.name!r} is written for {spec.env}, not for {env_id}")
         env = ScenarioWrapper(env, spec, env_id=env_id, seed=seed)
     if seed is not None:
