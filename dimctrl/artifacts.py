@@ -245,9 +245,9 @@ def save_policy(
     algo: str,
     config: Mapping[str, Any],
     training: Mapping[str, Any],
-    extra_weights: Mapping[str, Mapping[str, torch.Tensor]] | None = None,
+    model: torch.nn.Module | None = None,
 ) -> Path:
-    """Save a trained actor (and optional further parts, e.g. a model) as an artifact."""
+    """Save a trained actor (and optionally its dynamics model) as one artifact."""
     metadata = {
         "kind": "policy",
         "env_id": env_id,
@@ -262,7 +262,75 @@ def save_policy(
         "config": dict(config),
         "training": dict(training),
     }
-    return save_artifact(directory, {"actor": actor.state_dict(), **(extra_weights or {})}, metadata)
+    weights: dict[str, Mapping[str, torch.Tensor]] = {"actor": actor.state_dict()}
+    if model is not None:
+        metadata["model"] = model_spec(model)
+        weights["model"] = model.state_dict()
+    return save_artifact(directory, weights, metadata)
+
+
+def model_spec(model: torch.nn.Module) -> dict[str, Any]:
+    """What it takes to rebuild a dynamics model: its class, sizes and config."""
+    from dimctrl.config import to_dict
+
+    return {
+        "class": type(model).__name__,
+        "obs_dim": int(model.obs_dim),  # type: ignore[arg-type]
+        "action_dim": int(model.action_dim),  # type: ignore[arg-type]
+        "config": to_dict(model.config),
+    }
+
+
+def save_model(
+    directory: str | os.PathLike[str], model: torch.nn.Module, env_id: str, training: Mapping[str, Any]
+) -> Path:
+    """Save a dynamics model on its own (``dimctrl fit-model``)."""
+    meta = {"kind": "model", "env_id": env_id, "model": model_spec(model), "training": dict(training)}
+    return save_artifact(directory, {"model": model.state_dict()}, meta)
+
+
+def load_model(directory: str | os.PathLike[str], env_id: str | None = None) -> Any:
+    """Load the dynamics model of an artifact (a DIM-SAC policy or a ``fit-model`` output).
+
+    Returns
+    -------
+    IncrementalModel or ProbabilisticEnsemble
+        In evaluation mode, with ``predict`` and ``linearize``.
+
+    Raises
+    ------
+    ArtifactError
+        If the artifact holds no model, is corrupt, or is for another environment.
+    """
+    from dimctrl.config import EnsembleConfig, ModelConfig, from_dict
+    from dimctrl.models.ensemble import ProbabilisticEnsemble
+    from dimctrl.models.incremental import IncrementalModel
+
+    directory = Path(directory)
+    if not (directory / METADATA).exists() and (directory / "policy" / METADATA).exists():
+        directory = directory / "policy"
+    meta = read_metadata(directory)
+    spec = meta.get("model")
+    if not isinstance(spec, dict):
+        raise ArtifactError(f"{directory}: artifact holds no dynamics model (trained with --algo {meta.get('algo')})")
+    if env_id is not None and meta.get("env_id") != env_id:
+        raise ArtifactError(f"{directory}: model was trained for {meta.get('env_id')}, not for {env_id}")
+    builders = {
+        "IncrementalModel": lambda: IncrementalModel(
+            spec["obs_dim"], spec["action_dim"], from_dict(ModelConfig, spec["config"])
+        ),
+        "ProbabilisticEnsemble": lambda: ProbabilisticEnsemble(
+            spec["obs_dim"], spec["action_dim"], from_dict(EnsembleConfig, spec["config"])
+        ),
+    }
+    if spec.get("class") not in builders:
+        raise ArtifactError(f"{directory}: unknown model class {spec.get('class')!r}")
+    try:
+        model = builders[spec["class"]]()
+        model.load_state_dict(load_weights(directory, "model", meta))
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise ArtifactError(f"{directory}: model weights do not fit the recorded model ({exc})") from exc
+    return model.eval()
 
 
 def load_policy(directory: str | os.PathLike[str], env_id: str | None = None) -> Policy:

@@ -20,10 +20,11 @@ import sys
 import types
 import typing
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 from dimctrl import atomic
-from dimctrl.config import SACConfig, TrainConfig, field_docs
+from dimctrl.config import DynaConfig, FitConfig, ModelConfig, SACConfig, TrainConfig, field_docs
 from dimctrl.errors import DimctrlError
 
 # -- dataclass fields as flags ---------------------------------------------------------------
@@ -45,11 +46,31 @@ _TRAIN_FLAGS = {
 }
 
 
+_MODEL_FLAGS = {"form": "model-form", "inputs": "model-inputs", "hidden": "model-hidden", "diagonal": "model-diagonal"}
+_FIT_FLAGS = {
+    "lr": "model-lr",
+    "batch_size": "model-batch-size",
+    "patience": "model-patience",
+    "max_epochs": "model-max-epochs",
+}
+_DYNA_FLAGS = {
+    "epoch_length": "epoch-length",
+    "rollouts_per_step": "rollouts-per-step",
+    "model_retain_epochs": "model-retain-epochs",
+    "real_ratio": "real-ratio",
+    "prior": "prior",
+}
+
+
 def _parse_tuple(text: str) -> tuple[int, ...]:
     try:
         return tuple(int(x) for x in text.replace(" ", "").split(",") if x)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers such as 256,256, got {text!r}") from exc
+
+
+def _parse_names(text: str) -> tuple[str, ...]:
+    return tuple(x for x in text.replace(" ", "").split(",") if x)
 
 
 def _parse_pair(text: str) -> tuple[float, float]:
@@ -71,14 +92,16 @@ def _flag_type(annotation: Any) -> tuple[Any, dict[str, Any]]:
         return None, {"action": argparse.BooleanOptionalAction}
     if origin is tuple:
         items = typing.get_args(hints)
-        return (_parse_tuple, {"metavar": "N,N"}) if items[-1] is Ellipsis else (_parse_pair, {"metavar": "LOW,HIGH"})
+        if items[-1] is not Ellipsis:
+            return _parse_pair, {"metavar": "LOW,HIGH"}
+        return (_parse_names, {"metavar": "A,B"}) if items[0] is str else (_parse_tuple, {"metavar": "N,N"})
     return hints, {}
 
 
-def _add_fields(parser: argparse.ArgumentParser, cls: type, names: dict[str, str]) -> None:
+def _add_fields(parser: argparse.ArgumentParser, cls: type, names: dict[str, str], defaults: Any = None) -> None:
     docs = field_docs(cls)
     hints = typing.get_type_hints(cls)
-    defaults = cls()
+    defaults = defaults if defaults is not None else cls()
     for f in dataclasses.fields(cls):
         if f.name not in names:
             continue
@@ -93,14 +116,17 @@ def _add_fields(parser: argparse.ArgumentParser, cls: type, names: dict[str, str
         parser.add_argument(f"--{names[f.name]}", help=f"{docs.get(f.name, '')} (default: {default})", **kwargs)
 
 
-def _build(cls: type, args: argparse.Namespace, **nested: Any) -> Any:
-    """A config dataclass from the flags the user actually gave (others keep defaults)."""
-    given = {
-        key.split(".", 1)[1]: value
-        for key, value in vars(args).items()
-        if key.startswith(f"{cls.__name__}.") and value is not None
-    }
-    return cls(**given, **nested)
+def _build(base: Any, args: argparse.Namespace, **nested: Any) -> Any:
+    """``base`` (a config instance) changed by the flags the user actually gave."""
+    prefix = f"{type(base).__name__}."
+    given = {k.removeprefix(prefix): v for k, v in vars(args).items() if k.startswith(prefix) and v is not None}
+    return dataclasses.replace(base, **given, **nested)
+
+
+def _train_config(args: argparse.Namespace) -> TrainConfig:
+    dyna = DynaConfig()
+    model, fit = _build(dyna.model, args), _build(dyna.fit, args)
+    return _build(TrainConfig(), args, sac=_build(SACConfig(), args), dyna=_build(dyna, args, model=model, fit=fit))
 
 
 # -- commands ----------------------------------------------------------------------------------
@@ -118,7 +144,8 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
         raise DimctrlError("give either --out (a new run) or --resume (continue a run), not both")
     show = not args.no_progress
     if args.resume:
-        given = {k for k, v in vars(args).items() if v is not None and k.split(".")[0] in ("TrainConfig", "SACConfig")}
+        names = ("TrainConfig", "SACConfig", "DynaConfig", "ModelConfig", "FitConfig")
+        given = {k for k, v in vars(args).items() if v is not None and k.split(".")[0] in names}
         if given - {"TrainConfig.steps"}:
             flags = ", ".join(sorted(k.split(".", 1)[1] for k in given))
             raise DimctrlError(
@@ -127,7 +154,7 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
         trainer = Trainer.resume(args.resume, steps=getattr(args, "TrainConfig.steps"), show_progress=show)
     else:
         try:
-            config = _build(TrainConfig, args, sac=_build(SACConfig, args))
+            config = _train_config(args)
         except ValueError as exc:
             raise DimctrlError(str(exc)) from exc
         trainer = Trainer(config, args.out or f"runs/{config.env_id}", show_progress=show)
@@ -197,7 +224,175 @@ def cmd_envs(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_collect(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from dimctrl.artifacts import load_policy
+    from dimctrl.envs import make_env
+    from dimctrl.models.data import collect, smooth_random_actor
+
+    env = make_env(args.env, scenario=args.scenario, seed=args.seed)
+    rng = np.random.default_rng(args.seed)
+    act: Any
+    if args.policy:
+        act = load_policy(args.policy, env_id=args.env).act
+        source = f"policy {args.policy} (noise {args.noise})"
+    else:
+        box: Any = env.action_space
+        act = smooth_random_actor(box.low, box.high, rng)
+        source = "smooth random actions"
+    data = collect(env, args.steps, act, seed=args.seed, action_noise=args.noise if args.policy else 0.0, rng=rng)
+    data.save(args.out, env=args.env, source=source, seed=args.seed, scenario=args.scenario)
+    summary = {"env": args.env, "rows": len(data), "episodes": int(data.episode.max()) + 1, "source": source}
+    _write_json(args.json, {**summary, "out": args.out})
+    print(f"wrote {len(data)} transitions ({summary['episodes']} episodes, {source}) to {args.out}")
+    return 0
+
+
+def cmd_fit_model(args: argparse.Namespace) -> int:
+    import numpy as np
+    import torch
+
+    from dimctrl.artifacts import save_model
+    from dimctrl.config import EnsembleConfig, to_dict
+    from dimctrl.models.data import TransitionData
+    from dimctrl.models.ensemble import ProbabilisticEnsemble
+    from dimctrl.models.fit import fit_model
+    from dimctrl.models.incremental import IncrementalModel
+    from dimctrl.models.prior import simulator_prior
+
+    data, meta = TransitionData.load(args.data)
+    env_id = args.env or meta.get("env")
+    if not env_id:
+        raise DimctrlError(f"{args.data} does not say which environment it is from; pass --env")
+    try:
+        fit = _build(FitConfig(), args)
+        torch.manual_seed(args.seed)
+        model: Any
+        if args.ensemble:
+            model = ProbabilisticEnsemble(data.obs_dim, data.action_dim, EnsembleConfig())
+        else:
+            prior = simulator_prior(env_id, seed=args.seed) if args.prior == "simulator" else None
+            model = IncrementalModel(data.obs_dim, data.action_dim, _build(ModelConfig(), args), prior=prior)
+    except ValueError as exc:
+        raise DimctrlError(str(exc)) from exc
+    train, test = data.split_episodes(0.2, np.random.default_rng(args.seed))
+    report = fit_model(model, train, fit, seed=args.seed)
+    from dimctrl.bench.model_accuracy import score
+
+    scores = score(model.eval().predict, train, test, horizon=10)
+    training = {"data": str(args.data), "fit": report.to_dict(), "fit_config": to_dict(fit), "test": scores}
+    save_model(args.out, model, env_id, training)
+    summary = {"env": env_id, "model": type(model).__name__, "out": args.out, **report.to_dict(), **scores}
+    _write_json(args.json, summary)
+    print(
+        f"{summary['model']} fitted in {report.wall_s:.1f} s ({report.epochs} epochs): held-out episodes "
+        f"one-step error {scores['one_step']:.4f}, 10-step {scores['k_step']:.4f}; saved to {args.out}"
+    )
+    return 0
+
+
+def _results_table(title: str, columns: list[str], rows: list[list[str]]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=title)
+    for col in columns:
+        table.add_column(col)
+    for row in rows:
+        table.add_row(*row)
+    Console().print(table)
+
+
+def _plot_path(args: argparse.Namespace, default: str) -> str:
+    if args.plot:
+        return str(args.plot)
+    return str(Path(args.json).with_suffix(".png")) if args.json else default
+
+
+def _bench_model_accuracy(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from dimctrl.bench import model_accuracy as bench
+
+    policies = dict(item.split("=", 1) for item in args.policy)
+    cfg = bench.AccuracyConfig(
+        envs=tuple(e for e in args.env.split(",") if e),
+        random_steps=args.random_steps,
+        policy_steps=args.policy_steps,
+        seed=args.seed,
+    )
+    with Console(stderr=True).status("model accuracy") as status:
+        result = bench.run_benchmark(cfg, policies, progress=lambda m: status.update(f"model accuracy: {m}"))
+    _write_json(args.json, result)
+    bench.plot(result, Path(_plot_path(args, "model_accuracy.png")))
+    for env_id, env in result["envs"].items():
+        rows = [
+            [name, f"{r['one_step']:.4f}", f"{r['k_step']:.4f}", f"{r['fit_wall_s']:.1f}", f"{r['parameters']:,}"]
+            for name, r in env["forms"].items()
+        ]
+        _results_table(
+            f"{env_id}: held-out normalised error ({env['data']})",
+            ["form", "1-step", f"{result['horizon']}-step", "fit s", "parameters"],
+            rows,
+        )
+    return 0
+
+
+def _bench_learning_curves(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from dimctrl.bench import learning_curves as bench
+
+    algos = tuple(a for a in args.algos.split(",") if a)
+    try:
+        steps = bench.parse_steps(args.steps, args.steps_for, algos)
+        cfg = bench.CurvesConfig(
+            env_id=args.env,
+            algos=algos,
+            seeds=tuple(range(args.seeds)),
+            steps=steps,
+            utd=args.utd,
+            eval_every=args.eval_every,
+            learning_starts=args.learning_starts,
+            threshold=args.threshold,
+        )
+        for algo in algos:
+            bench.run_config(cfg, algo, 0)
+    except ValueError as exc:
+        raise DimctrlError(str(exc)) from exc
+    with Console(stderr=True).status("learning curves") as status:
+        result = bench.run_benchmark(
+            cfg, Path(args.out), args.workers, progress=lambda m: status.update(f"learning curves: {m}")
+        )
+    _write_json(args.json, result)
+    bench.plot(result, Path(_plot_path(args, str(Path(args.out) / "learning_curves.png"))))
+    rows = []
+    for algo, r in result["algos"].items():
+        reached = ", ".join("-" if x is None else f"{x:,}" for x in r["steps_to_threshold"])
+        rows.append(
+            [
+                algo,
+                str(r["updates_per_step"]),
+                reached,
+                f"{r['median_steps_to_threshold']:,.0f}",
+                ", ".join(f"{x:.0f}" for x in r["return_at_budget"]),
+                f"{r['ms_per_env_step']:.1f}",
+            ]
+        )
+    _results_table(
+        f"{result['env']}: env steps to return {result['threshold']:g}",
+        ["algo", "updates/step", "steps per seed", "median", "return at budget", "ms / env step"],
+        rows,
+    )
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.benchmark == "model-accuracy":
+        return _bench_model_accuracy(args)
+    if args.benchmark == "learning-curves":
+        return _bench_learning_curves(args)
     from rich.console import Console
     from rich.table import Table
 
@@ -234,6 +429,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("pretrain", help="train a policy in nominal (or perturbed) simulation")
     _add_fields(p, TrainConfig, _TRAIN_FLAGS)
     _add_fields(p, SACConfig, {f.name: f.name.replace("_", "-") for f in dataclasses.fields(SACConfig)})
+    _add_fields(p, DynaConfig, _DYNA_FLAGS)
+    _add_fields(p, ModelConfig, _MODEL_FLAGS)
+    _add_fields(p, FitConfig, _FIT_FLAGS, defaults=DynaConfig().fit)
     p.add_argument("--out", help="run folder to create (default: runs/ENV)")
     p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its last checkpoint")
     p.add_argument("--json", metavar="PATH", help="write the run summary as JSON")
@@ -256,12 +454,57 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="benchmarks")
     bsub = p.add_subparsers(dest="benchmark", required=True)
+    p.set_defaults(func=cmd_bench)
     q = bsub.add_parser("sac-throughput", help="SAC gradient updates per second, ours vs Stable-Baselines3")
     q.add_argument("--rounds", type=int, default=15, help="alternating timing rounds (default: 15)")
     q.add_argument("--updates-per-round", type=int, default=40, help="updates timed per round (default: 40)")
     q.add_argument("--no-sb3", action="store_true", help="time dimctrl's SAC only")
     q.add_argument("--json", metavar="PATH", help="write the result as JSON")
-    q.set_defaults(func=cmd_bench)
+    q = bsub.add_parser("model-accuracy", help="one- and k-step prediction error of each model form")
+    q.add_argument("--env", default="InvertedPendulum-v5,Hopper-v5", help="comma-separated env ids")
+    q.add_argument("--random-steps", type=int, default=10_000, help="smooth random transitions per env")
+    q.add_argument("--policy-steps", type=int, default=10_000, help="trained-policy transitions per env")
+    q.add_argument("--policy", action="append", default=[], metavar="ENV=DIR", help="policy to collect data with")
+    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--plot", metavar="PNG", help="write a bar chart (default: beside --json)")
+    q.add_argument("--json", metavar="PATH", help="write the result as JSON")
+    q = bsub.add_parser("learning-curves", help="learning curves of algorithms side by side (seeds in parallel)")
+    q.add_argument("--env", default="InvertedPendulum-v5")
+    q.add_argument("--algos", default="sac,sac-utd,dim-sac", help="comma-separated: sac, sac-utd, dim-sac")
+    q.add_argument("--seeds", type=int, default=3, help="seeds 0..K-1 (default: 3)")
+    q.add_argument("--steps", type=int, default=20_000, help="env steps per run")
+    q.add_argument("--steps-for", action="append", default=[], metavar="ALGO=N", help="per-algorithm step budget")
+    q.add_argument("--utd", type=int, default=10, help="updates per env step of sac-utd and dim-sac")
+    q.add_argument("--threshold", type=float, default=None, help="return counted as solved (default: per env)")
+    q.add_argument("--eval-every", type=int, default=500)
+    q.add_argument("--learning-starts", type=int, default=500, help="random steps before learning")
+    q.add_argument("--workers", type=int, default=None, help="parallel runs (default: CPU cores)")
+    q.add_argument("--out", default="runs/learning-curves", help="folder for the runs")
+    q.add_argument("--plot", metavar="PNG", help="write the curves (default: beside --json)")
+    q.add_argument("--json", metavar="PATH", help="write the result as JSON")
+
+    p = sub.add_parser("collect", help="record transitions for model fitting")
+    p.add_argument("--env", required=True)
+    p.add_argument("--steps", type=int, default=20_000)
+    p.add_argument("--policy", help="policy artifact to act with (default: smooth random actions)")
+    p.add_argument("--noise", type=float, default=0.1, help="policy action noise, share of the action range")
+    p.add_argument("--scenario", help="collect on a perturbed scenario")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help=".npz file to write")
+    p.add_argument("--json", metavar="PATH", help="write a summary as JSON")
+    p.set_defaults(func=cmd_collect)
+
+    p = sub.add_parser("fit-model", help="fit a dynamics model offline to a data file")
+    p.add_argument("--data", required=True, help=".npz file from dimctrl collect")
+    p.add_argument("--env", help="environment (default: as recorded in the data file)")
+    _add_fields(p, ModelConfig, {"form": "form", "inputs": "inputs", "hidden": "hidden", "diagonal": "diagonal"})
+    _add_fields(p, FitConfig, {f.name: f.name.replace("_", "-") for f in dataclasses.fields(FitConfig)})
+    p.add_argument("--prior", choices=("none", "simulator"), default="none", help="prior for L")
+    p.add_argument("--ensemble", action="store_true", help="fit MBPO's probabilistic ensemble instead")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="model artifact folder")
+    p.add_argument("--json", metavar="PATH", help="write a summary as JSON")
+    p.set_defaults(func=cmd_fit_model)
     return parser
 
 

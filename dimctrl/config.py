@@ -48,6 +48,118 @@ class SACConfig:
         _require(self.log_std_bounds[0] < self.log_std_bounds[1], "log_std_bounds", "(low, high) with low < high")
 
 
+FORMS: tuple[str, ...] = ("paper", "affine", "delta")
+"""Forms of the deep incremental model (see dimctrl.models.incremental)."""
+INPUTS: tuple[str, ...] = ("s", "a_prev", "a")
+"""Possible inputs of the model's networks."""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture of a deep incremental model."""
+
+    form: str = "affine"
+    """paper (s + L da), affine (s + g + L da) or delta (s + f(s, a))."""
+    inputs: tuple[str, ...] = ("s", "a_prev")
+    """Inputs of the networks for L and g, from s, a_prev, a (delta always uses s, a)."""
+    hidden: tuple[int, ...] = (200, 200, 200)
+    """Hidden layer widths."""
+    diagonal: bool = False
+    """Diagonal L (square L only: as many state coordinates as actions)."""
+
+    def __post_init__(self) -> None:
+        if self.form not in FORMS:
+            raise ValueError(f"config field 'form' must be one of {', '.join(FORMS)}, got {self.form!r}")
+        if not self.inputs or any(i not in INPUTS for i in self.inputs) or len(set(self.inputs)) != len(self.inputs):
+            raise ValueError(
+                f"config field 'inputs' must be distinct names from {', '.join(INPUTS)}, got {self.inputs}"
+            )
+        if self.form == "affine" and "a" in self.inputs:
+            raise ValueError("the affine form must not feed a_t to g and L: it would no longer be linear in da")
+        if not self.hidden or any(h <= 0 for h in self.hidden):
+            raise ValueError("config field 'hidden' must be positive widths")
+
+    @property
+    def label(self) -> str:
+        """A short name such as ``paper[s,a_prev,a]`` or ``affine``."""
+        if self.form == "paper" and self.inputs != ("s", "a_prev"):
+            return f"paper[{','.join(self.inputs)}]"
+        return self.form + ("-diag" if self.diagonal else "")
+
+
+@dataclass(frozen=True)
+class EnsembleConfig:
+    """Architecture of the probabilistic ensemble (MBPO's defaults)."""
+
+    members: int = 7
+    """Ensemble members."""
+    elites: int = 5
+    """Members used for prediction, by held-out error."""
+    hidden: tuple[int, ...] = (200, 200, 200, 200)
+    """Hidden layer widths of each member."""
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.elites <= self.members:
+            raise ValueError(f"need 1 <= elites <= members, got {self.elites} of {self.members}")
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Settings of model fitting."""
+
+    lr: float = 1e-3
+    """Adam learning rate."""
+    weight_decay: float = 0.0
+    """Adam (L2) weight decay."""
+    batch_size: int = 256
+    """Rows per minibatch (per member for ensembles)."""
+    holdout: float = 0.2
+    """Share of rows held out for early stopping."""
+    patience: int = 5
+    """Epochs without improvement before stopping."""
+    min_rel_improvement: float = 0.01
+    """Relative drop of the held-out error that counts as an improvement."""
+    max_epochs: int = 200
+    """Upper bound on epochs."""
+    max_holdout: int = 5000
+    """Upper bound on held-out rows (keeps evaluation cheap on large buffers)."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.holdout < 1.0:
+            raise ValueError("config field 'holdout' must be in (0, 1)")
+        for name in ("lr", "batch_size", "patience", "max_epochs", "max_holdout"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"config field {name!r} must be positive")
+
+
+@dataclass(frozen=True)
+class DynaConfig:
+    """Model-based settings of DIM-SAC (defaults follow MBPO's InvertedPendulum setup)."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    """Form and architecture of the deep incremental model."""
+    fit: FitConfig = field(default_factory=lambda: FitConfig(max_epochs=25, patience=3))
+    """Stopping rule of each refit (warm-started, so a few epochs suffice)."""
+    epoch_length: int = 250
+    """Environment steps between model refits."""
+    rollouts_per_step: int = 400
+    """One-step model rollouts per environment step."""
+    model_retain_epochs: int = 1
+    """Epochs of rollouts the model buffer keeps."""
+    real_ratio: float = 0.05
+    """Share of real transitions in each SAC batch."""
+    prior: str = "none"
+    """Prior for L: none, or simulator (the nominal simulator's input matrix)."""
+
+    def __post_init__(self) -> None:
+        if self.epoch_length <= 0 or self.rollouts_per_step <= 0 or self.model_retain_epochs <= 0:
+            raise ValueError("epoch_length, rollouts_per_step and model_retain_epochs must be positive")
+        if not 0.0 <= self.real_ratio <= 1.0:
+            raise ValueError("config field 'real_ratio' must be in [0, 1]")
+        if self.prior not in ("none", "simulator"):
+            raise ValueError(f"config field 'prior' must be none or simulator, got {self.prior!r}")
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Settings of one training run (environment interaction, evaluation, checkpoints)."""
@@ -80,6 +192,8 @@ class TrainConfig:
     """Train on a perturbed scenario (name or TOML path) instead of the nominal task."""
     sac: SACConfig = field(default_factory=SACConfig)
     """SAC hyperparameters."""
+    dyna: DynaConfig = field(default_factory=DynaConfig)
+    """Model-based settings (algo dim-sac only)."""
 
     def __post_init__(self) -> None:
         _require(self.steps > 0, "steps", "a positive integer")
@@ -94,7 +208,7 @@ class TrainConfig:
         _require(self.algo in ALGOS, "algo", f"one of {', '.join(ALGOS)}")
 
 
-ALGOS = ("sac",)
+ALGOS = ("sac", "dim-sac")
 """Training algorithms `dimctrl pretrain` knows."""
 
 

@@ -75,7 +75,7 @@ class EnsembleMLP(nn.Module):
     hidden : tuple of int
         Hidden layer widths.
     activation : type of nn.Module
-        Hidden activation (``nn.ReLU`` by default), applied in place.
+        Hidden activation (``nn.ReLU`` by default).
     """
 
     def __init__(
@@ -90,7 +90,7 @@ class EnsembleMLP(nn.Module):
         sizes = (in_features, *hidden, out_features)
         self.ensemble_size = ensemble_size
         self.layers = nn.ModuleList(EnsembleLinear(ensemble_size, i, o) for i, o in itertools.pairwise(sizes))
-        self.activation = activation(inplace=True)  # saves one allocation per layer
+        self.activation = _activation(activation)
 
     def forward(self, x: Tensor, detach_params: bool = False) -> Tensor:
         """Map ``(E, B, in)`` (or ``(B, in)``, shared by all members) to ``(E, B, out)``."""
@@ -107,13 +107,16 @@ class EnsembleMLP(nn.Module):
 def mlp(
     in_features: int, out_features: int, hidden: tuple[int, ...], activation: type[nn.Module] = nn.ReLU
 ) -> nn.Sequential:
-    """A plain MLP: ``Linear -> activation`` for each hidden width, then a linear output.
-
-    ``activation`` must accept ``inplace=True`` (ReLU, SiLU, ELU, ... do).
-    """
+    """A plain MLP: ``Linear -> activation`` for each hidden width, then a linear output."""
     sizes = (in_features, *hidden)
     layers: list[nn.Module] = []
     for i, o in itertools.pairwise(sizes):
-        layers += [nn.Linear(i, o), activation(inplace=True)]
+        layers += [nn.Linear(i, o), _activation(activation)]
     layers.append(nn.Linear(sizes[-1], out_features))
     return nn.Sequential(*layers)
+
+
+def _activation(cls: type[nn.Module]) -> nn.Module:
+    # ReLU in place saves an allocation per layer; SiLU in place is slower (autograd
+    # must keep a copy of its input), so other activations run out of place.
+    return nn.ReLU(inplace=True) if cls is nn.ReLU else cls()

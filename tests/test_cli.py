@@ -64,3 +64,46 @@ def test_scenarios_list_and_show_json(tmp_path):
 def test_envs_lists_both_families():
     r = dimctrl("envs")
     assert r.returncode == 0 and "Hopper-v5" in r.stdout and "dmc:cartpole-balance" in r.stdout
+
+
+def test_collect_then_fit_model_offline(tmp_path):
+    data = tmp_path / "ip.npz"
+    r = dimctrl("collect", "--env", "InvertedPendulum-v5", "--steps", "600", "--out", str(data))
+    assert r.returncode == 0, r.stderr
+    out = tmp_path / "fit.json"
+    r = dimctrl(
+        "fit-model", "--data", str(data), "--form", "affine", "--hidden", "32,32", "--max-epochs", "5",
+        "--out", str(tmp_path / "model"), "--json", str(out),
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(out.read_text())
+    assert summary["env"] == "InvertedPendulum-v5" and summary["epochs"] <= 5 and summary["one_step"] < 1.0
+    from dimctrl.artifacts import load_model
+
+    model = load_model(tmp_path / "model", env_id="InvertedPendulum-v5")
+    assert model.config.form == "affine"
+
+
+def test_fit_model_reports_a_bad_data_file(tmp_path):
+    (tmp_path / "bad.npz").write_bytes(b"garbage")
+    r = dimctrl("fit-model", "--data", str(tmp_path / "bad.npz"), "--out", str(tmp_path / "m"))
+    assert r.returncode == 2 and "not a readable .npz" in r.stderr
+    assert not (tmp_path / "m").exists()
+
+
+def test_pretrain_dim_sac_flags_reach_the_config(tmp_path):
+    r = dimctrl(
+        "pretrain", "--env", "InvertedPendulum-v5", "--algo", "dim-sac", "--steps", "150", "--learning-starts", "100",
+        "--updates-per-step", "2", "--hidden", "16", "--model-form", "paper", "--model-inputs", "s,a_prev,a",
+        "--model-hidden", "16", "--rollouts-per-step", "8", "--epoch-length", "50", "--model-max-epochs", "2",
+        "--eval-every", "0", "--no-progress", "--out", str(tmp_path / "run"),
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    meta = json.loads((tmp_path / "run" / "policy" / "metadata.json").read_text())
+    assert meta["model"]["config"] == {
+        "form": "paper",
+        "inputs": ["s", "a_prev", "a"],
+        "hidden": [16],
+        "diagonal": False,
+    }
+    assert meta["config"]["dyna"]["rollouts_per_step"] == 8

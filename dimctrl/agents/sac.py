@@ -122,6 +122,13 @@ class SAC:
         out = self.unnormalize_action(a).cpu().numpy()
         return out[0] if single else out
 
+    @torch.no_grad()
+    def sample_actions(self, obs: Tensor) -> Tensor:
+        """Stochastic policy actions in environment units for a batch of observation tensors."""
+        noise = torch.randn(obs.shape[0], self.action_dim, generator=self.generator, device=self.device)
+        with fast_fp32_matmul(self.config.fast_matmul):
+            return self.unnormalize_action(self.actor.sample(obs, noise)[0])
+
     # -- learning ----------------------------------------------------------------------
 
     def q_values(self, obs: Tensor, action_norm: Tensor, target: bool = False, detach: bool = False) -> Tensor:

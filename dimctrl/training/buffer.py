@@ -91,6 +91,32 @@ class ReplayBuffer:
         self.pos = (self.pos + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
+    def add_batch(self, batch: Batch) -> None:
+        """Append a batch of transitions (tensors, environment units), wrapping around."""
+        rows = torch.cat(
+            [
+                batch.obs,
+                batch.action,
+                batch.reward[:, None],
+                batch.next_obs,
+                batch.terminated.to(batch.obs.dtype)[:, None],
+                batch.prev_action,
+            ],
+            dim=1,
+        ).to(self.storage.device)
+        n = rows.shape[0]
+        if n > self.capacity:
+            rows, n = rows[-self.capacity :], self.capacity
+        first = min(n, self.capacity - self.pos)
+        self.storage[self.pos : self.pos + first] = rows[:first]
+        self.storage[: n - first] = rows[first:]
+        self.pos = (self.pos + n) % self.capacity
+        self.size = min(self.size + n, self.capacity)
+
+    def rows(self) -> Batch:
+        """Every stored transition, as column views (oldest first only until the ring wraps)."""
+        return self.view(self.storage[: self.size])
+
     def sample(self, batch_size: int, generator: torch.Generator) -> Batch:
         """Draw ``batch_size`` transitions uniformly with replacement."""
         if self.size == 0:

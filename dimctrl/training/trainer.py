@@ -40,10 +40,11 @@ from dimctrl.artifacts import save_policy
 from dimctrl.config import TrainConfig, from_dict, to_dict
 from dimctrl.envs import make_env
 from dimctrl.errors import ArtifactError, DimctrlError
+from dimctrl.plotting import plot_learning_curve
 from dimctrl.training.buffer import ReplayBuffer
+from dimctrl.training.dyna import Dyna
 from dimctrl.training.evaluate import run_episodes
 from dimctrl.training.logger import RunLogger
-from dimctrl.training.plots import plot_learning_curve
 
 CHECKPOINT = "checkpoint.pt"
 CHECKPOINT_FORMAT = "dimctrl-checkpoint"
@@ -138,6 +139,11 @@ class Trainer:
         self.agent = SAC(self.obs_dim, act_space.low, act_space.high, config.sac, config.seed, self.device)
         self.buffer = ReplayBuffer(self.obs_dim, self.action_dim, min(config.buffer_size, config.steps), self.device)
         self.sampler = torch.Generator(device=self.device).manual_seed(config.seed + 2)
+        self.dyna = (
+            Dyna(config.env_id, self.obs_dim, self.action_dim, config.dyna, config.seed, self.device)
+            if config.algo == "dim-sac"
+            else None
+        )
         self.progress = Progress()
         if _checkpoint is not None:
             self._restore(_checkpoint)
@@ -168,6 +174,8 @@ class Trainer:
         self.sampler.set_state(ckpt["rng"]["sampler"])
         torch.set_rng_state(ckpt["rng"]["torch"])
         self.env.action_space.np_random.bit_generator.state = ckpt["rng"]["action_space"]
+        if self.dyna is not None:
+            self.dyna.load_state_dict(ckpt["dyna"])
         self.progress = Progress(**ckpt["progress"])
 
     def save_checkpoint(self) -> Path:
@@ -184,6 +192,7 @@ class Trainer:
                 "action_space": self.env.action_space.np_random.bit_generator.state,
             },
             "progress": self.progress.__dict__,
+            "dyna": None if self.dyna is None else self.dyna.state_dict(),
         }
         path = self.run_dir / CHECKPOINT
         atomic.write_with(path, lambda f: torch.save(state, f))
@@ -211,7 +220,8 @@ class Trainer:
         cfg, prog = self.config, self.progress
         self.run_dir.mkdir(parents=True, exist_ok=True)
         resume_step = prog.step if prog.step > 0 else None
-        logger = RunLogger(self.run_dir, list(SAC.metric_keys), resume_step=resume_step)
+        keys = list(SAC.metric_keys) + (list(Dyna.metric_keys) if self.dyna is not None else [])
+        logger = RunLogger(self.run_dir, keys, resume_step=resume_step)
         self._write_status("running")
         start_wall = time.perf_counter() - prog.wall_s
         obs, _ = self.env.reset(seed=cfg.seed + prog.step)
@@ -243,12 +253,13 @@ class Trainer:
                         obs, prev_action = next_obs, np.asarray(action, dtype=np.float32)
 
                     if prog.step >= cfg.learning_starts:
-                        for _ in range(cfg.updates_per_step):
-                            metrics = self.agent.update(self.buffer.sample(cfg.sac.batch_size, self.sampler))
+                        metrics = self._learn(prog.step - cfg.learning_starts)
 
                     prog.wall_s = time.perf_counter() - start_wall
                     if prog.step % cfg.log_every == 0:
                         values = {k: float(v) for k, v in metrics.items()}
+                        if self.dyna is not None:
+                            values.update(self.dyna.metrics())
                         logger.log_train(prog.step, prog.wall_s, prog.episodes, last_return, values)
                     if cfg.eval_every and prog.step % cfg.eval_every == 0:
                         stats = self.evaluate(cfg.eval_episodes)
@@ -265,6 +276,22 @@ class Trainer:
         finally:
             logger.close()
         return self._finish()
+
+    def _learn(self, steps_learning: int) -> dict[str, torch.Tensor]:
+        """The updates after one environment step: SAC on real data, or DIM-SAC's Algorithm 1."""
+        cfg, dyna = self.config, self.dyna
+        if dyna is not None:
+            if not dyna.ready or steps_learning % cfg.dyna.epoch_length == 0:
+                dyna.refit(self.buffer)
+            dyna.rollout(self.buffer, self.agent)
+        metrics: dict[str, torch.Tensor] = {}
+        for _ in range(cfg.updates_per_step):
+            if dyna is not None:
+                batch = dyna.sample(self.buffer, cfg.sac.batch_size, self.sampler)
+            else:
+                batch = self.buffer.sample(cfg.sac.batch_size, self.sampler)
+            metrics = self.agent.update(batch)
+        return metrics
 
     def _finish(self) -> dict[str, Any]:
         cfg, prog = self.config, self.progress
@@ -299,6 +326,7 @@ class Trainer:
             cfg.algo,
             to_dict(cfg),
             {k: summary[k] for k in ("steps", "eval_return_mean", "eval_return_std", "learning_curve", "wall_s")},
+            model=None if self.dyna is None else self.dyna.model,
         )
         plot_learning_curve(
             prog.curve, self.run_dir / "learning_curve.png", f"{cfg.algo} on {cfg.env_id}, seed {cfg.seed}"

@@ -1,0 +1,219 @@
+"""Transition data sets for model fitting: collection, splitting, saving and loading.
+
+Each row is one environment step with its one-step-lookback datum, the data the deep
+incremental model needs: ``(s_t, a_{t-1}, a_t, s_{t+1}, r_t, terminated_t)``, plus the
+episode and time index so that whole trajectories can be held out and rolled forward.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dimctrl import atomic
+from dimctrl.errors import ArtifactError
+
+_FLOAT = ("obs", "action", "prev_action", "next_obs", "reward")
+
+
+@dataclass(frozen=True)
+class TransitionData:
+    """Transitions as numpy arrays with a common leading dimension N.
+
+    Attributes
+    ----------
+    obs, next_obs : ndarray
+        ``(N, n)`` states before and after the step.
+    action, prev_action : ndarray
+        ``(N, m)`` the action applied and the one applied a step earlier (zeros at an
+        episode's first step).
+    reward : ndarray
+        ``(N,)``.
+    terminated : ndarray
+        ``(N,)`` bool; true when the step ended the episode by termination.
+    episode, t : ndarray
+        ``(N,)`` int; episode index and step index within the episode.
+    """
+
+    obs: np.ndarray
+    action: np.ndarray
+    prev_action: np.ndarray
+    next_obs: np.ndarray
+    reward: np.ndarray
+    terminated: np.ndarray
+    episode: np.ndarray
+    t: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = len(self.obs)
+        for f in fields(self):
+            arr = getattr(self, f.name)
+            if not isinstance(arr, np.ndarray) or len(arr) != n:
+                raise ValueError(f"transition field {f.name!r} must be an array of length {n}")
+        if self.obs.ndim != 2 or self.next_obs.shape != self.obs.shape:
+            raise ValueError(
+                f"obs and next_obs must be (N, n) of one shape, got {self.obs.shape}, {self.next_obs.shape}"
+            )
+        if self.action.ndim != 2 or self.prev_action.shape != self.action.shape:
+            raise ValueError(
+                f"action and prev_action must be (N, m), got {self.action.shape}, {self.prev_action.shape}"
+            )
+        for name in _FLOAT:
+            if not np.all(np.isfinite(getattr(self, name))):
+                raise ValueError(f"transition field {name!r} holds NaN or inf")
+
+    def __len__(self) -> int:
+        return len(self.obs)
+
+    @property
+    def obs_dim(self) -> int:
+        return int(self.obs.shape[1])
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.action.shape[1])
+
+    def subset(self, index: np.ndarray) -> TransitionData:
+        """Rows ``index`` (an integer or boolean array)."""
+        return TransitionData(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
+
+    @staticmethod
+    def concat(parts: list[TransitionData]) -> TransitionData:
+        """Join data sets, renumbering episodes so they stay distinct."""
+        out: dict[str, list[np.ndarray]] = {f.name: [] for f in fields(TransitionData)}
+        offset = 0
+        for part in parts:
+            for f in fields(part):
+                value = getattr(part, f.name)
+                out[f.name].append(value + offset if f.name == "episode" else value)
+            offset += int(part.episode.max()) + 1 if len(part) else 0
+        return TransitionData(**{k: np.concatenate(v) for k, v in out.items()})
+
+    def split_episodes(self, holdout: float, rng: np.random.Generator) -> tuple[TransitionData, TransitionData]:
+        """Split by whole episodes: ``(train, held_out)`` with about ``holdout`` of the rows held out."""
+        episodes = np.unique(self.episode)
+        rng.shuffle(episodes)
+        sizes = np.array([np.sum(self.episode == e) for e in episodes])
+        cut = int(np.searchsorted(np.cumsum(sizes), holdout * len(self)) + 1)
+        held = np.isin(self.episode, episodes[: min(cut, len(episodes) - 1)])
+        return self.subset(~held), self.subset(held)
+
+    def save(self, path: str | os.PathLike[str], **meta: Any) -> None:
+        """Write an ``.npz`` file atomically (``meta`` values are stored as strings)."""
+        arrays = {f.name: getattr(self, f.name) for f in fields(self)}
+        arrays.update({f"meta_{k}": np.array(str(v)) for k, v in meta.items()})
+        atomic.write_with(path, lambda f: np.savez_compressed(f, **arrays))
+
+    @staticmethod
+    def load(path: str | os.PathLike[str]) -> tuple[TransitionData, dict[str, str]]:
+        """Read a file written by :meth:`save`; returns the data and its metadata.
+
+        Raises
+        ------
+        ArtifactError
+            If the file is missing, unreadable, lacks a field, or its arrays disagree.
+        """
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as npz:
+                contents = {k: npz[k] for k in npz.files}
+        except FileNotFoundError as exc:
+            raise ArtifactError(f"{path}: no such data file") from exc
+        except Exception as exc:  # zipfile/numpy raise several types for damaged files
+            raise ArtifactError(f"{path}: not a readable .npz data file ({type(exc).__name__}: {exc})") from exc
+        names = [f.name for f in fields(TransitionData)]
+        missing = [n for n in names if n not in contents]
+        if missing:
+            raise ArtifactError(f"{path}: data file lacks field(s) {', '.join(missing)}")
+        try:
+            data = TransitionData(**{n: contents[n] for n in names})
+        except ValueError as exc:
+            raise ArtifactError(f"{path}: {exc}") from exc
+        meta = {k.removeprefix("meta_"): str(v) for k, v in contents.items() if k.startswith("meta_")}
+        return data, meta
+
+
+def smooth_random_actor(
+    low: np.ndarray, high: np.ndarray, rng: np.random.Generator, keep: float = 0.8, scale: float = 0.4
+) -> Callable[[np.ndarray], np.ndarray]:
+    """Exploration ``a <- clip(keep * a + scale * U(low, high))``: random but correlated in time.
+
+    Call the returned function's ``reset()`` attribute at episode starts.
+    """
+    state = {"a": np.zeros_like(low)}
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        state["a"] = np.clip(keep * state["a"] + scale * rng.uniform(low, high), low, high)
+        return state["a"].astype(np.float32)
+
+    act.reset = lambda: state.update(a=np.zeros_like(low))  # type: ignore[attr-defined]
+    return act
+
+
+def collect(
+    env: Any,
+    steps: int,
+    act: Callable[[np.ndarray], np.ndarray],
+    seed: int,
+    action_noise: float = 0.0,
+    rng: np.random.Generator | None = None,
+) -> TransitionData:
+    """Run ``act`` in ``env`` for ``steps`` steps and record the transitions.
+
+    Parameters
+    ----------
+    env : gymnasium.Env
+        The environment (reset with ``seed`` for the first episode).
+    steps : int
+        Transitions to record.
+    act : callable
+        ``obs -> action``; if it has a ``reset()`` attribute, that is called at every
+        episode start.
+    seed : int
+        Seed of the first reset.
+    action_noise : float
+        Standard deviation of Gaussian noise added to ``act``'s actions, as a fraction of
+        the action range (to widen a deterministic policy's data); actions are clipped.
+    rng : numpy Generator, optional
+        Source of the action noise.
+    """
+    rng = rng or np.random.default_rng(seed)
+    low, high = env.action_space.low, env.action_space.high
+    rows: dict[str, list[Any]] = {f.name: [] for f in fields(TransitionData)}
+    obs, _ = env.reset(seed=seed)
+    prev = np.zeros(env.action_space.shape, dtype=np.float32)
+    episode, t = 0, 0
+    reset = getattr(act, "reset", None)
+    if reset:
+        reset()
+    for _ in range(steps):
+        a = np.asarray(act(obs), dtype=np.float32)
+        if action_noise:
+            a = np.clip(a + rng.normal(0.0, action_noise * (high - low) / 2), low, high).astype(np.float32)
+        next_obs, reward, terminated, truncated, _ = env.step(a)
+        for name, value in (
+            ("obs", obs),
+            ("action", a),
+            ("prev_action", prev),
+            ("next_obs", next_obs),
+            ("reward", reward),
+            ("terminated", terminated),
+            ("episode", episode),
+            ("t", t),
+        ):
+            rows[name].append(value)
+        if terminated or truncated:
+            obs, _ = env.reset()
+            prev = np.zeros_like(prev)
+            episode, t = episode + 1, 0
+            if reset:
+                reset()
+        else:
+            obs, prev, t = next_obs, a, t + 1
+    dtypes = {"terminated": bool, "episode": np.int64, "t": np.int64}
+    return TransitionData(**{k: np.asarray(v, dtype=dtypes.get(k, np.float32)) for k, v in rows.items()})

@@ -1,0 +1,175 @@
+"""The deep incremental model (seed paper, section 4) in its forms.
+
+All forms predict ``s_{t+1}`` from ``(s_t, a_{t-1}, a_t)``; with ``da = a_t - a_{t-1}``:
+
+==========  ==============================================  =======================================
+form        prediction                                      note
+==========  ==============================================  =======================================
+``paper``   ``s + L(x) da``                                 the paper's eq. (learned model); ``x``
+                                                            is configurable (default ``s, a_{t-1}``;
+                                                            adding ``a_t`` lets it represent drift,
+                                                            at the price of nonlinearity in ``da``)
+``affine``  ``s + g(s, a_{t-1}) + L(s, a_{t-1}) da``        exactly linear in ``da``; the default
+``delta``   ``s + f(s, a_t)``                               plain delta MLP, for comparison
+==========  ==============================================  =======================================
+
+The paper's literal form predicts ``s' = s`` when ``da = 0``, so it cannot represent a
+robot that keeps moving under a constant action (drift); the affine form adds the drift
+``g`` and keeps ``B = L`` exact for controllers. ``diagonal=True`` makes a square ``L``
+diagonal (the paper's remark for fully actuated systems). A prior ``L0`` (the paper's
+remark on initial values) makes the network learn ``L - L0``, starting at ``L = L0``.
+
+Normalisation lives inside the model: inputs are standardised, the network's ``L`` maps
+standardised ``da`` to standardised ``ds``, and the loss is the squared error of the state
+change in units of its standard deviation (1.0 = "predict no change").
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from dimctrl.config import ModelConfig
+from dimctrl.models.data import TransitionData
+from dimctrl.models.jacobian import linearize as jacobians
+from dimctrl.networks import mlp
+
+
+class IncrementalModel(nn.Module):
+    """A deep incremental dynamics model ``s' = s + ... + L da``.
+
+    Parameters
+    ----------
+    obs_dim, action_dim : int
+        State (observation) and action widths ``n`` and ``m``.
+    config : ModelConfig
+        Form and architecture.
+    prior : array_like, optional
+        ``L0``, an ``(n, m)`` prior for ``L`` (forms paper and affine).
+
+    Notes
+    -----
+    Call :meth:`set_normalizer` with training data before fitting.
+    """
+
+    L0: Tensor
+    s_mean: Tensor
+    s_std: Tensor
+    a_mean: Tensor
+    a_std: Tensor
+    d_std: Tensor
+
+    def __init__(self, obs_dim: int, action_dim: int, config: ModelConfig, prior: np.ndarray | None = None) -> None:
+        super().__init__()
+        n, m = obs_dim, action_dim
+        self.obs_dim, self.action_dim, self.config = n, m, config
+        if config.diagonal and n != m:
+            raise ValueError(f"a diagonal L needs as many state coordinates as actions, got n={n}, m={m}")
+        if config.form == "delta" and prior is not None:
+            raise ValueError("the delta form has no L to put a prior on")
+        widths = {"s": n, "a_prev": m, "a": m}
+        inputs = ("s", "a") if config.form == "delta" else config.inputs
+        self.inputs = inputs
+        self._l_size = n if config.diagonal else n * m
+        out = {"paper": self._l_size, "affine": self._l_size + n, "delta": n}[config.form]
+        self.net = mlp(sum(widths[i] for i in inputs), out, config.hidden, activation=nn.SiLU)
+        l0 = np.zeros((n, m), np.float32) if prior is None else np.asarray(prior, np.float32)
+        if l0.shape != (n, m):
+            raise ValueError(f"prior L0 must have shape ({n}, {m}), got {l0.shape}")
+        if prior is not None:
+            last = self.net[-1]
+            assert isinstance(last, nn.Linear)
+            nn.init.zeros_(last.weight)  # start exactly at L = L0 (and g = 0)
+            nn.init.zeros_(last.bias)
+        self.register_buffer("L0", torch.as_tensor(l0))
+        for name, size in (("s_mean", n), ("s_std", n), ("a_mean", m), ("a_std", m), ("d_std", n)):
+            self.register_buffer(name, torch.zeros(size) if name.endswith("mean") else torch.ones(size))
+
+    # -- normalisation -----------------------------------------------------------------------
+
+    def set_normalizer(self, data: TransitionData) -> None:
+        """Set input and output scales from data (standard deviations floored at 1e-6)."""
+
+        def stats(x: np.ndarray) -> tuple[Tensor, Tensor]:
+            return torch.as_tensor(x.mean(0), dtype=torch.float32), torch.as_tensor(
+                np.maximum(x.std(0), 1e-6), dtype=torch.float32
+            )
+
+        s_mean, s_std = stats(data.obs)
+        a_mean, a_std = stats(np.concatenate([data.action, data.prev_action]))
+        _, d_std = stats(data.next_obs - data.obs)
+        for name, value in (("s_mean", s_mean), ("s_std", s_std), ("a_mean", a_mean), ("a_std", a_std)):
+            getattr(self, name).copy_(value)
+        self.d_std.copy_(d_std)
+
+    # -- the model -----------------------------------------------------------------------------
+
+    def _features(self, s: Tensor, a_prev: Tensor, a: Tensor | None) -> Tensor:
+        parts = []
+        for name in self.inputs:
+            if name == "s":
+                parts.append((s - self.s_mean) / self.s_std)
+            else:
+                x = a_prev if name == "a_prev" else a
+                if x is None:
+                    raise ValueError(f"this model's networks take a_t as input; pass a (form {self.config.label})")
+                parts.append((x - self.a_mean) / self.a_std)
+        return torch.cat(parts, -1)
+
+    def _gain(self, raw: Tensor) -> Tensor:
+        n, m = self.obs_dim, self.action_dim
+        scale = self.d_std[:, None] / self.a_std[None, :]  # maps standardised da to physical ds
+        if self.config.diagonal:
+            return self.L0 + torch.diag_embed(raw) * scale
+        return self.L0 + raw.reshape(-1, n, m) * scale
+
+    def parts(self, s: Tensor, a_prev: Tensor, a: Tensor | None = None) -> tuple[Tensor | None, Tensor | None]:
+        """The drift ``g`` ``(B, n)`` and gain ``L`` ``(B, n, m)`` in physical units.
+
+        For the delta form both are None (it has no such structure; use :meth:`linearize`).
+        """
+        if self.config.form == "delta":
+            return None, None
+        out = self.net(self._features(s, a_prev, a))
+        gain = self._gain(out[..., : self._l_size])
+        drift = out[..., self._l_size :] * self.d_std if self.config.form == "affine" else None
+        return drift, gain
+
+    def predict(self, s: Tensor, a_prev: Tensor, a: Tensor) -> Tensor:
+        """Next states ``(B, n)`` for states ``(B, n)``, previous and current actions ``(B, m)``."""
+        if self.config.form == "delta":
+            return s + self.net(self._features(s, a_prev, a)) * self.d_std
+        drift, gain = self.parts(s, a_prev, a)
+        assert gain is not None
+        nxt = s + (gain @ (a - a_prev).unsqueeze(-1)).squeeze(-1)
+        return nxt + drift if drift is not None else nxt
+
+    def loss(self, s: Tensor, a_prev: Tensor, a: Tensor, s_next: Tensor) -> Tensor:
+        """Mean squared error of the predicted state change, per dimension in units of its std."""
+        return ((self.predict(s, a_prev, a) - s_next) / self.d_std).square().mean()
+
+    def errors(self, s: Tensor, a_prev: Tensor, a: Tensor, s_next: Tensor) -> Tensor:
+        """The same error as :meth:`loss`, as a scalar for early stopping."""
+        return self.loss(s, a_prev, a, s_next)
+
+    # -- for controllers -----------------------------------------------------------------------
+
+    def linearize(self, s: np.ndarray, a_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Jacobians of the prediction at ``a_t = a_{t-1}``: ``A = ds'/ds``, ``B = ds'/da_t``.
+
+        For the affine form ``B = L(s, a_{t-1})`` and ``A = I + dg/ds``; for the paper
+        form with inputs ``(s, a_{t-1})``, ``A = I`` and ``B = L``; for the delta form
+        they are the Jacobians of ``s + f(s, a)``.
+
+        Returns
+        -------
+        A : ndarray
+            ``(n, n)``.
+        B : ndarray
+            ``(n, m)``.
+        """
+        return jacobians(self, s, a_prev, self.L0.device)
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
