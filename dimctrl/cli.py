@@ -294,14 +294,19 @@ def cmd_fit_model(args: argparse.Namespace) -> int:
 
 def _results_table(title: str, columns: list[str], rows: list[list[str]]) -> None:
     from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
-    table = Table(title=title)
+    table = Table(title=escape(title))
     for col in columns:
-        table.add_column(col)
+        table.add_column(escape(col))
     for row in rows:
-        table.add_row(*row)
+        table.add_row(*(escape(cell) for cell in row))
     Console().print(table)
+
+
+def _num(x: float) -> str:
+    return f"{x:.4f}" if abs(x) >= 1e-3 or x == 0 else f"{x:.1e}"
 
 
 def _plot_path(args: argparse.Namespace, default: str) -> str:
@@ -328,7 +333,7 @@ def _bench_model_accuracy(args: argparse.Namespace) -> int:
     bench.plot(result, Path(_plot_path(args, "model_accuracy.png")))
     for env_id, env in result["envs"].items():
         rows = [
-            [name, f"{r['one_step']:.4f}", f"{r['k_step']:.4f}", f"{r['fit_wall_s']:.1f}", f"{r['parameters']:,}"]
+            [name, _num(r["one_step"]), _num(r["k_step"]), f"{r['fit_wall_s']:.1f}", f"{r['parameters']:,}"]
             for name, r in env["forms"].items()
         ]
         _results_table(

@@ -1,10 +1,21 @@
 import pytest
 
-from dimctrl.config import SACConfig, TrainConfig, field_docs, from_dict, to_dict
+from dimctrl.config import (
+    DynaConfig,
+    EnsembleConfig,
+    FitConfig,
+    ModelConfig,
+    SACConfig,
+    TrainConfig,
+    field_docs,
+    from_dict,
+    to_dict,
+)
 
 
 def test_round_trip_through_dict():
-    cfg = TrainConfig(steps=123, sac=SACConfig(hidden=(64, 32), lr=1e-3))
+    dyna = DynaConfig(model=ModelConfig("paper", inputs=("s", "a")), fit=FitConfig(max_epochs=3))
+    cfg = TrainConfig(steps=123, sac=SACConfig(hidden=(64, 32), lr=1e-3), dyna=dyna)
     assert from_dict(TrainConfig, to_dict(cfg)) == cfg
 
 
@@ -22,6 +33,10 @@ def test_unknown_field_is_named():
         (SACConfig, {"gamma": 1.5}, "gamma"),
         (SACConfig, {"tau": 0.0}, "tau"),
         (SACConfig, {"lr": -1.0}, "lr"),
+        (DynaConfig, {"real_ratio": 1.5}, "real_ratio"),
+        (DynaConfig, {"prior": "oracle"}, "prior"),
+        (FitConfig, {"holdout": 1.0}, "holdout"),
+        (FitConfig, {"patience": 0}, "patience"),
     ],
 )
 def test_invalid_values_name_the_field(cls, kwargs, field):
@@ -30,7 +45,7 @@ def test_invalid_values_name_the_field(cls, kwargs, field):
 
 
 def test_every_field_is_documented():
-    for cls in (TrainConfig, SACConfig):
+    for cls in (TrainConfig, SACConfig, DynaConfig, ModelConfig, FitConfig, EnsembleConfig):
         docs = field_docs(cls)
         missing = [f for f in cls.__dataclass_fields__ if f not in docs]
         assert not missing, f"{cls.__name__} fields without docstring: {missing}"

@@ -15,6 +15,7 @@ out for testing. Each form is fitted with the same stopping rule
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -159,7 +160,8 @@ def run_benchmark(
                 progress(f"{env_id}: fitting {name}")
             torch.manual_seed(cfg.seed)
             model = make()
-            fit_cfg = cfg.fit if name != "ensemble" else _with_weight_decay(cfg.fit, 5e-5)
+            # MBPO regularises its ensemble with weight decay; the other forms train without.
+            fit_cfg = cfg.fit if name != "ensemble" else dataclasses.replace(cfg.fit, weight_decay=5e-5)
             report = fit_model(model, train, fit_cfg, seed=cfg.seed)  # type: ignore[arg-type]
             model.eval()
             rows[name] = {
@@ -180,12 +182,6 @@ def run_benchmark(
         ens = rows["ensemble"]["one_step"]
         result["envs"][env_id]["affine_vs_ensemble_one_step"] = rows["affine"]["one_step"] / max(ens, 1e-12)
     return result
-
-
-def _with_weight_decay(fit: FitConfig, wd: float) -> FitConfig:
-    import dataclasses
-
-    return dataclasses.replace(fit, weight_decay=wd)
 
 
 def plot(result: dict[str, Any], path: Path) -> Path:
