@@ -260,6 +260,7 @@ def cmd_fit_model(args: argparse.Namespace) -> int:
     from dimctrl.models.fit import fit_model
     from dimctrl.models.incremental import IncrementalModel
     from dimctrl.models.prior import simulator_prior
+    from dimctrl.models.scoring import score
 
     data, meta = TransitionData.load(args.data)
     env_id = args.env or meta.get("env")
@@ -278,8 +279,6 @@ def cmd_fit_model(args: argparse.Namespace) -> int:
         raise DimctrlError(str(exc)) from exc
     train, test = data.split_episodes(0.2, np.random.default_rng(args.seed))
     report = fit_model(model, train, fit, seed=args.seed)
-    from dimctrl.bench.model_accuracy import score
-
     scores = score(model.eval().predict, train, test, horizon=10)
     training = {"data": str(args.data), "fit": report.to_dict(), "fit_config": to_dict(fit), "test": scores}
     save_model(args.out, model, env_id, training)

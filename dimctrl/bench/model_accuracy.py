@@ -33,6 +33,7 @@ from dimctrl.models.data import TransitionData, collect, smooth_random_actor
 from dimctrl.models.ensemble import ProbabilisticEnsemble
 from dimctrl.models.fit import fit_model
 from dimctrl.models.incremental import IncrementalModel
+from dimctrl.models.scoring import score
 
 POLICY_DIR = Path(__file__).resolve().parent.parent.parent / "policies"
 
@@ -85,43 +86,6 @@ def build_dataset(env_id: str, cfg: AccuracyConfig, policy: str | Path | None = 
         parts.append(collect(env, cfg.policy_steps, pi.act, seed=cfg.seed + 1, action_noise=cfg.policy_noise, rng=rng))
         source += f" + {cfg.policy_steps} policy ({path.name}, noise {cfg.policy_noise})"
     return TransitionData.concat(parts), source
-
-
-def _windows(data: TransitionData, horizon: int) -> np.ndarray:
-    """Start rows ``t`` whose next ``horizon`` rows are consecutive steps of one episode."""
-    n = len(data)
-    starts = np.arange(max(0, n - horizon + 1))
-    ok = np.ones(len(starts), dtype=bool)
-    for k in range(1, horizon):
-        ok &= (data.episode[starts + k] == data.episode[starts]) & (data.t[starts + k] == data.t[starts] + k)
-    return starts[ok]
-
-
-def score(
-    predict: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor],
-    train: TransitionData,
-    test: TransitionData,
-    horizon: int,
-) -> dict[str, float]:
-    """One-step and ``horizon``-step normalised errors of ``predict`` on ``test``.
-
-    Both are normalised by statistics of the training rows, the same for every model.
-    """
-    t = lambda x: torch.as_tensor(x, dtype=torch.float32)  # noqa: E731
-    d1 = np.maximum((train.next_obs - train.obs).std(0), 1e-6)
-    with torch.no_grad():
-        pred = predict(t(test.obs), t(test.prev_action), t(test.action)).numpy()
-    one = float(np.mean(np.square((pred - test.next_obs) / d1)))
-
-    tw, sw = _windows(train, horizon), _windows(test, horizon)
-    dk = np.maximum((train.next_obs[tw + horizon - 1] - train.obs[tw]).std(0), 1e-6)
-    s = t(test.obs[sw])
-    with torch.no_grad():
-        for k in range(horizon):
-            s = predict(s, t(test.prev_action[sw + k]), t(test.action[sw + k]))
-            s = torch.nan_to_num(s, nan=1e6, posinf=1e6, neginf=-1e6).clamp(-1e6, 1e6)
-    err_k = np.square((s.numpy() - test.next_obs[sw + horizon - 1]) / dk)
-    return {"one_step": one, "k_step": float(np.mean(err_k)), "k_step_windows": len(sw)}
 
 
 def candidates(obs_dim: int, action_dim: int, cfg: AccuracyConfig) -> dict[str, Callable[[], torch.nn.Module]]:

@@ -103,6 +103,18 @@ class TransitionData:
         held = np.isin(self.episode, episodes[: min(cut, len(episodes) - 1)])
         return self.subset(~held), self.subset(held)
 
+    def scales(self, with_prev_action: bool, floor: float = 1e-6) -> dict[str, np.ndarray]:
+        """Normaliser statistics: means and standard deviations (floored) of states, actions
+        (optionally pooled with the previous actions) and one-step state changes."""
+        actions = np.concatenate([self.action, self.prev_action]) if with_prev_action else self.action
+        return {
+            "s_mean": self.obs.mean(0),
+            "s_std": np.maximum(self.obs.std(0), floor),
+            "a_mean": actions.mean(0),
+            "a_std": np.maximum(actions.std(0), floor),
+            "d_std": np.maximum((self.next_obs - self.obs).std(0), floor),
+        }
+
     def save(self, path: str | os.PathLike[str], **meta: Any) -> None:
         """Write an ``.npz`` file atomically (``meta`` values are stored as strings)."""
         arrays = {f.name: getattr(self, f.name) for f in fields(self)}

@@ -59,13 +59,9 @@ class ProbabilisticEnsemble(nn.Module):
         return (self.config.members,)
 
     def set_normalizer(self, data: TransitionData) -> None:
-        """Set input and output scales from data."""
-        floor = 1e-6
-        self.s_mean.copy_(torch.as_tensor(data.obs.mean(0)))
-        self.s_std.copy_(torch.as_tensor(np.maximum(data.obs.std(0), floor)))
-        self.a_mean.copy_(torch.as_tensor(data.action.mean(0)))
-        self.a_std.copy_(torch.as_tensor(np.maximum(data.action.std(0), floor)))
-        self.d_std.copy_(torch.as_tensor(np.maximum((data.next_obs - data.obs).std(0), floor)))
+        """Set input and output scales from data (the ensemble sees a_t only)."""
+        for name, value in data.scales(with_prev_action=False).items():
+            getattr(self, name).copy_(torch.as_tensor(value, dtype=torch.float32))
 
     def _gaussian(self, s: Tensor, a: Tensor) -> tuple[Tensor, Tensor]:
         """Standardised mean and log-variance ``(E, B, n)``; inputs ``(B, .)`` or ``(E, B, .)``."""

@@ -90,18 +90,8 @@ class IncrementalModel(nn.Module):
 
     def set_normalizer(self, data: TransitionData) -> None:
         """Set input and output scales from data (standard deviations floored at 1e-6)."""
-
-        def stats(x: np.ndarray) -> tuple[Tensor, Tensor]:
-            return torch.as_tensor(x.mean(0), dtype=torch.float32), torch.as_tensor(
-                np.maximum(x.std(0), 1e-6), dtype=torch.float32
-            )
-
-        s_mean, s_std = stats(data.obs)
-        a_mean, a_std = stats(np.concatenate([data.action, data.prev_action]))
-        _, d_std = stats(data.next_obs - data.obs)
-        for name, value in (("s_mean", s_mean), ("s_std", s_std), ("a_mean", a_mean), ("a_std", a_std)):
-            getattr(self, name).copy_(value)
-        self.d_std.copy_(d_std)
+        for name, value in data.scales(with_prev_action=True).items():
+            getattr(self, name).copy_(torch.as_tensor(value, dtype=torch.float32))
 
     # -- the model -----------------------------------------------------------------------------
 

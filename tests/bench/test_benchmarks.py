@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from dimctrl.bench.learning_curves import CurvesConfig, first_reaching, parse_steps, run_config
-from dimctrl.bench.model_accuracy import score
+from dimctrl.models.scoring import score
 
 from ..models.conftest import linear_system_data
 
