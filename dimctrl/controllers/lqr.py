@@ -115,6 +115,8 @@ class GainCache:
     max_age: int = 50
     hint: str = ""
     recomputes: int = 0
+    fresh: bool = False
+    """Whether the last :meth:`gain` call recomputed the gain."""
     _A: np.ndarray | None = field(default=None, repr=False)
     _B: np.ndarray | None = field(default=None, repr=False)
     _K: np.ndarray | None = field(default=None, repr=False)
@@ -123,13 +125,21 @@ class GainCache:
 
     def gain(self, A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(K, S)`` for the current linearisation (cached when it has barely moved)."""
-        if self._K is None or self._moved(A, B) or self._age >= self.max_age:
+        self.fresh = self._K is None or self._moved(A, B) or self._age >= self.max_age
+        if self.fresh:
             self._K, self._S, _ = dlqr(A, B, self.Q, self.R, self.hint)
             self._A, self._B, self._age = A.copy(), B.copy(), 0
             self.recomputes += 1
         self._age += 1
-        assert self._S is not None
+        assert self._K is not None and self._S is not None
         return self._K, self._S
+
+    @property
+    def matrices(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(A, B)`` of the cached gain."""
+        if self._A is None or self._B is None:
+            raise ControllerError("no gain computed yet")
+        return self._A, self._B
 
     def _moved(self, A: np.ndarray, B: np.ndarray) -> bool:
         if self.tolerance <= 0 or self._A is None or self._B is None:

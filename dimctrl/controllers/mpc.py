@@ -265,11 +265,27 @@ class IncrementalMPC:
         return lo, hi
 
     def solve(
-        self, A: np.ndarray, B: np.ndarray, e0: np.ndarray, d: np.ndarray, base: np.ndarray, P_term: np.ndarray
+        self,
+        A: np.ndarray,
+        B: np.ndarray,
+        e0: np.ndarray,
+        d: np.ndarray,
+        base: np.ndarray,
+        P_term: np.ndarray,
+        update_matrices: bool = True,
     ) -> MPCResult:
-        """Solve for the current linearisation, error, disturbance and base action."""
+        """Solve for the current linearisation, error, disturbance and base action.
+
+        With ``update_matrices=False`` the matrices of the previous solve are kept (only the
+        bounds change; no KKT refactorisation): pass the same ``A`` as then, e.g. from a
+        :class:`~dimctrl.controllers.lqr.GainCache` that did not recompute.
+        """
         A, B = np.asarray(A, float), np.asarray(B, float)
         lo, hi = self.bounds(A, np.asarray(e0, float), np.asarray(d, float), np.asarray(base, float))
+        start = time.perf_counter()
+        if self._solver is not None and not update_matrices:
+            self._solver.update(l=lo, u=hi)
+            return self._finish(start)
         ax, px = self._a_values(A, B), self._p_values(np.asarray(P_term, float))
         start = time.perf_counter()
         if self._solver is None:
@@ -283,6 +299,10 @@ class IncrementalMPC:
             )  # fmt: skip
         else:
             self._solver.update(Px=px, Ax=ax, l=lo, u=hi)
+        return self._finish(start)
+
+    def _finish(self, start: float) -> MPCResult:
+        assert self._solver is not None
         res = self._solver.solve(raise_error=False)
         elapsed = time.perf_counter() - start
         status = str(res.info.status)

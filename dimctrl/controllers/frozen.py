@@ -1,0 +1,108 @@
+r"""NumPy copies of small torch MLPs, for the control loop.
+
+At batch size one a torch forward pass costs mostly per-operator overhead (several
+microseconds per op), while the arithmetic of a 200-wide MLP is a few microseconds of
+matrix-vector products. The controller therefore evaluates the pretrained actor and the
+dynamics model through these frozen float64 copies, together with the input Jacobian by
+the chain rule :math:`J = W_L D_{L-1} W_{L-1} \cdots D_1 W_1` with
+:math:`D_i = \mathrm{diag}(\sigma'(z_i))`. Tests check both against torch.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from torch import nn
+
+_Activation = tuple[Callable[[np.ndarray], np.ndarray], Callable[[np.ndarray], np.ndarray]]
+
+
+def _sigmoid(z: np.ndarray) -> np.ndarray:
+    return 0.5 * (1.0 + np.tanh(0.5 * z))
+
+
+def _silu_grad(z: np.ndarray) -> np.ndarray:
+    s = _sigmoid(z)
+    return s * (1.0 + z * (1.0 - s))
+
+
+_ACTIVATIONS: dict[type[nn.Module], _Activation] = {
+    nn.ReLU: (lambda z: np.maximum(z, 0.0), lambda z: (z > 0).astype(float)),
+    nn.SiLU: (lambda z: z * _sigmoid(z), _silu_grad),
+    nn.Tanh: (np.tanh, lambda z: 1.0 - np.tanh(z) ** 2),
+}
+
+
+class FrozenMLP:
+    """A ``Linear -> activation -> ... -> Linear`` network as float64 NumPy arrays.
+
+    Parameters
+    ----------
+    net : nn.Sequential
+        Alternating ``nn.Linear`` and activation modules (ReLU, SiLU or Tanh), ending
+        with ``nn.Linear``. The weights are copied: later changes to ``net`` are not seen.
+    """
+
+    def __init__(self, net: nn.Sequential) -> None:
+        self.weights: list[np.ndarray] = []
+        self.biases: list[np.ndarray] = []
+        self.activations: list[_Activation] = []
+        for i, layer in enumerate(net):
+            if isinstance(layer, nn.Linear):
+                self.weights.append(layer.weight.detach().cpu().double().numpy().copy())
+                self.biases.append(layer.bias.detach().cpu().double().numpy().copy())
+            elif type(layer) in _ACTIVATIONS and i % 2 == 1:
+                self.activations.append(_ACTIVATIONS[type(layer)])
+            else:
+                raise TypeError(f"FrozenMLP supports Linear and ReLU/SiLU/Tanh layers, got {layer!r} at {i}")
+        if len(self.activations) != len(self.weights) - 1:
+            raise TypeError("FrozenMLP needs alternating Linear and activation layers ending in Linear")
+
+    @property
+    def in_features(self) -> int:
+        return int(self.weights[0].shape[1])
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        """Output for one input ``(in,)`` or a batch ``(B, in)``."""
+        h = x
+        for W, b, (act, _) in zip(self.weights[:-1], self.biases[:-1], self.activations, strict=True):
+            h = act(h @ W.T + b)
+        return h @ self.weights[-1].T + self.biases[-1]
+
+    def with_jacobian(self, x: np.ndarray, columns: slice, rows: slice) -> tuple[np.ndarray, np.ndarray]:
+        """Output for one input ``(in,)`` and the Jacobian of ``out[rows]`` w.r.t. ``x[columns]``."""
+        h = x
+        J = self.weights[0][:, columns]
+        layers = zip(self.weights[:-1], self.biases[:-1], self.activations, strict=True)
+        for i, (W, b, (act, grad)) in enumerate(layers):
+            z = W @ h + b
+            if i > 0:
+                J = W @ J
+            J = grad(z)[:, None] * J
+            h = act(z)
+        out = self.weights[-1] @ h + self.biases[-1]
+        return out, self.weights[-1][rows] @ J
+
+
+class FrozenPolicy:
+    """The deterministic action of a :class:`~dimctrl.artifacts.Policy`, in NumPy.
+
+    ``act(obs) = low + (tanh(mu(obs)) + 1) / 2 * (high - low)``, clipped to the box; the
+    same as ``Policy.act`` up to float32 rounding.
+    """
+
+    def __init__(self, policy: Any) -> None:
+        self._net = FrozenMLP(policy.actor.net)
+        self.action_dim = int(policy.action_dim)
+        self.obs_dim = int(policy.obs_dim)
+        self._low = np.asarray(policy.action_spec.low, float)
+        self._high = np.asarray(policy.action_spec.high, float)
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        mu = self._net(np.asarray(obs, float))[..., : self.action_dim]
+        action = self._low + (np.tanh(mu) + 1.0) * 0.5 * (self._high - self._low)
+        return np.clip(action, self._low, self._high)
+
+    act = __call__

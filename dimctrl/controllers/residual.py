@@ -1,0 +1,559 @@
+r"""The residual controller: fine-tune a pretrained policy at run time (seed paper, section 6).
+
+Each step, with the measured observation :math:`s_k` and the action applied last
+:math:`a_{k-1}`, the applied action is
+
+.. math::
+
+    a_k = \mathrm{sat}\big(a_{k-1} + \Delta a_{ff,k} + \Delta a_{e,k}\big),
+
+where :math:`a_{ff}` is the pretrained policy's intended action :math:`a_d` corrected for
+the identified real input gain (:math:`a_{ff} = L_{id}^{+} L\, a_d`, e.g. :math:`a_d / \gamma`
+per actuator) and :math:`\Delta a_e` the residual increment from LQR or MPC. The sum is
+integrated from the action actually applied after saturation (anti-windup), so the
+residual itself is :math:`\rho_k = a_k - a_{ff,k}`. On the nominal robot (zero error,
+identified gain one) the controller applies exactly the pretrained action.
+
+**Reference and error.** The reference :math:`s_{d,k+1}` is the twin's response to the
+*intended* action :math:`a_d` (not to the applied one: measured against the applied action
+a gain mismatch never vanishes and the loop runs away). The twin is re-synchronised to the
+measured state every ``resync_every`` steps (1: a one-step reference from the measured
+state), and otherwise rolled forward with the intended actions. The error is
+:math:`e_k = s_k - s_{d,k}`.
+
+**Error models** (in coordinates normalised by the twin's typical one-step change and the
+actuator half-range):
+
+* ``"paper"``: :math:`e_{k+1} = e_k + B\,\Delta a_e + d` on at most ``m`` chosen error
+  coordinates :math:`C e` (the paper's :math:`A = I`, which is stabilisable only there);
+* ``"linearized"``: with the identified real model
+  :math:`s_{k+1} = f(s_k, a_{k-1}, a_k) + (L_{id} - L) a_k + c`, the error obeys
+  :math:`e_{k+1} = A e_k + L_{id} \rho_k + (L_{id} a_{ff} - L a_d) + c + d`, all coordinates,
+  :math:`A` from the model's Jacobian (it multiplies the error that survives a
+  re-synchronisation: none when ``resync_every = 1``). The residual target
+  :math:`\rho_{ss} = -L_{id}^{+}(L_{id} a_{ff} - L a_d + c + d)` cancels what the inputs can
+  reach, and LQR/MPC act on :math:`x = [e; \rho_{k-1} - \rho_{ss}]` with
+  :math:`x^+ = [[A, B], [0, I]] x + [B; I] \Delta a_e`.
+
+In both, :math:`d` is the one-step-lookback disturbance: the measured error minus what
+the error model predicted for it. :math:`B = L_{id}` is the identified input matrix
+(:class:`~dimctrl.controllers.identification.GainIdentifier`, on by default).
+
+**Safety.** Increments are bounded (``du_max``), accumulated actions stay in the actuator
+range, an MPC status other than solved falls back to the saturated LQR action, a
+:class:`~dimctrl.controllers.supervisor.Supervisor` fades the residual out when it makes
+things worse, and the output is always finite and inside the actuator range.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from dimctrl.artifacts import check_observation
+from dimctrl.controllers.identification import GainIdentifier, IdentificationConfig
+from dimctrl.controllers.lqr import ControllerError, GainCache, check_weights, dlqr
+from dimctrl.controllers.mpc import IncrementalMPC, MPCConfig
+from dimctrl.controllers.supervisor import Supervisor, SupervisorConfig
+from dimctrl.controllers.twin import LocalModel, ModelTwin, SimulatorTwin, Twin
+
+MODES = ("lqr", "mpc", "none")
+ERROR_MODELS = ("paper", "linearized")
+
+
+@dataclass(frozen=True)
+class ResidualConfig:
+    """Settings of the residual controller (weights in normalised units)."""
+
+    mode: str = "lqr"
+    """lqr, mpc, or none (no error feedback: the pretrained action, gain-corrected if identifying)."""
+    error_model: str = "linearized"
+    """paper (A = I on at most m coordinates) or linearized (A from the Jacobian, all coordinates)."""
+    coords: tuple[int, ...] | None = None
+    """Error coordinates regulated by the paper error model (default: chosen from B at reset)."""
+    error_weight: tuple[float, ...] | None = None
+    """Diagonal of Q per normalised error coordinate (default ones)."""
+    input_weight: float = 1.0
+    """R = input_weight * I on the normalised residual increment."""
+    residual_weight: float = 0.1
+    """Weight on rho - rho_ss in the linearized error model's state."""
+    du_max: float = 0.1
+    """Bound of each residual increment, as a fraction of the actuator range."""
+    resync_every: int = 1
+    """Re-synchronise the twin to the measured state every N steps (1: one-step reference)."""
+    disturbance: bool = True
+    """Use the one-step-lookback disturbance estimate d."""
+    compensate: bool = True
+    """Correct the intended action for the identified input gain (feedforward)."""
+    gain_update: str = "cached"
+    """exact (dlqr every step) or cached (recompute when (A, B) moved, see gain_tolerance)."""
+    gain_tolerance: float = 0.05
+    """Relative change of (A, B) that triggers a new gain (cached)."""
+    gain_max_age: int = 50
+    """Steps after which a cached gain is recomputed regardless."""
+    mpc: MPCConfig = field(default_factory=MPCConfig)
+    identification: IdentificationConfig = field(default_factory=IdentificationConfig)
+    supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"config field 'mode' must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if self.error_model not in ERROR_MODELS:
+            raise ValueError(f"config field 'error_model' must be paper or linearized, got {self.error_model!r}")
+        if self.gain_update not in ("exact", "cached"):
+            raise ValueError(f"config field 'gain_update' must be exact or cached, got {self.gain_update!r}")
+        if not 0 < self.du_max <= 1:
+            raise ValueError("config field 'du_max' must be in (0, 1]")
+        if self.resync_every < 1:
+            raise ValueError("config field 'resync_every' must be >= 1")
+        if self.input_weight <= 0 or self.residual_weight <= 0:
+            raise ValueError("input_weight and residual_weight must be positive (R and the residual weight are PD)")
+
+
+@dataclass(frozen=True)
+class Diagnostics:
+    """What happened in the last :meth:`ResidualController.compute` call."""
+
+    step: int
+    solver: str
+    """lqr, osqp, or none."""
+    status: str
+    """Solver status ("solved", "lqr", a non-solved OSQP status, "faded out", ...)."""
+    iterations: int
+    solve_time: float
+    """Seconds in the solver (dlqr or OSQP) this step."""
+    compute_time: float
+    """Seconds for the whole call."""
+    fallback: bool
+    """Whether the saturated LQR action replaced a non-solved MPC."""
+    saturated: bool
+    """Whether the residual was clipped (increment bound or actuator range)."""
+    gain_recomputed: bool
+    weight: float
+    """Residual weight set by the supervisor (1 = full, 0 = pretrained action alone)."""
+    supervisor_reason: str
+    """Why the supervisor faded the residual out (empty while active)."""
+    error_rms: float
+    """RMS of the normalised error."""
+    gain: np.ndarray | None
+    """Identified per-actuator gain (identification mode gain)."""
+    identification_resets: int
+    intended: np.ndarray
+    """The pretrained policy's action a_d."""
+    residual: np.ndarray
+    """rho = applied action - gain-corrected intended action (before the supervisor's weight)."""
+    counts: dict[str, int]
+    """Totals since construction: steps, fallbacks, saturated, gain recomputes, supervisor trips."""
+
+
+class ResidualController:
+    """A pretrained policy plus a residual on the incremental error model.
+
+    Parameters
+    ----------
+    policy : callable
+        ``obs (n,) -> action (m,)``, the pretrained policy (deterministic).
+    twin : Twin
+        The nominal robot: :class:`~dimctrl.controllers.twin.ModelTwin`,
+        :class:`~dimctrl.controllers.twin.SimulatorTwin` or
+        :class:`~dimctrl.controllers.twin.LinearTwin`.
+    action_low, action_high : array_like
+        The actuator range (MuJoCo ctrlrange); finite.
+    config : ResidualConfig
+        Mode, error model, weights, bounds, identification, supervisor.
+    linearizer : Twin, optional
+        Where ``A`` and ``B`` come from when they should not come from ``twin`` (e.g. the
+        learned model while the simulator is the reference); default ``twin``.
+
+    Examples
+    --------
+    >>> ctrl = ResidualController.from_artifact("policies/dim-sac-InvertedDoublePendulum-v5")  # doctest: +SKIP
+    >>> obs, _ = env.reset(seed=0); ctrl.reset(obs)                                       # doctest: +SKIP
+    >>> obs, *_ = env.step(ctrl.compute(obs))                                             # doctest: +SKIP
+    """
+
+    def __init__(
+        self,
+        policy: Callable[[np.ndarray], np.ndarray],
+        twin: Twin,
+        action_low: Any,
+        action_high: Any,
+        config: ResidualConfig | None = None,
+        linearizer: Twin | None = None,
+    ) -> None:
+        self.config = config = config or ResidualConfig()
+        self.policy, self.twin = policy, twin
+        self.linearizer = linearizer or twin
+        self.n, self.m = int(twin.obs_dim), int(twin.action_dim)
+        if self.linearizer.obs_dim != self.n or self.linearizer.action_dim != self.m:
+            raise ControllerError("the twin and the linearizer have different state or action widths")
+        lo, hi = np.asarray(action_low, float).reshape(-1), np.asarray(action_high, float).reshape(-1)
+        if lo.shape != (self.m,) or hi.shape != (self.m,):
+            raise ControllerError(f"action bounds must have shape ({self.m},), got {lo.shape} and {hi.shape}")
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)):
+            raise ControllerError("action bounds must be finite with low < high (the actuator range)")
+        if config.error_model == "linearized" and config.resync_every > 1 and not self.linearizer.can_linearize_state:
+            raise ControllerError(
+                "error_model='linearized' needs A = ds'/ds, which this twin cannot give (dependent observation "
+                "coordinates); use error_model='paper' or a learned model as the linearizer"
+            )
+        self.low, self.high = lo, hi
+        self._center, self._half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+        self._scale = np.maximum(np.asarray(twin.scale(), float), 1e-9)
+        self.identifier = GainIdentifier(self.n, self.m, config.identification)
+        self.supervisor = Supervisor(config.supervisor)
+        self._counts = {"steps": 0, "fallbacks": 0, "saturated": 0, "gain_recomputes": 0, "supervisor_trips": 0}
+        self._gains: GainCache | None = None
+        self._mpc: IncrementalMPC | None = None
+        self._coords: np.ndarray | None = None
+        self._ready = False
+        self.diagnostics: Diagnostics | None = None
+
+    # -- construction ------------------------------------------------------------------------
+
+    @classmethod
+    def from_artifact(
+        cls,
+        path: Any,
+        mode: str = "lqr",
+        env_id: str | None = None,
+        twin: str = "model",
+        config: ResidualConfig | None = None,
+    ) -> ResidualController:
+        """Build from a policy artifact that carries a dynamics model (``--algo dim-sac``).
+
+        Parameters
+        ----------
+        path : path
+            The artifact (or a training run folder holding ``policy/``).
+        mode : str
+            lqr, mpc or none (overrides ``config.mode``).
+        env_id : str, optional
+            The environment the controller will run on; must match the artifact's.
+        twin : str
+            model (the learned model) or simulator (the nominal MuJoCo simulator as the
+            reference; the learned model still gives A where the simulator cannot).
+        config : ResidualConfig, optional
+            Everything else.
+        """
+        from dimctrl.artifacts import load_model, load_policy
+        from dimctrl.controllers.frozen import FrozenPolicy
+
+        policy = load_policy(path, env_id)
+        model = load_model(path, env_id)
+        config = replace(config or ResidualConfig(), mode=mode)
+        model_twin = ModelTwin(model)
+        if model_twin.obs_dim != policy.obs_dim or model_twin.action_dim != policy.action_dim:
+            raise ControllerError("the artifact's model and policy have different observation or action widths")
+        if twin == "model":
+            reference: Twin = model_twin
+        elif twin == "simulator":
+            reference = SimulatorTwin(policy.env_id, scale=model_twin.scale())
+        else:
+            raise ControllerError(f"twin must be 'model' or 'simulator', got {twin!r}")
+        linearizer = model_twin if config.error_model == "linearized" else None
+        spec = policy.action_spec
+        return cls(FrozenPolicy(policy), reference, spec.low, spec.high, config, linearizer=linearizer)
+
+    # -- the loop ----------------------------------------------------------------------------------
+
+    def reset(self, obs: Any, prev_action: Any | None = None) -> None:
+        """Start an episode at observation ``obs``.
+
+        ``prev_action`` is the action applied before the episode (default zeros, clipped
+        into the actuator range, as MuJoCo's initial ``ctrl``). Checks the configuration
+        at this point: weights, and stabilisability of the error model.
+        """
+        s = self._check(obs)
+        a_prev = np.zeros(self.m) if prev_action is None else np.asarray(prev_action, float).reshape(-1)
+        if a_prev.shape != (self.m,) or not np.all(np.isfinite(a_prev)):
+            raise ControllerError(f"prev_action must be finite with shape ({self.m},)")
+        self._a_prev = np.clip(a_prev, self.low, self.high)
+        self._rho = np.zeros(self.m)
+        self._saturated = False
+        self._k = 0
+        self._s_prev: np.ndarray | None = None
+        self._pred_applied: np.ndarray | None = None  # nominal prediction for the last applied action
+        self._L_prev: np.ndarray | None = None
+        self._s_ref: np.ndarray | None = None  # reference for this step
+        self._ref_a_prev = self._a_prev.copy()
+        self._e_model: np.ndarray | None = None  # error model's prediction of this step's error (without d)
+        self._e_prev: np.ndarray | None = None
+        self._d = np.zeros(self.n)
+        self.identifier.reset()
+        self.supervisor.reset()
+        if self.config.mode != "none":
+            self._setup(s)
+        self._ready = True
+
+    def _setup(self, s: np.ndarray) -> None:
+        cfg, m = self.config, self.m
+        loc = self.linearizer.local(s, self._a_prev, with_A=self._needs_A)
+        B_n = self._normalise_B(loc.B)
+        if cfg.error_model == "paper":
+            self._coords = self._choose_coords(B_n)
+            p = len(self._coords)
+            q = self._error_weight()[self._coords]
+            Q = np.diag(q)
+            hint = (
+                f"the paper error model (A = I) is stabilisable only on at most m = {m} coordinates that the "
+                "inputs reach; choose other coords or use error_model='linearized'"
+            )
+            A0, B0 = np.eye(p), B_n[self._coords]
+        else:
+            self._coords = None
+            Q = np.diag(np.concatenate([self._error_weight(), np.full(m, cfg.residual_weight)]))
+            hint = "the inputs cannot reach an unstable error mode; check the model form (affine) and the weights"
+            A0, B0 = self._augment(self._error_A(loc), B_n)
+        R = cfg.input_weight * np.eye(m)
+        check_weights(Q, R, Q.shape[0], m)
+        dlqr(A0, B0, Q, R, hint)  # rejects an unstabilisable configuration with its reason
+        tol = cfg.gain_tolerance if cfg.gain_update == "cached" else 0.0
+        self._gains = GainCache(Q, R, tolerance=tol, max_age=cfg.gain_max_age, hint=hint)
+        if cfg.mode == "mpc":
+            du = 2.0 * cfg.du_max * np.ones(m)
+            if self._mpc is None or self._mpc.n != Q.shape[0]:
+                self._mpc = IncrementalMPC(Q.shape[0], m, Q, R, (-du, du), (-np.ones(m), np.ones(m)), cfg.mpc)
+            else:
+                self._mpc.reset()
+
+    def _error_weight(self) -> np.ndarray:
+        w = self.config.error_weight
+        if w is None:
+            return np.ones(self.n)
+        q = np.asarray(w, float)
+        if q.shape != (self.n,) or np.any(q < 0) or not np.all(np.isfinite(q)):
+            raise ControllerError(f"error_weight must be {self.n} finite non-negative numbers, got {w}")
+        return q
+
+    def _choose_coords(self, B_n: np.ndarray) -> np.ndarray:
+        coords = self.config.coords
+        if coords is not None:
+            idx = np.asarray(coords, int)
+            if idx.ndim != 1 or len(idx) == 0 or np.any((idx < 0) | (idx >= self.n)) or len(set(idx)) != len(idx):
+                raise ControllerError(f"coords must be distinct indices of the {self.n} error coordinates: {coords}")
+            return idx
+        chosen: list[int] = []  # greedily the best-reached coordinates that keep C B full row rank
+        for i in np.argsort(-np.linalg.norm(B_n, axis=1)):
+            trial = [*chosen, int(i)]
+            if np.linalg.matrix_rank(B_n[trial], tol=1e-6) == len(trial):
+                chosen = trial
+            if len(chosen) == self.m:
+                break
+        return np.asarray(sorted(chosen), int)
+
+    def compute(self, obs: Any) -> np.ndarray:
+        """The action for observation ``obs``; call :meth:`reset` first.
+
+        Returns
+        -------
+        ndarray
+            ``(m,)`` action, finite and inside the actuator range.
+        """
+        if not self._ready:
+            raise ControllerError("call reset(obs) before compute(obs)")
+        start = time.perf_counter()
+        s = self._check(obs)
+        cfg, n, m = self.config, self.n, self.m
+        a_d = np.clip(np.asarray(self.policy(s), float).reshape(-1), self.low, self.high)
+        if a_d.shape != (m,) or not np.all(np.isfinite(a_d)):
+            raise ControllerError(f"the policy returned {a_d!r}; expected {m} finite numbers")
+        loc = self.linearizer.local(s, self._a_prev, with_A=self._needs_A)
+        ref_loc = loc if self.linearizer is self.twin else None
+
+        # Identification from the last step: measured minus predicted for the applied action.
+        if self._pred_applied is not None and self._L_prev is not None:
+            self.identifier.update(s - self._pred_applied, self._L_prev, self._a_prev)
+        L = loc.B
+        L_id = self.identifier.corrected(L)
+        offset = self.identifier.offset
+
+        # Error of this step and the lookback disturbance.
+        e = np.zeros(n) if self._s_ref is None else s - self._s_ref
+        e_pred_full = None
+        if self._e_model is not None:
+            e_pred_full = self._e_model + self._d
+            if cfg.disturbance:
+                self._d = e - self._e_model
+        err_rms = float(np.sqrt(np.mean((e / self._scale) ** 2)))
+        model_err = naive_err = None
+        if e_pred_full is not None and self._e_prev is not None:
+            model_err = float(np.mean(((e - e_pred_full) / self._scale) ** 2))
+            naive_err = float(np.mean(((e - self._e_prev) / self._scale) ** 2))
+
+        # Gain-corrected feedforward.
+        a_ff = self._feedforward(a_d, L, L_id)
+        weight = self.supervisor.update(err_rms, model_err, naive_err, self._saturated)
+        if self.supervisor.reason and weight <= 0.0:
+            self._rho = np.zeros(m)  # faded out: fade back in later from no residual
+        base = a_ff + self._rho  # = a_{k-1} + da_ff while the residual is applied in full
+        resync = self._k % cfg.resync_every == 0
+        e_base = np.zeros(n) if resync else e
+
+        solver, status, iters, solve_time, fallback, recomputed = "none", "pretrained", 0, 0.0, False, False
+        du_e = np.zeros(m)
+        if cfg.mode != "none" and not self.supervisor.reason:
+            try:
+                du_e, solver, status, iters, solve_time, fallback, recomputed = self._residual(
+                    loc, L_id, a_d, a_ff, offset, e, e_base, base
+                )
+            except ControllerError as exc:  # the linearisation became unusable at this point
+                du_e, status = np.zeros(m), f"skipped: {exc}"
+        elif self.supervisor.reason:
+            status = "faded out"
+
+        # Apply: integrate the residual from the saturated action (anti-windup), respect the bounds.
+        du_bound = 2.0 * cfg.du_max * self._half
+        du_e_c = np.clip(np.where(np.isfinite(du_e), du_e, 0.0), -du_bound, du_bound)
+        full = np.clip(base + du_e_c, self.low, self.high)
+        saturated = bool(
+            np.any(np.abs(du_e_c) >= du_bound * (1 - 1e-6)) or np.any(np.abs(full - (base + du_e_c)) > 1e-12)
+        )
+        self._rho = full - a_ff
+        action = np.clip(a_d + weight * (full - a_d), self.low, self.high)
+        if not np.all(np.isfinite(action)):
+            action, status = a_d.copy(), "non-finite action replaced by the pretrained one"
+
+        # Book-keeping for the next step: the error model's prediction, reference, identification.
+        if cfg.error_model == "paper":
+            assert self._coords is not None
+            e_model = e.copy()
+            e_model[self._coords] = e[self._coords] + (L_id @ (full - base))[self._coords]
+        else:
+            A = loc.A if loc.A is not None else np.zeros((n, n))  # e_base = 0 whenever A is not computed
+            e_model = A @ e_base + L_id @ action - L @ a_d + offset
+        self._e_model, self._e_prev = e_model, e
+        self._pred_applied = self._predict(loc, s, action)
+        self._L_prev = L
+        self._s_ref = self._reference(s, a_d, resync, ref_loc)
+        self._ref_a_prev = a_d
+        self._a_prev, self._saturated = action, saturated
+        self._k += 1
+        self._count(fallback, saturated, recomputed, weight)
+        self.diagnostics = Diagnostics(
+            step=self._k, solver=solver, status=status, iterations=iters, solve_time=solve_time,
+            compute_time=time.perf_counter() - start, fallback=fallback, saturated=saturated,
+            gain_recomputed=recomputed, weight=weight, supervisor_reason=self.supervisor.reason or "",
+            error_rms=err_rms, gain=self.identifier.gain.copy() if cfg.identification.mode == "gain" else None,
+            identification_resets=self.identifier.resets, intended=a_d, residual=self._rho.copy(),
+            counts=dict(self._counts),
+        )  # fmt: skip
+        return action
+
+    act = compute
+
+    # -- pieces ------------------------------------------------------------------------------------
+
+    def _check(self, obs: Any) -> np.ndarray:
+        x = check_observation(obs, self.n, "ResidualController")
+        if x.ndim != 1:
+            raise ControllerError(f"ResidualController takes one observation of shape ({self.n},), got {x.shape}")
+        return np.asarray(obs, float).reshape(-1)
+
+    @property
+    def _needs_A(self) -> bool:
+        """A is needed only where an error survives a step: linearized, re-syncing less than every step."""
+        cfg = self.config
+        return cfg.mode != "none" and cfg.error_model == "linearized" and cfg.resync_every > 1
+
+    def _error_A(self, loc: LocalModel) -> np.ndarray:
+        """Normalised A of the linearized error model (0 when the twin re-syncs every step)."""
+        if loc.A is None:
+            return np.zeros((self.n, self.n))
+        return self._normalise_A(loc.A)
+
+    def _normalise_B(self, B: np.ndarray) -> np.ndarray:
+        return B * self._half[None, :] / self._scale[:, None]
+
+    def _normalise_A(self, A: np.ndarray) -> np.ndarray:
+        return A * self._scale[None, :] / self._scale[:, None]
+
+    def _augment(self, A_n: np.ndarray, B_n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        n, m = self.n, self.m
+        A_aug = np.zeros((n + m, n + m))
+        A_aug[:n, :n], A_aug[:n, n:], A_aug[n:, n:] = A_n, B_n, np.eye(m)
+        return A_aug, np.vstack([B_n, np.eye(m)])
+
+    def _feedforward(self, a_d: np.ndarray, L: np.ndarray, L_id: np.ndarray) -> np.ndarray:
+        cfg = self.config
+        if not cfg.compensate or cfg.identification.mode == "off":
+            return a_d
+        if cfg.identification.mode == "gain":
+            a_ff = a_d / self.identifier.gain
+        else:
+            a_ff = np.linalg.lstsq(L_id, L @ a_d, rcond=None)[0]
+        return np.clip(a_ff, self.low, self.high)
+
+    def _residual(
+        self,
+        loc: LocalModel,
+        L_id: np.ndarray,
+        a_d: np.ndarray,
+        a_ff: np.ndarray,
+        offset: np.ndarray,
+        e: np.ndarray,
+        e_base: np.ndarray,
+        base: np.ndarray,
+    ) -> tuple[np.ndarray, str, str, int, float, bool, bool]:
+        """The residual increment (physical units) and what the solver did."""
+        cfg, n = self.config, self.n
+        assert self._gains is not None
+        B_n = self._normalise_B(L_id)
+        d = self._d if cfg.disturbance else np.zeros(n)
+        if cfg.error_model == "paper":
+            assert self._coords is not None
+            c = self._coords
+            A_x, B_x = np.eye(len(c)), B_n[c]
+            x = e[c] / self._scale[c]  # the paper's A = I: the error persists
+            d_x = d[c] / self._scale[c]
+        else:
+            A_x, B_x = self._augment(self._error_A(loc), B_n)
+            drive = L_id @ a_ff - loc.B @ a_d + offset + d  # what pushes the error at rho = 0
+            rho_ss = -np.linalg.lstsq(L_id, drive, rcond=None)[0]
+            unreached = (drive + L_id @ rho_ss) / self._scale
+            x = np.concatenate([e_base / self._scale, (self._rho - rho_ss) / self._half])
+            d_x = np.concatenate([unreached, np.zeros(self.m)])
+        t0 = time.perf_counter()
+        before = self._gains.recomputes
+        K, S = self._gains.gain(A_x, B_x)
+        recomputed = self._gains.recomputes != before
+        lqr_du = -K @ x
+        if cfg.error_model == "paper" and cfg.disturbance:
+            lqr_du = lqr_du - np.linalg.lstsq(B_x, d_x, rcond=None)[0]
+        solve_time = time.perf_counter() - t0
+        if cfg.mode == "lqr":
+            return lqr_du * self._half, "lqr", "lqr", 0, solve_time, False, recomputed
+        assert self._mpc is not None
+        A_c, B_c = self._gains.matrices
+        base_n = (base - self._center) / self._half
+        result = self._mpc.solve(A_c, B_c, x, d_x, base_n, S, update_matrices=recomputed)
+        du = result.du if result.solved else lqr_du
+        status, iters, fell_back = result.status, result.iterations, not result.solved
+        return du * self._half, "osqp", status, iters, result.solve_time, fell_back, recomputed
+
+    def _predict(self, loc: LocalModel, s: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """The linearizer's prediction of the next state under the applied action."""
+        if loc.exact:
+            return loc.predict(self._a_prev, action)
+        return self.linearizer.predict(s, self._a_prev, action)
+
+    def _reference(self, s: np.ndarray, a_d: np.ndarray, resync: bool, loc: LocalModel | None) -> np.ndarray:
+        """The twin's response to the intended action (from the measured state when re-syncing)."""
+        if resync:
+            if loc is not None and loc.exact:
+                return loc.predict(self._a_prev, a_d)
+            return self.twin.predict(s, self._a_prev, a_d)
+        assert self._s_ref is not None
+        return self.twin.predict(self._s_ref, self._ref_a_prev, a_d)
+
+    def _count(self, fallback: bool, saturated: bool, recomputed: bool, weight: float) -> None:
+        c = self._counts
+        c["steps"] += 1
+        c["fallbacks"] += int(fallback)
+        c["saturated"] += int(saturated)
+        c["gain_recomputes"] += int(recomputed)
+        c["supervisor_trips"] = self.supervisor.trips

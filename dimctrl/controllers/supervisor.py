@@ -1,0 +1,125 @@
+"""The supervisor: fade the residual out when it makes things worse, and back in later.
+
+Three monitors watch the loop while the residual is applied at full weight:
+
+* error growth: the mean normalised error over the last ``window`` steps exceeds
+  ``growth_ratio`` times the mean over the window before, and ``error_floor``;
+* saturation: the residual has been clipped (increment bound or actuator range) for
+  ``saturation_steps`` steps in a row;
+* prediction mismatch: over the last ``window`` steps the error model's one-step
+  predictions of the error are worse, by ``mismatch_ratio``, than predicting "no change"
+  (and the error exceeds ``error_floor``): the model the residual relies on no longer
+  describes the robot.
+
+When one fires, the residual weight ``w`` ramps to 0 over ``fade_steps`` steps (the
+pretrained action alone remains), the reason is recorded, and after ``cooldown`` steps
+``w`` ramps back to 1 with fresh monitors.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class SupervisorConfig:
+    """Settings of the supervisor."""
+
+    enabled: bool = True
+    """Whether the supervisor may fade the residual out."""
+    window: int = 20
+    """Steps per comparison window."""
+    growth_ratio: float = 2.0
+    """Error growth that counts as "worse" (recent window mean over the window before)."""
+    error_floor: float = 0.5
+    """Normalised error below which no monitor fires (1 = a typical one-step change)."""
+    saturation_steps: int = 50
+    """Consecutive clipped steps that count as "at its bounds for long"."""
+    mismatch_ratio: float = 3.0
+    """How much worse than "no change" the error model's predictions may be."""
+    fade_steps: int = 10
+    """Steps to ramp the residual weight between 0 and 1."""
+    cooldown: int = 100
+    """Steps at weight 0 before fading back in."""
+
+    def __post_init__(self) -> None:
+        if self.window < 2 or self.saturation_steps < 1 or self.fade_steps < 1 or self.cooldown < 0:
+            raise ValueError("window >= 2, saturation_steps >= 1, fade_steps >= 1 and cooldown >= 0 are required")
+        if self.growth_ratio <= 1 or self.mismatch_ratio <= 1 or self.error_floor < 0:
+            raise ValueError("growth_ratio and mismatch_ratio must exceed 1; error_floor must be >= 0")
+
+
+class Supervisor:
+    """Tracks the residual weight ``w`` in [0, 1] and why it changed."""
+
+    def __init__(self, config: SupervisorConfig) -> None:
+        self.config = config
+        self.trips = 0
+        self.last_reason = ""
+        self.reset()
+
+    def reset(self) -> None:
+        """Full weight, empty monitors."""
+        self.weight = 1.0
+        self._target = 1.0
+        self._off_for = 0
+        self.reason = ""
+        self._clear()
+
+    def _clear(self) -> None:
+        w = self.config.window
+        self._errors: deque[float] = deque(maxlen=2 * w)
+        self._model_err: deque[float] = deque(maxlen=w)
+        self._naive_err: deque[float] = deque(maxlen=w)
+        self._saturated = 0
+
+    def update(self, error: float, model_err: float | None, naive_err: float | None, saturated: bool) -> float:
+        """One step of evidence; returns the weight to apply to this step's residual.
+
+        Parameters
+        ----------
+        error : float
+            Normalised error norm measured now.
+        model_err, naive_err : float or None
+            Squared error of the error model's prediction of this step's error, and of
+            predicting the previous error (None on the first step).
+        saturated : bool
+            Whether the last residual was clipped.
+        """
+        cfg = self.config
+        if not cfg.enabled:
+            return 1.0
+        if self._target == 1.0 and self.weight >= 1.0:
+            reason = self._check(error, model_err, naive_err, saturated)
+            if reason:
+                self._target, self._off_for, self.reason, self.last_reason = 0.0, 0, reason, reason
+                self.trips += 1
+        elif self._target == 0.0 and self.weight <= 0.0:
+            self._off_for += 1
+            if self._off_for >= cfg.cooldown:
+                self._target, self.reason = 1.0, ""
+                self._clear()
+        step = 1.0 / cfg.fade_steps
+        self.weight = min(self.weight + step, 1.0) if self._target > self.weight else max(self.weight - step, 0.0)
+        return self.weight
+
+    def _check(self, error: float, model_err: float | None, naive_err: float | None, saturated: bool) -> str:
+        cfg, w = self.config, self.config.window
+        self._errors.append(error)
+        self._saturated = self._saturated + 1 if saturated else 0
+        if model_err is not None and naive_err is not None:
+            self._model_err.append(model_err)
+            self._naive_err.append(naive_err)
+        if self._saturated >= cfg.saturation_steps:
+            return f"residual clipped for {self._saturated} steps in a row"
+        if len(self._errors) == 2 * w:
+            seq = list(self._errors)
+            before, recent = sum(seq[:w]) / w, sum(seq[w:]) / w
+            if recent > cfg.error_floor and recent > cfg.growth_ratio * before:
+                return f"error grew from {before:.3g} to {recent:.3g} while the residual was active"
+        if len(self._model_err) == w and sum(self._errors) / len(self._errors) > cfg.error_floor:
+            model, naive = sum(self._model_err), sum(self._naive_err)
+            if model > cfg.mismatch_ratio * naive:
+                return f"error model predictions {model / max(naive, 1e-12):.3g}x worse than 'no change'"
+        return ""
