@@ -101,7 +101,10 @@ class Supervisor:
                 self._target, self.reason = 1.0, ""
                 self._clear()
         step = 1.0 / cfg.fade_steps
-        self.weight = min(self.weight + step, 1.0) if self._target > self.weight else max(self.weight - step, 0.0)
+        if self._target > self.weight:
+            self.weight = min(self.weight + step, 1.0)
+        elif self._target < self.weight:
+            self.weight = max(self.weight - step, 0.0)
         return self.weight
 
     def _check(self, error: float, model_err: float | None, naive_err: float | None, saturated: bool) -> str:

@@ -1,0 +1,48 @@
+"""ResidualController built from an artifact, in the real MuJoCo task."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dimctrl.controllers.lqr import ControllerError
+from dimctrl.controllers.residual import ResidualConfig, ResidualController
+from dimctrl.envs import make_env
+from dimctrl.errors import ArtifactError
+from tests.controllers.conftest import IP_POLICY
+
+
+@pytest.mark.parametrize(
+    ("mode", "twin", "error_model"),
+    [("lqr", "model", "linearized"), ("mpc", "model", "linearized"), ("lqr", "simulator", "paper")],
+)
+@pytest.mark.parametrize("scenario", [None, "ip-weak-actuator"])
+def test_controller_balances_the_pendulum_and_identifies_the_gain(ip_artifact, mode, twin, error_model, scenario):
+    env = make_env("InvertedPendulum-v5", scenario=scenario, seed=1)
+    ctrl = ResidualController.from_artifact(
+        ip_artifact, mode=mode, env_id="InvertedPendulum-v5", twin=twin, config=ResidualConfig(error_model=error_model)
+    )
+    obs, _ = env.reset(seed=1)
+    ctrl.reset(obs)
+    low, high = env.action_space.low, env.action_space.high
+    for _ in range(300):
+        a = ctrl.act(obs)
+        assert np.all(np.isfinite(a)) and np.all((a >= low) & (a <= high))
+        obs, _, terminated, truncated, _ = env.step(a)
+        assert not (terminated or truncated)
+    d = ctrl.diagnostics
+    assert d is not None and d.gain is not None and d.counts["steps"] == 300
+    expected = 0.3 if scenario else 1.0
+    assert abs(d.gain[0] - expected) < 0.1 * expected
+    if mode == "mpc":
+        assert d.solver == "osqp" and d.counts["fallbacks"] == 0
+    env.close()
+
+
+def test_artifact_for_another_env_or_without_a_model_is_refused(ip_artifact):
+    with pytest.raises(ArtifactError, match="not for Hopper-v5"):
+        ResidualController.from_artifact(ip_artifact, env_id="Hopper-v5")
+    with pytest.raises(ArtifactError, match="no dynamics model"):
+        ResidualController.from_artifact(IP_POLICY)
+    with pytest.raises(ControllerError, match="twin"):
+        ResidualController.from_artifact(ip_artifact, twin="oracle")
