@@ -14,13 +14,13 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+from scipy.special import expit
 from torch import nn
 
 _Activation = tuple[Callable[[np.ndarray], np.ndarray], Callable[[np.ndarray], np.ndarray]]
 
 
-def _sigmoid(z: np.ndarray) -> np.ndarray:
-    return 0.5 * (1.0 + np.tanh(0.5 * z))
+_sigmoid = expit
 
 
 def _silu_grad(z: np.ndarray) -> np.ndarray:
@@ -30,7 +30,7 @@ def _silu_grad(z: np.ndarray) -> np.ndarray:
 
 _ACTIVATIONS: dict[type[nn.Module], _Activation] = {
     nn.ReLU: (lambda z: np.maximum(z, 0.0), lambda z: (z > 0).astype(float)),
-    nn.SiLU: (lambda z: z * _sigmoid(z), _silu_grad),
+    nn.SiLU: (lambda z: z * expit(z), _silu_grad),
     nn.Tanh: (np.tanh, lambda z: 1.0 - np.tanh(z) ** 2),
 }
 
@@ -43,16 +43,21 @@ class FrozenMLP:
     net : nn.Sequential
         Alternating ``nn.Linear`` and activation modules (ReLU, SiLU or Tanh), ending
         with ``nn.Linear``. The weights are copied: later changes to ``net`` are not seen.
+    dtype : numpy dtype
+        Arithmetic precision. float32 (the default, the precision the networks are trained
+        in) halves the memory the weights occupy, which matters in a control loop where the
+        simulator or robot driver evicts them from cache between calls; outputs are float64.
     """
 
-    def __init__(self, net: nn.Sequential) -> None:
+    def __init__(self, net: nn.Sequential, dtype: type = np.float32) -> None:
+        self.dtype = dtype
         self.weights: list[np.ndarray] = []
         self.biases: list[np.ndarray] = []
         self.activations: list[_Activation] = []
         for i, layer in enumerate(net):
             if isinstance(layer, nn.Linear):
-                self.weights.append(layer.weight.detach().cpu().double().numpy().copy())
-                self.biases.append(layer.bias.detach().cpu().double().numpy().copy())
+                self.weights.append(layer.weight.detach().cpu().double().numpy().astype(dtype))
+                self.biases.append(layer.bias.detach().cpu().double().numpy().astype(dtype))
             elif type(layer) in _ACTIVATIONS and i % 2 == 1:
                 self.activations.append(_ACTIVATIONS[type(layer)])
             else:
@@ -66,14 +71,14 @@ class FrozenMLP:
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """Output for one input ``(in,)`` or a batch ``(B, in)``."""
-        h = x
+        h: np.ndarray = np.asarray(x, self.dtype)
         for W, b, (act, _) in zip(self.weights[:-1], self.biases[:-1], self.activations, strict=True):
             h = act(h @ W.T + b)
-        return h @ self.weights[-1].T + self.biases[-1]
+        return np.asarray(h @ self.weights[-1].T + self.biases[-1], np.float64)
 
     def with_jacobian(self, x: np.ndarray, columns: slice, rows: slice) -> tuple[np.ndarray, np.ndarray]:
         """Output for one input ``(in,)`` and the Jacobian of ``out[rows]`` w.r.t. ``x[columns]``."""
-        h = x
+        h: np.ndarray = np.asarray(x, self.dtype)
         J = self.weights[0][:, columns]
         layers = zip(self.weights[:-1], self.biases[:-1], self.activations, strict=True)
         for i, (W, b, (act, grad)) in enumerate(layers):
@@ -83,7 +88,7 @@ class FrozenMLP:
             J = grad(z)[:, None] * J
             h = act(z)
         out = self.weights[-1] @ h + self.biases[-1]
-        return out, self.weights[-1][rows] @ J
+        return np.asarray(out, np.float64), np.asarray(self.weights[-1][rows] @ J, np.float64)
 
 
 class FrozenPolicy:
@@ -103,6 +108,6 @@ class FrozenPolicy:
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         mu = self._net(np.asarray(obs, float))[..., : self.action_dim]
         action = self._low + (np.tanh(mu) + 1.0) * 0.5 * (self._high - self._low)
-        return np.clip(action, self._low, self._high)
+        return np.minimum(np.maximum(action, self._low), self._high)
 
     act = __call__

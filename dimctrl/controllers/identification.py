@@ -75,19 +75,25 @@ class GainIdentifier:
     def reset(self) -> None:
         """Back to the prior: the model's own L, no offset."""
         cfg, n, m = self.config, self.n, self.m
-        if cfg.mode == "gain":  # parameters: m gains, then n offsets
-            width = m + (n if cfg.estimate_offset else 0)
-            self._moment: np.ndarray = np.zeros(width)
+        if cfg.mode == "gain":  # parameters: m gains and n offsets, kept as the blocks of the normal equations
+            self._moment: np.ndarray = np.zeros(m)
+            self._info = np.zeros((m, m))
+            self._cross = np.zeros((m, n))  # gains x offsets block (the offsets' own block is weight * I)
+            self._moment_offset = np.zeros(n)
+            self._weight = 0.0
         else:  # per state row: m entries of dL, then one offset
             width = m + (1 if cfg.estimate_offset else 0)
             self._moment = np.zeros((width, n))
-        self._info = np.zeros((width, width))
+            self._info = np.zeros((width, width))
         self.gain = np.ones(m)
         self.delta = np.zeros((n, m))
         self.offset = np.zeros(n)
         self._energy = 0.0
-        self._errors: deque[tuple[float, float]] = deque(maxlen=cfg.reset_window)
+        self._errors: deque[tuple[float, float]] = deque()
+        self._sums = [0.0, 0.0]  # running sums of the window's identified and prior errors
+        self._pushes = 0
         self._at_bound = 0
+        self._eye = np.eye(m)
 
     def corrected(self, L: np.ndarray) -> np.ndarray:
         """The identified real input matrix for the model's ``L`` at the current point."""
@@ -110,31 +116,41 @@ class GainIdentifier:
             ``(m,)`` the action applied (absolute, environment units).
         """
         cfg = self.config
-        if cfg.mode == "off" or not (np.all(np.isfinite(residual)) and np.all(np.isfinite(action))):
+        if cfg.mode == "off" or not (np.isfinite(residual).all() and np.isfinite(action).all()):
             return False
         # Compare the identified and the prior model on this step before learning from it.
-        err_id = float(np.sum((residual - (self.corrected(L) - L) @ action - self.offset) ** 2))
-        err_prior = float(np.sum(residual**2))
-        self._errors.append((err_id, err_prior))
+        miss = residual - (self.corrected(L) - L) @ action - self.offset
+        self._window_add(float(miss @ miss), float(residual @ residual))
         lam = cfg.forgetting
         if cfg.mode == "gain":
+            # Least squares in theta = (gain - 1, offset) with regressors [L diag(a), I]; the
+            # offsets' block of the normal equations is a multiple of I, so it is eliminated
+            # (Schur complement) and only an m x m system is solved.
             X = L * action[None, :]  # (n, m): column j is L[:, j] a_j
-            if cfg.estimate_offset:
-                X = np.hstack([X, np.eye(self.n)])
             self._info = lam * self._info + X.T @ X
             self._moment = lam * self._moment + X.T @ residual
-            self._energy = lam * self._energy + float(np.sum((L * action[None, :]) ** 2))
-            reg = cfg.prior_weight * max(self._energy, 1e-12) * np.eye(len(self._moment))
-            theta = np.linalg.solve(self._info + reg, self._moment)
-            self.gain = np.clip(1.0 + theta[: self.m], *cfg.gain_bounds)
-            self.offset = theta[self.m :] if cfg.estimate_offset else np.zeros(self.n)
+            self._energy = lam * self._energy + float((X * X).sum())
+            reg = cfg.prior_weight * max(self._energy, 1e-12)
+            info = self._info + reg * self._eye
+            if cfg.estimate_offset:
+                self._cross = lam * self._cross + X.T
+                self._moment_offset = lam * self._moment_offset + residual
+                self._weight = lam * self._weight + 1.0
+                w = self._weight + reg
+                theta = np.linalg.solve(
+                    info - self._cross @ self._cross.T / w, self._moment - self._cross @ self._moment_offset / w
+                )
+                self.offset = (self._moment_offset - self._cross.T @ theta) / w
+            else:
+                theta = np.linalg.solve(info, self._moment)
+            self.gain = np.minimum(np.maximum(1.0 + theta, cfg.gain_bounds[0]), cfg.gain_bounds[1])
         else:
             x = np.concatenate([action, [1.0]]) if cfg.estimate_offset else action
             self._info = lam * self._info + np.outer(x, x)
             self._moment = lam * self._moment + np.outer(x, residual)
             self._energy = lam * self._energy + float(x @ x)
-            reg = cfg.prior_weight * max(self._energy, 1e-12) * np.eye(len(x))
-            theta = np.linalg.solve(self._info + reg, self._moment)  # (k, n)
+            ridge = cfg.prior_weight * max(self._energy, 1e-12) * np.eye(len(x))
+            theta = np.linalg.solve(self._info + ridge, self._moment)  # (k, n)
             delta: np.ndarray = theta[: self.m].T
             scale = float(np.linalg.norm(L + delta)) / max(float(np.linalg.norm(L)), 1e-12)
             low, high = cfg.gain_bounds
@@ -144,11 +160,23 @@ class GainIdentifier:
             self.offset = theta[self.m] if cfg.estimate_offset else np.zeros(self.n)
         return self._maybe_reset()
 
+    def _window_add(self, err_id: float, err_prior: float) -> None:
+        if len(self._errors) == self.config.reset_window:
+            old_id, old_prior = self._errors.popleft()
+            self._sums[0] -= old_id
+            self._sums[1] -= old_prior
+        self._errors.append((err_id, err_prior))
+        self._sums[0] += err_id
+        self._sums[1] += err_prior
+        self._pushes += 1
+        if self._pushes % (50 * self.config.reset_window) == 0:  # re-add exactly: running sums drift
+            self._sums = [sum(e for e, _ in self._errors), sum(p for _, p in self._errors)]
+
     @property
     def at_bound(self) -> bool:
         """Whether some gain sits at one of its bounds (mode gain)."""
         low, high = self.config.gain_bounds
-        return bool(np.any((self.gain <= low + 1e-12) | (self.gain >= high - 1e-12)))
+        return bool(self.gain.min() <= low + 1e-12 or self.gain.max() >= high - 1e-12)
 
     def _maybe_reset(self) -> bool:
         """Reset if the identified model predicts worse than the prior over the window, or if
@@ -157,8 +185,7 @@ class GainIdentifier:
         self._at_bound = self._at_bound + 1 if self.at_bound else 0
         worse = False
         if len(self._errors) == window:
-            identified = sum(e for e, _ in self._errors)
-            prior = sum(p for _, p in self._errors)
+            identified, prior = self._sums
             worse = identified > self.config.reset_ratio * prior + 1e-12
         if worse or self._at_bound >= window:
             self.reset()

@@ -100,13 +100,33 @@ def dlqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, hint: str =
     return np.asarray(K), np.asarray(S), np.asarray(E)
 
 
+def riccati_step(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, S: np.ndarray) -> np.ndarray:
+    r"""One step of the Riccati recursion, :math:`S^+ = Q + A^T S A - A^T S B (R + B^T S B)^{-1} B^T S A`."""
+    SB = S @ B
+    SA = S @ A
+    return Q + A.T @ SA - SA.T @ B @ np.linalg.solve(R + B.T @ SB, SB.T @ A)
+
+
+def gain_from(A: np.ndarray, B: np.ndarray, R: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """The LQR gain ``K = (R + B' S B)^{-1} B' S A`` for a given cost-to-go ``S``."""
+    SB = S @ B
+    return np.asarray(np.linalg.solve(R + B.T @ SB, SB.T @ A))
+
+
 @dataclass
 class GainCache:
-    """Recompute the LQR gain only when the linearisation has moved.
+    """Keep the LQR gain current as the linearisation moves, at a chosen cost.
 
-    The gain is recomputed when ``||A - A_0|| + ||B - B_0||`` relative to
-    ``||A_0|| + ||B_0||`` exceeds ``tolerance`` (A_0, B_0: the matrices of the cached gain),
-    or after ``max_age`` calls; ``tolerance = 0`` recomputes every call.
+    ``mode``:
+
+    * ``"exact"``: ``dlqr`` on every call;
+    * ``"cached"``: ``dlqr`` only when ``||A - A_0|| + ||B - B_0||`` relative to
+      ``||A_0|| + ||B_0||`` exceeds ``tolerance`` (A_0, B_0: the matrices of the cached
+      gain) or after ``max_age`` calls; in between the cached gain is used as it is;
+    * ``"riccati"``: one step of the Riccati recursion per call from the previous
+      solution, for the current (A, B) (the recursion converges to the new Riccati
+      solution while the linearisation moves slowly); ``dlqr`` at the start, every
+      ``max_age`` calls, and whenever the step does not stay finite and symmetric PSD.
     """
 
     Q: np.ndarray
@@ -114,18 +134,34 @@ class GainCache:
     tolerance: float = 0.05
     max_age: int = 50
     hint: str = ""
+    mode: str = "cached"
     recomputes: int = 0
+    """dlqr calls so far."""
     fresh: bool = False
-    """Whether the last :meth:`gain` call recomputed the gain."""
+    """Whether the last :meth:`gain` call ran dlqr."""
     _A: np.ndarray | None = field(default=None, repr=False)
     _B: np.ndarray | None = field(default=None, repr=False)
     _K: np.ndarray | None = field(default=None, repr=False)
     _S: np.ndarray | None = field(default=None, repr=False)
     _age: int = 0
 
+    def __post_init__(self) -> None:
+        if self.mode not in ("exact", "cached", "riccati"):
+            raise ControllerError(f"gain update mode must be exact, cached or riccati, got {self.mode!r}")
+
     def gain(self, A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(K, S)`` for the current linearisation (cached when it has barely moved)."""
-        self.fresh = self._K is None or self._moved(A, B) or self._age >= self.max_age
+        """``(K, S)`` for the current linearisation."""
+        self.fresh = self._K is None or self._age >= self.max_age or self.mode == "exact"
+        if not self.fresh and self.mode == "cached":
+            self.fresh = self._moved(A, B)
+        if not self.fresh and self.mode == "riccati":
+            assert self._S is not None
+            S = riccati_step(A, B, self.Q, self.R, self._S)
+            S = 0.5 * (S + S.T)
+            if np.all(np.isfinite(S)):
+                self._K, self._S, self._A, self._B = gain_from(A, B, self.R, S), S, A.copy(), B.copy()
+            else:
+                self.fresh = True
         if self.fresh:
             self._K, self._S, _ = dlqr(A, B, self.Q, self.R, self.hint)
             self._A, self._B, self._age = A.copy(), B.copy(), 0
@@ -136,7 +172,7 @@ class GainCache:
 
     @property
     def matrices(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(A, B)`` of the cached gain."""
+        """``(A, B)`` the current gain was computed for."""
         if self._A is None or self._B is None:
             raise ControllerError("no gain computed yet")
         return self._A, self._B
@@ -144,13 +180,18 @@ class GainCache:
     def _moved(self, A: np.ndarray, B: np.ndarray) -> bool:
         if self.tolerance <= 0 or self._A is None or self._B is None:
             return True
-        change = np.linalg.norm(A - self._A) + np.linalg.norm(B - self._B)
-        return bool(change > self.tolerance * (np.linalg.norm(self._A) + np.linalg.norm(self._B)))
+        return moved(A, B, self._A, self._B, self.tolerance)
 
     def reset(self) -> None:
         """Forget the cached gain."""
         self._K = self._S = self._A = self._B = None
         self._age = 0
+
+
+def moved(A: np.ndarray, B: np.ndarray, A0: np.ndarray, B0: np.ndarray, tolerance: float) -> bool:
+    """Whether (A, B) differs from (A0, B0) by more than ``tolerance`` relative to (A0, B0)."""
+    change = np.linalg.norm(A - A0) + np.linalg.norm(B - B0)
+    return bool(change > tolerance * (np.linalg.norm(A0) + np.linalg.norm(B0)))
 
 
 def saturate(

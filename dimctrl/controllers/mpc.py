@@ -230,6 +230,8 @@ class IncrementalMPC:
         self._q = q
         self._P_pattern, self._A_pattern = P, A_con
         self._solver: osqp.OSQP | None = None
+        self.last_problem: tuple[np.ndarray, ...] | None = None
+        """Inputs of the last solve ``(A, B, e0, d, base, P_term)``, to replay it elsewhere."""
 
     # -- per step -------------------------------------------------------------------------------
 
@@ -281,6 +283,7 @@ class IncrementalMPC:
         :class:`~dimctrl.controllers.lqr.GainCache` that did not recompute.
         """
         A, B = np.asarray(A, float), np.asarray(B, float)
+        self.last_problem = (A, B, np.asarray(e0, float), np.asarray(d, float), np.asarray(base, float), P_term)
         lo, hi = self.bounds(A, np.asarray(e0, float), np.asarray(d, float), np.asarray(base, float))
         start = time.perf_counter()
         if self._solver is not None and not update_matrices:

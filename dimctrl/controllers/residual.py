@@ -47,6 +47,7 @@ things worse, and the output is always finite and inside the actuator range.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -56,12 +57,23 @@ import numpy as np
 
 from dimctrl.artifacts import check_observation
 from dimctrl.controllers.identification import GainIdentifier, IdentificationConfig
-from dimctrl.controllers.lqr import ControllerError, GainCache, check_weights, dlqr
+from dimctrl.controllers.lqr import ControllerError, GainCache, check_weights, dlqr, moved
 from dimctrl.controllers.mpc import IncrementalMPC, MPCConfig
 from dimctrl.controllers.supervisor import Supervisor, SupervisorConfig
 from dimctrl.controllers.twin import LocalModel, ModelTwin, SimulatorTwin, Twin
 
 MODES = ("lqr", "mpc", "none")
+
+
+def _clip(x: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    return np.minimum(np.maximum(x, low), high)  # np.clip's dispatch costs more than the work here
+
+
+def _mean_square(v: np.ndarray, inv_scale: np.ndarray) -> float:
+    w = v * inv_scale
+    return float(w @ w) / len(w)
+
+
 ERROR_MODELS = ("paper", "linearized")
 
 
@@ -89,10 +101,11 @@ class ResidualConfig:
     """Use the one-step-lookback disturbance estimate d."""
     compensate: bool = True
     """Correct the intended action for the identified input gain (feedforward)."""
-    gain_update: str = "cached"
-    """exact (dlqr every step) or cached (recompute when (A, B) moved, see gain_tolerance)."""
+    gain_update: str = "riccati"
+    """exact (dlqr every step), cached (dlqr when (A, B) moved by gain_tolerance) or riccati
+    (one Riccati step per call from the last solution; see GainCache)."""
     gain_tolerance: float = 0.05
-    """Relative change of (A, B) that triggers a new gain (cached)."""
+    """Relative change of (A, B) that triggers a new gain (cached) or new MPC matrices (mpc)."""
     gain_max_age: int = 50
     """Steps after which a cached gain is recomputed regardless."""
     mpc: MPCConfig = field(default_factory=MPCConfig)
@@ -104,8 +117,8 @@ class ResidualConfig:
             raise ValueError(f"config field 'mode' must be one of {', '.join(MODES)}, got {self.mode!r}")
         if self.error_model not in ERROR_MODELS:
             raise ValueError(f"config field 'error_model' must be paper or linearized, got {self.error_model!r}")
-        if self.gain_update not in ("exact", "cached"):
-            raise ValueError(f"config field 'gain_update' must be exact or cached, got {self.gain_update!r}")
+        if self.gain_update not in ("exact", "cached", "riccati"):
+            raise ValueError(f"config field 'gain_update' must be exact, cached or riccati, got {self.gain_update!r}")
         if not 0 < self.du_max <= 1:
             raise ValueError("config field 'du_max' must be in (0, 1]")
         if self.resync_every < 1:
@@ -204,6 +217,8 @@ class ResidualController:
         self.low, self.high = lo, hi
         self._center, self._half = 0.5 * (lo + hi), 0.5 * (hi - lo)
         self._scale = np.maximum(np.asarray(twin.scale(), float), 1e-9)
+        self._inv_scale = 1.0 / self._scale
+        self._eye_m = np.eye(self.m)
         self.identifier = GainIdentifier(self.n, self.m, config.identification)
         self.supervisor = Supervisor(config.supervisor)
         self._counts = {"steps": 0, "fallbacks": 0, "saturated": 0, "gain_recomputes": 0, "supervisor_trips": 0}
@@ -294,32 +309,50 @@ class ResidualController:
         cfg, m = self.config, self.m
         loc = self.linearizer.local(s, self._a_prev, with_A=self._needs_A)
         B_n = self._normalise_B(loc.B)
+        q_e = self._error_weight()
+        self._Qe = q_e
         if cfg.error_model == "paper":
             self._coords = self._choose_coords(B_n)
-            p = len(self._coords)
-            q = self._error_weight()[self._coords]
-            Q = np.diag(q)
+            Q = np.diag(q_e[self._coords])
             hint = (
                 f"the paper error model (A = I) is stabilisable only on at most m = {m} coordinates that the "
                 "inputs reach; choose other coords or use error_model='linearized'"
             )
-            A0, B0 = np.eye(p), B_n[self._coords]
+            A0, B0 = np.eye(len(self._coords)), B_n[self._coords]
+        elif self._reduced:
+            self._coords = None
+            Q = np.eye(m)
+            hint = "the inputs reach no weighted error coordinate; check error_weight"
+            A0, B0 = np.eye(m), self._reduced_B(B_n)
         else:
             self._coords = None
-            Q = np.diag(np.concatenate([self._error_weight(), np.full(m, cfg.residual_weight)]))
+            Q = np.diag(np.concatenate([q_e, np.full(m, cfg.residual_weight)]))
             hint = "the inputs cannot reach an unstable error mode; check the model form (affine) and the weights"
             A0, B0 = self._augment(self._error_A(loc), B_n)
         R = cfg.input_weight * np.eye(m)
         check_weights(Q, R, Q.shape[0], m)
         dlqr(A0, B0, Q, R, hint)  # rejects an unstabilisable configuration with its reason
-        tol = cfg.gain_tolerance if cfg.gain_update == "cached" else 0.0
-        self._gains = GainCache(Q, R, tolerance=tol, max_age=cfg.gain_max_age, hint=hint)
+        self._gains = GainCache(
+            Q, R, tolerance=cfg.gain_tolerance, max_age=cfg.gain_max_age, hint=hint, mode=cfg.gain_update
+        )
+        self._mpc_matrices: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         if cfg.mode == "mpc":
             du = 2.0 * cfg.du_max * np.ones(m)
             if self._mpc is None or self._mpc.n != Q.shape[0]:
                 self._mpc = IncrementalMPC(Q.shape[0], m, Q, R, (-du, du), (-np.ones(m), np.ones(m)), cfg.mpc)
             else:
                 self._mpc.reset()
+
+    @property
+    def _reduced(self) -> bool:
+        """Linearized error model with a one-step reference: the error is a function of the residual."""
+        return self.config.error_model == "linearized" and self.config.resync_every == 1
+
+    def _reduced_B(self, B_n: np.ndarray, G: np.ndarray | None = None) -> np.ndarray:
+        """``W`` with ``W' W = B' Q B + q_rho I``: the reduced model's input matrix (``G = B' Q B``)."""
+        if G is None:
+            G = B_n.T @ (self._Qe[:, None] * B_n)
+        return np.asarray(np.linalg.cholesky(G + self.config.residual_weight * np.eye(self.m)).T)
 
     def _error_weight(self) -> np.ndarray:
         w = self.config.error_weight
@@ -359,8 +392,8 @@ class ResidualController:
         start = time.perf_counter()
         s = self._check(obs)
         cfg, n, m = self.config, self.n, self.m
-        a_d = np.clip(np.asarray(self.policy(s), float).reshape(-1), self.low, self.high)
-        if a_d.shape != (m,) or not np.all(np.isfinite(a_d)):
+        a_d = _clip(np.asarray(self.policy(s), float).reshape(-1), self.low, self.high)
+        if a_d.shape != (m,) or not np.isfinite(a_d).all():
             raise ControllerError(f"the policy returned {a_d!r}; expected {m} finite numbers")
         loc = self.linearizer.local(s, self._a_prev, with_A=self._needs_A)
         ref_loc = loc if self.linearizer is self.twin else None
@@ -379,11 +412,11 @@ class ResidualController:
             e_pred_full = self._e_model + self._d
             if cfg.disturbance:
                 self._d = e - self._e_model
-        err_rms = float(np.sqrt(np.mean((e / self._scale) ** 2)))
+        err_rms = math.sqrt(_mean_square(e, self._inv_scale))
         model_err = naive_err = None
         if e_pred_full is not None and self._e_prev is not None:
-            model_err = float(np.mean(((e - e_pred_full) / self._scale) ** 2))
-            naive_err = float(np.mean(((e - self._e_prev) / self._scale) ** 2))
+            model_err = _mean_square(e - e_pred_full, self._inv_scale)
+            naive_err = _mean_square(e - self._e_prev, self._inv_scale)
 
         # Gain-corrected feedforward.
         a_ff = self._feedforward(a_d, L, L_id)
@@ -408,14 +441,14 @@ class ResidualController:
 
         # Apply: integrate the residual from the saturated action (anti-windup), respect the bounds.
         du_bound = 2.0 * cfg.du_max * self._half
-        du_e_c = np.clip(np.where(np.isfinite(du_e), du_e, 0.0), -du_bound, du_bound)
-        full = np.clip(base + du_e_c, self.low, self.high)
+        du_e_c = _clip(du_e if np.isfinite(du_e).all() else np.zeros(m), -du_bound, du_bound)
+        full = _clip(base + du_e_c, self.low, self.high)
         saturated = bool(
             np.any(np.abs(du_e_c) >= du_bound * (1 - 1e-6)) or np.any(np.abs(full - (base + du_e_c)) > 1e-12)
         )
         self._rho = full - a_ff
-        action = np.clip(a_d + weight * (full - a_d), self.low, self.high)
-        if not np.all(np.isfinite(action)):
+        action = _clip(a_d + weight * (full - a_d), self.low, self.high)
+        if not np.isfinite(action).all():
             action, status = a_d.copy(), "non-finite action replaced by the pretrained one"
 
         # Book-keeping for the next step: the error model's prediction, reference, identification.
@@ -486,7 +519,7 @@ class ResidualController:
             a_ff = a_d / self.identifier.gain
         else:
             a_ff = np.linalg.lstsq(L_id, L @ a_d, rcond=None)[0]
-        return np.clip(a_ff, self.low, self.high)
+        return _clip(a_ff, self.low, self.high)
 
     def _residual(
         self,
@@ -499,11 +532,23 @@ class ResidualController:
         e_base: np.ndarray,
         base: np.ndarray,
     ) -> tuple[np.ndarray, str, str, int, float, bool, bool]:
-        """The residual increment (physical units) and what the solver did."""
-        cfg, n = self.config, self.n
+        """The residual increment (physical units) and what the solver did.
+
+        Three formulations, all ``x+ = A x + B du + d`` in normalised units:
+
+        * paper: ``x = C e``, ``A = I``, ``B = C L_id``;
+        * linearized with a one-step reference (``resync_every = 1``): the next error is
+          ``e+ = B (rho - rho_ss) + r`` with ``rho_ss`` the Q-weighted least-squares target
+          and ``r`` out of the inputs' reach (``B' Q r = 0``), so the cost only depends on
+          ``z = rho - rho_ss``: ``x = W z``, ``A = I``, ``B = W``, ``W' W = B' Q B + q_rho I``
+          (m states instead of n + m, same optimum);
+        * linearized otherwise: ``x = [e; rho - rho_ss]``, ``A = [[A, B], [0, I]]``, ``B = [B; I]``.
+        """
+        cfg, n, m = self.config, self.n, self.m
         assert self._gains is not None
         B_n = self._normalise_B(L_id)
         d = self._d if cfg.disturbance else np.zeros(n)
+        z: np.ndarray | None = None
         if cfg.error_model == "paper":
             assert self._coords is not None
             c = self._coords
@@ -511,16 +556,24 @@ class ResidualController:
             x = e[c] / self._scale[c]  # the paper's A = I: the error persists
             d_x = d[c] / self._scale[c]
         else:
-            A_x, B_x = self._augment(self._error_A(loc), B_n)
-            drive = L_id @ a_ff - loc.B @ a_d + offset + d  # what pushes the error at rho = 0
-            rho_ss = -np.linalg.lstsq(L_id, drive, rcond=None)[0]
-            unreached = (drive + L_id @ rho_ss) / self._scale
-            x = np.concatenate([e_base / self._scale, (self._rho - rho_ss) / self._half])
-            d_x = np.concatenate([unreached, np.zeros(self.m)])
+            drive = (L_id @ a_ff - loc.B @ a_d + offset + d) / self._scale  # pushes the error at rho = 0
+            QB = self._Qe[:, None] * B_n
+            G = B_n.T @ QB
+            ridge = (1e-9 * np.trace(G) + 1e-12) * np.eye(m)  # G may be singular (unweighted reach)
+            rho_ss = -np.linalg.solve(G + ridge, QB.T @ drive)
+            z = self._rho / self._half - rho_ss
+            if self._reduced:
+                A_x, B_x = self._eye_m, self._reduced_B(B_n, G)
+                x, d_x = B_x @ z, np.zeros(m)
+            else:
+                A_x, B_x = self._augment(self._error_A(loc), B_n)
+                x = np.concatenate([e_base / self._scale, z])
+                d_x = np.concatenate([drive + B_n @ rho_ss, np.zeros(m)])
         t0 = time.perf_counter()
-        before = self._gains.recomputes
         K, S = self._gains.gain(A_x, B_x)
-        recomputed = self._gains.recomputes != before
+        recomputed = self._gains.fresh
+        if z is not None and self._reduced:  # coordinates of the matrices the gain belongs to
+            x = self._gains.matrices[1] @ z
         lqr_du = -K @ x
         if cfg.error_model == "paper" and cfg.disturbance:
             lqr_du = lqr_du - np.linalg.lstsq(B_x, d_x, rcond=None)[0]
@@ -528,12 +581,18 @@ class ResidualController:
         if cfg.mode == "lqr":
             return lqr_du * self._half, "lqr", "lqr", 0, solve_time, False, recomputed
         assert self._mpc is not None
-        A_c, B_c = self._gains.matrices
+        snap = self._mpc_matrices
+        update = snap is None or moved(A_x, B_x, snap[0], snap[1], cfg.gain_tolerance)
+        if update:
+            snap = self._mpc_matrices = (A_x, B_x, S)
+        assert snap is not None
+        if z is not None and self._reduced:
+            x = snap[1] @ z
         base_n = (base - self._center) / self._half
-        result = self._mpc.solve(A_c, B_c, x, d_x, base_n, S, update_matrices=recomputed)
+        result = self._mpc.solve(snap[0], snap[1], x, d_x, base_n, snap[2], update_matrices=update)
         du = result.du if result.solved else lqr_du
         status, iters, fell_back = result.status, result.iterations, not result.solved
-        return du * self._half, "osqp", status, iters, result.solve_time, fell_back, recomputed
+        return du * self._half, "osqp", status, iters, result.solve_time, fell_back, recomputed or update
 
     def _predict(self, loc: LocalModel, s: np.ndarray, action: np.ndarray) -> np.ndarray:
         """The linearizer's prediction of the next state under the applied action."""

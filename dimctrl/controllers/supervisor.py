@@ -68,10 +68,10 @@ class Supervisor:
         self._clear()
 
     def _clear(self) -> None:
-        w = self.config.window
-        self._errors: deque[float] = deque(maxlen=2 * w)
-        self._model_err: deque[float] = deque(maxlen=w)
-        self._naive_err: deque[float] = deque(maxlen=w)
+        self._errors: deque[float] = deque()  # the last 2 windows: [before | recent]
+        self._pairs: deque[tuple[float, float]] = deque()  # (model, naive) over the last window
+        self._sums = [0.0, 0.0, 0.0, 0.0]  # before, recent, model, naive
+        self._pushes = 0
         self._saturated = 0
 
     def update(self, error: float, model_err: float | None, naive_err: float | None, saturated: bool) -> float:
@@ -107,22 +107,41 @@ class Supervisor:
             self.weight = max(self.weight - step, 0.0)
         return self.weight
 
+    def _push(self, error: float, model_err: float | None, naive_err: float | None) -> None:
+        """Slide the windows, keeping running sums (no pass over the windows per step)."""
+        w, sums = self.config.window, self._sums
+        self._errors.append(error)
+        sums[1] += error
+        if len(self._errors) > w:  # the oldest recent value moves to "before"
+            moved = self._errors[-w - 1]
+            sums[1] -= moved
+            sums[0] += moved
+        if len(self._errors) > 2 * w:
+            sums[0] -= self._errors.popleft()
+        if model_err is not None and naive_err is not None:
+            self._pairs.append((model_err, naive_err))
+            sums[2] += model_err
+            sums[3] += naive_err
+            if len(self._pairs) > w:
+                old_model, old_naive = self._pairs.popleft()
+                sums[2] -= old_model
+                sums[3] -= old_naive
+        self._pushes += 1
+        if self._pushes % (50 * w) == 0:  # re-add exactly now and then: running sums drift
+            values = list(self._errors)
+            sums[0], sums[1] = sum(values[:-w]), sum(values[-w:])
+            sums[2], sums[3] = sum(p for p, _ in self._pairs), sum(q for _, q in self._pairs)
+
     def _check(self, error: float, model_err: float | None, naive_err: float | None, saturated: bool) -> str:
         cfg, w = self.config, self.config.window
-        self._errors.append(error)
+        self._push(error, model_err, naive_err)
         self._saturated = self._saturated + 1 if saturated else 0
-        if model_err is not None and naive_err is not None:
-            self._model_err.append(model_err)
-            self._naive_err.append(naive_err)
         if self._saturated >= cfg.saturation_steps:
             return f"residual clipped for {self._saturated} steps in a row"
-        if len(self._errors) == 2 * w:
-            seq = list(self._errors)
-            before, recent = sum(seq[:w]) / w, sum(seq[w:]) / w
-            if recent > cfg.error_floor and recent > cfg.growth_ratio * before:
-                return f"error grew from {before:.3g} to {recent:.3g} while the residual was active"
-        if len(self._model_err) == w and sum(self._errors) / len(self._errors) > cfg.error_floor:
-            model, naive = sum(self._model_err), sum(self._naive_err)
-            if model > cfg.mismatch_ratio * naive:
-                return f"error model predictions {model / max(naive, 1e-12):.3g}x worse than 'no change'"
+        before, recent, model, naive = (x / w for x in self._sums)
+        if len(self._errors) == 2 * w and recent > cfg.error_floor and recent > cfg.growth_ratio * before:
+            return f"error grew from {before:.3g} to {recent:.3g} while the residual was active"
+        mean_error = (before + recent) * w / len(self._errors)
+        if len(self._pairs) == w and mean_error > cfg.error_floor and model > cfg.mismatch_ratio * naive:
+            return f"error model predictions {model / max(naive, 1e-12):.3g}x worse than 'no change'"
         return ""

@@ -45,3 +45,13 @@ def test_disabled_supervisor_never_fades():
 def test_bad_settings_are_refused():
     with pytest.raises(ValueError, match="growth_ratio"):
         SupervisorConfig(growth_ratio=1.0)
+
+
+def test_running_sums_stay_exact_after_huge_errors():
+    sup = Supervisor(CFG)
+    for _ in range(30):
+        sup.update(1e12, None, None, False)
+    for _ in range(600):
+        sup.update(0.2, None, None, False)
+    assert sup.trips == 0
+    assert sup._sums[0] == pytest.approx(5 * 0.2) and sup._sums[1] == pytest.approx(5 * 0.2)

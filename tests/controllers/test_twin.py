@@ -21,13 +21,16 @@ def test_frozen_mlp_and_its_jacobian_match_torch(activation):
     torch.manual_seed(0)
     net = mlp(7, 5, (32, 16), activation=activation).double()
     x = np.random.default_rng(0).normal(size=7)
-    frozen = FrozenMLP(net)
+    frozen = FrozenMLP(net, dtype=np.float64)
     out, jac = frozen.with_jacobian(x, slice(2, 6), slice(1, 4))
     xt = torch.as_tensor(x)
     np.testing.assert_allclose(out, net(xt).detach().numpy(), atol=1e-12)
     full = torch.autograd.functional.jacobian(net, xt).numpy()
     np.testing.assert_allclose(jac, full[1:4, 2:6], atol=1e-10)
     np.testing.assert_allclose(frozen(np.stack([x, x])), net(torch.stack([xt, xt])).detach().numpy(), atol=1e-12)
+    single = FrozenMLP(net)  # float32 arithmetic, float64 out
+    assert single(x).dtype == np.float64
+    np.testing.assert_allclose(single(x), out, atol=1e-5)
 
 
 def test_frozen_mlp_refuses_other_layers():
@@ -73,7 +76,8 @@ def test_model_twin_torch_path_for_the_delta_form():
     loc = twin.local(s, a, with_A=True)
     A, B = model.linearize(s, a)
     np.testing.assert_allclose(loc.B, B)
-    assert loc.A is not None and loc.A.shape == (3, 3)
+    assert loc.A is not None
+    np.testing.assert_allclose(loc.A, A)
 
 
 def test_model_twin_of_an_artifact(ip_artifact):

@@ -1,0 +1,215 @@
+"""Benchmark: time per ``ResidualController.compute()`` call, LQR and MPC, with cvxpy for comparison.
+
+For each environment the shipped SAC policy is paired with an affine incremental model
+(3x200, the DIM-SAC default) fitted briefly on the policy's own noisy data, so the
+linearisation, the gains and the OSQP problems are those of a real task. The controller
+then runs in closed loop on a perturbed copy of the task (weak actuators: the residual is
+active, the identified gain moves) and every ``compute()`` call is timed: the policy
+and model evaluation, the identification, the gain update and the solve. The OSQP solve
+alone comes from the controller's diagnostics. For MPC, a sample of the very problems the
+controller solved is re-solved by the cvxpy formulation
+(:class:`~dimctrl.controllers.mpc_reference.ReferenceMPC`, parametrised, compiled once);
+``ratio_vs_cvxpy`` is the cvxpy re-solve median over OSQP's median on the same problems.
+
+    dimctrl bench controller-latency --json latency.json
+"""
+
+from __future__ import annotations
+
+import platform
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from dimctrl.artifacts import load_policy
+from dimctrl.config import FitConfig, ModelConfig
+from dimctrl.controllers.frozen import FrozenPolicy
+from dimctrl.controllers.mpc import MPCConfig
+from dimctrl.controllers.mpc_reference import ReferenceMPC
+from dimctrl.controllers.residual import ResidualConfig, ResidualController
+from dimctrl.controllers.twin import ModelTwin
+from dimctrl.envs import make_env
+from dimctrl.models.data import collect
+from dimctrl.models.fit import fit_model
+from dimctrl.models.incremental import IncrementalModel
+
+POLICY_DIR = Path(__file__).resolve().parent.parent.parent / "policies"
+SCENARIOS = {"InvertedPendulum-v5": "ip-weak-actuator", "Hopper-v5": "hopper-weak-actuators"}
+
+
+@dataclass(frozen=True)
+class LatencyConfig:
+    """Settings of the controller-latency benchmark."""
+
+    envs: tuple[str, ...] = ("InvertedPendulum-v5", "Hopper-v5")
+    steps: int = 2000
+    """Timed compute() calls per controller setting."""
+    warmup: int = 50
+    """Untimed calls first (solver set-up, caches)."""
+    cvxpy_samples: int = 100
+    """MPC problems re-solved by cvxpy per setting."""
+    data_steps: int = 4000
+    """Transitions to fit the benchmark's model on."""
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Setting:
+    name: str
+    config: ResidualConfig
+
+
+def settings() -> list[Setting]:
+    """The controller settings timed: gain-update choices, both error models, MPC horizons."""
+    base = ResidualConfig()
+    out = [
+        Setting("lqr (riccati step, default)", replace(base, mode="lqr")),
+        Setting("lqr (cached dlqr)", replace(base, mode="lqr", gain_update="cached")),
+        Setting("lqr (dlqr every step)", replace(base, mode="lqr", gain_update="exact")),
+        Setting("lqr paper error model", replace(base, mode="lqr", error_model="paper")),
+        Setting("none (policy + identification)", replace(base, mode="none")),
+    ]
+    for horizon in (10, 20):
+        mpc = MPCConfig(horizon=horizon)
+        out.append(Setting(f"mpc H={horizon}", replace(base, mode="mpc", mpc=mpc)))
+        paper = replace(base, mode="mpc", error_model="paper", mpc=mpc)
+        out.append(Setting(f"mpc H={horizon} paper error model", paper))
+    resync = replace(base, mode="mpc", mpc=MPCConfig(horizon=20), resync_every=5)
+    out.append(Setting("mpc H=20 resync 5 (Jacobian A, n+m states)", resync))
+    return out
+
+
+def _stats(seconds: list[float]) -> dict[str, float]:
+    us = np.asarray(seconds) * 1e6
+    if len(us) == 0:
+        return {"median": float("nan"), "p99": float("nan"), "mean": float("nan")}
+    return {"median": float(np.median(us)), "p99": float(np.percentile(us, 99)), "mean": float(us.mean())}
+
+
+def benchmark_model(env_id: str, cfg: LatencyConfig) -> tuple[Any, IncrementalModel]:
+    """The shipped policy for ``env_id`` and an affine model fitted on its noisy data."""
+    torch.manual_seed(cfg.seed)
+    policy = load_policy(POLICY_DIR / f"sac-{env_id}", env_id)
+    env = make_env(env_id, seed=cfg.seed)
+    data = collect(env, cfg.data_steps, policy.act, seed=cfg.seed, action_noise=0.2)
+    env.close()
+    n, m = data.obs.shape[1], data.action.shape[1]
+    model = IncrementalModel(n, m, ModelConfig(form="affine"))
+    fit_model(model, data, FitConfig(max_epochs=10, patience=3), seed=cfg.seed)
+    return policy, model.eval()
+
+
+def time_setting(
+    env_id: str, policy: Any, model: IncrementalModel, setting: Setting, cfg: LatencyConfig
+) -> dict[str, Any]:
+    """Closed loop on the perturbed task; per-call times and what the solver did."""
+    env = make_env(env_id, scenario=SCENARIOS.get(env_id), seed=cfg.seed)
+    spec = policy.action_spec
+    ctrl = ResidualController(FrozenPolicy(policy), ModelTwin(model), spec.low, spec.high, setting.config)
+    compute, solve, iters, problems = [], [], [], []
+    obs, _ = env.reset(seed=cfg.seed)
+    ctrl.reset(obs)
+    episode = 0
+    sample_every = max(1, cfg.steps // max(cfg.cvxpy_samples, 1))
+    for k in range(cfg.warmup + cfg.steps):
+        start = time.perf_counter()
+        action = ctrl.compute(obs)
+        elapsed = time.perf_counter() - start
+        d = ctrl.diagnostics
+        assert d is not None
+        if k >= cfg.warmup:
+            compute.append(elapsed)
+            if d.solver != "none":
+                solve.append(d.solve_time)
+                iters.append(d.iterations)
+            mpc = ctrl._mpc
+            solved = d.solver == "osqp" and not d.fallback
+            if solved and mpc is not None and mpc.last_problem is not None and (k - cfg.warmup) % sample_every == 0:
+                problems.append((mpc.last_problem, d.solve_time))
+        obs, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            episode += 1
+            obs, _ = env.reset(seed=cfg.seed + episode)
+            ctrl.reset(obs)
+    env.close()
+    d = ctrl.diagnostics
+    assert d is not None
+    row: dict[str, Any] = {
+        "env": env_id,
+        "setting": setting.name,
+        "mode": setting.config.mode,
+        "error_model": setting.config.error_model,
+        "horizon": setting.config.mpc.horizon if setting.config.mode == "mpc" else None,
+        "obs_dim": ctrl.n,
+        "action_dim": ctrl.m,
+        "calls": len(compute),
+        "episodes": episode + 1,
+        "compute_us": _stats(compute),
+        "solve_us": _stats(solve),
+        "iterations_median": float(np.median(iters)) if iters else None,
+        "gain_recompute_fraction": d.counts["gain_recomputes"] / max(d.counts["steps"], 1),
+        "fallbacks": d.counts["fallbacks"],
+        "supervisor_trips": d.counts["supervisor_trips"],
+        "identified_gain": None if d.gain is None else [float(g) for g in d.gain],
+    }
+    if problems and ctrl._mpc is not None:
+        row.update(_cvxpy(ctrl._mpc, problems))
+    return row
+
+
+def _cvxpy(mpc: Any, problems: list[tuple[tuple[np.ndarray, ...], float]]) -> dict[str, Any]:
+    """Re-solve the recorded problems with the cvxpy formulation (OSQP backend, DPP)."""
+    ref = ReferenceMPC(mpc)
+    eps = mpc.config.eps
+    ref.solve(*problems[0][0], solver="OSQP", eps_abs=eps, eps_rel=eps, warm_start=True)  # compile once
+    times, osqp_times, failed = [], [], 0
+    for inputs, osqp_time in problems:
+        start = time.perf_counter()
+        try:
+            ref.solve(*inputs, solver="OSQP", eps_abs=eps, eps_rel=eps, warm_start=True)
+        except RuntimeError:  # cvxpy's OSQP call did not reach optimal where ours did
+            failed += 1
+            continue
+        times.append(time.perf_counter() - start)
+        osqp_times.append(osqp_time)
+    cvx, ours = _stats(times), _stats(osqp_times)
+    return {
+        "cvxpy_resolve_us": cvx,
+        "osqp_on_same_problems_us": ours,
+        "ratio_vs_cvxpy": cvx["median"] / ours["median"],
+        "cvxpy_samples": len(times),
+        "cvxpy_not_optimal": failed,
+    }
+
+
+def run_benchmark(cfg: LatencyConfig, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Every setting on every environment; returns the JSON-ready result."""
+    say = progress or (lambda _msg: None)
+    rows = []
+    torch.set_num_threads(1)
+    for env_id in cfg.envs:
+        say(f"{env_id}: fitting the benchmark model")
+        policy, model = benchmark_model(env_id, cfg)
+        for setting in settings():
+            say(f"{env_id}: {setting.name}")
+            rows.append(time_setting(env_id, policy, model, setting, cfg))
+    return {
+        "benchmark": "controller-latency",
+        "machine": {
+            "processor": platform.processor() or platform.machine(),
+            "python": platform.python_version(),
+            "torch_threads": torch.get_num_threads(),
+        },
+        "config": {
+            "steps": cfg.steps,
+            "warmup": cfg.warmup,
+            "cvxpy_samples": cfg.cvxpy_samples,
+            "scenarios": {e: SCENARIOS.get(e) for e in cfg.envs},
+        },
+        "results": rows,
+    }
