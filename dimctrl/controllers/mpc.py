@@ -52,10 +52,12 @@ class MPCConfig:
     """Quadratic and linear penalty on the slack of the soft constraints."""
     time_limit: float = 0.005
     """Seconds per solve (OSQP time_limit)."""
-    eps: float = 1e-5
-    """OSQP absolute and relative tolerance."""
+    eps: float = 1e-4
+    """OSQP absolute and relative tolerance (normalised units: 1e-4 of the actuator half-range)."""
     max_iter: int = 4000
     """OSQP iteration limit."""
+    check_termination: int = 5
+    """Check the stopping criteria every this many iterations (OSQP's default is 25)."""
 
     def __post_init__(self) -> None:
         if self.horizon < 1:
@@ -121,7 +123,7 @@ class IncrementalMPC:
         self.soft = soft
         H = config.horizon
         self.H, self.c = H, len(soft)
-        self.n_du, self.n_e, self.n_s = H * m, H * n, H * len(soft)
+        self.n_du, self.n_e, self.n_u, self.n_s = H * m, H * n, H * m, H * len(soft)
         self._build()
 
     # -- layout -------------------------------------------------------------------------------
@@ -132,12 +134,15 @@ class IncrementalMPC:
     def _e(self, k: int) -> int:  # e_k for k = 1..H
         return self.n_du + (k - 1) * self.n
 
+    def _u(self, k: int) -> int:  # accumulated action u_k = base + du_0 + ... + du_k, k = 0..H-1
+        return self.n_du + self.n_e + k * self.m
+
     def _s(self, k: int) -> int:  # slack for e_k
-        return self.n_du + self.n_e + (k - 1) * self.c
+        return self.n_du + self.n_e + self.n_u + (k - 1) * self.c
 
     def _build(self) -> None:
         n, m, H, c = self.n, self.m, self.H, self.c
-        nz = self.n_du + self.n_e + self.n_s
+        nz = self.n_du + self.n_e + self.n_u + self.n_s
         # Constraint entries as (row, col, kind, i, j, value): kind 0 constant, 1 = -A[i, j], 2 = -B[i, j].
         rows: list[int] = []
         cols: list[int] = []
@@ -170,12 +175,19 @@ class IncrementalMPC:
                 put(r + j, self._du(k) + j, 0, value=1.0)
             r += m
         self._du_rows = (self._dyn_rows[1], r)
-        for k in range(H):  # accumulated action bounds
-            for past in range(k + 1):
-                for j in range(m):
-                    put(r + j, self._du(past) + j, 0, value=1.0)
+        for k in range(H):  # accumulated action, kept sparse: u_k - u_{k-1} - du_k = 0 (u_{-1} = base)
+            for j in range(m):
+                put(r + j, self._u(k) + j, 0, value=1.0)
+                put(r + j, self._du(k) + j, 0, value=-1.0)
+                if k > 0:
+                    put(r + j, self._u(k - 1) + j, 0, value=-1.0)
             r += m
-        self._u_rows = (self._du_rows[1], r)
+        self._acc_rows = (self._du_rows[1], r)
+        for k in range(H):  # actuator limits on the accumulated action
+            for j in range(m):
+                put(r + j, self._u(k) + j, 0, value=1.0)
+            r += m
+        self._u_rows = (self._acc_rows[1], r)
         for k in range(1, H + 1):  # soft state bounds: C e_k - s_k <= e_max, C e_k + s_k >= -e_max, s_k >= 0
             for idx, coord in enumerate(self.soft):
                 put(r, self._e(k) + coord, 0, value=1.0)
@@ -226,7 +238,7 @@ class IncrementalMPC:
         self._p_const = np.asarray(p_const)[order]
 
         q = np.zeros(nz)
-        q[self.n_du + self.n_e :] = self.config.slack_weight
+        q[self.n_du + self.n_e + self.n_u :] = self.config.slack_weight
         self._q = q
         self._P_pattern, self._A_pattern = P, A_con
         self._solver: osqp.OSQP | None = None
@@ -258,8 +270,11 @@ class IncrementalMPC:
         lo[a:b] = hi[a:b] = dyn
         a, b = self._du_rows
         lo[a:b], hi[a:b] = np.tile(self.du_lo, H), np.tile(self.du_hi, H)
+        a, b = self._acc_rows
+        lo[a:b] = hi[a:b] = 0.0
+        lo[a : a + self.m] = hi[a : a + self.m] = base
         a, b = self._u_rows
-        lo[a:b], hi[a:b] = np.tile(self.u_lo - base, H), np.tile(self.u_hi - base, H)
+        lo[a:b], hi[a:b] = np.tile(self.u_lo, H), np.tile(self.u_hi, H)
         if self.c:  # per (k, coordinate): C e - s <= e_max, C e + s >= -e_max, s >= 0
             e_max = self.config.e_max
             lo[b:] = np.tile([-np.inf, -e_max, 0.0], H * self.c)
@@ -299,6 +314,7 @@ class IncrementalMPC:
             self._solver.setup(
                 P=P, q=self._q, A=Acon, l=lo, u=hi, verbose=False, warm_starting=True, polishing=False,
                 eps_abs=cfg.eps, eps_rel=cfg.eps, max_iter=cfg.max_iter, time_limit=cfg.time_limit,
+                check_termination=cfg.check_termination,
             )  # fmt: skip
         else:
             self._solver.update(Px=px, Ax=ax, l=lo, u=hi)

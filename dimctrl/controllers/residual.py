@@ -104,9 +104,9 @@ class ResidualConfig:
     gain_update: str = "riccati"
     """exact (dlqr every step), cached (dlqr when (A, B) moved by gain_tolerance) or riccati
     (one Riccati step per call from the last solution; see GainCache)."""
-    gain_tolerance: float = 0.05
+    gain_tolerance: float = 0.1
     """Relative change of (A, B) that triggers a new gain (cached) or new MPC matrices (mpc)."""
-    gain_max_age: int = 50
+    gain_max_age: int = 200
     """Steps after which a cached gain is recomputed regardless."""
     mpc: MPCConfig = field(default_factory=MPCConfig)
     identification: IdentificationConfig = field(default_factory=IdentificationConfig)
@@ -423,7 +423,10 @@ class ResidualController:
         weight = self.supervisor.update(err_rms, model_err, naive_err, self._saturated)
         if self.supervisor.reason and weight <= 0.0:
             self._rho = np.zeros(m)  # faded out: fade back in later from no residual
-        base = a_ff + self._rho  # = a_{k-1} + da_ff while the residual is applied in full
+        # a_{k-1} + da_ff while the residual is applied in full; re-saturated against the new
+        # feedforward (anti-windup), so "no further residual" is always within the limits.
+        base = _clip(a_ff + self._rho, self.low, self.high)
+        self._rho = base - a_ff
         resync = self._k % cfg.resync_every == 0
         e_base = np.zeros(n) if resync else e
 

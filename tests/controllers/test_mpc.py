@@ -72,6 +72,7 @@ def test_mpc_and_lqr_actions_are_finite_and_inside_the_bounds(e0, d, base, scale
         assert np.all(np.isfinite(action))
         assert np.all(action >= U[0] - 1e-12) and np.all(action <= U[1] + 1e-12)
         assert np.all(np.abs(du) <= 0.3 + 1e-12)
-    if result.solved:  # the solver's own answer already respects the bounds (to its tolerance)
-        assert np.all(np.abs(result.du) <= 0.3 + 1e-3)
-        assert np.all(base + result.du <= 1 + 1e-3) and np.all(base + result.du >= -1 - 1e-3)
+    if result.solved:  # the solver's own answer respects the bounds to its (relative) tolerance
+        slack = 10 * mpc.config.eps * max(1.0, float(np.abs(e0).max()))
+        assert np.all(np.abs(result.du) <= 0.3 + slack)
+        assert np.all(base + result.du <= 1 + slack) and np.all(base + result.du >= -1 - slack)

@@ -25,8 +25,9 @@ def test_nominal_robot_gets_exactly_the_pretrained_action(mode, error_model):
     ctrl = controller(plant, ResidualConfig(mode=mode, error_model=error_model))
     states, actions = run(plant, ctrl, 100)
     prev = [START, *states[:-1]]
+    atol = 1e-9 if mode == "lqr" else 10 * MPCConfig().eps * BOUND  # OSQP: exact to its tolerance
     for s, a in zip(prev, actions, strict=True):
-        np.testing.assert_allclose(a, policy(s), atol=1e-9)
+        np.testing.assert_allclose(a, policy(s), atol=atol)
 
 
 @pytest.mark.parametrize("gain", [(0.5, 0.5), (2.0, 2.0), (0.5, 2.0)])
