@@ -392,7 +392,36 @@ def _bench_learning_curves(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_controller_latency(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from dimctrl.bench import controller_latency as bench
+
+    cfg = bench.LatencyConfig(
+        envs=tuple(e for e in args.env.split(",") if e),
+        steps=args.steps,
+        cvxpy_samples=args.cvxpy_samples,
+        seed=args.seed,
+    )
+    with Console(stderr=True).status("controller latency") as status:
+        result = bench.run_benchmark(cfg, progress=lambda m: status.update(f"controller latency: {m}"))
+    _write_json(args.json, result)
+    bench.plot(result, Path(_plot_path(args, "controller_latency.png")))
+    rows = []
+    for r in result["results"]:
+        c, solve, ratio = r["compute_us"], r["solve_us"]["median"], r.get("ratio_vs_cvxpy")
+        rows.append(
+            [r["env"], r["setting"], f"{c['median']:.0f}", f"{c['p99']:.0f}", "-" if solve is None else f"{solve:.0f}",
+             "" if ratio is None else f"{ratio:.1f}", str(r["fallbacks"])]
+        )  # fmt: skip
+    columns = ["env", "setting", "compute median us", "p99 us", "solve median us", "ratio_vs_cvxpy", "fallbacks"]
+    _results_table("ResidualController.compute() per call", columns, rows)
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.benchmark == "controller-latency":
+        return _bench_controller_latency(args)
     if args.benchmark == "model-accuracy":
         return _bench_model_accuracy(args)
     if args.benchmark == "learning-curves":
@@ -463,6 +492,13 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--rounds", type=int, default=15, help="alternating timing rounds (default: 15)")
     q.add_argument("--updates-per-round", type=int, default=40, help="updates timed per round (default: 40)")
     q.add_argument("--no-sb3", action="store_true", help="time dimctrl's SAC only")
+    q.add_argument("--json", metavar="PATH", help="write the result as JSON")
+    q = bsub.add_parser("controller-latency", help="ResidualController.compute() time, LQR and MPC, vs cvxpy")
+    q.add_argument("--env", default="InvertedPendulum-v5,Hopper-v5", help="comma-separated env ids")
+    q.add_argument("--steps", type=int, default=2000, help="timed calls per setting (default: 2000)")
+    q.add_argument("--cvxpy-samples", type=int, default=100, help="MPC problems re-solved by cvxpy per setting")
+    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--plot", metavar="PNG", help="write a bar chart (default: beside --json)")
     q.add_argument("--json", metavar="PATH", help="write the result as JSON")
     q = bsub.add_parser("model-accuracy", help="one- and k-step prediction error of each model form")
     q.add_argument("--env", default="InvertedPendulum-v5,Hopper-v5", help="comma-separated env ids")

@@ -84,10 +84,10 @@ def settings() -> list[Setting]:
     return out
 
 
-def _stats(seconds: list[float]) -> dict[str, float]:
+def _stats(seconds: list[float]) -> dict[str, float | None]:
     us = np.asarray(seconds) * 1e6
-    if len(us) == 0:
-        return {"median": float("nan"), "p99": float("nan"), "mean": float("nan")}
+    if len(us) == 0:  # e.g. no solver in mode "none"
+        return {"median": None, "p99": None, "mean": None}
     return {"median": float(np.median(us)), "p99": float(np.percentile(us, 99)), "mean": float(us.mean())}
 
 
@@ -178,6 +178,8 @@ def _cvxpy(mpc: Any, problems: list[tuple[tuple[np.ndarray, ...], float]]) -> di
         times.append(time.perf_counter() - start)
         osqp_times.append(osqp_time)
     cvx, ours = _stats(times), _stats(osqp_times)
+    if cvx["median"] is None or ours["median"] is None:
+        return {"cvxpy_samples": 0, "cvxpy_not_optimal": failed}
     return {
         "cvxpy_resolve_us": cvx,
         "osqp_on_same_problems_us": ours,
@@ -213,3 +215,24 @@ def run_benchmark(cfg: LatencyConfig, progress: Callable[[str], None] | None = N
         },
         "results": rows,
     }
+
+
+def plot(result: dict[str, Any], path: Path) -> Path:
+    """Horizontal bars of median and p99 compute() time per setting, one panel per environment."""
+    from dimctrl.plotting import pyplot, save_figure
+
+    envs = list(dict.fromkeys(r["env"] for r in result["results"]))
+    fig, axes = pyplot().subplots(1, len(envs), figsize=(6.5 * len(envs), 4.5), dpi=120, squeeze=False)
+    for ax, env_id in zip(axes[0], envs, strict=True):
+        rows = [r for r in result["results"] if r["env"] == env_id]
+        y = np.arange(len(rows))
+        ax.barh(y + 0.2, [r["compute_us"]["median"] for r in rows], height=0.4, label="median")
+        ax.barh(y - 0.2, [r["compute_us"]["p99"] for r in rows], height=0.4, label="p99")
+        ax.set_yticks(y, [r["setting"] for r in rows])
+        ax.invert_yaxis()
+        ax.set_xscale("log")
+        ax.set_xlabel("compute() per call (microseconds)")
+        ax.set_title(f"{env_id} (n={rows[0]['obs_dim']}, m={rows[0]['action_dim']})")
+        ax.grid(alpha=0.3, axis="x")
+        ax.legend()
+    return save_figure(fig, path)

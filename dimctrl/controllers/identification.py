@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dimctrl.controllers.small_linalg import solve
+
 
 @dataclass(frozen=True)
 class IdentificationConfig:
@@ -75,12 +77,14 @@ class GainIdentifier:
     def reset(self) -> None:
         """Back to the prior: the model's own L, no offset."""
         cfg, n, m = self.config, self.n, self.m
-        if cfg.mode == "gain":  # parameters: m gains and n offsets, kept as the blocks of the normal equations
-            self._moment: np.ndarray = np.zeros(m)
-            self._info = np.zeros((m, m))
-            self._cross = np.zeros((m, n))  # gains x offsets block (the offsets' own block is weight * I)
-            self._moment_offset = np.zeros(n)
-            self._weight = 0.0
+        if cfg.mode == "gain":  # parameters theta = (gain - 1, offset), regressors Phi = [L diag(a), I]
+            p = m + (n if cfg.estimate_offset else 0)
+            self._row = np.zeros((n, p + 1))  # [Phi, residual]; the identity block never changes
+            if cfg.estimate_offset:
+                self._row[:, m:p] = np.eye(n)
+            self._stats = np.zeros((p + 1, p + 1))  # sum of lam^i [Phi, r]' [Phi, r]: normal equations
+            self._theta = np.zeros(p)
+            self._eye = np.eye(p)
         else:  # per state row: m entries of dL, then one offset
             width = m + (1 if cfg.estimate_offset else 0)
             self._moment = np.zeros((width, n))
@@ -93,7 +97,6 @@ class GainIdentifier:
         self._sums = [0.0, 0.0]  # running sums of the window's identified and prior errors
         self._pushes = 0
         self._at_bound = 0
-        self._eye = np.eye(m)
 
     def corrected(self, L: np.ndarray) -> np.ndarray:
         """The identified real input matrix for the model's ``L`` at the current point."""
@@ -118,33 +121,27 @@ class GainIdentifier:
         cfg = self.config
         if cfg.mode == "off" or not (np.isfinite(residual).all() and np.isfinite(action).all()):
             return False
-        # Compare the identified and the prior model on this step before learning from it.
-        miss = residual - (self.corrected(L) - L) @ action - self.offset
-        self._window_add(float(miss @ miss), float(residual @ residual))
         lam = cfg.forgetting
         if cfg.mode == "gain":
-            # Least squares in theta = (gain - 1, offset) with regressors [L diag(a), I]; the
-            # offsets' block of the normal equations is a multiple of I, so it is eliminated
-            # (Schur complement) and only an m x m system is solved.
-            X = L * action[None, :]  # (n, m): column j is L[:, j] a_j
-            self._info = lam * self._info + X.T @ X
-            self._moment = lam * self._moment + X.T @ residual
-            self._energy = lam * self._energy + float((X * X).sum())
+            # Exponentially weighted least squares in theta = (gain - 1, offset): one product
+            # [Phi, r]' [Phi, r] updates the normal equations and gives r' r for the reset rule.
+            m, p, row = self.m, len(self._theta), self._row
+            row[:, :m] = L * action[None, :]  # column j is L[:, j] a_j
+            row[:, p] = residual
+            # Compare the identified and the prior model on this step before learning from it.
+            miss = residual - row[:, :p] @ self._theta
+            self._window_add(float(miss @ miss), float(residual @ residual))
+            self._stats *= lam
+            self._stats += row.T @ row
+            self._energy = lam * self._energy + float(np.trace(row[:, :m].T @ row[:, :m]))
             reg = cfg.prior_weight * max(self._energy, 1e-12)
-            info = self._info + reg * self._eye
-            if cfg.estimate_offset:
-                self._cross = lam * self._cross + X.T
-                self._moment_offset = lam * self._moment_offset + residual
-                self._weight = lam * self._weight + 1.0
-                w = self._weight + reg
-                theta = np.linalg.solve(
-                    info - self._cross @ self._cross.T / w, self._moment - self._cross @ self._moment_offset / w
-                )
-                self.offset = (self._moment_offset - self._cross.T @ theta) / w
-            else:
-                theta = np.linalg.solve(info, self._moment)
-            self.gain = np.minimum(np.maximum(1.0 + theta, cfg.gain_bounds[0]), cfg.gain_bounds[1])
+            theta = solve(self._stats[:p, :p] + reg * self._eye, self._stats[:p, p])
+            self.gain = np.minimum(np.maximum(1.0 + theta[:m], cfg.gain_bounds[0]), cfg.gain_bounds[1])
+            self.offset = theta[m:] if cfg.estimate_offset else self.offset
+            self._theta = np.concatenate([self.gain - 1.0, theta[m:]])
         else:
+            miss = residual - self.delta @ action - self.offset
+            self._window_add(float(miss @ miss), float(residual @ residual))
             x = np.concatenate([action, [1.0]]) if cfg.estimate_offset else action
             self._info = lam * self._info + np.outer(x, x)
             self._moment = lam * self._moment + np.outer(x, residual)

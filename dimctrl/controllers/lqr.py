@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import control
 import numpy as np
 
+from dimctrl.controllers.small_linalg import solve
 from dimctrl.errors import DimctrlError
 
 
@@ -104,13 +105,13 @@ def riccati_step(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, S: 
     r"""One step of the Riccati recursion, :math:`S^+ = Q + A^T S A - A^T S B (R + B^T S B)^{-1} B^T S A`."""
     SB = S @ B
     SA = S @ A
-    return Q + A.T @ SA - SA.T @ B @ np.linalg.solve(R + B.T @ SB, SB.T @ A)
+    return Q + A.T @ SA - SA.T @ B @ solve(R + B.T @ SB, SB.T @ A)
 
 
 def gain_from(A: np.ndarray, B: np.ndarray, R: np.ndarray, S: np.ndarray) -> np.ndarray:
     """The LQR gain ``K = (R + B' S B)^{-1} B' S A`` for a given cost-to-go ``S``."""
     SB = S @ B
-    return np.asarray(np.linalg.solve(R + B.T @ SB, SB.T @ A))
+    return solve(R + B.T @ SB, SB.T @ A)
 
 
 @dataclass

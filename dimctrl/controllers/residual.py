@@ -59,6 +59,7 @@ from dimctrl.artifacts import check_observation
 from dimctrl.controllers.identification import GainIdentifier, IdentificationConfig
 from dimctrl.controllers.lqr import ControllerError, GainCache, check_weights, dlqr, moved
 from dimctrl.controllers.mpc import IncrementalMPC, MPCConfig
+from dimctrl.controllers.small_linalg import cholesky_upper, solve
 from dimctrl.controllers.supervisor import Supervisor, SupervisorConfig
 from dimctrl.controllers.twin import LocalModel, ModelTwin, SimulatorTwin, Twin
 
@@ -352,7 +353,7 @@ class ResidualController:
         """``W`` with ``W' W = B' Q B + q_rho I``: the reduced model's input matrix (``G = B' Q B``)."""
         if G is None:
             G = B_n.T @ (self._Qe[:, None] * B_n)
-        return np.asarray(np.linalg.cholesky(G + self.config.residual_weight * np.eye(self.m)).T)
+        return cholesky_upper(G + self.config.residual_weight * self._eye_m)
 
     def _error_weight(self) -> np.ndarray:
         w = self.config.error_weight
@@ -563,7 +564,7 @@ class ResidualController:
             QB = self._Qe[:, None] * B_n
             G = B_n.T @ QB
             ridge = (1e-9 * np.trace(G) + 1e-12) * np.eye(m)  # G may be singular (unweighted reach)
-            rho_ss = -np.linalg.solve(G + ridge, QB.T @ drive)
+            rho_ss = -solve(G + ridge, QB.T @ drive)
             z = self._rho / self._half - rho_ss
             if self._reduced:
                 A_x, B_x = self._eye_m, self._reduced_B(B_n, G)
