@@ -401,6 +401,8 @@ def _bench_controller_latency(args: argparse.Namespace) -> int:
         envs=tuple(e for e in args.env.split(",") if e),
         steps=args.steps,
         cvxpy_samples=args.cvxpy_samples,
+        data_steps=args.data_steps,
+        only=args.only,
         seed=args.seed,
     )
     with Console(stderr=True).status("controller latency") as status:
@@ -497,6 +499,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--env", default="InvertedPendulum-v5,Hopper-v5", help="comma-separated env ids")
     q.add_argument("--steps", type=int, default=2000, help="timed calls per setting (default: 2000)")
     q.add_argument("--cvxpy-samples", type=int, default=100, help="MPC problems re-solved by cvxpy per setting")
+    q.add_argument("--data-steps", type=int, default=4000, help="transitions the benchmark's model is fitted on")
+    q.add_argument("--only", default="", metavar="TEXT", help="time only settings whose name contains TEXT")
     q.add_argument("--seed", type=int, default=0)
     q.add_argument("--plot", metavar="PNG", help="write a bar chart (default: beside --json)")
     q.add_argument("--json", metavar="PATH", help="write the result as JSON")

@@ -55,6 +55,8 @@ class LatencyConfig:
     """MPC problems re-solved by cvxpy per setting."""
     data_steps: int = 4000
     """Transitions to fit the benchmark's model on."""
+    only: str = ""
+    """Time only the settings whose name contains this text (empty: all)."""
     seed: int = 0
 
 
@@ -112,8 +114,10 @@ def time_setting(
     spec = policy.action_spec
     ctrl = ResidualController(FrozenPolicy(policy), ModelTwin(model), spec.low, spec.high, setting.config)
     compute, solve, iters, problems = [], [], [], []
+    statuses: dict[str, int] = {}
     obs, _ = env.reset(seed=cfg.seed)
     ctrl.reset(obs)
+    trace: list[tuple[np.ndarray, bool]] = [(obs, True)]  # observations, and whether reset came first
     episode = 0
     sample_every = max(1, cfg.steps // max(cfg.cvxpy_samples, 1))
     for k in range(cfg.warmup + cfg.steps):
@@ -124,6 +128,7 @@ def time_setting(
         assert d is not None
         if k >= cfg.warmup:
             compute.append(elapsed)
+            statuses[d.status] = statuses.get(d.status, 0) + 1
             if d.solver != "none":
                 solve.append(d.solve_time)
                 iters.append(d.iterations)
@@ -136,7 +141,10 @@ def time_setting(
             episode += 1
             obs, _ = env.reset(seed=cfg.seed + episode)
             ctrl.reset(obs)
+        trace.append((obs, terminated or truncated))
     env.close()
+    fresh = ResidualController(FrozenPolicy(policy), ModelTwin(model), spec.low, spec.high, setting.config)
+    replayed = _replay(fresh, trace[:-1], cfg.warmup)
     d = ctrl.diagnostics
     assert d is not None
     row: dict[str, Any] = {
@@ -150,6 +158,8 @@ def time_setting(
         "calls": len(compute),
         "episodes": episode + 1,
         "compute_us": _stats(compute),
+        "compute_replayed_us": _stats(replayed),
+        "statuses": statuses,
         "solve_us": _stats(solve),
         "iterations_median": float(np.median(iters)) if iters else None,
         "gain_recompute_fraction": d.counts["gain_recomputes"] / max(d.counts["steps"], 1),
@@ -160,6 +170,20 @@ def time_setting(
     if problems and ctrl._mpc is not None:
         row.update(_cvxpy(ctrl._mpc, problems))
     return row
+
+
+def _replay(ctrl: ResidualController, trace: list[tuple[np.ndarray, bool]], warmup: int) -> list[float]:
+    """The same observations fed back to back to a fresh controller (no simulator in between):
+    the controller's own cost, without the cache traffic of the simulator step between calls."""
+    times = []
+    for k, (obs, reset) in enumerate(trace):
+        if reset:
+            ctrl.reset(obs)
+        start = time.perf_counter()
+        ctrl.compute(obs)
+        if k >= warmup:
+            times.append(time.perf_counter() - start)
+    return times
 
 
 def _cvxpy(mpc: Any, problems: list[tuple[tuple[np.ndarray, ...], float]]) -> dict[str, Any]:
@@ -197,7 +221,7 @@ def run_benchmark(cfg: LatencyConfig, progress: Callable[[str], None] | None = N
     for env_id in cfg.envs:
         say(f"{env_id}: fitting the benchmark model")
         policy, model = benchmark_model(env_id, cfg)
-        for setting in settings():
+        for setting in [s for s in settings() if cfg.only in s.name]:
             say(f"{env_id}: {setting.name}")
             rows.append(time_setting(env_id, policy, model, setting, cfg))
     return {
