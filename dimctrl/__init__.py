@@ -7,7 +7,16 @@ The parts most users need are importable from the top level::
     policy = dimctrl.load_policy("runs/hopper/policy")
     obs, _ = env.reset(seed=0)
     action = policy.act(obs)
+
+and, for run-time fine-tuning (loaded on first use: python-control and OSQP take a while
+to import)::
+
+    ctrl = dimctrl.ResidualController.from_artifact("runs/ip-dim-sac", mode="mpc")
+    ctrl.reset(obs)
+    action = ctrl.compute(obs)
 """
+
+from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
 
@@ -17,11 +26,30 @@ from dimctrl.envs import list_envs, make_env, mujoco_handles
 from dimctrl.errors import ArtifactError, DimctrlError, ObservationError, ScenarioError, UnknownNameError
 from dimctrl.scenarios import Scenario, get_scenario, list_scenarios, load_scenario
 
+if TYPE_CHECKING:
+    from dimctrl.controllers.residual import ResidualConfig, ResidualController
+
+_LAZY = {
+    "ResidualController": "dimctrl.controllers.residual",
+    "ResidualConfig": "dimctrl.controllers.residual",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'dimctrl' has no attribute {name!r}")
+
+
 __all__ = [
     "ArtifactError",
     "DimctrlError",
     "ObservationError",
     "Policy",
+    "ResidualConfig",
+    "ResidualController",
     "SACConfig",
     "Scenario",
     "ScenarioError",

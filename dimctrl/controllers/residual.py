@@ -26,14 +26,16 @@ actuator half-range):
 
 * ``"paper"``: :math:`e_{k+1} = e_k + B\,\Delta a_e + d` on at most ``m`` chosen error
   coordinates :math:`C e` (the paper's :math:`A = I`, which is stabilisable only there);
-* ``"linearized"``: with the identified real model
+* ``"linearized"`` (default): with the identified real model
   :math:`s_{k+1} = f(s_k, a_{k-1}, a_k) + (L_{id} - L) a_k + c`, the error obeys
-  :math:`e_{k+1} = A e_k + L_{id} \rho_k + (L_{id} a_{ff} - L a_d) + c + d`, all coordinates,
-  :math:`A` from the model's Jacobian (it multiplies the error that survives a
-  re-synchronisation: none when ``resync_every = 1``). The residual target
-  :math:`\rho_{ss} = -L_{id}^{+}(L_{id} a_{ff} - L a_d + c + d)` cancels what the inputs can
-  reach, and LQR/MPC act on :math:`x = [e; \rho_{k-1} - \rho_{ss}]` with
-  :math:`x^+ = [[A, B], [0, I]] x + [B; I] \Delta a_e`.
+  :math:`e_{k+1} = A e_k + L_{id} \rho_k + (L_{id} a_{ff} - L a_d) + c + d` on all
+  coordinates, where :math:`A` (the model's Jacobian) multiplies the error that survives a
+  re-synchronisation. The residual target :math:`\rho_{ss}` is the Q-weighted least-squares
+  cancellation of what the inputs can reach. With a one-step reference
+  (``resync_every = 1``, the default) no error survives, the cost depends on
+  :math:`z = \rho_{k-1} - \rho_{ss}` alone and LQR/MPC run on ``m`` states
+  (:math:`x = W z`, :math:`x^+ = x + W \Delta a_e`, :math:`W^T W = B^T Q B + q_\rho I`);
+  otherwise on :math:`x = [e; z]` with :math:`x^+ = [[A, B], [0, I]] x + [B; I] \Delta a_e`.
 
 In both, :math:`d` is the one-step-lookback disturbance: the measured error minus what
 the error model predicted for it. :math:`B = L_{id}` is the identified input matrix
@@ -239,6 +241,7 @@ class ResidualController:
         env_id: str | None = None,
         twin: str = "model",
         config: ResidualConfig | None = None,
+        model_path: Any | None = None,
     ) -> ResidualController:
         """Build from a policy artifact that carries a dynamics model (``--algo dim-sac``).
 
@@ -255,12 +258,16 @@ class ResidualController:
             reference; the learned model still gives A where the simulator cannot).
         config : ResidualConfig, optional
             Everything else.
+        model_path : path, optional
+            Take the dynamics model from this artifact instead (``dimctrl fit-model`` output,
+            or another DIM-SAC artifact for the same environment), e.g. to pair a plain SAC
+            policy with a model fitted offline.
         """
         from dimctrl.artifacts import load_model, load_policy
         from dimctrl.controllers.frozen import FrozenPolicy
 
         policy = load_policy(path, env_id)
-        model = load_model(path, env_id)
+        model = load_model(path if model_path is None else model_path, policy.env_id)
         config = replace(config or ResidualConfig(), mode=mode)
         model_twin = ModelTwin(model)
         if model_twin.obs_dim != policy.obs_dim or model_twin.action_dim != policy.action_dim:

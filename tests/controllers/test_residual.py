@@ -171,3 +171,21 @@ def test_ten_thousand_steps_do_not_grow_memory(mode):
     tracemalloc.stop()
     assert ctrl.diagnostics is not None and ctrl.diagnostics.counts["steps"] == 10_000
     assert growth < 64 * 1024, f"memory grew by {growth} bytes over 9000 steps"
+
+
+def test_reduced_error_model_has_the_same_optimum_as_the_augmented_one():
+    # With a one-step reference, x = [e; z] with e+ = B (z + du) (+ what B cannot reach) and
+    # z+ = z + du; the reduced model x = W z, W'W = B'QB + q I, must give the same LQR action.
+    from dimctrl.controllers.lqr import dlqr
+
+    rng = np.random.default_rng(0)
+    n, m, q_rho = 6, 2, 0.1
+    B = rng.normal(size=(n, m))
+    Qe, R = np.diag(rng.uniform(0.5, 2.0, n)), np.eye(m)
+    A_aug = np.block([[np.zeros((n, n)), B], [np.zeros((m, n)), np.eye(m)]])
+    B_aug = np.vstack([B, np.eye(m)])
+    K_aug, _, _ = dlqr(A_aug, B_aug, np.block([[Qe, np.zeros((n, m))], [np.zeros((m, n)), q_rho * np.eye(m)]]), R)
+    W = np.linalg.cholesky(B.T @ Qe @ B + q_rho * np.eye(m)).T
+    K_red, _, _ = dlqr(np.eye(m), W, np.eye(m), R)
+    z = rng.normal(size=m)
+    np.testing.assert_allclose(-K_red @ (W @ z), -K_aug @ np.concatenate([B @ z, z]), rtol=1e-6)

@@ -39,6 +39,13 @@ def test_controller_balances_the_pendulum_and_identifies_the_gain(ip_artifact, m
     env.close()
 
 
+def test_policy_and_model_from_separate_artifacts(ip_artifact):
+    ctrl = ResidualController.from_artifact(IP_POLICY, model_path=ip_artifact)
+    obs = np.zeros(4)
+    ctrl.reset(obs)
+    assert ctrl.compute(obs).shape == (1,)
+
+
 def test_artifact_for_another_env_or_without_a_model_is_refused(ip_artifact):
     with pytest.raises(ArtifactError, match="not for Hopper-v5"):
         ResidualController.from_artifact(ip_artifact, env_id="Hopper-v5")
