@@ -13,8 +13,8 @@ from dimctrl.controllers.identification import IdentificationConfig
 from dimctrl.controllers.lqr import ControllerError
 from dimctrl.controllers.mpc import MPCConfig
 from dimctrl.controllers.residual import ResidualConfig
+from dimctrl.controllers.testbed import BOUND, START, controller, make_plant, nominal, policy, run
 from dimctrl.errors import ObservationError
-from tests.controllers.linear_plants import BOUND, START, controller, make_plant, nominal, policy, run
 
 SETTINGS = [("lqr", "linearized"), ("mpc", "linearized"), ("lqr", "paper"), ("mpc", "paper")]
 

@@ -1,4 +1,11 @@
-"""Known linear plants with a pretrained linear policy, for closed-loop tests."""
+"""A known linear robot with a pretrained linear policy: the residual controller's test bed.
+
+Two carts (position, velocity) track a reference oscillator (cos, sin), state
+``(p1, v1, p2, v2, cos, sin)``, two inputs. The "pretrained policy" is a PD tracking law
+designed for the model's input matrix ``B``; the "real" robot may have ``B_real = B diag(gain)``
+and a constant drift. Used by the tests and by ``docs/examples/residual_linear_plant.py``
+to check that the controller identifies the gain and restores the nominal closed loop.
+"""
 
 from __future__ import annotations
 
@@ -17,7 +24,7 @@ BOUND = 20.0
 
 @dataclass
 class Plant:
-    """Two carts tracking a reference oscillator: state (p1, v1, p2, v2, cos, sin), two inputs."""
+    """The nominal model and the real robot of the test bed."""
 
     A: np.ndarray
     B: np.ndarray
@@ -36,6 +43,8 @@ class Plant:
 def make_plant(
     gain: tuple[float, float] = (1.0, 1.0), drift: float = 0.0, spring: float = 0.0, damping: float = 0.1
 ) -> Plant:
+    """The test bed with real input gains ``gain``, velocity drift ``drift`` (+ on cart 1,
+    - on cart 2), and the carts' spring and damping constants."""
     A, B = np.eye(6), np.zeros((6, 2))
     for i in range(2):
         p, v = 2 * i, 2 * i + 1
@@ -56,11 +65,16 @@ def policy(s: np.ndarray) -> np.ndarray:
 START = np.array([0.5, 0.0, -0.5, 0.0, 1.0, 0.0])
 
 
-def controller(plant: Plant, config: ResidualConfig, pol: Callable[[np.ndarray], np.ndarray] = policy):
+def controller(
+    plant: Plant, config: ResidualConfig, pol: Callable[[np.ndarray], np.ndarray] = policy
+) -> ResidualController:
+    """A residual controller for the test bed, with the nominal model as its twin."""
     return ResidualController(pol, LinearTwin(plant.A, plant.B), -BOUND * np.ones(2), BOUND * np.ones(2), config)
 
 
-def run(plant: Plant, ctrl: ResidualController, steps: int, s: np.ndarray | None = None) -> tuple[np.ndarray, list]:
+def run(
+    plant: Plant, ctrl: ResidualController, steps: int, s: np.ndarray | None = None
+) -> tuple[np.ndarray, list[np.ndarray]]:
     """Closed loop from ``s`` (default START, with reset); returns the states and actions."""
     if s is None:
         s = START.copy()
