@@ -237,7 +237,7 @@ class ResidualController:
     def from_artifact(
         cls,
         path: Any,
-        mode: str = "lqr",
+        mode: str | None = None,
         env_id: str | None = None,
         twin: str = "model",
         config: ResidualConfig | None = None,
@@ -249,8 +249,8 @@ class ResidualController:
         ----------
         path : path
             The artifact (or a training run folder holding ``policy/``).
-        mode : str
-            lqr, mpc or none (overrides ``config.mode``).
+        mode : str, optional
+            lqr, mpc or none; overrides ``config.mode`` when given (default: the config's, lqr).
         env_id : str, optional
             The environment the controller will run on; must match the artifact's.
         twin : str
@@ -268,7 +268,9 @@ class ResidualController:
 
         policy = load_policy(path, env_id)
         model = load_model(path if model_path is None else model_path, policy.env_id)
-        config = replace(config or ResidualConfig(), mode=mode)
+        config = config or ResidualConfig()
+        if mode is not None:
+            config = replace(config, mode=mode)
         model_twin = ModelTwin(model)
         if model_twin.obs_dim != policy.obs_dim or model_twin.action_dim != policy.action_dim:
             raise ControllerError("the artifact's model and policy have different observation or action widths")
@@ -344,6 +346,14 @@ class ResidualController:
             Q, R, tolerance=cfg.gain_tolerance, max_age=cfg.gain_max_age, hint=hint, mode=cfg.gain_update
         )
         self._mpc_matrices: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        if cfg.mode == "mpc" and cfg.mpc.soft_coords:
+            states = len(self._coords) if self._coords is not None else (0 if self._reduced else self.n)
+            if self._reduced or max(cfg.mpc.soft_coords) >= states:
+                raise ControllerError(
+                    "soft state bounds act on error coordinates held as MPC states: with error_model='paper' "
+                    "they index the chosen coords, with 'linearized' they need resync_every > 1 (with a one-step "
+                    f"reference the MPC state is the residual alone); got soft_coords={cfg.mpc.soft_coords}"
+                )
         if cfg.mode == "mpc":
             du = 2.0 * cfg.du_max * np.ones(m)
             if self._mpc is None or self._mpc.n != Q.shape[0]:

@@ -100,6 +100,17 @@ def test_mpc_that_does_not_solve_falls_back_to_saturated_lqr():
     assert np.all(np.isfinite(actions)) and np.all(np.abs(actions) <= BOUND)
 
 
+def test_soft_state_bounds_in_the_controller():
+    plant = make_plant((0.5, 0.5), drift=0.01)
+    soft = MPCConfig(horizon=10, soft_coords=(0,), e_max=0.05)
+    with pytest.raises(ControllerError, match="soft state bounds"):
+        controller(plant, ResidualConfig(mode="mpc", mpc=soft)).reset(START)
+    ctrl = controller(plant, ResidualConfig(mode="mpc", error_model="paper", mpc=soft))
+    states, actions = run(plant, ctrl, 100)
+    assert ctrl.diagnostics is not None and ctrl.diagnostics.counts["fallbacks"] == 0
+    assert np.all(np.isfinite(states)) and np.all(np.abs(actions) <= BOUND)
+
+
 def test_unstabilisable_configuration_is_rejected_with_the_reason():
     plant = make_plant()
     ctrl = controller(plant, ResidualConfig(error_model="paper", coords=(0, 1, 2)))
