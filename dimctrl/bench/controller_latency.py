@@ -243,10 +243,12 @@ def run_benchmark(cfg: LatencyConfig, progress: Callable[[str], None] | None = N
 
 def plot(result: dict[str, Any], path: Path) -> Path:
     """Horizontal bars of median and p99 compute() time per setting, one panel per environment."""
+    from matplotlib.ticker import NullFormatter
+
     from dimctrl.plotting import pyplot, save_figure
 
     envs = list(dict.fromkeys(r["env"] for r in result["results"]))
-    fig, axes = pyplot().subplots(1, len(envs), figsize=(6.5 * len(envs), 4.5), dpi=120, squeeze=False)
+    fig, axes = pyplot().subplots(1, len(envs), figsize=(7.5 * len(envs), 4.8), dpi=120, squeeze=False)
     for ax, env_id in zip(axes[0], envs, strict=True):
         rows = [r for r in result["results"] if r["env"] == env_id]
         y = np.arange(len(rows))
@@ -255,8 +257,15 @@ def plot(result: dict[str, Any], path: Path) -> Path:
         ax.set_yticks(y, [r["setting"] for r in rows])
         ax.invert_yaxis()
         ax.set_xscale("log")
-        ax.set_xlabel("compute() per call (microseconds)")
+        top = max(r["compute_us"]["p99"] for r in rows)
+        ticks = [t for t in (100, 300, 1000, 3000, 10000, 30000) if t < 2 * top]
+        ax.set_xticks(ticks, [str(t) for t in ticks])
+        ax.xaxis.set_minor_formatter(NullFormatter())
+        ax.set_xlim(left=50)
+        ax.set_xlabel("compute() per call in closed loop, microseconds (log)")
         ax.set_title(f"{env_id} (n={rows[0]['obs_dim']}, m={rows[0]['action_dim']})")
         ax.grid(alpha=0.3, axis="x")
-        ax.legend()
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="center right")
+    fig.tight_layout(rect=(0, 0, 0.94, 1))
     return save_figure(fig, path)
