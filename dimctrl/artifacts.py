@@ -306,7 +306,7 @@ def load_model(directory: str | os.PathLike[str], env_id: str | None = None) -> 
     from dimctrl.models.ensemble import ProbabilisticEnsemble
     from dimctrl.models.incremental import IncrementalModel
 
-    directory = _artifact_dir(directory)
+    directory = artifact_dir(directory)
     meta = read_metadata(directory)
     spec = meta.get("model")
     if not isinstance(spec, dict):
@@ -331,7 +331,7 @@ def load_model(directory: str | os.PathLike[str], env_id: str | None = None) -> 
     return model.eval()
 
 
-def _artifact_dir(directory: str | os.PathLike[str]) -> Path:
+def artifact_dir(directory: str | os.PathLike[str]) -> Path:
     """An artifact folder, or the ``policy/`` artifact inside a training run folder."""
     directory = Path(directory)
     if not (directory / METADATA).exists() and (directory / "policy" / METADATA).exists():
@@ -355,7 +355,7 @@ def load_policy(directory: str | os.PathLike[str], env_id: str | None = None) ->
         If the artifact is missing, corrupt, of an unknown version, for another
         environment, or its weights do not fit the recorded architecture.
     """
-    directory = _artifact_dir(directory)
+    directory = artifact_dir(directory)
     meta = read_metadata(directory)
     try:
         obs_spec = BoxSpec.from_dict(meta["observation"])

@@ -185,6 +185,50 @@ def _print_summary(summary: dict[str, Any]) -> None:
     Console().print(table)
 
 
+def cmd_finetune(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from dimctrl import finetune
+    from dimctrl.controllers.mpc import MPCConfig
+    from dimctrl.controllers.residual import ResidualConfig
+
+    try:
+        cfg = finetune.FinetuneConfig(
+            policy=args.policy,
+            scenario=None if args.scenario == "nominal" else args.scenario,
+            controllers=tuple(c.strip() for c in args.controller.split(",") if c.strip()),
+            episodes=args.episodes,
+            max_steps=args.max_steps,
+            seed=args.seed,
+            model=args.model,
+            twin=args.twin,
+            residual=ResidualConfig(mpc=MPCConfig(horizon=args.horizon)),
+        )
+    except ValueError as exc:
+        raise DimctrlError(str(exc)) from exc
+    if cfg.scenario is not None:
+        from dimctrl.scenarios import get_scenario
+
+        get_scenario(cfg.scenario)  # an unknown name fails here, listing the known ones
+    with Console(stderr=True).status("finetune") as status:
+        result = finetune.run(cfg, progress=lambda m: status.update(f"finetune: {m}"))
+    _write_json(args.json, result)
+    plot_path = Path(_plot_path(args, "finetune.png"))
+    finetune.plot(result, plot_path)
+    rows = []
+    for name, r in result["controllers"].items():
+        gain = "" if r["identified_gain"] is None else ", ".join(f"{g:.2f}" for g in r["identified_gain"])
+        rows.append(
+            [name, f"{r['return_mean']:.1f} ± {r['return_std']:.1f}", f"{r['tracking_rms']:.3f}",
+             f"{100 * r['saturated_share']:.0f}%", f"{r['latency_us_median']:.0f}", gain]
+        )  # fmt: skip
+    title = f"{result['env_id']} on {result['scenario'] or 'nominal'} ({cfg.episodes} episodes, seeds {cfg.seed}..)"
+    columns = ["controller", "return", "tracking error", "saturated steps", "µs / step", "identified gain"]
+    _results_table(title, columns, rows)
+    print(f"plot: {plot_path}")
+    return 0
+
+
 def cmd_scenarios(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.markup import escape
@@ -472,6 +516,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="PATH", help="write the run summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_pretrain)
+
+    from dimctrl.finetune import DEFAULT_POLICY, DEFAULT_SCENARIO
+
+    p = sub.add_parser(
+        "finetune",
+        help="run a pretrained policy on a perturbed robot with and without the residual controller",
+        description="Without arguments: the shipped DIM-SAC InvertedDoublePendulum policy on its weakened "
+        "cart motor, pretrained alone vs. gain identification vs. LQR vs. MPC residual.",
+    )
+    p.add_argument("--policy", default=str(DEFAULT_POLICY), help="policy artifact or run folder (with a model)")
+    p.add_argument("--model", default=None, help="take the dynamics model from this artifact instead")
+    p.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario name or TOML path; 'nominal' for none")
+    p.add_argument("--controller", default="none,gain,lqr,mpc", help="comma-separated: none, gain, lqr, mpc")
+    p.add_argument("--episodes", type=int, default=5)
+    p.add_argument("--max-steps", type=int, default=1000, help="step limit per episode")
+    p.add_argument("--seed", type=int, default=0, help="episode i starts from seed + i")
+    p.add_argument("--twin", default="model", choices=["model", "simulator"], help="what gives the reference")
+    p.add_argument("--horizon", type=int, default=10, help="MPC horizon")
+    p.add_argument("--plot", metavar="PNG", help="write the plot here (default: beside --json, or finetune.png)")
+    p.add_argument("--json", metavar="PATH", help="write the result as JSON")
+    p.set_defaults(func=cmd_finetune)
 
     p = sub.add_parser("scenarios", help="list or show perturbation scenarios")
     ssub = p.add_subparsers(dest="action", required=True)

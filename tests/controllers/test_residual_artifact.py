@@ -9,7 +9,7 @@ from dimctrl.controllers.lqr import ControllerError
 from dimctrl.controllers.residual import ResidualConfig, ResidualController
 from dimctrl.envs import make_env
 from dimctrl.errors import ArtifactError
-from tests.controllers.conftest import IP_POLICY
+from tests.conftest import IP_POLICY
 
 
 @pytest.mark.parametrize(

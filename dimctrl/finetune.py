@@ -1,0 +1,187 @@
+"""Run a pretrained policy on a perturbed robot with and without the residual controller.
+
+``dimctrl finetune`` in library form: for each controller setting and episode, one run of
+the pretrained policy (plus, for the residual settings, the
+:class:`~dimctrl.controllers.residual.ResidualController`) on the scenario, recording the
+return, the tracking error against the twin's nominal response, the share of steps whose
+residual was clipped, and the time per ``compute()`` call.
+
+Controller settings:
+
+=========  ===============================================================================
+``none``   the pretrained policy alone (the controller still measures the tracking error)
+``gain``   the pretrained action corrected by the identified input gain, no error feedback
+``lqr``    gain correction plus the LQR residual
+``mpc``    gain correction plus the OSQP MPC residual
+=========  ===============================================================================
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dimctrl.controllers.identification import IdentificationConfig
+from dimctrl.controllers.residual import ResidualConfig, ResidualController
+from dimctrl.envs import make_env
+
+CONTROLLERS = ("none", "gain", "lqr", "mpc")
+POLICY_DIR = Path(__file__).resolve().parent.parent / "policies"
+DEFAULT_POLICY = POLICY_DIR / "dim-sac-InvertedDoublePendulum-v5"
+DEFAULT_SCENARIO = "idp-weak-actuator"
+
+
+@dataclass(frozen=True)
+class FinetuneConfig:
+    """What ``dimctrl finetune`` runs."""
+
+    policy: str = str(DEFAULT_POLICY)
+    """Policy artifact (with a dynamics model, or see model)."""
+    scenario: str | None = DEFAULT_SCENARIO
+    """Scenario name or TOML path (None: the nominal robot)."""
+    controllers: tuple[str, ...] = ("none", "gain", "lqr", "mpc")
+    episodes: int = 5
+    max_steps: int = 1000
+    """Step limit per episode (the environment's own limit applies too)."""
+    seed: int = 0
+    """Episode i is reset with seed + i (the same starts for every controller)."""
+    model: str | None = None
+    """Take the dynamics model from this artifact instead of the policy's."""
+    twin: str = "model"
+    residual: ResidualConfig = field(default_factory=ResidualConfig)
+    """Settings of the residual controller (its mode is set per controller)."""
+
+    def __post_init__(self) -> None:
+        unknown = [c for c in self.controllers if c not in CONTROLLERS]
+        if unknown or not self.controllers:
+            raise ValueError(f"controllers must be among {', '.join(CONTROLLERS)}, got {self.controllers}")
+        if self.episodes < 1 or self.max_steps < 1:
+            raise ValueError("episodes and max_steps must be >= 1")
+
+
+def controller_config(name: str, base: ResidualConfig) -> ResidualConfig:
+    """The residual configuration behind a controller setting's name."""
+    if name == "none":
+        return replace(base, mode="none", identification=IdentificationConfig(mode="off"))
+    if name == "gain":
+        return replace(base, mode="none")
+    return replace(base, mode=name)
+
+
+@dataclass
+class Episode:
+    """One episode's record."""
+
+    ret: float
+    steps: int
+    tracking_rms: float
+    """RMS over the episode of the normalised tracking error (1 = a typical one-step change)."""
+    saturated_share: float
+    latency_us: list[float]
+    errors: list[float]
+    gain: list[float] | None
+
+
+def run_episode(cfg: FinetuneConfig, name: str, index: int) -> Episode:
+    """One episode of controller setting ``name`` with seed ``cfg.seed + index``."""
+    seed = cfg.seed + index
+    ctrl = ResidualController.from_artifact(
+        cfg.policy, twin=cfg.twin, config=controller_config(name, cfg.residual), model_path=cfg.model
+    )
+    env = make_env(ctrl_env_id(cfg), scenario=cfg.scenario, seed=seed)
+    try:
+        obs, _ = env.reset(seed=seed)
+        ctrl.reset(obs)
+        total, latency, errors, saturated, steps = 0.0, [], [], 0, 0
+        for steps in range(1, cfg.max_steps + 1):  # noqa: B007 (steps is used after the loop)
+            start = time.perf_counter()
+            action = ctrl.compute(obs)
+            latency.append((time.perf_counter() - start) * 1e6)
+            d = ctrl.diagnostics
+            assert d is not None
+            errors.append(d.error_rms)
+            saturated += int(d.saturated)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            total += float(reward)
+            if terminated or truncated:
+                break
+    finally:
+        env.close()
+    d = ctrl.diagnostics
+    gain = None if d is None or d.gain is None else [float(g) for g in d.gain]
+    rms = float(np.sqrt(np.mean(np.square(errors[1:])))) if len(errors) > 1 else 0.0
+    return Episode(total, steps, rms, saturated / max(steps, 1), latency, errors, gain)
+
+
+def ctrl_env_id(cfg: FinetuneConfig) -> str:
+    """The environment of the policy artifact."""
+    from dimctrl.artifacts import artifact_dir, read_metadata
+
+    return str(read_metadata(artifact_dir(cfg.policy))["env_id"])
+
+
+def run(cfg: FinetuneConfig, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Every controller setting for ``cfg.episodes`` episodes; returns the JSON-ready result."""
+    say = progress or (lambda _msg: None)
+    env_id = ctrl_env_id(cfg)
+    rows: dict[str, Any] = {}
+    for name in cfg.controllers:
+        episodes = []
+        for i in range(cfg.episodes):
+            say(f"{name}: episode {i + 1}/{cfg.episodes}")
+            episodes.append(run_episode(cfg, name, i))
+        returns = np.array([e.ret for e in episodes])
+        latency = np.concatenate([e.latency_us for e in episodes])
+        rows[name] = {
+            "return_mean": float(returns.mean()),
+            "return_std": float(returns.std()),
+            "returns": returns.tolist(),
+            "steps": [e.steps for e in episodes],
+            "tracking_rms": float(np.mean([e.tracking_rms for e in episodes])),
+            "saturated_share": float(np.mean([e.saturated_share for e in episodes])),
+            "latency_us_median": float(np.median(latency)),
+            "latency_us_p99": float(np.percentile(latency, 99)),
+            "identified_gain": episodes[-1].gain,
+            "error_trace": [float(x) for x in episodes[0].errors],
+        }
+    return {
+        "env_id": env_id,
+        "policy": cfg.policy,
+        "model": cfg.model,
+        "scenario": cfg.scenario,
+        "twin": cfg.twin,
+        "episodes": cfg.episodes,
+        "seed": cfg.seed,
+        "controllers": rows,
+    }
+
+
+def plot(result: dict[str, Any], path: Path) -> Path:
+    """Return per controller (mean and episodes), and the tracking error over the first episode."""
+    from dimctrl.plotting import pyplot, save_figure
+
+    rows = result["controllers"]
+    names = list(rows)
+    fig, (left, right) = pyplot().subplots(1, 2, figsize=(11, 4), dpi=120)
+    x = np.arange(len(names))
+    left.bar(x, [rows[n]["return_mean"] for n in names], yerr=[rows[n]["return_std"] for n in names], capsize=4)
+    for i, n in enumerate(names):
+        left.plot([i] * len(rows[n]["returns"]), rows[n]["returns"], "k.", alpha=0.6)
+    left.set_xticks(x, names)
+    left.set_ylabel("episode return")
+    left.set_title(f"{result['env_id']} on {result['scenario'] or 'nominal'}")
+    left.grid(alpha=0.3, axis="y")
+    for n in names:
+        right.plot(rows[n]["error_trace"], label=n, lw=1)
+    right.set_yscale("log")
+    right.set_xlabel("step (first episode)")
+    right.set_ylabel("tracking error (normalised RMS)")
+    right.grid(alpha=0.3)
+    right.legend()
+    fig.tight_layout()
+    return save_figure(fig, path)

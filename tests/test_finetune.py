@@ -1,0 +1,47 @@
+"""dimctrl finetune: end to end on a tiny budget, and its errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from dimctrl.finetune import FinetuneConfig, plot, run
+
+
+def test_every_controller_runs_and_is_recorded(ip_artifact, tmp_path):
+    cfg = FinetuneConfig(policy=str(ip_artifact), scenario="ip-weak-actuator", episodes=2, max_steps=30)
+    result = run(cfg)
+    assert result["env_id"] == "InvertedPendulum-v5" and list(result["controllers"]) == ["none", "gain", "lqr", "mpc"]
+    for name, row in result["controllers"].items():
+        assert row["steps"] == [30, 30] and len(row["returns"]) == 2 and row["latency_us_median"] > 0
+        assert len(row["error_trace"]) == 30 and np.isfinite(row["tracking_rms"])
+        assert (row["identified_gain"] is None) == (name == "none")
+    assert abs(result["controllers"]["lqr"]["identified_gain"][0] - 0.3) < 0.05
+    assert plot(result, tmp_path / "f.png").stat().st_size > 0
+
+
+def test_bad_settings_are_refused():
+    with pytest.raises(ValueError, match="controllers"):
+        FinetuneConfig(controllers=("pid",))
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "dimctrl.cli", *args], capture_output=True, text=True, timeout=300)
+
+
+def test_cli_end_to_end_and_clear_errors(ip_artifact, tmp_path):
+    out = tmp_path / "ft.json"
+    r = _cli("finetune", "--policy", str(ip_artifact), "--scenario", "ip-weak-actuator", "--controller", "none,lqr",
+             "--episodes", "1", "--max-steps", "20", "--json", str(out))  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert set(json.loads(out.read_text())["controllers"]) == {"none", "lqr"} and (tmp_path / "ft.png").exists()
+    r = _cli("finetune", "--policy", str(tmp_path / "nothing-here"), "--episodes", "1")
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "nothing-here" in r.stderr
+    r = _cli("finetune", "--policy", str(ip_artifact), "--scenario", "no-such-scenario")
+    assert r.returncode == 2 and "unknown scenario 'no-such-scenario'" in r.stderr
+    r = _cli("finetune", "--policy", str(ip_artifact), "--controller", "pid")
+    assert r.returncode == 2 and "controllers must be among" in r.stderr
