@@ -229,6 +229,37 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from dimctrl import atomic, evaluate, finetune
+
+    try:
+        base = finetune.FinetuneConfig(
+            policy=args.policy,
+            controllers=tuple(c.strip() for c in args.controllers.split(",") if c.strip()),
+            episodes=args.episodes,
+            max_steps=args.max_steps,
+            seed=args.seed,
+            model=args.model,
+            twin=args.twin,
+        )
+    except ValueError as exc:
+        raise DimctrlError(str(exc)) from exc
+    cfg = evaluate.EvaluateConfig(base=base, scenarios=args.scenarios)
+    with Console(stderr=True).status("evaluate") as status:
+        result = evaluate.run(cfg, progress=lambda m: status.update(f"evaluate: {m}"))
+    _write_json(args.json, result)
+    plot_path = Path(_plot_path(args, "evaluate.png"))
+    evaluate.plot(result, plot_path)
+    table = evaluate.markdown(result)
+    if args.markdown:
+        atomic.write_text(args.markdown, table)
+    print(table)
+    print(f"plot: {plot_path}")
+    return 0
+
+
 def cmd_scenarios(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.markup import escape
@@ -537,6 +568,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="PNG", help="write the plot here (default: beside --json, or finetune.png)")
     p.add_argument("--json", metavar="PATH", help="write the result as JSON")
     p.set_defaults(func=cmd_finetune)
+
+    p = sub.add_parser("evaluate", help="the scenario x controller matrix with recovery ratios")
+    p.add_argument("--policy", default=str(DEFAULT_POLICY), help="policy artifact or run folder (with a model)")
+    p.add_argument("--model", default=None, help="take the dynamics model from this artifact instead")
+    p.add_argument("--scenarios", default="*", help="comma-separated globs over the env's scenario names")
+    p.add_argument("--controllers", default="none,gain,lqr,mpc", help="comma-separated: none, gain, lqr, mpc")
+    p.add_argument("--episodes", type=int, default=5)
+    p.add_argument("--max-steps", type=int, default=1000, help="step limit per episode")
+    p.add_argument("--seed", type=int, default=0, help="episode i starts from seed + i")
+    p.add_argument("--twin", default="model", choices=["model", "simulator"], help="what gives the reference")
+    p.add_argument("--plot", metavar="PNG", help="write the heatmap here (default: beside --json, or evaluate.png)")
+    p.add_argument("--markdown", metavar="PATH", help="write the markdown table here")
+    p.add_argument("--json", metavar="PATH", help="write the result as JSON")
+    p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("scenarios", help="list or show perturbation scenarios")
     ssub = p.add_subparsers(dest="action", required=True)

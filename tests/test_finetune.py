@@ -45,3 +45,28 @@ def test_cli_end_to_end_and_clear_errors(ip_artifact, tmp_path):
     assert r.returncode == 2 and "unknown scenario 'no-such-scenario'" in r.stderr
     r = _cli("finetune", "--policy", str(ip_artifact), "--controller", "pid")
     assert r.returncode == 2 and "controllers must be among" in r.stderr
+
+
+def test_evaluate_matrix_recovery_markdown_and_heatmap(ip_artifact, tmp_path):
+    from dimctrl.evaluate import EvaluateConfig, markdown, recovery
+    from dimctrl.evaluate import plot as heatmap
+    from dimctrl.evaluate import run as evaluate
+
+    assert recovery(80.0, 60.0, 100.0, 0.05) == pytest.approx(0.5)
+    assert recovery(50.0, 60.0, 100.0, 0.05) == pytest.approx(-0.25)
+    assert recovery(99.0, 98.0, 100.0, 0.05) is None  # costs 2%: nothing to recover
+    base = FinetuneConfig(policy=str(ip_artifact), controllers=("lqr",), episodes=1, max_steps=15)
+    result = evaluate(EvaluateConfig(base=base, scenarios="ip-weak*,ip-strong*"))
+    assert list(result["scenarios"]) == ["ip-strong-actuator", "ip-weak-actuator"]
+    assert result["controllers"] == ["none", "lqr"] and result["nominal_return"] == 15.0
+    table = markdown(result)
+    assert "| ip-weak-actuator | 15.0 | 15.0 |" in table  # 15 steps survived: no loss, no ratio
+    assert heatmap(result, tmp_path / "h.png").stat().st_size > 0
+
+
+def test_evaluate_unknown_glob_lists_the_scenarios(ip_artifact):
+    from dimctrl.errors import DimctrlError
+    from dimctrl.evaluate import matching_scenarios
+
+    with pytest.raises(DimctrlError, match=r"no scenario for InvertedPendulum-v5 matches 'zzz'.*ip-damped"):
+        matching_scenarios("InvertedPendulum-v5", "zzz")

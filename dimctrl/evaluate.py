@@ -1,0 +1,136 @@
+r"""The scenario x controller matrix: ``dimctrl evaluate``.
+
+For one policy, every matching scenario is run with every controller setting
+(:mod:`dimctrl.finetune`), plus the pretrained policy on the nominal robot as the
+reference. Each cell reports the mean return and the recovery ratio
+
+.. math::
+
+    \text{recovery} = \frac{R_\text{controller} - R_\text{pretrained}}{R_\text{nominal} - R_\text{pretrained}},
+
+1 when the controller recovers the nominal return, 0 when it adds nothing, negative when it
+makes things worse. Where a scenario costs the pretrained policy less than
+``min_loss`` of its nominal return the ratio is not defined (reported as None): there is
+nothing to recover.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dimctrl.errors import DimctrlError
+from dimctrl.finetune import FinetuneConfig, ctrl_env_id
+from dimctrl.finetune import run as run_finetune
+
+
+@dataclass(frozen=True)
+class EvaluateConfig:
+    """What ``dimctrl evaluate`` runs."""
+
+    base: FinetuneConfig = field(default_factory=FinetuneConfig)
+    """Policy, controllers, episodes, seeds (its scenario is replaced per row)."""
+    scenarios: str = "*"
+    """Glob over the names of the scenarios written for the policy's environment."""
+    min_loss: float = 0.05
+    """Smallest loss of return (share of nominal) for which a recovery ratio is reported."""
+
+
+def matching_scenarios(env_id: str, pattern: str) -> list[str]:
+    """Names of the scenarios for ``env_id`` matching ``pattern`` (comma-separated globs)."""
+    from dimctrl.scenarios import list_scenarios
+
+    names = sorted(s.name for s in list_scenarios(env=env_id))
+    globs = [p.strip() for p in pattern.split(",") if p.strip()]
+    chosen = [n for n in names if any(fnmatch.fnmatch(n, g) for g in globs)]
+    if not chosen:
+        raise DimctrlError(f"no scenario for {env_id} matches {pattern!r}; there are: {', '.join(names)}")
+    return chosen
+
+
+def recovery(ret: float, pretrained: float, nominal: float, min_loss: float) -> float | None:
+    """The recovery ratio, or None where the scenario costs less than ``min_loss`` of nominal."""
+    loss = nominal - pretrained
+    if loss <= min_loss * max(abs(nominal), 1e-9):
+        return None
+    return (ret - pretrained) / loss
+
+
+def run(cfg: EvaluateConfig, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """The whole matrix; returns the JSON-ready result."""
+    say = progress or (lambda _msg: None)
+    env_id = ctrl_env_id(cfg.base)
+    scenarios = matching_scenarios(env_id, cfg.scenarios)
+    controllers = tuple(dict.fromkeys(("none", *cfg.base.controllers)))
+    say("nominal")
+    nominal = run_finetune(replace(cfg.base, scenario=None, controllers=("none",)))["controllers"]["none"]
+    rows: dict[str, Any] = {}
+    for name in scenarios:
+
+        def tell(message: str, scenario: str = name) -> None:
+            say(f"{scenario}: {message}")
+
+        result = run_finetune(replace(cfg.base, scenario=name, controllers=controllers), progress=tell)
+        cells = result["controllers"]
+        pretrained = cells["none"]["return_mean"]
+        for cell in cells.values():
+            cell.pop("error_trace", None)
+            cell["recovery"] = recovery(cell["return_mean"], pretrained, nominal["return_mean"], cfg.min_loss)
+        rows[name] = cells
+    return {
+        "env_id": env_id,
+        "policy": cfg.base.policy,
+        "model": cfg.base.model,
+        "episodes": cfg.base.episodes,
+        "seed": cfg.base.seed,
+        "controllers": list(controllers),
+        "nominal_return": nominal["return_mean"],
+        "nominal_return_std": nominal["return_std"],
+        "scenarios": rows,
+    }
+
+
+def markdown(result: dict[str, Any]) -> str:
+    """The matrix as a markdown table: mean return (recovery ratio) per cell."""
+    controllers = result["controllers"]
+    lines = [
+        f"{result['env_id']}, nominal return {result['nominal_return']:.1f} ± {result['nominal_return_std']:.1f} "
+        f"(pretrained, {result['episodes']} episodes); cells: mean return (recovery ratio)",
+        "",
+        "| scenario | " + " | ".join(controllers) + " |",
+        "|---|" + "---|" * len(controllers),
+    ]
+    for name, cells in result["scenarios"].items():
+        out = []
+        for c in controllers:
+            r = cells[c]["recovery"]
+            out.append(f"{cells[c]['return_mean']:.1f}" + ("" if c == "none" or r is None else f" ({r:+.2f})"))
+        lines.append(f"| {name} | " + " | ".join(out) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(result: dict[str, Any], path: Path) -> Path:
+    """Heatmap of the return relative to nominal, per scenario and controller, annotated."""
+    from dimctrl.plotting import pyplot, save_figure
+
+    controllers, names = result["controllers"], list(result["scenarios"])
+    nominal = result["nominal_return"]
+    values = np.array([[result["scenarios"][s][c]["return_mean"] / nominal for c in controllers] for s in names])
+    fig, ax = pyplot().subplots(figsize=(1.6 * len(controllers) + 3, 0.45 * len(names) + 1.8), dpi=120)
+    image = ax.imshow(values, cmap="RdYlGn", vmin=0.0, vmax=1.0, aspect="auto")
+    ax.set_xticks(range(len(controllers)), controllers)
+    ax.set_yticks(range(len(names)), names)
+    for i, s in enumerate(names):
+        for j, c in enumerate(controllers):
+            r = result["scenarios"][s][c]["recovery"]
+            text = f"{values[i, j]:.2f}" + ("" if c == "none" or r is None else f"\n({r:+.2f})")
+            ax.text(j, i, text, ha="center", va="center", fontsize=7)
+    ax.set_title(f"{result['env_id']}: return / nominal (recovery ratio)")
+    fig.colorbar(image, ax=ax, fraction=0.046)
+    fig.tight_layout()
+    return save_figure(fig, path)
