@@ -96,6 +96,28 @@ def test_observation_noise_changes_observations_not_state(write_toml):
     assert 0.01 < np.abs(obs - true).max() < 1.0
 
 
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)
+def test_every_shipped_scenario_measurably_changes_what_the_robot_does(path):
+    """Same start, same actions: the perturbed robot's observations leave the nominal ones."""
+    scenario = load_scenario(path)
+    runs = []
+    for spec in (scenario, None):
+        env = make_env(scenario.env, scenario=spec, seed=0)
+        obs, _ = env.reset(seed=0)
+        low, high = env.action_space.low, env.action_space.high
+        actions = np.random.default_rng(1).uniform(low, high, size=(20, len(low)))
+        trace = [obs]
+        for a in actions:
+            obs, _, terminated, truncated, _ = env.step(a.astype(np.float32))
+            trace.append(obs)
+            if terminated or truncated:
+                break
+        runs.append(np.array(trace))
+        env.close()
+    steps = min(len(runs[0]), len(runs[1]))
+    assert np.abs(runs[0][:steps] - runs[1][:steps]).max() > 1e-3, f"{path.name} changes nothing measurable"
+
+
 def test_the_scenario_measurably_changes_the_dynamics():
     """Same state, same action: the heavy pole moves differently from the nominal one."""
 
