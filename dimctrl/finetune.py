@@ -13,6 +13,8 @@ Controller settings:
 ``gain``   the pretrained action corrected by the identified input gain, no error feedback
 ``lqr``    gain correction plus the LQR residual
 ``mpc``    gain correction plus the OSQP MPC residual
+``mfac``   the classical anchor: a model-free adaptive (MFAC) incremental residual,
+           pseudo-Jacobian by normalised LMS (:mod:`dimctrl.controllers.mfac`)
 =========  ===============================================================================
 """
 
@@ -30,7 +32,7 @@ from dimctrl.controllers.identification import IdentificationConfig
 from dimctrl.controllers.residual import ResidualConfig, ResidualController
 from dimctrl.envs import make_env
 
-CONTROLLERS = ("none", "gain", "lqr", "mpc")
+CONTROLLERS = ("none", "gain", "lqr", "mpc", "mfac")
 POLICY_DIR = Path(__file__).resolve().parent.parent / "policies"
 DEFAULT_POLICY = POLICY_DIR / "dim-sac-InvertedDoublePendulum-v5"
 DEFAULT_SCENARIO = "idp-weak-actuator"
@@ -87,33 +89,54 @@ class Episode:
     gain: list[float] | None
 
 
-def run_episode(cfg: FinetuneConfig, name: str, index: int) -> Episode:
-    """One episode of controller setting ``name`` with seed ``cfg.seed + index``."""
-    seed = cfg.seed + index
+def make_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[], tuple[float, bool, Any]]]:
+    """The controller for a setting's name, and a reader of (error_rms, saturated, gain) after a step."""
+    if name == "mfac":
+        from dimctrl.artifacts import load_model, load_policy
+        from dimctrl.controllers.frozen import FrozenPolicy
+        from dimctrl.controllers.mfac import MFACController
+        from dimctrl.controllers.twin import ModelTwin, SimulatorTwin
+
+        policy = load_policy(cfg.policy)
+        model_twin = ModelTwin(load_model(cfg.model or cfg.policy, policy.env_id))
+        twin = model_twin if cfg.twin == "model" else SimulatorTwin(policy.env_id, scale=model_twin.scale())
+        spec = policy.action_spec
+        mfac = MFACController(FrozenPolicy(policy), twin, spec.low, spec.high)
+        return mfac, lambda: (mfac.diagnostics["error_rms"], mfac.diagnostics["saturated"], None)
     ctrl = ResidualController.from_artifact(
         cfg.policy, twin=cfg.twin, config=controller_config(name, cfg.residual), model_path=cfg.model
     )
+
+    def read() -> tuple[float, bool, Any]:
+        d = ctrl.diagnostics
+        assert d is not None
+        return d.error_rms, d.saturated, None if d.gain is None else [float(g) for g in d.gain]
+
+    return ctrl, read
+
+
+def run_episode(cfg: FinetuneConfig, name: str, index: int) -> Episode:
+    """One episode of controller setting ``name`` with seed ``cfg.seed + index``."""
+    seed = cfg.seed + index
+    ctrl, read = make_controller(cfg, name)
     env = make_env(ctrl_env_id(cfg), scenario=cfg.scenario, seed=seed)
     try:
         obs, _ = env.reset(seed=seed)
         ctrl.reset(obs)
-        total, latency, errors, saturated, steps = 0.0, [], [], 0, 0
+        total, latency, errors, saturated, steps, gain = 0.0, [], [], 0, 0, None
         for steps in range(1, cfg.max_steps + 1):  # noqa: B007 (steps is used after the loop)
             start = time.perf_counter()
             action = ctrl.compute(obs)
             latency.append((time.perf_counter() - start) * 1e6)
-            d = ctrl.diagnostics
-            assert d is not None
-            errors.append(d.error_rms)
-            saturated += int(d.saturated)
+            error, clipped, gain = read()
+            errors.append(error)
+            saturated += int(clipped)
             obs, reward, terminated, truncated, _ = env.step(action)
             total += float(reward)
             if terminated or truncated:
                 break
     finally:
         env.close()
-    d = ctrl.diagnostics
-    gain = None if d is None or d.gain is None else [float(g) for g in d.gain]
     rms = float(np.sqrt(np.mean(np.square(errors[1:])))) if len(errors) > 1 else 0.0
     return Episode(total, steps, rms, saturated / max(steps, 1), latency, errors, gain)
 

@@ -16,6 +16,9 @@ def test_every_controller_runs_and_is_recorded(ip_artifact, tmp_path):
     cfg = FinetuneConfig(policy=str(ip_artifact), scenario="ip-weak-actuator", episodes=2, max_steps=30)
     result = run(cfg)
     assert result["env_id"] == "InvertedPendulum-v5" and list(result["controllers"]) == ["none", "gain", "lqr", "mpc"]
+    mfac = run(FinetuneConfig(policy=str(ip_artifact), scenario="ip-weak-actuator", controllers=("mfac",),
+                              episodes=1, max_steps=30))["controllers"]["mfac"]  # fmt: skip
+    assert mfac["steps"] == [30] and mfac["identified_gain"] is None
     for name, row in result["controllers"].items():
         assert row["steps"] == [30, 30] and len(row["returns"]) == 2 and row["latency_us_median"] > 0
         assert len(row["error_trace"]) == 30 and np.isfinite(row["tracking_rms"])
