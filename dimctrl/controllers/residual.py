@@ -100,8 +100,13 @@ class ResidualConfig:
     """Bound of each residual increment, as a fraction of the actuator range."""
     resync_every: int = 1
     """Re-synchronise the twin to the measured state every N steps (1: one-step reference)."""
-    disturbance: bool = True
-    """Use the one-step-lookback disturbance estimate d."""
+    disturbance: bool = False
+    """Use the one-step-lookback disturbance estimate d on top of the identified drift offset.
+    Off by default: on perturbed InvertedDoublePendulum it chased model error and sensor noise
+    (weak motor 0.5x: return 6273 with it, 9360 without; sensor noise 0.05: 633 vs 3398)."""
+    disturbance_filter: float = 1.0
+    """Weight of the newest lookback mismatch in d (1: the last step's alone; smaller: an
+    exponential average, which does not chase measurement noise and model error)."""
     compensate: bool = True
     """Correct the intended action for the identified input gain (feedforward)."""
     gain_update: str = "riccati"
@@ -126,6 +131,8 @@ class ResidualConfig:
             raise ValueError("config field 'du_max' must be in (0, 1]")
         if self.resync_every < 1:
             raise ValueError("config field 'resync_every' must be >= 1")
+        if not 0 < self.disturbance_filter <= 1:
+            raise ValueError("config field 'disturbance_filter' must be in (0, 1]")
         if self.input_weight <= 0 or self.residual_weight <= 0:
             raise ValueError("input_weight and residual_weight must be positive (R and the residual weight are PD)")
 
@@ -428,8 +435,8 @@ class ResidualController:
         e_pred_full = None
         if self._e_model is not None:
             e_pred_full = self._e_model + self._d
-            if cfg.disturbance:
-                self._d = e - self._e_model
+            if cfg.disturbance:  # lookback, exponentially filtered (filter 1: the raw last-step mismatch)
+                self._d = self._d + cfg.disturbance_filter * (e - self._e_model - self._d)
         err_rms = math.sqrt(_mean_square(e, self._inv_scale))
         model_err = naive_err = None
         if e_pred_full is not None and self._e_prev is not None:

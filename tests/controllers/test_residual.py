@@ -52,7 +52,8 @@ def test_gain_is_identified_and_the_loop_then_matches_the_nominal_one(gain, mode
 
 
 @pytest.mark.parametrize(("mode", "error_model"), SETTINGS)
-def test_error_feedback_rejects_a_drift_the_gain_cannot_explain(mode, error_model):
+@pytest.mark.parametrize("disturbance", [False, True])
+def test_error_feedback_rejects_a_drift_the_gain_cannot_explain(mode, error_model, disturbance):
     plant = make_plant((0.5, 0.5), drift=0.01)
     ideal = nominal(plant, START, 600)
 
@@ -60,7 +61,7 @@ def test_error_feedback_rejects_a_drift_the_gain_cannot_explain(mode, error_mode
         states, _ = run(plant, controller(plant, config), 600)
         return np.abs(states[-200:, :4] - ideal[-200:, :4]).mean()
 
-    with_residual = deviation(ResidualConfig(mode=mode, error_model=error_model))
+    with_residual = deviation(ResidualConfig(mode=mode, error_model=error_model, disturbance=disturbance))
     gain_only = deviation(ResidualConfig(mode="none"))
     assert with_residual < gain_only / 5
 
