@@ -111,6 +111,16 @@ def markdown(result: dict[str, Any]) -> str:
             r = cells[c]["recovery"]
             out.append(f"{cells[c]['return_mean']:.1f}" + ("" if c == "none" or r is None else f" ({r:+.2f})"))
         lines.append(f"| {name} | " + " | ".join(out) + " |")
+    lines += [
+        "",
+        "Tracking error (RMS of the error against the twin's nominal response, normalised by the typical "
+        "one-step change; the measure to read where the return saturates):",
+        "",
+        "| scenario | " + " | ".join(controllers) + " |",
+        "|---|" + "---|" * len(controllers),
+    ]
+    for name, cells in result["scenarios"].items():
+        lines.append(f"| {name} | " + " | ".join(f"{cells[c]['tracking_rms']:.3f}" for c in controllers) + " |")
     return "\n".join(lines) + "\n"
 
 
