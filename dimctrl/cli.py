@@ -192,15 +192,16 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     from dimctrl.controllers.mpc import MPCConfig
     from dimctrl.controllers.residual import ResidualConfig
 
+    policy, model = args.policy or str(finetune.DEFAULT_POLICY), args.model
     try:
         cfg = finetune.FinetuneConfig(
-            policy=args.policy,
+            policy=policy,
             scenario=None if args.scenario == "nominal" else args.scenario,
             controllers=tuple(c.strip() for c in args.controller.split(",") if c.strip()),
             episodes=args.episodes,
             max_steps=args.max_steps,
             seed=args.seed,
-            model=args.model,
+            model=model,
             twin=args.twin,
             residual=ResidualConfig(mpc=MPCConfig(horizon=args.horizon)),
         )
@@ -234,14 +235,15 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     from dimctrl import atomic, evaluate, finetune
 
+    policy, model = args.policy or str(finetune.DEFAULT_POLICY), args.model
     try:
         base = finetune.FinetuneConfig(
-            policy=args.policy,
+            policy=policy,
             controllers=tuple(c.strip() for c in args.controllers.split(",") if c.strip()),
             episodes=args.episodes,
             max_steps=args.max_steps,
             seed=args.seed,
-            model=args.model,
+            model=model,
             twin=args.twin,
         )
     except ValueError as exc:
@@ -355,7 +357,7 @@ def cmd_fit_model(args: argparse.Namespace) -> int:
     train, test = data.split_episodes(0.2, np.random.default_rng(args.seed))
     report = fit_model(model, train, fit, seed=args.seed)
     scores = score(model.eval().predict, train, test, horizon=10)
-    training = {"data": str(args.data), "fit": report.to_dict(), "fit_config": to_dict(fit), "test": scores}
+    training = {"data": Path(args.data).name, "fit": report.to_dict(), "fit_config": to_dict(fit), "test": scores}
     save_model(args.out, model, env_id, training)
     summary = {"env": env_id, "model": type(model).__name__, "out": args.out, **report.to_dict(), **scores}
     _write_json(args.json, summary)
@@ -548,19 +550,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_pretrain)
 
-    from dimctrl.finetune import DEFAULT_POLICY, DEFAULT_SCENARIO
+    from dimctrl.finetune import DEFAULT_SCENARIO
 
     p = sub.add_parser(
         "finetune",
         help="run a pretrained policy on a perturbed robot with and without the residual controller",
-        description="Without arguments: the shipped DIM-SAC InvertedDoublePendulum policy on its weakened "
-        "cart motor, pretrained alone vs. gain identification vs. LQR vs. MPC residual.",
+        description="Without arguments: the shipped InvertedDoublePendulum policy and model on the weakened "
+        "cart motor: pretrained alone vs. gain identification vs. LQR vs. MPC residual.",
     )
-    p.add_argument("--policy", default=str(DEFAULT_POLICY), help="policy artifact or run folder (with a model)")
+    p.add_argument("--policy", default=None, help="policy artifact or run folder (default: the shipped IDP one)")
     p.add_argument("--model", default=None, help="take the dynamics model from this artifact instead")
     p.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario name or TOML path; 'nominal' for none")
-    p.add_argument("--controller", default="none,gain,lqr,mpc", help="comma-separated: none, gain, lqr, mpc")
-    p.add_argument("--episodes", type=int, default=5)
+    p.add_argument("--controller", default="none,gain,lqr,mpc,mfac", help="comma-separated: none, gain, lqr, mpc, mfac")
+    p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--max-steps", type=int, default=1000, help="step limit per episode")
     p.add_argument("--seed", type=int, default=0, help="episode i starts from seed + i")
     p.add_argument("--twin", default="model", choices=["model", "simulator"], help="what gives the reference")
@@ -570,10 +572,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_finetune)
 
     p = sub.add_parser("evaluate", help="the scenario x controller matrix with recovery ratios")
-    p.add_argument("--policy", default=str(DEFAULT_POLICY), help="policy artifact or run folder (with a model)")
+    p.add_argument("--policy", default=None, help="policy artifact or run folder (default: the shipped IDP one)")
     p.add_argument("--model", default=None, help="take the dynamics model from this artifact instead")
     p.add_argument("--scenarios", default="*", help="comma-separated globs over the env's scenario names")
-    p.add_argument("--controllers", default="none,gain,lqr,mpc", help="comma-separated: none, gain, lqr, mpc")
+    p.add_argument("--controllers", default="none,gain,lqr,mpc,mfac", help="comma-separated settings (see finetune)")
     p.add_argument("--episodes", type=int, default=5)
     p.add_argument("--max-steps", type=int, default=1000, help="step limit per episode")
     p.add_argument("--seed", type=int, default=0, help="episode i starts from seed + i")

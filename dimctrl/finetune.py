@@ -34,7 +34,10 @@ from dimctrl.envs import make_env
 
 CONTROLLERS = ("none", "gain", "lqr", "mpc", "mfac")
 POLICY_DIR = Path(__file__).resolve().parent.parent / "policies"
-DEFAULT_POLICY = POLICY_DIR / "dim-sac-InvertedDoublePendulum-v5"
+# The embedded default: a SAC InvertedDoublePendulum policy (return 9360) with an affine model
+# fitted offline on its noisy data, on the weakened cart motor (where it falls on its own).
+DEFAULT_POLICY = POLICY_DIR / "sac-InvertedDoublePendulum-v5"
+DEFAULT_MODEL = POLICY_DIR / "model-InvertedDoublePendulum-v5"
 DEFAULT_SCENARIO = "idp-weak-actuator"
 
 
@@ -46,14 +49,15 @@ class FinetuneConfig:
     """Policy artifact (with a dynamics model, or see model)."""
     scenario: str | None = DEFAULT_SCENARIO
     """Scenario name or TOML path (None: the nominal robot)."""
-    controllers: tuple[str, ...] = ("none", "gain", "lqr", "mpc")
-    episodes: int = 5
+    controllers: tuple[str, ...] = ("none", "gain", "lqr", "mpc", "mfac")
+    episodes: int = 10
     max_steps: int = 1000
     """Step limit per episode (the environment's own limit applies too)."""
     seed: int = 0
     """Episode i is reset with seed + i (the same starts for every controller)."""
     model: str | None = None
-    """Take the dynamics model from this artifact instead of the policy's."""
+    """Take the dynamics model from this artifact instead of the policy's (None: the policy's own;
+    for the default policy, the shipped model fitted for it)."""
     twin: str = "model"
     residual: ResidualConfig = field(default_factory=ResidualConfig)
     """Settings of the residual controller (its mode is set per controller)."""
@@ -89,6 +93,13 @@ class Episode:
     gain: list[float] | None
 
 
+def model_path(cfg: FinetuneConfig) -> str | None:
+    """Where the dynamics model comes from (the default policy ships without one inside it)."""
+    if cfg.model is None and Path(cfg.policy).resolve() == DEFAULT_POLICY.resolve():
+        return str(DEFAULT_MODEL)
+    return cfg.model
+
+
 def make_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[], tuple[float, bool, Any]]]:
     """The controller for a setting's name, and a reader of (error_rms, saturated, gain) after a step."""
     if name == "mfac":
@@ -98,13 +109,13 @@ def make_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[], t
         from dimctrl.controllers.twin import ModelTwin, SimulatorTwin
 
         policy = load_policy(cfg.policy)
-        model_twin = ModelTwin(load_model(cfg.model or cfg.policy, policy.env_id))
+        model_twin = ModelTwin(load_model(model_path(cfg) or cfg.policy, policy.env_id))
         twin = model_twin if cfg.twin == "model" else SimulatorTwin(policy.env_id, scale=model_twin.scale())
         spec = policy.action_spec
         mfac = MFACController(FrozenPolicy(policy), twin, spec.low, spec.high)
         return mfac, lambda: (mfac.diagnostics["error_rms"], mfac.diagnostics["saturated"], None)
     ctrl = ResidualController.from_artifact(
-        cfg.policy, twin=cfg.twin, config=controller_config(name, cfg.residual), model_path=cfg.model
+        cfg.policy, twin=cfg.twin, config=controller_config(name, cfg.residual), model_path=model_path(cfg)
     )
 
     def read() -> tuple[float, bool, Any]:
@@ -175,7 +186,7 @@ def run(cfg: FinetuneConfig, progress: Callable[[str], None] | None = None) -> d
     return {
         "env_id": env_id,
         "policy": cfg.policy,
-        "model": cfg.model,
+        "model": model_path(cfg),
         "scenario": cfg.scenario,
         "twin": cfg.twin,
         "episodes": cfg.episodes,

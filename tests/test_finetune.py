@@ -13,7 +13,8 @@ from dimctrl.finetune import FinetuneConfig, plot, run
 
 
 def test_every_controller_runs_and_is_recorded(ip_artifact, tmp_path):
-    cfg = FinetuneConfig(policy=str(ip_artifact), scenario="ip-weak-actuator", episodes=2, max_steps=30)
+    four = ("none", "gain", "lqr", "mpc")
+    cfg = FinetuneConfig(str(ip_artifact), "ip-weak-actuator", controllers=four, episodes=2, max_steps=30)
     result = run(cfg)
     assert result["env_id"] == "InvertedPendulum-v5" and list(result["controllers"]) == ["none", "gain", "lqr", "mpc"]
     mfac = run(FinetuneConfig(policy=str(ip_artifact), scenario="ip-weak-actuator", controllers=("mfac",),
@@ -73,3 +74,13 @@ def test_evaluate_unknown_glob_lists_the_scenarios(ip_artifact):
 
     with pytest.raises(DimctrlError, match=r"no scenario for InvertedPendulum-v5 matches 'zzz'.*ip-damped"):
         matching_scenarios("InvertedPendulum-v5", "zzz")
+
+
+def test_default_run_uses_the_shipped_policy_and_model():
+    from dimctrl.finetune import DEFAULT_MODEL, DEFAULT_POLICY, model_path
+
+    cfg = FinetuneConfig(controllers=("none", "gain"), episodes=1, max_steps=25)
+    assert model_path(cfg) == str(DEFAULT_MODEL) and DEFAULT_POLICY.exists()
+    result = run(cfg)
+    assert result["env_id"] == "InvertedDoublePendulum-v5" and result["scenario"] == "idp-weak-actuator"
+    assert abs(result["controllers"]["gain"]["identified_gain"][0] - 0.3) < 0.1
