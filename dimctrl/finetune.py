@@ -164,6 +164,7 @@ def run(cfg: FinetuneConfig, progress: Callable[[str], None] | None = None) -> d
     say = progress or (lambda _msg: None)
     env_id = ctrl_env_id(cfg)
     rows: dict[str, Any] = {}
+    traces: dict[str, list[list[float]]] = {}
     for name in cfg.controllers:
         episodes = []
         for i in range(cfg.episodes):
@@ -171,6 +172,7 @@ def run(cfg: FinetuneConfig, progress: Callable[[str], None] | None = None) -> d
             episodes.append(run_episode(cfg, name, i))
         returns = np.array([e.ret for e in episodes])
         latency = np.concatenate([e.latency_us for e in episodes])
+        traces[name] = [e.errors for e in episodes]
         rows[name] = {
             "return_mean": float(returns.mean()),
             "return_std": float(returns.std()),
@@ -181,8 +183,11 @@ def run(cfg: FinetuneConfig, progress: Callable[[str], None] | None = None) -> d
             "latency_us_median": float(np.median(latency)),
             "latency_us_p99": float(np.percentile(latency, 99)),
             "identified_gain": episodes[-1].gain,
-            "error_trace": [float(x) for x in episodes[0].errors],
         }
+    # The error over time is shown for the episode some controller kept going longest.
+    shown = int(np.argmax([max(rows[n]["steps"][i] for n in rows) for i in range(cfg.episodes)]))
+    for name in rows:
+        rows[name]["error_trace"] = [float(x) for x in traces[name][shown]]
     return {
         "env_id": env_id,
         "policy": cfg.policy,
@@ -191,6 +196,7 @@ def run(cfg: FinetuneConfig, progress: Callable[[str], None] | None = None) -> d
         "twin": cfg.twin,
         "episodes": cfg.episodes,
         "seed": cfg.seed,
+        "trace_episode": shown,
         "controllers": rows,
     }
 
@@ -203,9 +209,10 @@ def plot(result: dict[str, Any], path: Path) -> Path:
     names = list(rows)
     fig, (left, right) = pyplot().subplots(1, 2, figsize=(11, 4), dpi=120)
     x = np.arange(len(names))
-    left.bar(x, [rows[n]["return_mean"] for n in names], yerr=[rows[n]["return_std"] for n in names], capsize=4)
+    left.bar(x, [rows[n]["return_mean"] for n in names], alpha=0.8, label="mean")
     for i, n in enumerate(names):
-        left.plot([i] * len(rows[n]["returns"]), rows[n]["returns"], "k.", alpha=0.6)
+        left.plot([i] * len(rows[n]["returns"]), rows[n]["returns"], "k.", alpha=0.6, label="episodes" if i == 0 else None)
+    left.legend(loc="upper right")
     left.set_xticks(x, names)
     left.set_ylabel("episode return")
     left.set_title(f"{result['env_id']} on {result['scenario'] or 'nominal'}")
@@ -213,7 +220,7 @@ def plot(result: dict[str, Any], path: Path) -> Path:
     for n in names:
         right.plot(rows[n]["error_trace"], label=n, lw=1)
     right.set_yscale("log")
-    right.set_xlabel("step (first episode)")
+    right.set_xlabel(f"step (episode seed {result['seed'] + result.get('trace_episode', 0)})")
     right.set_ylabel("tracking error (normalised RMS)")
     right.grid(alpha=0.3)
     right.legend()
