@@ -211,7 +211,8 @@ def plot(result: dict[str, Any], path: Path) -> Path:
     x = np.arange(len(names))
     left.bar(x, [rows[n]["return_mean"] for n in names], alpha=0.8, label="mean")
     for i, n in enumerate(names):
-        left.plot([i] * len(rows[n]["returns"]), rows[n]["returns"], "k.", alpha=0.6, label="episodes" if i == 0 else None)
+        label = "episodes" if i == 0 else None
+        left.plot([i] * len(rows[n]["returns"]), rows[n]["returns"], "k.", alpha=0.6, label=label)
     left.legend(loc="upper right")
     left.set_xticks(x, names)
     left.set_ylabel("episode return")
