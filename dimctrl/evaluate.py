@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from dimctrl.errors import DimctrlError
-from dimctrl.finetune import FinetuneConfig, ctrl_env_id, model_path
+from dimctrl.finetune import FinetuneConfig, ctrl_env_id, model_path, shown_path
 from dimctrl.finetune import run as run_finetune
 
 
@@ -84,8 +84,8 @@ def run(cfg: EvaluateConfig, progress: Callable[[str], None] | None = None) -> d
         rows[name] = cells
     return {
         "env_id": env_id,
-        "policy": cfg.base.policy,
-        "model": model_path(cfg.base),
+        "policy": shown_path(cfg.base.policy),
+        "model": shown_path(model_path(cfg.base)),
         "episodes": cfg.base.episodes,
         "seed": cfg.base.seed,
         "controllers": list(controllers),

@@ -93,6 +93,16 @@ class Episode:
     gain: list[float] | None
 
 
+def shown_path(path: str | None) -> str | None:
+    """A path for results: relative to the package's checkout when inside it (no machine paths)."""
+    if path is None:
+        return None
+    try:
+        return str(Path(path).resolve().relative_to(POLICY_DIR.parent.resolve()))
+    except ValueError:
+        return str(path)
+
+
 def model_path(cfg: FinetuneConfig) -> str | None:
     """Where the dynamics model comes from (the default policy ships without one inside it)."""
     if cfg.model is None and Path(cfg.policy).resolve() == DEFAULT_POLICY.resolve():
@@ -190,8 +200,8 @@ def run(cfg: FinetuneConfig, progress: Callable[[str], None] | None = None) -> d
         rows[name]["error_trace"] = [float(x) for x in traces[name][shown]]
     return {
         "env_id": env_id,
-        "policy": cfg.policy,
-        "model": model_path(cfg),
+        "policy": shown_path(cfg.policy),
+        "model": shown_path(model_path(cfg)),
         "scenario": cfg.scenario,
         "twin": cfg.twin,
         "episodes": cfg.episodes,
