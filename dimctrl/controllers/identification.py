@@ -46,6 +46,12 @@ class IdentificationConfig:
     """Reset when the identified model's error exceeds this multiple of the prior's."""
     estimate_offset: bool = True
     """Estimate a constant drift offset alongside the gain."""
+    initial_gain: float = 1.5
+    """Gain assumed before the first data arrive (mode gain). Above 1 is the cautious side: an
+    over-estimated gain under-actuates, an under-estimated one over-actuates, and the latter is
+    what destabilises an incremental loop. The regression's prior stays at 1 (the model's L).
+    1.5 measured on InvertedDoublePendulum, 10 episodes each: motor 2x 6615 -> 9360 (LQR),
+    nominal, 0.3x, 5x poles and randomised unchanged; 2.0 lost an episode with heavy poles."""
 
     def __post_init__(self) -> None:
         if self.mode not in ("gain", "rls", "off"):
@@ -54,6 +60,8 @@ class IdentificationConfig:
             raise ValueError("config field 'forgetting' must be in (0, 1]")
         if not 0.0 < self.gain_bounds[0] < 1.0 < self.gain_bounds[1]:
             raise ValueError("config field 'gain_bounds' must satisfy 0 < low < 1 < high")
+        if not self.gain_bounds[0] <= self.initial_gain <= self.gain_bounds[1]:
+            raise ValueError("config field 'initial_gain' must lie within gain_bounds")
         if self.prior_weight <= 0 or self.reset_window < 2 or self.reset_ratio <= 1:
             raise ValueError("prior_weight > 0, reset_window >= 2 and reset_ratio > 1 are required")
 
@@ -84,12 +92,13 @@ class GainIdentifier:
                 self._row[:, m:p] = np.eye(n)
             self._stats = np.zeros((p + 1, p + 1))  # sum of lam^i [Phi, r]' [Phi, r]: normal equations
             self._theta = np.zeros(p)
+            self._theta[:m] = cfg.initial_gain - 1.0
             self._eye = np.eye(p)
         else:  # per state row: m entries of dL, then one offset
             width = m + (1 if cfg.estimate_offset else 0)
             self._moment = np.zeros((width, n))
             self._info = np.zeros((width, width))
-        self.gain = np.ones(m)
+        self.gain = np.full(m, cfg.initial_gain if cfg.mode == "gain" else 1.0)
         self.delta = np.zeros((n, m))
         self.offset = np.zeros(n)
         self._energy = 0.0
@@ -128,9 +137,11 @@ class GainIdentifier:
             m, p, row = self.m, len(self._theta), self._row
             row[:, :m] = L * action[None, :]  # column j is L[:, j] a_j
             row[:, p] = residual
-            # Compare the identified and the prior model on this step before learning from it.
-            miss = residual - row[:, :p] @ self._theta
-            self._window_add(float(miss @ miss), float(residual @ residual))
+            # Compare the identified and the prior model on this step before learning from it
+            # (once there is an estimate: the initial guess is not data's verdict).
+            if self._energy > 0:
+                miss = residual - row[:, :p] @ self._theta
+                self._window_add(float(miss @ miss), float(residual @ residual))
             self._stats *= lam
             self._stats += row.T @ row
             self._energy = lam * self._energy + float(np.trace(row[:, :m].T @ row[:, :m]))

@@ -50,7 +50,7 @@ def test_wrong_signed_plant_stays_bounded_and_triggers_resets():
 def test_non_finite_data_is_ignored():
     ident = GainIdentifier(N, M, IdentificationConfig())
     ident.update(np.full(N, np.nan), L, np.ones(M))
-    np.testing.assert_allclose(ident.gain, 1.0)
+    np.testing.assert_allclose(ident.gain, ident.config.initial_gain)  # still the cautious start
 
 
 def test_bad_config_is_refused():

@@ -22,12 +22,19 @@ SETTINGS = [("lqr", "linearized"), ("mpc", "linearized"), ("lqr", "paper"), ("mp
 @pytest.mark.parametrize(("mode", "error_model"), SETTINGS)
 def test_nominal_robot_gets_exactly_the_pretrained_action(mode, error_model):
     plant = make_plant()
-    ctrl = controller(plant, ResidualConfig(mode=mode, error_model=error_model))
-    states, actions = run(plant, ctrl, 100)
+    exact = ResidualConfig(mode=mode, error_model=error_model, identification=IdentificationConfig(initial_gain=1.0))
+    states, actions = run(plant, controller(plant, exact), 100)
     prev = [START, *states[:-1]]
     atol = 1e-9 if mode == "lqr" else 10 * MPCConfig().eps * BOUND  # OSQP: exact to its tolerance
     for s, a in zip(prev, actions, strict=True):
         np.testing.assert_allclose(a, policy(s), atol=atol)
+    # With the default cautious start (gain assumed 1.5 before any data) the first action is
+    # a_d / 1.5; the residual then removes the error it caused and the pretrained action returns.
+    states, actions = run(plant, controller(plant, ResidualConfig(mode=mode, error_model=error_model)), 100)
+    prev = [START, *states[:-1]]
+    np.testing.assert_allclose(actions[0], policy(START) / 1.5, atol=atol)
+    for s, a in zip(prev[60:], actions[60:], strict=True):
+        np.testing.assert_allclose(a, policy(s), atol=max(atol, 1e-3))
 
 
 @pytest.mark.parametrize("gain", [(0.5, 0.5), (2.0, 2.0), (0.5, 2.0)])
