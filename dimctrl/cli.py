@@ -248,7 +248,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         )
     except ValueError as exc:
         raise DimctrlError(str(exc)) from exc
-    cfg = evaluate.EvaluateConfig(base=base, scenarios=args.scenarios)
+    baselines = []
+    for item in args.baseline:
+        column, sep, path = item.partition("=")
+        if not sep or not column or not path:
+            raise DimctrlError(f"--baseline takes NAME=POLICY_PATH, got {item!r}")
+        baselines.append((column, path))
+    cfg = evaluate.EvaluateConfig(base=base, scenarios=args.scenarios, baselines=tuple(baselines))
     with Console(stderr=True).status("evaluate") as status:
         result = evaluate.run(cfg, progress=lambda m: status.update(f"evaluate: {m}"))
     _write_json(args.json, result)
@@ -582,6 +588,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--twin", default="model", choices=["model", "simulator"], help="what gives the reference")
     p.add_argument("--plot", metavar="PNG", help="write the heatmap here (default: beside --json, or evaluate.png)")
     p.add_argument("--markdown", metavar="PATH", help="write the markdown table here")
+    p.add_argument(
+        "--baseline",
+        action="append",
+        default=[],
+        metavar="NAME=POLICY",
+        help="another policy run alone on every scenario (repeatable), e.g. dr-sac=runs/idp-dr",
+    )
     p.add_argument("--json", metavar="PATH", help="write the result as JSON")
     p.set_defaults(func=cmd_evaluate)
 

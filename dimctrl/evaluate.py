@@ -39,6 +39,9 @@ class EvaluateConfig:
     """Glob over the names of the scenarios written for the policy's environment."""
     min_loss: float = 0.05
     """Smallest loss of return (share of nominal) for which a recovery ratio is reported."""
+    baselines: tuple[tuple[str, str], ...] = ()
+    """(column name, policy artifact) pairs run alone on every scenario, e.g. a policy trained
+    with domain randomisation; tracked against the same model as the main policy."""
 
 
 def matching_scenarios(env_id: str, pattern: str) -> list[str]:
@@ -65,6 +68,11 @@ def run(cfg: EvaluateConfig, progress: Callable[[str], None] | None = None) -> d
     """The whole matrix; returns the JSON-ready result."""
     say = progress or (lambda _msg: None)
     env_id = ctrl_env_id(cfg.base)
+    for column, path in cfg.baselines:
+        if ctrl_env_id(replace(cfg.base, policy=path)) != env_id:
+            raise DimctrlError(f"baseline {column!r} ({path}) is not a policy for {env_id}")
+        if column in cfg.base.controllers:
+            raise DimctrlError(f"baseline name {column!r} is also a controller setting; choose another")
     scenarios = matching_scenarios(env_id, cfg.scenarios)
     controllers = tuple(dict.fromkeys(("none", *cfg.base.controllers)))
     say("nominal")
@@ -77,6 +85,10 @@ def run(cfg: EvaluateConfig, progress: Callable[[str], None] | None = None) -> d
 
         result = run_finetune(replace(cfg.base, scenario=name, controllers=controllers), progress=tell)
         cells = result["controllers"]
+        for column, path in cfg.baselines:
+            model = model_path(cfg.base) or cfg.base.policy  # the main policy's model tracks the baseline too
+            alone = replace(cfg.base, policy=path, model=model, scenario=name, controllers=("none",))
+            cells[column] = run_finetune(alone, progress=tell)["controllers"]["none"]
         pretrained = cells["none"]["return_mean"]
         for cell in cells.values():
             cell.pop("error_trace", None)
@@ -88,7 +100,8 @@ def run(cfg: EvaluateConfig, progress: Callable[[str], None] | None = None) -> d
         "model": shown_path(model_path(cfg.base)),
         "episodes": cfg.base.episodes,
         "seed": cfg.base.seed,
-        "controllers": list(controllers),
+        "controllers": [*controllers, *(column for column, _ in cfg.baselines)],
+        "baselines": {column: shown_path(path) for column, path in cfg.baselines},
         "nominal_return": nominal["return_mean"],
         "nominal_return_std": nominal["return_std"],
         "scenarios": rows,

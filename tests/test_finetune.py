@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from dimctrl.finetune import FinetuneConfig, plot, run
+from tests.conftest import IP_POLICY
 
 
 def test_every_controller_runs_and_is_recorded(ip_artifact, tmp_path):
@@ -60,11 +61,12 @@ def test_evaluate_matrix_recovery_markdown_and_heatmap(ip_artifact, tmp_path):
     assert recovery(50.0, 60.0, 100.0, 0.05) == pytest.approx(-0.25)
     assert recovery(99.0, 98.0, 100.0, 0.05) is None  # costs 2%: nothing to recover
     base = FinetuneConfig(policy=str(ip_artifact), controllers=("lqr",), episodes=1, max_steps=15)
-    result = evaluate(EvaluateConfig(base=base, scenarios="ip-weak*,ip-strong*"))
+    cfg = EvaluateConfig(base=base, scenarios="ip-weak*,ip-strong*", baselines=(("sac", str(IP_POLICY)),))
+    result = evaluate(cfg)
     assert list(result["scenarios"]) == ["ip-strong-actuator", "ip-weak-actuator"]
-    assert result["controllers"] == ["none", "lqr"] and result["nominal_return"] == 15.0
+    assert result["controllers"] == ["none", "lqr", "sac"] and result["nominal_return"] == 15.0
     table = markdown(result)
-    assert "| ip-weak-actuator | 15.0 | 15.0 |" in table  # 15 steps survived: no loss, no ratio
+    assert "| ip-weak-actuator | 15.0 | 15.0 | 15.0 |" in table  # 15 steps survived: no loss, no ratio
     assert heatmap(result, tmp_path / "h.png").stat().st_size > 0
 
 
