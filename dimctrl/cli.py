@@ -30,6 +30,7 @@ from dimctrl.errors import DimctrlError
 # -- dataclass fields as flags ---------------------------------------------------------------
 
 _TRAIN_FLAGS = {
+    "init_from": "init-from",
     "env_id": "env",
     "algo": "algo",
     "steps": "steps",

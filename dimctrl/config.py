@@ -190,6 +190,10 @@ class TrainConfig:
     """Torch device: auto, cpu or cuda."""
     scenario: str | None = None
     """Train on a perturbed scenario (name or TOML path) instead of the nominal task."""
+    init_from: str | None = None
+    """Start from the SAC agent (networks, temperature, optimiser) in this run folder's
+    checkpoint, e.g. to fine-tune a pretrained policy on a scenario; the first learning_starts
+    steps then act with that policy instead of uniformly at random."""
     sac: SACConfig = field(default_factory=SACConfig)
     """SAC hyperparameters."""
     dyna: DynaConfig = field(default_factory=DynaConfig)

@@ -147,6 +147,8 @@ class Trainer:
         self.progress = Progress()
         if _checkpoint is not None:
             self._restore(_checkpoint)
+        elif config.init_from is not None:
+            self._init_agent(config.init_from)
 
     @classmethod
     def resume(cls, run_dir: str | Path, steps: int | None = None, show_progress: bool = True) -> Trainer:
@@ -167,6 +169,17 @@ class Trainer:
         return cls(config, run_dir, show_progress=show_progress, _checkpoint=checkpoint)
 
     # -- checkpoints -------------------------------------------------------------------
+
+    def _init_agent(self, run_dir: str) -> None:
+        """Load the SAC agent of another run (same environment) as the starting point."""
+        ckpt = load_checkpoint(run_dir)
+        other = from_dict(TrainConfig, ckpt["config"])
+        if other.env_id != self.config.env_id:
+            raise DimctrlError(f"--init-from {run_dir}: that run trained {other.env_id}, not {self.config.env_id}")
+        if other.sac.hidden != self.config.sac.hidden:
+            mine = self.config.sac.hidden
+            raise DimctrlError(f"--init-from {run_dir}: its networks are {other.sac.hidden}, not {mine}")
+        self.agent.load_state_dict(ckpt["agent"])
 
     def _restore(self, ckpt: dict[str, Any]) -> None:
         self.agent.load_state_dict(ckpt["agent"])
@@ -233,7 +246,7 @@ class Trainer:
         try:
             with _stop_on_signals() as stop_requested, bar:
                 while prog.step < cfg.steps:
-                    if prog.step < cfg.learning_starts:
+                    if prog.step < cfg.learning_starts and cfg.init_from is None:
                         action = self.env.action_space.sample()
                     else:
                         action = self.agent.act(obs, deterministic=False)

@@ -134,3 +134,27 @@ def test_interrupt_writes_a_checkpoint_at_the_current_step(tmp_path):
     ckpt = load_checkpoint(run)
     assert status["status"] == "interrupted"
     assert ckpt["progress"]["step"] == status["step"] == ckpt["buffer"]["size"] > 300
+
+
+def test_init_from_starts_with_the_other_runs_agent_and_checks_the_env(tmp_path):
+    import torch
+
+    from dimctrl.errors import DimctrlError
+
+    Trainer(_config(steps=300), tmp_path / "base", show_progress=False).run()
+    fine = Trainer(
+        _config(steps=150, init_from=str(tmp_path / "base"), scenario="ip-weak-actuator"),
+        tmp_path / "fine",
+        show_progress=False,
+    )
+    base_actor = Trainer.resume(tmp_path / "base", show_progress=False).agent.actor.state_dict()
+    for name, value in fine.agent.actor.state_dict().items():
+        assert torch.equal(value, base_actor[name]), name
+    summary = fine.run()
+    assert summary["steps"] == 150
+    with pytest.raises(DimctrlError, match="that run trained InvertedPendulum-v5"):
+        Trainer(
+            TrainConfig(env_id="Hopper-v5", steps=10, sac=TINY_SAC, init_from=str(tmp_path / "base")),
+            tmp_path / "bad",
+            show_progress=False,
+        )
