@@ -41,7 +41,8 @@ class EvaluateConfig:
     """Smallest loss of return (share of nominal) for which a recovery ratio is reported."""
     baselines: tuple[tuple[str, str], ...] = ()
     """(column name, policy artifact) pairs run alone on every scenario, e.g. a policy trained
-    with domain randomisation; tracked against the same model as the main policy."""
+    with domain randomisation; ``{scenario}`` in the path picks one policy per scenario (e.g.
+    the pretrained policy fine-tuned on each). Tracked against the same model as the main policy."""
 
 
 def matching_scenarios(env_id: str, pattern: str) -> list[str]:
@@ -68,12 +69,13 @@ def run(cfg: EvaluateConfig, progress: Callable[[str], None] | None = None) -> d
     """The whole matrix; returns the JSON-ready result."""
     say = progress or (lambda _msg: None)
     env_id = ctrl_env_id(cfg.base)
+    scenarios = matching_scenarios(env_id, cfg.scenarios)
     for column, path in cfg.baselines:
-        if ctrl_env_id(replace(cfg.base, policy=path)) != env_id:
-            raise DimctrlError(f"baseline {column!r} ({path}) is not a policy for {env_id}")
         if column in cfg.base.controllers:
             raise DimctrlError(f"baseline name {column!r} is also a controller setting; choose another")
-    scenarios = matching_scenarios(env_id, cfg.scenarios)
+        for name in scenarios:  # a "{scenario}" in the path: one policy per scenario
+            if ctrl_env_id(replace(cfg.base, policy=path.format(scenario=name))) != env_id:
+                raise DimctrlError(f"baseline {column!r} ({path.format(scenario=name)}) is not a policy for {env_id}")
     controllers = tuple(dict.fromkeys(("none", *cfg.base.controllers)))
     say("nominal")
     nominal = run_finetune(replace(cfg.base, scenario=None, controllers=("none",)))["controllers"]["none"]
@@ -87,7 +89,8 @@ def run(cfg: EvaluateConfig, progress: Callable[[str], None] | None = None) -> d
         cells = result["controllers"]
         for column, path in cfg.baselines:
             model = model_path(cfg.base) or cfg.base.policy  # the main policy's model tracks the baseline too
-            alone = replace(cfg.base, policy=path, model=model, scenario=name, controllers=("none",))
+            policy = path.format(scenario=name)
+            alone = replace(cfg.base, policy=policy, model=model, scenario=name, controllers=("none",))
             cells[column] = run_finetune(alone, progress=tell)["controllers"]["none"]
         pretrained = cells["none"]["return_mean"]
         for cell in cells.values():
