@@ -222,10 +222,12 @@ def cmd_finetune(args: argparse.Namespace) -> int:
         gain = "" if r["identified_gain"] is None else ", ".join(f"{g:.2f}" for g in r["identified_gain"])
         rows.append(
             [name, f"{r['return_mean']:.1f} ± {r['return_std']:.1f}", f"{r['tracking_rms']:.3f}",
-             f"{100 * r['saturated_share']:.0f}%", f"{r['latency_us_median']:.0f}", gain]
+             f"{100 * r['saturated_share']:.0f}%", f"{100 * r['at_limit_share']:.0f}%",
+             f"{r['latency_us_median']:.0f}", gain]
         )  # fmt: skip
     title = f"{result['env_id']} on {result['scenario'] or 'nominal'} ({cfg.episodes} episodes, seeds {cfg.seed}..)"
-    columns = ["controller", "return", "tracking error", "saturated steps", "µs / step", "identified gain"]
+    columns = ["controller", "return", "tracking error", "residual clipped", "at actuator limit", "µs / step",
+               "identified gain"]  # fmt: skip
     _results_table(title, columns, rows)
     print(f"plot: {plot_path}")
     return 0

@@ -88,6 +88,9 @@ class Episode:
     tracking_rms: float
     """RMS over the episode of the normalised tracking error (1 = a typical one-step change)."""
     saturated_share: float
+    """Share of steps whose residual was clipped (increment bound or actuator range)."""
+    at_limit_share: float
+    """Share of steps with some actuator at the end of its range (every setting, the pretrained one too)."""
     latency_us: list[float]
     errors: list[float]
     gain: list[float] | None
@@ -144,7 +147,9 @@ def run_episode(cfg: FinetuneConfig, name: str, index: int) -> Episode:
     try:
         obs, _ = env.reset(seed=seed)
         ctrl.reset(obs)
-        total, latency, errors, saturated, steps, gain = 0.0, [], [], 0, 0, None
+        total, latency, errors, saturated, at_limit, steps, gain = 0.0, [], [], 0, 0, 0, None
+        low, high = env.action_space.low, env.action_space.high  # type: ignore[attr-defined]
+        margin = 1e-3 * (high - low)  # "at the limit": within 0.1% of the range (solver tolerances)
         for steps in range(1, cfg.max_steps + 1):  # noqa: B007 (steps is used after the loop)
             start = time.perf_counter()
             action = ctrl.compute(obs)
@@ -152,6 +157,7 @@ def run_episode(cfg: FinetuneConfig, name: str, index: int) -> Episode:
             error, clipped, gain = read()
             errors.append(error)
             saturated += int(clipped)
+            at_limit += int(bool(np.any((action <= low + margin) | (action >= high - margin))))
             obs, reward, terminated, truncated, _ = env.step(action)
             total += float(reward)
             if terminated or truncated:
@@ -159,7 +165,7 @@ def run_episode(cfg: FinetuneConfig, name: str, index: int) -> Episode:
     finally:
         env.close()
     rms = float(np.sqrt(np.mean(np.square(errors[1:])))) if len(errors) > 1 else 0.0
-    return Episode(total, steps, rms, saturated / max(steps, 1), latency, errors, gain)
+    return Episode(total, steps, rms, saturated / max(steps, 1), at_limit / max(steps, 1), latency, errors, gain)
 
 
 def ctrl_env_id(cfg: FinetuneConfig) -> str:
@@ -190,6 +196,7 @@ def run(cfg: FinetuneConfig, progress: Callable[[str], None] | None = None) -> d
             "steps": [e.steps for e in episodes],
             "tracking_rms": float(np.mean([e.tracking_rms for e in episodes])),
             "saturated_share": float(np.mean([e.saturated_share for e in episodes])),
+            "at_limit_share": float(np.mean([e.at_limit_share for e in episodes])),
             "latency_us_median": float(np.median(latency)),
             "latency_us_p99": float(np.percentile(latency, 99)),
             "identified_gain": episodes[-1].gain,

@@ -26,6 +26,9 @@ def test_every_controller_runs_and_is_recorded(ip_artifact, tmp_path):
         assert len(row["error_trace"]) == 30 and np.isfinite(row["tracking_rms"])
         assert (row["identified_gain"] is None) == (name == "none")
     assert abs(result["controllers"]["lqr"]["identified_gain"][0] - 0.3) < 0.05
+    rows = result["controllers"]
+    assert all(0.0 <= r["at_limit_share"] <= 1.0 for r in rows.values())
+    assert rows["gain"]["at_limit_share"] >= rows["none"]["at_limit_share"]  # a_d / 0.3 reaches the limit sooner
     assert plot(result, tmp_path / "f.png").stat().st_size > 0
 
 
