@@ -201,6 +201,25 @@ def check_observation(obs: Any, obs_dim: int, who: str) -> np.ndarray:
     return x
 
 
+def check_single_observation(obs: Any, obs_dim: int, who: str) -> np.ndarray:
+    """Return one observation as a float64 array of shape ``(obs_dim,)`` (for controllers).
+
+    Raises
+    ------
+    ObservationError
+        If it is a batch, has the wrong shape, or any entry is NaN or infinite.
+    """
+    x = np.asarray(obs, dtype=np.float64)
+    if x.shape != (obs_dim,):
+        if x.ndim == 2 and x.shape[-1] == obs_dim:
+            raise ObservationError(f"{who} takes one observation of shape ({obs_dim},), not a batch {x.shape}")
+        raise ObservationError(f"{who} expects one observation of shape ({obs_dim},), got {x.shape}")
+    if not np.isfinite(x).all():
+        bad = np.argwhere(~np.isfinite(x)).ravel().tolist()[:5]
+        raise ObservationError(f"{who} got a non-finite observation (NaN or inf at index {bad})")
+    return x
+
+
 class Policy:
     """A pretrained policy loaded from an artifact: ``act(obs) -> action``.
 

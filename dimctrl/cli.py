@@ -186,6 +186,25 @@ def _print_summary(summary: dict[str, Any]) -> None:
     Console().print(table)
 
 
+def _finetune_config(args: argparse.Namespace, controllers: str, **extra: Any) -> Any:
+    """The FinetuneConfig behind the flags finetune and evaluate share."""
+    from dimctrl import finetune
+
+    try:
+        return finetune.FinetuneConfig(
+            policy=args.policy or str(finetune.DEFAULT_POLICY),
+            controllers=tuple(c.strip() for c in controllers.split(",") if c.strip()),
+            episodes=args.episodes,
+            max_steps=args.max_steps,
+            seed=args.seed,
+            model=args.model,
+            twin=args.twin,
+            **extra,
+        )
+    except ValueError as exc:
+        raise DimctrlError(str(exc)) from exc
+
+
 def cmd_finetune(args: argparse.Namespace) -> int:
     from rich.console import Console
 
@@ -193,21 +212,12 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     from dimctrl.controllers.mpc import MPCConfig
     from dimctrl.controllers.residual import ResidualConfig
 
-    policy, model = args.policy or str(finetune.DEFAULT_POLICY), args.model
-    try:
-        cfg = finetune.FinetuneConfig(
-            policy=policy,
-            scenario=None if args.scenario == "nominal" else args.scenario,
-            controllers=tuple(c.strip() for c in args.controller.split(",") if c.strip()),
-            episodes=args.episodes,
-            max_steps=args.max_steps,
-            seed=args.seed,
-            model=model,
-            twin=args.twin,
-            residual=ResidualConfig(mpc=MPCConfig(horizon=args.horizon)),
-        )
-    except ValueError as exc:
-        raise DimctrlError(str(exc)) from exc
+    cfg = _finetune_config(
+        args,
+        args.controller,
+        scenario=None if args.scenario == "nominal" else args.scenario,
+        residual=ResidualConfig(mpc=MPCConfig(horizon=args.horizon)),
+    )
     if cfg.scenario is not None:
         from dimctrl.scenarios import get_scenario
 
@@ -236,21 +246,9 @@ def cmd_finetune(args: argparse.Namespace) -> int:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from dimctrl import atomic, evaluate, finetune
+    from dimctrl import atomic, evaluate
 
-    policy, model = args.policy or str(finetune.DEFAULT_POLICY), args.model
-    try:
-        base = finetune.FinetuneConfig(
-            policy=policy,
-            controllers=tuple(c.strip() for c in args.controllers.split(",") if c.strip()),
-            episodes=args.episodes,
-            max_steps=args.max_steps,
-            seed=args.seed,
-            model=model,
-            twin=args.twin,
-        )
-    except ValueError as exc:
-        raise DimctrlError(str(exc)) from exc
+    base = _finetune_config(args, args.controllers)
     baselines = []
     for item in args.baseline:
         column, sep, path = item.partition("=")

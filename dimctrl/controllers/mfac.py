@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from dimctrl.artifacts import check_observation
+from dimctrl.artifacts import check_single_observation
 from dimctrl.controllers.lqr import ControllerError
 from dimctrl.controllers.twin import Twin
 
@@ -136,7 +136,4 @@ class MFACController:
     act = compute
 
     def _check(self, obs: Any) -> np.ndarray:
-        x = check_observation(obs, self.n, "MFACController")
-        if x.ndim != 1:
-            raise ControllerError(f"MFACController takes one observation of shape ({self.n},), got {x.shape}")
-        return np.asarray(obs, float).reshape(-1)
+        return check_single_observation(obs, self.n, "MFACController")

@@ -57,7 +57,7 @@ from typing import Any
 
 import numpy as np
 
-from dimctrl.artifacts import check_observation
+from dimctrl.artifacts import check_single_observation
 from dimctrl.controllers.identification import GainIdentifier, IdentificationConfig
 from dimctrl.controllers.lqr import ControllerError, GainCache, check_weights, dlqr, moved
 from dimctrl.controllers.mpc import IncrementalMPC, MPCConfig
@@ -510,10 +510,7 @@ class ResidualController:
     # -- pieces ------------------------------------------------------------------------------------
 
     def _check(self, obs: Any) -> np.ndarray:
-        x = check_observation(obs, self.n, "ResidualController")
-        if x.ndim != 1:
-            raise ControllerError(f"ResidualController takes one observation of shape ({self.n},), got {x.shape}")
-        return np.asarray(obs, float).reshape(-1)
+        return check_single_observation(obs, self.n, "ResidualController")
 
     @property
     def _needs_A(self) -> bool:
