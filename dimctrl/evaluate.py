@@ -107,36 +107,61 @@ def run(cfg: EvaluateConfig, progress: Callable[[str], None] | None = None) -> d
         "baselines": {column: shown_path(path) for column, path in cfg.baselines},
         "nominal_return": nominal["return_mean"],
         "nominal_return_std": nominal["return_std"],
+        "nominal_tracking_rms": nominal["tracking_rms"],
         "scenarios": rows,
     }
 
 
+def scenario_cost(result: dict[str, Any], name: str) -> tuple[float, float | None]:
+    """What scenario ``name`` costs the pretrained policy alone.
+
+    Returns the loss of return as a share of the nominal return (positive: worse), and the
+    tracking error as a multiple of the nominal robot's (None where that is not recorded).
+    """
+    nominal = result["nominal_return"]
+    alone = result["scenarios"][name]["none"]
+    loss = (nominal - alone["return_mean"]) / max(abs(nominal), 1e-9)
+    reference = result.get("nominal_tracking_rms")
+    ratio = alone["tracking_rms"] / reference if reference else None
+    return loss, ratio
+
+
 def markdown(result: dict[str, Any]) -> str:
-    """The matrix as a markdown table: mean return (recovery ratio) per cell."""
+    """The matrix as markdown tables: mean return (recovery ratio) per cell, then tracking error.
+
+    Each row starts with what the scenario costs the pretrained policy alone (share of the
+    nominal return lost; tracking error as a multiple of the nominal robot's).
+    """
     controllers = result["controllers"]
     lines = [
         f"{result['env_id']}, nominal return {result['nominal_return']:.1f} ± {result['nominal_return_std']:.1f} "
-        f"(pretrained, {result['episodes']} episodes); cells: mean return (recovery ratio)",
+        f"(pretrained, {result['episodes']} episodes); cells: mean return (recovery ratio); "
+        "loss: share of the nominal return the scenario costs the pretrained policy",
         "",
-        "| scenario | " + " | ".join(controllers) + " |",
-        "|---|" + "---|" * len(controllers),
+        "| scenario | loss | " + " | ".join(controllers) + " |",
+        "|---|---|" + "---|" * len(controllers),
     ]
     for name, cells in result["scenarios"].items():
-        out = []
+        out = [f"{scenario_cost(result, name)[0]:.0%}"]
         for c in controllers:
             r = cells[c]["recovery"]
             out.append(f"{cells[c]['return_mean']:.1f}" + ("" if c == "none" or r is None else f" ({r:+.2f})"))
         lines.append(f"| {name} | " + " | ".join(out) + " |")
+    reference = result.get("nominal_tracking_rms")
+    on_nominal = "" if reference is None else f" {reference:.3f} on the nominal robot;"
     lines += [
         "",
         "Tracking error (RMS of the error against the twin's nominal response, normalised by the typical "
-        "one-step change; the measure to read where the return saturates):",
+        f"one-step change;{on_nominal} the measure to read where the return saturates; "
+        "x nominal: the pretrained policy's as a multiple of the nominal robot's):",
         "",
-        "| scenario | " + " | ".join(controllers) + " |",
-        "|---|" + "---|" * len(controllers),
+        "| scenario | x nominal | " + " | ".join(controllers) + " |",
+        "|---|---|" + "---|" * len(controllers),
     ]
     for name, cells in result["scenarios"].items():
-        lines.append(f"| {name} | " + " | ".join(f"{cells[c]['tracking_rms']:.3f}" for c in controllers) + " |")
+        ratio = scenario_cost(result, name)[1]
+        out = ["-" if ratio is None else f"{ratio:.1f}", *(f"{cells[c]['tracking_rms']:.3f}" for c in controllers)]
+        lines.append(f"| {name} | " + " | ".join(out) + " |")
     return "\n".join(lines) + "\n"
 
 

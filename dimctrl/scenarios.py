@@ -17,6 +17,9 @@ MuJoCo model by MuJoCo names and can delay actions or add observation noise::
     [joint_damping]
     hinge = { scale = [0.5, 2.0], dist = "loguniform" }
 
+    [joint_armature]                      # reflected rotor inertia added to a joint
+    hinge = 3.0
+
     [actuator_gear]                       # actuator strength
     slide = 0.5                           # unnamed actuators go by the joint they drive
 
@@ -46,7 +49,7 @@ import numpy as np
 
 from dimctrl.errors import ScenarioError, UnknownNameError
 
-FIELDS = ("body_mass", "geom_friction", "joint_damping", "actuator_gear")
+FIELDS = ("body_mass", "geom_friction", "joint_damping", "joint_armature", "actuator_gear")
 """Model quantities a scenario can change, as TOML table names."""
 
 _TOP_KEYS = {"name", "env", "description", *FIELDS, "action", "observation"}
@@ -348,7 +351,7 @@ def _index(model: mujoco.MjModel, table: str) -> dict[str, list[int]]:
     if table == "geom_friction":
         names = _names(model, mujoco.mjtObj.mjOBJ_GEOM, model.ngeom)
         return {n: [i] for i, n in enumerate(names) if n}
-    if table == "joint_damping":
+    if table in ("joint_damping", "joint_armature"):
         index: dict[str, list[int]] = {}
         for j, n in enumerate(_names(model, mujoco.mjtObj.mjOBJ_JOINT, model.njnt)):
             if n:
@@ -374,6 +377,7 @@ _ELEMENT = {
     "body_mass": "bodies",
     "geom_friction": "geoms",
     "joint_damping": "joints",
+    "joint_armature": "joints",
     "actuator_gear": "actuators (or the joints they drive)",
 }
 
@@ -403,6 +407,7 @@ class ModelPerturber:
             "body_inertia": model.body_inertia.copy(),
             "geom_friction": model.geom_friction.copy(),
             "joint_damping": model.dof_damping.copy(),
+            "joint_armature": model.dof_armature.copy(),
             "actuator_gear": model.actuator_gear.copy(),
         }
         self._rows: list[tuple[Change, list[int]]] = []
@@ -430,16 +435,23 @@ class ModelPerturber:
         mass = nom["body_mass"].copy()
         friction = nom["geom_friction"].copy()
         damping = nom["joint_damping"].copy()
+        armature = nom["joint_armature"].copy()
         gear = nom["actuator_gear"].copy()
-        arrays = {"body_mass": mass, "geom_friction": friction, "joint_damping": damping, "actuator_gear": gear}
+        arrays = {
+            "body_mass": mass,
+            "geom_friction": friction,
+            "joint_damping": damping,
+            "joint_armature": armature,
+            "actuator_gear": gear,
+        }
         for change, rows in self._rows:
             v = values[f"{change.field}[{change.target}]"]
             arr = arrays[change.field]
             view = arr[:, 0] if arr.ndim == 2 else arr  # friction: sliding; gear: first component
             view[rows] = view[rows] * v if change.op == "scale" else view[rows] + v
-        if np.any(mass[1:] <= 0) or np.any(friction[:, 0] < 0) or np.any(damping < 0):
+        if np.any(mass[1:] <= 0) or np.any(friction[:, 0] < 0) or np.any(damping < 0) or np.any(armature < 0):
             raise ScenarioError(
-                f"scenario {self.scenario.name!r} drives a mass to <= 0 or a friction/damping below 0 "
+                f"scenario {self.scenario.name!r} drives a mass to <= 0 or a friction/damping/armature below 0 "
                 f"(values {dict(values)})"
             )
         m.body_mass[:] = mass
@@ -447,6 +459,7 @@ class ModelPerturber:
         m.body_inertia[:] = nom["body_inertia"] * ratio[:, None]
         m.geom_friction[:] = friction
         m.dof_damping[:] = damping
+        m.dof_armature[:] = armature
         m.actuator_gear[:] = gear
         mujoco.mj_setConst(m, self.data)
 
@@ -457,5 +470,6 @@ class ModelPerturber:
         m.body_inertia[:] = nom["body_inertia"]
         m.geom_friction[:] = nom["geom_friction"]
         m.dof_damping[:] = nom["joint_damping"]
+        m.dof_armature[:] = nom["joint_armature"]
         m.actuator_gear[:] = nom["actuator_gear"]
         mujoco.mj_setConst(m, self.data)

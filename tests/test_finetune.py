@@ -56,7 +56,7 @@ def test_cli_end_to_end_and_clear_errors(ip_artifact, tmp_path):
 
 
 def test_evaluate_matrix_recovery_markdown_and_heatmap(ip_artifact, tmp_path):
-    from dimctrl.evaluate import EvaluateConfig, markdown, recovery
+    from dimctrl.evaluate import EvaluateConfig, markdown, recovery, scenario_cost
     from dimctrl.evaluate import plot as heatmap
     from dimctrl.evaluate import run as evaluate
 
@@ -69,7 +69,11 @@ def test_evaluate_matrix_recovery_markdown_and_heatmap(ip_artifact, tmp_path):
     assert list(result["scenarios"]) == ["ip-strong-actuator", "ip-weak-actuator"]
     assert result["controllers"] == ["none", "lqr", "sac"] and result["nominal_return"] == 15.0
     table = markdown(result)
-    assert "| ip-weak-actuator | 15.0 | 15.0 | 15.0 |" in table  # 15 steps survived: no loss, no ratio
+    assert "| ip-weak-actuator | 0% | 15.0 | 15.0 | 15.0 |" in table  # 15 steps survived: no loss, no ratio
+    loss, ratio = scenario_cost(result, "ip-strong-actuator")
+    alone = result["scenarios"]["ip-strong-actuator"]["none"]["tracking_rms"]
+    assert loss == 0.0 and ratio == pytest.approx(alone / result["nominal_tracking_rms"])
+    assert f"| ip-strong-actuator | {ratio:.1f} | {alone:.3f} |" in table
     assert heatmap(result, tmp_path / "h.png").stat().st_size > 0
 
 

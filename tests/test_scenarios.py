@@ -22,7 +22,10 @@ def test_every_shipped_scenario_loads_applies_and_restores(path):
     assert scenario.env and scenario.description and not scenario.is_nominal
     env = make_env(scenario.env)
     model, data = mujoco_handles(env)
-    before = {k: getattr(model, k).copy() for k in ("body_mass", "geom_friction", "dof_damping", "actuator_gear")}
+    before = {
+        k: getattr(model, k).copy()
+        for k in ("body_mass", "geom_friction", "dof_damping", "dof_armature", "actuator_gear")
+    }
     perturber = ModelPerturber(model, data, scenario, scenario.env)
     perturber.apply(scenario.sample(np.random.default_rng(0)))
     changed = [k for k, v in before.items() if not np.array_equal(getattr(model, k), v)]
@@ -42,11 +45,11 @@ def test_scale_factors_do_not_compound():
     perturber = ModelPerturber(model, data, scenario)
     for _ in range(3):
         perturber.apply(scenario.sample(np.random.default_rng(0)))
-    assert model.body_mass[pole] == pytest.approx(3 * nominal_mass)
-    np.testing.assert_allclose(model.body_inertia[pole], 3 * nominal_inertia)
+    assert model.body_mass[pole] == pytest.approx(10 * nominal_mass)
+    np.testing.assert_allclose(model.body_inertia[pole], 10 * nominal_inertia)
     # mj_setConst ran: the derived subtree mass of the cart includes the heavier pole.
     cart = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "cart")
-    assert model.body_subtreemass[cart] == pytest.approx(model.body_mass[cart] + 3 * nominal_mass)
+    assert model.body_subtreemass[cart] == pytest.approx(model.body_mass[cart] + 10 * nominal_mass)
 
 
 def test_add_and_joint_and_unnamed_actuator_addressing(write_toml):
@@ -60,6 +63,21 @@ def test_add_and_joint_and_unnamed_actuator_addressing(write_toml):
     np.testing.assert_allclose(model.actuator_gear[:, 0], [200, 200, 100])
 
 
+def test_armature_scales_the_joints_reflected_inertia(write_toml):
+    # Reacher's links weigh 0.036 kg; its joints' armature (1.0) is nearly all of their inertia.
+    scenario = load_scenario(write_toml("[joint_armature]\njoint0 = 3.0\n"))
+    env = make_env("Reacher-v5", scenario=scenario)
+    env.reset(seed=0)
+    model, data = mujoco_handles(env)
+    np.testing.assert_allclose(model.dof_armature[:2], [3.0, 1.0])
+    mujoco.mj_forward(model, data)
+    dense = np.zeros((model.nv, model.nv))
+    mujoco.mj_fullM(model, data, dense)
+    assert dense[0, 0] > 3.0  # the mass matrix carries it
+    env.close()
+    np.testing.assert_allclose(model.dof_armature[:2], [1.0, 1.0])
+
+
 def test_friction_scales_the_sliding_coefficient_only(write_toml):
     env = make_env("Hopper-v5", scenario=load_scenario(write_toml("[geom_friction]\nfoot_geom = 2.0\n")))
     model, _ = mujoco_handles(env)
@@ -71,7 +89,7 @@ def test_friction_scales_the_sliding_coefficient_only(write_toml):
 def test_ranges_are_drawn_per_episode_and_reproducible():
     env = make_env("InvertedPendulum-v5", scenario="ip-randomized", seed=3)
     draws = [env.reset()[1]["scenario"]["body_mass[pole]"] for _ in range(5)]
-    assert len(set(draws)) == 5 and all(0.5 <= d <= 3.0 for d in draws)
+    assert len(set(draws)) == 5 and all(0.2 <= d <= 10.0 for d in draws)
     env2 = make_env("InvertedPendulum-v5", scenario="ip-randomized", seed=3)
     assert [env2.reset()[1]["scenario"]["body_mass[pole]"] for _ in range(5)] == draws
 
