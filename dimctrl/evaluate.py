@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from dimctrl.errors import DimctrlError
-from dimctrl.finetune import FinetuneConfig, ctrl_env_id, model_path, shown_path
+from dimctrl.finetune import FinetuneConfig, ctrl_env_id, shown_path
 from dimctrl.finetune import run as run_finetune
 
 
@@ -88,7 +88,7 @@ def run(cfg: EvaluateConfig, progress: Callable[[str], None] | None = None) -> d
         result = run_finetune(replace(cfg.base, scenario=name, controllers=controllers), progress=tell)
         cells = result["controllers"]
         for column, path in cfg.baselines:
-            model = model_path(cfg.base) or cfg.base.policy  # the main policy's model tracks the baseline too
+            model = cfg.base.model or cfg.base.policy  # the main policy's model tracks the baseline too
             policy = path.format(scenario=name)
             alone = replace(cfg.base, policy=policy, model=model, scenario=name, controllers=("none",))
             cells[column] = run_finetune(alone, progress=tell)["controllers"]["none"]
@@ -100,7 +100,7 @@ def run(cfg: EvaluateConfig, progress: Callable[[str], None] | None = None) -> d
     return {
         "env_id": env_id,
         "policy": shown_path(cfg.base.policy),
-        "model": shown_path(model_path(cfg.base)),
+        "model": shown_path(cfg.base.model),
         "episodes": cfg.base.episodes,
         "seed": cfg.base.seed,
         "controllers": [*controllers, *(column for column, _ in cfg.baselines)],

@@ -34,10 +34,9 @@ from dimctrl.envs import make_env
 
 CONTROLLERS = ("none", "gain", "lqr", "mpc", "mfac")
 POLICY_DIR = Path(__file__).resolve().parent.parent / "policies"
-# The embedded default: a SAC InvertedDoublePendulum policy (return 9360) with an affine model
-# fitted offline on its noisy data, on the weakened cart motor (where it falls on its own).
-DEFAULT_POLICY = POLICY_DIR / "sac-InvertedDoublePendulum-v5"
-DEFAULT_MODEL = POLICY_DIR / "model-InvertedDoublePendulum-v5"
+# The embedded default: the shipped DIM-SAC InvertedDoublePendulum policy (return 9357) and its
+# deep incremental model, on the weakened cart motor (where the policy falls on its own).
+DEFAULT_POLICY = POLICY_DIR / "dim-sac-InvertedDoublePendulum-v5"
 DEFAULT_SCENARIO = "idp-weak-actuator"
 
 
@@ -56,8 +55,7 @@ class FinetuneConfig:
     seed: int = 0
     """Episode i is reset with seed + i (the same starts for every controller)."""
     model: str | None = None
-    """Take the dynamics model from this artifact instead of the policy's (None: the policy's own;
-    for the default policy, the shipped model fitted for it)."""
+    """Take the dynamics model from this artifact instead of the policy's (None: the policy's own)."""
     twin: str = "model"
     residual: ResidualConfig = field(default_factory=ResidualConfig)
     """Settings of the residual controller (its mode is set per controller)."""
@@ -106,13 +104,6 @@ def shown_path(path: str | None) -> str | None:
         return str(path)
 
 
-def model_path(cfg: FinetuneConfig) -> str | None:
-    """Where the dynamics model comes from (the default policy ships without one inside it)."""
-    if cfg.model is None and Path(cfg.policy).resolve() == DEFAULT_POLICY.resolve():
-        return str(DEFAULT_MODEL)
-    return cfg.model
-
-
 def make_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[], tuple[float, bool, Any]]]:
     """The controller for a setting's name, and a reader of (error_rms, saturated, gain) after a step."""
     if name == "mfac":
@@ -122,13 +113,13 @@ def make_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[], t
         from dimctrl.controllers.twin import ModelTwin, SimulatorTwin
 
         policy = load_policy(cfg.policy)
-        model_twin = ModelTwin(load_model(model_path(cfg) or cfg.policy, policy.env_id))
+        model_twin = ModelTwin(load_model(cfg.model or cfg.policy, policy.env_id))
         twin = model_twin if cfg.twin == "model" else SimulatorTwin(policy.env_id, scale=model_twin.scale())
         spec = policy.action_spec
         mfac = MFACController(FrozenPolicy(policy), twin, spec.low, spec.high)
         return mfac, lambda: (mfac.diagnostics["error_rms"], mfac.diagnostics["saturated"], None)
     ctrl = ResidualController.from_artifact(
-        cfg.policy, twin=cfg.twin, config=controller_config(name, cfg.residual), model_path=model_path(cfg)
+        cfg.policy, twin=cfg.twin, config=controller_config(name, cfg.residual), model_path=cfg.model
     )
 
     def read() -> tuple[float, bool, Any]:
@@ -208,7 +199,7 @@ def run(cfg: FinetuneConfig, progress: Callable[[str], None] | None = None) -> d
     return {
         "env_id": env_id,
         "policy": shown_path(cfg.policy),
-        "model": shown_path(model_path(cfg)),
+        "model": shown_path(cfg.model),
         "scenario": cfg.scenario,
         "twin": cfg.twin,
         "episodes": cfg.episodes,

@@ -86,10 +86,11 @@ def test_evaluate_unknown_glob_lists_the_scenarios(ip_artifact):
 
 
 def test_default_run_uses_the_shipped_policy_and_model():
-    from dimctrl.finetune import DEFAULT_MODEL, DEFAULT_POLICY, model_path
+    from dimctrl.artifacts import load_model
+    from dimctrl.finetune import DEFAULT_POLICY
 
     cfg = FinetuneConfig(controllers=("none", "gain"), episodes=1, max_steps=25)
-    assert model_path(cfg) == str(DEFAULT_MODEL) and DEFAULT_POLICY.exists()
+    assert cfg.model is None and load_model(DEFAULT_POLICY, "InvertedDoublePendulum-v5") is not None
     result = run(cfg)
     assert result["env_id"] == "InvertedDoublePendulum-v5" and result["scenario"] == "idp-weak-actuator"
     assert abs(result["controllers"]["gain"]["identified_gain"][0] - 0.3) < 0.1
