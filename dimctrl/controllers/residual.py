@@ -109,6 +109,14 @@ class ResidualConfig:
     exponential average, which does not chase measurement noise and model error)."""
     compensate: bool = True
     """Correct the intended action for the identified input gain (feedforward)."""
+    cancel_drift: bool = False
+    """Aim the linearized error model's residual at cancelling the identified drift offset too.
+    Off by default: on the real tasks the offset is mostly model bias in directions the
+    actuators reach only through the rest of the robot, and cancelling it pushed the
+    InvertedDoublePendulum cart to the end of its rail (10 episodes each, with it / without:
+    motor 0.3x 4318 / 5673, heavy poles 8287 / 9357, motor 2x 8297 / 9357; Hopper and
+    Reacher within noise). On a plant where the drift is within the inputs' reach (the linear
+    test bed) it removes the drift's tracking error."""
     gain_update: str = "riccati"
     """exact (dlqr every step), cached (dlqr when (A, B) moved by gain_tolerance) or riccati
     (one Riccati step per call from the last solution; see GainCache)."""
@@ -581,7 +589,8 @@ class ResidualController:
             x = e[c] / self._scale[c]  # the paper's A = I: the error persists
             d_x = d[c] / self._scale[c]
         else:
-            drive = (L_id @ a_ff - loc.B @ a_d + offset + d) / self._scale  # pushes the error at rho = 0
+            drift = offset if cfg.cancel_drift else 0.0
+            drive = (L_id @ a_ff - loc.B @ a_d + drift + d) / self._scale  # pushes the error at rho = 0
             QB = self._Qe[:, None] * B_n
             G = B_n.T @ QB
             ridge = (1e-9 * np.trace(G) + 1e-12) * np.eye(m)  # G may be singular (unweighted reach)

@@ -19,8 +19,10 @@ from dimctrl.controllers.testbed import controller, make_plant, nominal, run
 
 PRETRAINED_ONLY = ResidualConfig(mode="none", identification=IdentificationConfig(mode="off"))
 SETTINGS = {
-    "lqr": ResidualConfig(mode="lqr"),
-    "mpc": ResidualConfig(mode="mpc"),
+    # The drift here is within the inputs' reach, so the linearized error model is asked to
+    # cancel it (cancel_drift; off by default, see ResidualConfig).
+    "lqr": ResidualConfig(mode="lqr", cancel_drift=True),
+    "mpc": ResidualConfig(mode="mpc", cancel_drift=True),
     "lqr paper": ResidualConfig(mode="lqr", error_model="paper"),
     "gain only": ResidualConfig(mode="none"),
 }

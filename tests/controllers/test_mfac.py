@@ -48,7 +48,7 @@ def test_mfac_helps_but_less_than_the_identified_residual(gain):
     alone = controller(plant, ResidualConfig(mode="none", identification=IdentificationConfig(mode="off")))
     pretrained = deviation(run(plant, alone, 600)[0])
     anchor = deviation(closed_loop(plant, mfac(plant))[0])
-    ours = deviation(run(plant, controller(plant, ResidualConfig(mode="lqr")), 600)[0])
+    ours = deviation(run(plant, controller(plant, ResidualConfig(mode="lqr", cancel_drift=True)), 600)[0])
     assert anchor < pretrained / 2 and ours < anchor
 
 

@@ -68,9 +68,13 @@ def test_error_feedback_rejects_a_drift_the_gain_cannot_explain(mode, error_mode
         states, _ = run(plant, controller(plant, config), 600)
         return np.abs(states[-200:, :4] - ideal[-200:, :4]).mean()
 
-    with_residual = deviation(ResidualConfig(mode=mode, error_model=error_model, disturbance=disturbance))
+    # The test bed's drift is within the inputs' reach: ask the linearized model to cancel it.
+    config = ResidualConfig(mode=mode, error_model=error_model, disturbance=disturbance, cancel_drift=True)
+    with_residual = deviation(config)
     gain_only = deviation(ResidualConfig(mode="none"))
     assert with_residual < gain_only / 5
+    if error_model == "linearized" and not disturbance:  # the default leaves the drift to the policy
+        assert deviation(ResidualConfig(mode=mode)) > 10 * with_residual
 
 
 def test_full_rls_correction_also_converges():
