@@ -557,7 +557,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_pretrain)
 
-    from dimctrl.finetune import DEFAULT_SCENARIO
+    from dimctrl.finetune import CONTROLLERS, DEFAULT_SCENARIO
 
     p = sub.add_parser(
         "finetune",
@@ -568,7 +568,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", default=None, help="policy artifact or run folder (default: the shipped IDP one)")
     p.add_argument("--model", default=None, help="take the dynamics model from this artifact instead")
     p.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario name or TOML path; 'nominal' for none")
-    p.add_argument("--controller", default="none,gain,lqr,mpc,mfac", help="comma-separated: none, gain, lqr, mpc, mfac")
+    p.add_argument("--controller", default=",".join(CONTROLLERS), help=f"comma-separated: {', '.join(CONTROLLERS)}")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--max-steps", type=int, default=1000, help="step limit per episode")
     p.add_argument("--seed", type=int, default=0, help="episode i starts from seed + i")
@@ -582,7 +582,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", default=None, help="policy artifact or run folder (default: the shipped IDP one)")
     p.add_argument("--model", default=None, help="take the dynamics model from this artifact instead")
     p.add_argument("--scenarios", default="*", help="comma-separated globs over the env's scenario names")
-    p.add_argument("--controllers", default="none,gain,lqr,mpc,mfac", help="comma-separated settings (see finetune)")
+    p.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated settings (see finetune)")
     p.add_argument("--episodes", type=int, default=5)
     p.add_argument("--max-steps", type=int, default=1000, help="step limit per episode")
     p.add_argument("--seed", type=int, default=0, help="episode i starts from seed + i")

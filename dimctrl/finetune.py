@@ -13,6 +13,8 @@ Controller settings:
 ``gain``   the pretrained action corrected by the identified input gain, no error feedback
 ``lqr``    gain correction plus the LQR residual
 ``mpc``    gain correction plus the OSQP MPC residual
+``lqr-drift``  the LQR residual also aimed at the identified drift offset (``cancel_drift``):
+           feedback on the measured one-step error, which the defaults leave to the policy
 ``mfac``   the classical anchor: a model-free adaptive (MFAC) incremental residual,
            pseudo-Jacobian by normalised LMS (:mod:`dimctrl.controllers.mfac`)
 =========  ===============================================================================
@@ -32,7 +34,7 @@ from dimctrl.controllers.identification import IdentificationConfig
 from dimctrl.controllers.residual import ResidualConfig, ResidualController
 from dimctrl.envs import make_env
 
-CONTROLLERS = ("none", "gain", "lqr", "mpc", "mfac")
+CONTROLLERS = ("none", "gain", "lqr", "mpc", "lqr-drift", "mfac")
 POLICY_DIR = Path(__file__).resolve().parent.parent / "policies"
 # The embedded default: the shipped DIM-SAC InvertedDoublePendulum policy (return 9357) and its
 # deep incremental model, on the weakened cart motor (where the policy falls on its own).
@@ -48,7 +50,7 @@ class FinetuneConfig:
     """Policy artifact (with a dynamics model, or see model)."""
     scenario: str | None = DEFAULT_SCENARIO
     """Scenario name or TOML path (None: the nominal robot)."""
-    controllers: tuple[str, ...] = ("none", "gain", "lqr", "mpc", "mfac")
+    controllers: tuple[str, ...] = CONTROLLERS
     episodes: int = 10
     max_steps: int = 1000
     """Step limit per episode (the environment's own limit applies too)."""
@@ -74,6 +76,8 @@ def controller_config(name: str, base: ResidualConfig) -> ResidualConfig:
         return replace(base, mode="none", identification=IdentificationConfig(mode="off"))
     if name == "gain":
         return replace(base, mode="none")
+    if name == "lqr-drift":
+        return replace(base, mode="lqr", cancel_drift=True)
     return replace(base, mode=name)
 
 

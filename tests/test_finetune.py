@@ -9,15 +9,16 @@ import sys
 import numpy as np
 import pytest
 
-from dimctrl.finetune import FinetuneConfig, plot, run
+from dimctrl.finetune import FinetuneConfig, controller_config, plot, run
 from tests.conftest import IP_POLICY
 
 
 def test_every_controller_runs_and_is_recorded(ip_artifact, tmp_path):
-    four = ("none", "gain", "lqr", "mpc")
-    cfg = FinetuneConfig(str(ip_artifact), "ip-weak-actuator", controllers=four, episodes=2, max_steps=30)
+    five = ("none", "gain", "lqr", "mpc", "lqr-drift")
+    cfg = FinetuneConfig(str(ip_artifact), "ip-weak-actuator", controllers=five, episodes=2, max_steps=30)
     result = run(cfg)
-    assert result["env_id"] == "InvertedPendulum-v5" and list(result["controllers"]) == ["none", "gain", "lqr", "mpc"]
+    assert result["env_id"] == "InvertedPendulum-v5" and tuple(result["controllers"]) == five
+    assert controller_config("lqr-drift", cfg.residual).cancel_drift and not cfg.residual.cancel_drift
     mfac = run(FinetuneConfig(policy=str(ip_artifact), scenario="ip-weak-actuator", controllers=("mfac",),
                               episodes=1, max_steps=30))["controllers"]["mfac"]  # fmt: skip
     assert mfac["steps"] == [30] and mfac["identified_gain"] is None

@@ -37,7 +37,7 @@ import numpy as np
 
 from dimctrl.artifacts import check_single_observation
 from dimctrl.controllers.lqr import ControllerError
-from dimctrl.controllers.twin import Twin
+from dimctrl.controllers.twin import Twin, error_scale
 
 
 @dataclass(frozen=True)
@@ -84,7 +84,7 @@ class MFACController:
         if self.low.shape != (self.m,) or not np.all(self.low < self.high):
             raise ControllerError(f"action bounds must be ({self.m},) with low < high")
         self._half = 0.5 * (self.high - self.low)
-        self._scale = np.maximum(np.asarray(twin.scale(), float), 1e-9)
+        self._scale, self._inv_scale = error_scale(twin)
         self.diagnostics: dict[str, Any] = {}
         self._ready = False
 
@@ -110,7 +110,7 @@ class MFACController:
         cfg = self.config
         s = self._check(obs)
         a_d = np.clip(np.asarray(self.policy(s), float).reshape(-1), self.low, self.high)
-        e = np.zeros(self.n) if self._s_ref is None else (s - self._s_ref) / self._scale
+        e = np.zeros(self.n) if self._s_ref is None else (s - self._s_ref) * self._inv_scale
         if self._e_prev is not None and self._drho is not None:  # NLMS on the last increments
             de, dr = e - self._e_prev, self._drho
             self._phi = self._phi + cfg.step * np.outer(de - self._phi @ dr, dr) / (cfg.mu + float(dr @ dr))

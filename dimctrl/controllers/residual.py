@@ -63,7 +63,7 @@ from dimctrl.controllers.lqr import ControllerError, GainCache, check_weights, d
 from dimctrl.controllers.mpc import IncrementalMPC, MPCConfig
 from dimctrl.controllers.small_linalg import cholesky_upper, solve
 from dimctrl.controllers.supervisor import Supervisor, SupervisorConfig
-from dimctrl.controllers.twin import LocalModel, ModelTwin, SimulatorTwin, Twin
+from dimctrl.controllers.twin import LocalModel, ModelTwin, SimulatorTwin, Twin, error_scale
 
 MODES = ("lqr", "mpc", "none")
 
@@ -234,8 +234,8 @@ class ResidualController:
             )
         self.low, self.high = lo, hi
         self._center, self._half = 0.5 * (lo + hi), 0.5 * (hi - lo)
-        self._scale = np.maximum(np.asarray(twin.scale(), float), 1e-9)
-        self._inv_scale = 1.0 / self._scale
+        self._scale, self._inv_scale = error_scale(twin)
+        self._constant = self._inv_scale == 0.0  # left out of the error (see error_scale)
         self._eye_m = np.eye(self.m)
         self.identifier = GainIdentifier(self.n, self.m, config.identification)
         self.supervisor = Supervisor(config.supervisor)
@@ -390,11 +390,11 @@ class ResidualController:
     def _error_weight(self) -> np.ndarray:
         w = self.config.error_weight
         if w is None:
-            return np.ones(self.n)
+            return np.where(self._constant, 0.0, 1.0)
         q = np.asarray(w, float)
         if q.shape != (self.n,) or np.any(q < 0) or not np.all(np.isfinite(q)):
             raise ControllerError(f"error_weight must be {self.n} finite non-negative numbers, got {w}")
-        return q
+        return np.where(self._constant, 0.0, q)
 
     def _choose_coords(self, B_n: np.ndarray) -> np.ndarray:
         coords = self.config.coords
@@ -405,6 +405,8 @@ class ResidualController:
             return idx
         chosen: list[int] = []  # greedily the best-reached coordinates that keep C B full row rank
         for i in np.argsort(-np.linalg.norm(B_n, axis=1)):
+            if self._constant[i]:
+                continue
             trial = [*chosen, int(i)]
             if np.linalg.matrix_rank(B_n[trial], tol=1e-6) == len(trial):
                 chosen = trial

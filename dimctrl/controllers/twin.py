@@ -46,6 +46,24 @@ class LocalModel:
         return self.f_prev + self.B @ (a - a_prev)
 
 
+CONSTANT_SCALE = 1e-4
+"""A coordinate whose typical one-step change is below this share of the largest is constant."""
+
+
+def error_scale(twin: Twin) -> tuple[np.ndarray, np.ndarray]:
+    """Per-coordinate scale of tracking errors, and its inverse as the error's weight.
+
+    The scale is the twin's typical one-step change. Coordinates it never saw change (a
+    goal position, a task parameter: Reacher's target) carry no error to regulate, only
+    sensor noise; they get unit scale and weight 0, so they neither dominate the error
+    measure nor the controller's cost.
+    """
+    raw = np.asarray(twin.scale(), float)
+    constant = raw <= CONSTANT_SCALE * np.max(raw)
+    scale = np.where(constant, 1.0, np.maximum(raw, 1e-9))
+    return scale, np.where(constant, 0.0, 1.0 / scale)
+
+
 class Twin(Protocol):
     """What the residual controller asks of a nominal model of the robot."""
 

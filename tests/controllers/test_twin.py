@@ -10,7 +10,8 @@ from dimctrl.artifacts import load_model, load_policy
 from dimctrl.config import ModelConfig
 from dimctrl.controllers.frozen import FrozenMLP, FrozenPolicy
 from dimctrl.controllers.lqr import ControllerError
-from dimctrl.controllers.twin import ModelTwin, SimulatorTwin
+from dimctrl.controllers.residual import ResidualConfig, ResidualController
+from dimctrl.controllers.twin import LinearTwin, ModelTwin, SimulatorTwin, error_scale
 from dimctrl.envs import make_env
 from dimctrl.models.incremental import IncrementalModel
 from dimctrl.networks import mlp
@@ -111,3 +112,33 @@ def test_simulator_twin_refuses_what_it_cannot_do():
     twin = SimulatorTwin("InvertedDoublePendulum-v5")
     with pytest.raises(ControllerError, match="dependent coordinates"):
         twin.local(np.r_[0, 0, 0, 1, 1, np.zeros(4)], np.zeros(1), with_A=True)
+
+
+def test_coordinates_that_never_change_are_left_out_of_the_error():
+    # A double integrator plus a goal coordinate that the data never saw change.
+    A = np.array([[1.0, 0.1, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    B = np.array([[0.0], [0.1], [0.0]])
+    twin = LinearTwin(A, B, scale=np.array([0.05, 0.1, 1e-6]))
+    scale, weight = error_scale(twin)
+    np.testing.assert_allclose(scale, [0.05, 0.1, 1.0])
+    np.testing.assert_allclose(weight, [20.0, 10.0, 0.0])
+
+    def policy(s):
+        return np.array([-s[0] - s[1]])
+
+    def actions(goal_noise):
+        ctrl = ResidualController(policy, twin, [-1.0], [1.0], ResidualConfig(mode="lqr"))
+        s = np.array([0.3, 0.0, 2.0])
+        ctrl.reset(s)
+        out, rng = [], np.random.default_rng(0)
+        for _ in range(50):
+            a = ctrl.compute(s + np.array([0.0, 0.0, goal_noise * rng.standard_normal()]))
+            s = A @ s + 0.5 * B @ a  # a weaker actuator than the twin's
+            out.append(a)
+        return np.array(out), ctrl.diagnostics
+
+    clean, _ = actions(0.0)
+    noisy, diagnostics = actions(0.01)
+    # Noise on the goal coordinate reaches neither the action nor the error measure.
+    np.testing.assert_allclose(noisy, clean, atol=1e-9)
+    assert diagnostics is not None and np.isfinite(diagnostics.error_rms) and diagnostics.error_rms < 1.0
