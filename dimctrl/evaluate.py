@@ -78,7 +78,12 @@ def run(cfg: EvaluateConfig, progress: Callable[[str], None] | None = None) -> d
                 raise DimctrlError(f"baseline {column!r} ({path.format(scenario=name)}) is not a policy for {env_id}")
     controllers = tuple(dict.fromkeys(("none", *cfg.base.controllers)))
     say("nominal")
-    nominal = run_finetune(replace(cfg.base, scenario=None, controllers=("none",)))["controllers"]["none"]
+    # Every controller on the nominal robot too: what it costs where there is nothing to fix.
+    on_nominal = run_finetune(replace(cfg.base, scenario=None, controllers=controllers))["controllers"]
+    for cell in on_nominal.values():
+        cell.pop("error_trace", None)
+        cell["recovery"] = None
+    nominal = on_nominal["none"]
     rows: dict[str, Any] = {}
     for name in scenarios:
 
@@ -108,6 +113,7 @@ def run(cfg: EvaluateConfig, progress: Callable[[str], None] | None = None) -> d
         "nominal_return": nominal["return_mean"],
         "nominal_return_std": nominal["return_std"],
         "nominal_tracking_rms": nominal["tracking_rms"],
+        "nominal": on_nominal,
         "scenarios": rows,
     }
 
@@ -130,7 +136,8 @@ def markdown(result: dict[str, Any]) -> str:
     """The matrix as markdown tables: mean return (recovery ratio) per cell, then tracking error.
 
     Each row starts with what the scenario costs the pretrained policy alone (share of the
-    nominal return lost; tracking error as a multiple of the nominal robot's).
+    nominal return lost; tracking error as a multiple of the nominal robot's). The first row
+    is every controller on the nominal robot (baselines trained per scenario have none).
     """
     controllers = result["controllers"]
     lines = [
@@ -141,6 +148,15 @@ def markdown(result: dict[str, Any]) -> str:
         "| scenario | loss | " + " | ".join(controllers) + " |",
         "|---|---|" + "---|" * len(controllers),
     ]
+    on_nominal = result.get("nominal", {})
+
+    def nominal_cell(c: str, key: str, fmt: str) -> str:
+        return format(on_nominal[c][key], fmt) if c in on_nominal else "-"
+
+    if on_nominal:
+        lines.append(
+            "| nominal robot | - | " + " | ".join(nominal_cell(c, "return_mean", ".1f") for c in controllers) + " |"
+        )
     for name, cells in result["scenarios"].items():
         out = [f"{scenario_cost(result, name)[0]:.0%}"]
         for c in controllers:
@@ -158,6 +174,10 @@ def markdown(result: dict[str, Any]) -> str:
         "| scenario | x nominal | " + " | ".join(controllers) + " |",
         "|---|---|" + "---|" * len(controllers),
     ]
+    if on_nominal:
+        lines.append(
+            "| nominal robot | 1.0 | " + " | ".join(nominal_cell(c, "tracking_rms", ".3f") for c in controllers) + " |"
+        )
     for name, cells in result["scenarios"].items():
         ratio = scenario_cost(result, name)[1]
         out = ["-" if ratio is None else f"{ratio:.1f}", *(f"{cells[c]['tracking_rms']:.3f}" for c in controllers)]

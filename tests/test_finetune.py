@@ -75,6 +75,8 @@ def test_evaluate_matrix_recovery_markdown_and_heatmap(ip_artifact, tmp_path):
     alone = result["scenarios"]["ip-strong-actuator"]["none"]["tracking_rms"]
     assert loss == 0.0 and ratio == pytest.approx(alone / result["nominal_tracking_rms"])
     assert f"| ip-strong-actuator | {ratio:.1f} | {alone:.3f} |" in table
+    assert set(result["nominal"]) == {"none", "lqr"}  # controllers on the nominal robot; no baselines
+    assert "| nominal robot | - | 15.0 | 15.0 | - |" in table
     assert heatmap(result, tmp_path / "h.png").stat().st_size > 0
 
 
