@@ -164,11 +164,11 @@ def markdown(result: dict[str, Any]) -> str:
             out.append(f"{cells[c]['return_mean']:.1f}" + ("" if c == "none" or r is None else f" ({r:+.2f})"))
         lines.append(f"| {name} | " + " | ".join(out) + " |")
     reference = result.get("nominal_tracking_rms")
-    on_nominal = "" if reference is None else f" {reference:.3f} on the nominal robot;"
+    reference_text = "" if reference is None else f" {reference:.3f} on the nominal robot;"
     lines += [
         "",
         "Tracking error (RMS of the error against the twin's nominal response, normalised by the typical "
-        f"one-step change;{on_nominal} the measure to read where the return saturates; "
+        f"one-step change;{reference_text} the measure to read where the return saturates; "
         "x nominal: the pretrained policy's as a multiple of the nominal robot's):",
         "",
         "| scenario | x nominal | " + " | ".join(controllers) + " |",

@@ -77,6 +77,8 @@ def test_evaluate_matrix_recovery_markdown_and_heatmap(ip_artifact, tmp_path):
     assert f"| ip-strong-actuator | {ratio:.1f} | {alone:.3f} |" in table
     assert set(result["nominal"]) == {"none", "lqr"}  # controllers on the nominal robot; no baselines
     assert "| nominal robot | - | 15.0 | 15.0 | - |" in table
+    tracked = [result["nominal"][c]["tracking_rms"] for c in ("none", "lqr")]
+    assert f"| nominal robot | 1.0 | {tracked[0]:.3f} | {tracked[1]:.3f} | - |" in table
     assert heatmap(result, tmp_path / "h.png").stat().st_size > 0
 
 
