@@ -231,13 +231,13 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     for name, r in result["controllers"].items():
         gain = "" if r["identified_gain"] is None else ", ".join(f"{g:.2f}" for g in r["identified_gain"])
         rows.append(
-            [name, f"{r['return_mean']:.1f} ± {r['return_std']:.1f}", f"{r['tracking_rms']:.3f}",
+            [name, _mean_std(r["return_mean"], r["return_std"]), f"{r['tracking_rms']:.3f}",
              f"{100 * r['saturated_share']:.0f}%", f"{100 * r['at_limit_share']:.0f}%",
              f"{r['latency_us_median']:.0f}", gain]
         )  # fmt: skip
     title = f"{result['env_id']} on {result['scenario'] or 'nominal'} ({cfg.episodes} episodes, seeds {cfg.seed}..)"
-    columns = ["controller", "return", "tracking error", "residual clipped", "at actuator limit", "µs / step",
-               "identified gain"]  # fmt: skip
+    columns = ["setting", "return", "tracking error", "residual clipped", "at actuator limit", "µs / step",
+               "gain"]  # fmt: skip
     _results_table(title, columns, rows)
     print(f"plot: {plot_path}")
     return 0
@@ -381,11 +381,16 @@ def _results_table(title: str, columns: list[str], rows: list[list[str]]) -> Non
     from rich.table import Table
 
     table = Table(title=escape(title))
-    for col in columns:
-        table.add_column(escape(col))
+    for i, col in enumerate(columns):
+        table.add_column(escape(col), no_wrap=i < 2)  # names and returns stay on one line
     for row in rows:
         table.add_row(*(escape(cell) for cell in row))
     Console().print(table)
+
+
+def _mean_std(mean: float, std: float) -> str:
+    digits = 0 if max(abs(mean), abs(std)) >= 100 else 1
+    return f"{mean:.{digits}f} ± {std:.{digits}f}"
 
 
 def _num(x: float) -> str:
