@@ -8,16 +8,16 @@ residual was clipped, and the time per ``compute()`` call.
 
 Controller settings:
 
-=========  ===============================================================================
-``none``   the pretrained policy alone (the controller still measures the tracking error)
-``gain``   the pretrained action corrected by the identified input gain, no error feedback
-``lqr``    gain correction plus the LQR residual
-``mpc``    gain correction plus the OSQP MPC residual
+=============  ===========================================================================
+``none``       the pretrained policy alone (the controller still measures the tracking error)
+``gain``       the pretrained action corrected by the identified input gain, no error feedback
+``lqr``        gain correction plus the LQR residual
+``mpc``        gain correction plus the OSQP MPC residual
 ``lqr-drift``  the LQR residual also aimed at the identified drift offset (``cancel_drift``):
-           feedback on the measured one-step error, which the defaults leave to the policy
-``mfac``   the classical anchor: a model-free adaptive (MFAC) incremental residual,
-           pseudo-Jacobian by normalised LMS (:mod:`dimctrl.controllers.mfac`)
-=========  ===============================================================================
+               feedback on the measured one-step error, which the defaults leave to the policy
+``mfac``       the classical anchor: a model-free adaptive (MFAC) incremental residual,
+               pseudo-Jacobian by normalised LMS (:mod:`dimctrl.controllers.mfac`)
+=============  ===========================================================================
 """
 
 from __future__ import annotations

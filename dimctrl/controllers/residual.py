@@ -103,7 +103,8 @@ class ResidualConfig:
     disturbance: bool = False
     """Use the one-step-lookback disturbance estimate d on top of the identified drift offset.
     Off by default: on perturbed InvertedDoublePendulum it chased model error and sensor noise
-    (weak motor 0.5x: return 6273 with it, 9360 without; sensor noise 0.05: 633 vs 3398)."""
+    (an earlier SAC policy, unfiltered: weak motor 0.5x 6273 with it, 9360 without; sensor
+    noise 0.05: 633 vs 3398; the DIM-SAC policy, filter 0.1, motor 0.3x: 4739 vs 5673)."""
     disturbance_filter: float = 1.0
     """Weight of the newest lookback mismatch in d (1: the last step's alone; smaller: an
     exponential average, which does not chase measurement noise and model error)."""
