@@ -238,7 +238,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     title = f"{result['env_id']} on {result['scenario'] or 'nominal'} ({cfg.episodes} episodes, seeds {cfg.seed}..)"
     columns = ["setting", "return", "tracking error", "residual clipped", "at actuator limit", "µs / step",
                "gain"]  # fmt: skip
-    _results_table(title, columns, rows)
+    _results_table(title, columns, rows, unwrapped=2)  # setting names and returns on one line
     print(f"plot: {plot_path}")
     return 0
 
@@ -375,14 +375,15 @@ def cmd_fit_model(args: argparse.Namespace) -> int:
     return 0
 
 
-def _results_table(title: str, columns: list[str], rows: list[list[str]]) -> None:
+def _results_table(title: str, columns: list[str], rows: list[list[str]], unwrapped: int = 0) -> None:
+    """Print a results table; its first ``unwrapped`` columns never wrap."""
     from rich.console import Console
     from rich.markup import escape
     from rich.table import Table
 
     table = Table(title=escape(title))
     for i, col in enumerate(columns):
-        table.add_column(escape(col), no_wrap=i < 2)  # names and returns stay on one line
+        table.add_column(escape(col), no_wrap=i < unwrapped)
     for row in rows:
         table.add_row(*(escape(cell) for cell in row))
     Console().print(table)
