@@ -49,7 +49,16 @@ import numpy as np
 
 from dimctrl.errors import ScenarioError, UnknownNameError
 
-FIELDS = ("body_mass", "geom_friction", "joint_damping", "joint_armature", "actuator_gear")
+_MODEL_ARRAY = {
+    "body_mass": "body_mass",
+    "geom_friction": "geom_friction",
+    "joint_damping": "dof_damping",
+    "joint_armature": "dof_armature",
+    "actuator_gear": "actuator_gear",
+}
+"""The ``MjModel`` array behind each table (body inertia follows the mass, see apply)."""
+
+FIELDS = tuple(_MODEL_ARRAY)
 """Model quantities a scenario can change, as TOML table names."""
 
 _TOP_KEYS = {"name", "env", "description", *FIELDS, "action", "observation"}
@@ -402,14 +411,8 @@ class ModelPerturber:
 
     def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, scenario: Scenario, env_id: str = "") -> None:
         self.model, self.data, self.scenario = model, data, scenario
-        self.nominal = {
-            "body_mass": model.body_mass.copy(),
-            "body_inertia": model.body_inertia.copy(),
-            "geom_friction": model.geom_friction.copy(),
-            "joint_damping": model.dof_damping.copy(),
-            "joint_armature": model.dof_armature.copy(),
-            "actuator_gear": model.actuator_gear.copy(),
-        }
+        self.nominal = {table: getattr(model, attr).copy() for table, attr in _MODEL_ARRAY.items()}
+        self.nominal["body_inertia"] = model.body_inertia.copy()
         self._rows: list[tuple[Change, list[int]]] = []
         where = f"scenario {scenario.name!r}" + (f" ({scenario.source})" if scenario.source else "")
         for change in scenario.changes:
@@ -432,44 +435,33 @@ class ModelPerturber:
         Call before ``reset``: ``mj_setConst`` (run when masses change) resets ``qpos``.
         """
         m, nom = self.model, self.nominal
-        mass = nom["body_mass"].copy()
-        friction = nom["geom_friction"].copy()
-        damping = nom["joint_damping"].copy()
-        armature = nom["joint_armature"].copy()
-        gear = nom["actuator_gear"].copy()
-        arrays = {
-            "body_mass": mass,
-            "geom_friction": friction,
-            "joint_damping": damping,
-            "joint_armature": armature,
-            "actuator_gear": gear,
-        }
+        arrays = {table: nom[table].copy() for table in _MODEL_ARRAY}
         for change, rows in self._rows:
             v = values[f"{change.field}[{change.target}]"]
             arr = arrays[change.field]
             view = arr[:, 0] if arr.ndim == 2 else arr  # friction: sliding; gear: first component
             view[rows] = view[rows] * v if change.op == "scale" else view[rows] + v
-        if np.any(mass[1:] <= 0) or np.any(friction[:, 0] < 0) or np.any(damping < 0) or np.any(armature < 0):
+        mass = arrays["body_mass"]
+        if (
+            np.any(mass[1:] <= 0)
+            or np.any(arrays["geom_friction"][:, 0] < 0)
+            or np.any(arrays["joint_damping"] < 0)
+            or np.any(arrays["joint_armature"] < 0)
+        ):
             raise ScenarioError(
                 f"scenario {self.scenario.name!r} drives a mass to <= 0 or a friction/damping/armature below 0 "
                 f"(values {dict(values)})"
             )
-        m.body_mass[:] = mass
+        for table, attr in _MODEL_ARRAY.items():
+            getattr(m, attr)[:] = arrays[table]
         ratio = np.divide(mass, nom["body_mass"], out=np.ones_like(mass), where=nom["body_mass"] > 0)
         m.body_inertia[:] = nom["body_inertia"] * ratio[:, None]
-        m.geom_friction[:] = friction
-        m.dof_damping[:] = damping
-        m.dof_armature[:] = armature
-        m.actuator_gear[:] = gear
         mujoco.mj_setConst(m, self.data)
 
     def restore(self) -> None:
         """Put every nominal value back."""
         m, nom = self.model, self.nominal
-        m.body_mass[:] = nom["body_mass"]
+        for table, attr in _MODEL_ARRAY.items():
+            getattr(m, attr)[:] = nom[table]
         m.body_inertia[:] = nom["body_inertia"]
-        m.geom_friction[:] = nom["geom_friction"]
-        m.dof_damping[:] = nom["joint_damping"]
-        m.dof_armature[:] = nom["joint_armature"]
-        m.actuator_gear[:] = nom["actuator_gear"]
         mujoco.mj_setConst(m, self.data)
