@@ -6,7 +6,9 @@ An artifact is a folder::
       metadata.json                     # what it is, for which env, how it was trained
       actor-1a2b3c4d.safetensors        # weights; the name carries a hash of the content
 
-``metadata.json`` lists each weights file with its SHA-256. Weights files are written
+``metadata.json`` lists each weights file with its SHA-256 and carries a SHA-256 of its own
+content (``metadata_sha256``, over the canonical JSON of every other key), so an edited
+bound or configuration is reported like an edited weight. Weights files are written
 first under content-derived names, then the metadata is replaced atomically, then files
 the new metadata no longer names are removed; a crash at any point leaves either the old
 or the new artifact intact, never a mix. Loading checks the format, the version, every
@@ -19,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -35,14 +38,27 @@ import dimctrl
 from dimctrl import atomic
 from dimctrl.agents.actor import TanhGaussianActor
 from dimctrl.errors import ArtifactError, ObservationError
+from dimctrl.resources import resolve_artifact_path, shipped_policies
 
 FORMAT = "dimctrl-policy"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""2: the metadata carries its own checksum (1 had checksums of the weights only)."""
 METADATA = "metadata.json"
+_WEIGHTS_FILE = re.compile(r"[A-Za-z0-9_-]+-[0-9a-f]{8}\.safetensors")
 
 
 def _sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
+
+
+def _metadata_digest(meta: Mapping[str, Any]) -> str:
+    """SHA-256 of the canonical JSON of ``meta`` without its own digest."""
+    body = {k: v for k, v in meta.items() if k != "metadata_sha256"}
+    return _sha256(json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False).encode("utf-8"))
+
+
+def _write_metadata(directory: Path, meta: Mapping[str, Any]) -> None:
+    atomic.write_json(directory / METADATA, {**meta, "metadata_sha256": _metadata_digest(meta)})
 
 
 def save_artifact(
@@ -91,7 +107,7 @@ def save_artifact(
         **metadata,
         "files": files,
     }
-    atomic.write_json(directory / METADATA, meta)
+    _write_metadata(directory, meta)
     keep = {f["file"] for f in files.values()}
     for stale in directory.glob("*.safetensors"):
         if stale.name not in keep:
@@ -110,7 +126,8 @@ def read_metadata(directory: str | os.PathLike[str]) -> dict[str, Any]:
     """
     path = Path(directory) / METADATA
     if not Path(directory).is_dir():
-        raise ArtifactError(f"{directory}: no such artifact folder")
+        shipped = ", ".join(shipped_policies()) or "(none installed)"
+        raise ArtifactError(f"{directory}: no such artifact folder (shipped policies, usable by name: {shipped})")
     try:
         meta = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError as exc:
@@ -125,9 +142,51 @@ def read_metadata(directory: str | os.PathLike[str]) -> dict[str, Any]:
             f"{path}: artifact format version {version!r} is newer than this dimctrl "
             f"({dimctrl.__version__}) reads (<= {FORMAT_VERSION}); upgrade dimctrl"
         )
-    if not isinstance(meta.get("files"), dict):
+    if version < FORMAT_VERSION:
+        raise ArtifactError(
+            f"{path}: artifact format version {version} has no metadata checksum; if you trust this artifact, "
+            f"add one with dimctrl.artifacts.upgrade_artifact({str(directory)!r})"
+        )
+    if meta.get("metadata_sha256") != _metadata_digest(meta):
+        raise ArtifactError(f"{path}: metadata checksum mismatch; the file was changed after saving")
+    files = meta.get("files")
+    if not isinstance(files, dict) or not files:
         raise ArtifactError(f"{path}: metadata lists no weights files")
+    for part, entry in files.items():
+        name = entry.get("file") if isinstance(entry, dict) else None
+        if not isinstance(name, str) or not _WEIGHTS_FILE.fullmatch(name):
+            raise ArtifactError(
+                f"{path}: weights file of {part!r} is {name!r}; expected a file name inside the artifact folder "
+                "like 'actor-1a2b3c4d.safetensors'"
+            )
     return meta
+
+
+def upgrade_artifact(directory: str | os.PathLike[str]) -> Path:
+    """Add the metadata checksum to a format-1 artifact, after checking its weights.
+
+    Only for artifacts you trust: the checksum records the metadata as it is now.
+
+    Raises
+    ------
+    ArtifactError
+        If it is not a format-1 artifact or a weights file fails its own checksum.
+    """
+    directory = artifact_dir(directory)
+    path = directory / METADATA
+    try:
+        meta = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ArtifactError(f"{path}: cannot read metadata ({exc})") from exc
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT or meta.get("format_version") != 1:
+        raise ArtifactError(f"{path}: not a format-1 {FORMAT} artifact; nothing to upgrade")
+    meta["format_version"] = FORMAT_VERSION
+    for part, entry in meta.get("files", {}).items():
+        if not _WEIGHTS_FILE.fullmatch(str(entry.get("file"))):
+            raise ArtifactError(f"{path}: weights file of {part!r} is {entry.get('file')!r}, not a file name")
+        load_weights(directory, part, meta)
+    _write_metadata(directory, meta)
+    return directory
 
 
 def load_weights(directory: str | os.PathLike[str], part: str, meta: Mapping[str, Any]) -> dict[str, torch.Tensor]:
@@ -184,21 +243,49 @@ class BoxSpec:
         return cls(tuple(d["shape"]), arr(d["low"], -np.inf), arr(d["high"], np.inf))
 
 
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def _real_array(obs: Any, who: str) -> np.ndarray:
+    """``obs`` as a float64 array, refusing what is not real numbers or that float32 cannot hold."""
+    try:
+        raw = np.asarray(obs)
+    except (TypeError, ValueError) as exc:  # ragged nested lists
+        raise ObservationError(f"{who} expects a numeric array, got {type(obs).__name__} ({exc})") from exc
+    if raw.dtype.kind == "c":
+        raise ObservationError(f"{who} expects real numbers, got a complex array ({raw.dtype})")
+    if raw.dtype.kind not in "biuf":
+        raise ObservationError(f"{who} expects a numeric array, got {type(obs).__name__} of dtype {raw.dtype}")
+    x = raw.astype(np.float64, copy=False)
+    if not np.isfinite(x).all():
+        raise ObservationError(f"{who} got a non-finite observation (NaN or inf at index {_where(~np.isfinite(x))})")
+    huge = np.abs(x) > _FLOAT32_MAX
+    if huge.any():
+        raise ObservationError(
+            f"{who} got an observation beyond float32 range (|x| > {_FLOAT32_MAX:.1e} at index {_where(huge)}); "
+            "the networks compute in float32"
+        )
+    return x
+
+
+def _where(mask: np.ndarray) -> list[Any]:
+    """The first few indices where ``mask`` holds (plain integers for a vector)."""
+    return (np.flatnonzero(mask) if mask.ndim == 1 else np.argwhere(mask)).tolist()[:5]
+
+
 def check_observation(obs: Any, obs_dim: int, who: str) -> np.ndarray:
     """Return ``obs`` as a float32 array of shape ``(obs_dim,)`` or ``(B, obs_dim)``.
 
     Raises
     ------
     ObservationError
-        If the shape is wrong or any entry is NaN or infinite.
+        If it is not a real numeric array, the shape is wrong, or any entry is NaN,
+        infinite or beyond float32 range.
     """
-    x = np.asarray(obs, dtype=np.float32)
+    x = _real_array(obs, who)
     if x.ndim not in (1, 2) or x.shape[-1] != obs_dim:
         raise ObservationError(f"{who} expects observations of shape ({obs_dim},) or (B, {obs_dim}), got {x.shape}")
-    if not np.all(np.isfinite(x)):
-        bad = np.argwhere(~np.isfinite(x)).tolist()[:5]
-        raise ObservationError(f"{who} got a non-finite observation (NaN or inf at index {bad})")
-    return x
+    return x.astype(np.float32)
 
 
 def check_single_observation(obs: Any, obs_dim: int, who: str) -> np.ndarray:
@@ -207,16 +294,14 @@ def check_single_observation(obs: Any, obs_dim: int, who: str) -> np.ndarray:
     Raises
     ------
     ObservationError
-        If it is a batch, has the wrong shape, or any entry is NaN or infinite.
+        If it is not a real numeric array, is a batch, has the wrong shape, or any entry
+        is NaN, infinite or beyond float32 range.
     """
-    x = np.asarray(obs, dtype=np.float64)
+    x = _real_array(obs, who)
     if x.shape != (obs_dim,):
         if x.ndim == 2 and x.shape[-1] == obs_dim:
             raise ObservationError(f"{who} takes one observation of shape ({obs_dim},), not a batch {x.shape}")
         raise ObservationError(f"{who} expects one observation of shape ({obs_dim},), got {x.shape}")
-    if not np.isfinite(x).all():
-        bad = np.argwhere(~np.isfinite(x)).ravel().tolist()[:5]
-        raise ObservationError(f"{who} got a non-finite observation (NaN or inf at index {bad})")
     return x
 
 
@@ -351,8 +436,8 @@ def load_model(directory: str | os.PathLike[str], env_id: str | None = None) -> 
 
 
 def artifact_dir(directory: str | os.PathLike[str]) -> Path:
-    """An artifact folder, or the ``policy/`` artifact inside a training run folder."""
-    directory = Path(directory)
+    """An artifact folder, the ``policy/`` artifact inside a training run folder, or a shipped policy's name."""
+    directory = resolve_artifact_path(directory)
     if not (directory / METADATA).exists() and (directory / "policy" / METADATA).exists():
         return directory / "policy"
     return directory
@@ -386,6 +471,9 @@ def load_policy(directory: str | os.PathLike[str], env_id: str | None = None) ->
         raise ArtifactError(f"{directory / METADATA}: incomplete policy metadata ({exc!r})") from exc
     if env_id is not None and env_id != artifact_env:
         raise ArtifactError(f"{directory}: policy was trained for {artifact_env}, not for {env_id}")
+    low, high = action_spec.low, action_spec.high
+    if len(action_spec.shape) != 1 or not (np.isfinite(low).all() and np.isfinite(high).all() and (low < high).all()):
+        raise ArtifactError(f"{directory / METADATA}: action bounds must be finite with low < high, got {low} / {high}")
     actor = TanhGaussianActor(obs_spec.shape[0], action_spec.shape[0], hidden, bounds)  # type: ignore[arg-type]
     state = load_weights(directory, "actor", meta)
     try:

@@ -33,6 +33,34 @@ def atomic_open(path: str | os.PathLike[str]) -> Iterator[BinaryIO]:
         raise
 
 
+def prepare_output(path: str | os.PathLike[str]) -> Path:
+    """Make sure ``path`` can be written, before any work that would write it.
+
+    Its folder is created if missing; a path that is a folder, a folder that cannot be
+    created, or one where no file can be created is refused.
+
+    Raises
+    ------
+    DimctrlError
+        Naming the path and why it cannot be written.
+    """
+    from dimctrl.errors import DimctrlError
+
+    path = Path(path)
+    if path.is_dir():
+        raise DimctrlError(f"{path}: is a folder; give a file path")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=path.parent)
+    except OSError as exc:
+        raise DimctrlError(
+            f"{path}: cannot write there ({exc.strerror or exc}: {exc.filename or path.parent})"
+        ) from exc
+    os.close(fd)
+    os.unlink(probe)
+    return path
+
+
 def write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
     """Atomically write ``data`` to ``path``."""
     with atomic_open(path) as f:

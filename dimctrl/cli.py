@@ -212,11 +212,12 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     from dimctrl.controllers.mpc import MPCConfig
     from dimctrl.controllers.residual import ResidualConfig
 
+    try:
+        residual = ResidualConfig(mpc=MPCConfig(horizon=args.horizon))
+    except ValueError as exc:
+        raise DimctrlError(f"--horizon {args.horizon}: {exc}") from exc
     cfg = _finetune_config(
-        args,
-        args.controller,
-        scenario=None if args.scenario == "nominal" else args.scenario,
-        residual=ResidualConfig(mpc=MPCConfig(horizon=args.horizon)),
+        args, args.controller, scenario=None if args.scenario == "nominal" else args.scenario, residual=residual
     )
     if cfg.scenario is not None:
         from dimctrl.scenarios import get_scenario
@@ -224,9 +225,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
         get_scenario(cfg.scenario)  # an unknown name fails here, listing the known ones
     with Console(stderr=True).status("finetune") as status:
         result = finetune.run(cfg, progress=lambda m: status.update(f"finetune: {m}"))
-    _write_json(args.json, result)
-    plot_path = Path(_plot_path(args, "finetune.png"))
-    finetune.plot(result, plot_path)
+    _write_json(args.json, result)  # results first: nothing after this can lose them
     rows = []
     for name, r in result["controllers"].items():
         gain = "" if r["identified_gain"] is None else ", ".join(f"{g:.2f}" for g in r["identified_gain"])
@@ -239,6 +238,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     columns = ["setting", "return", "tracking error", "residual clipped", "at actuator limit", "µs / step",
                "gain"]  # fmt: skip
     _results_table(title, columns, rows, unwrapped=2)  # setting names and returns on one line
+    plot_path = finetune.plot(result, Path(_plot_path(args)))
     print(f"plot: {plot_path}")
     return 0
 
@@ -258,13 +258,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     cfg = evaluate.EvaluateConfig(base=base, scenarios=args.scenarios, baselines=tuple(baselines))
     with Console(stderr=True).status("evaluate") as status:
         result = evaluate.run(cfg, progress=lambda m: status.update(f"evaluate: {m}"))
-    _write_json(args.json, result)
-    plot_path = Path(_plot_path(args, "evaluate.png"))
-    evaluate.plot(result, plot_path)
+    _write_json(args.json, result)  # results first: nothing after this can lose them
     table = evaluate.markdown(result)
     if args.markdown:
         atomic.write_text(args.markdown, table)
     print(table)
+    plot_path = evaluate.plot(result, Path(_plot_path(args)))
     print(f"plot: {plot_path}")
     return 0
 
@@ -274,18 +273,27 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
     from rich.markup import escape
     from rich.table import Table
 
-    from dimctrl.scenarios import get_scenario, list_scenarios
+    from dimctrl.scenarios import get_scenario, is_shipped, scan_scenarios
 
     console = Console()
     if args.action == "list":
-        scenarios = list_scenarios(env=args.env)
+        registry = scan_scenarios()
+        scenarios = [s for s in registry.scenarios.values() if args.env is None or s.env in (None, args.env)]
         _write_json(args.json, [s.to_dict() for s in scenarios])
         table = Table(title="Scenarios")
-        for col in ("name", "env", "effects", "description"):
-            table.add_column(col)
+        for col in ("name", "env", "effects", "description", "from"):
+            table.add_column(col, no_wrap=col == "name")
         for s in scenarios:
-            table.add_row(s.name, s.env or "any", escape("; ".join(s.describe())), escape(s.description))
+            origin = "shipped" if is_shipped(s) else str(s.source.parent if s.source else "")
+            effects = "; ".join(s.describe())
+            table.add_row(escape(s.name), s.env or "any", escape(effects), escape(s.description), escape(origin))
         console.print(table)
+        err = Console(stderr=True)
+        for hidden in registry.shadowed:
+            err.print(escape(f"note: {hidden.source} is not used: {registry.scenarios[hidden.name].source} has the "
+                             f"same name ({hidden.name}) and comes first on the search path"))  # fmt: skip
+        for path, error in registry.broken.items():
+            err.print(escape(f"warning: skipped {path}: {error}"))
         return 0
     scenario = get_scenario(args.name)
     _write_json(args.json, scenario.to_dict())
@@ -398,10 +406,23 @@ def _num(x: float) -> str:
     return f"{x:.4f}" if abs(x) >= 1e-3 or x == 0 else f"{x:.1e}"
 
 
-def _plot_path(args: argparse.Namespace, default: str) -> str:
+def _plot_path(args: argparse.Namespace) -> str:
+    """``--plot``, else beside ``--json``, else the command's default (``plot_default``)."""
     if args.plot:
         return str(args.plot)
-    return str(Path(args.json).with_suffix(".png")) if args.json else default
+    if args.json:
+        return str(Path(args.json).with_suffix(".png"))
+    return str(args.plot_default.format(out=getattr(args, "out", "")))
+
+
+def _output_files(args: argparse.Namespace) -> list[str]:
+    """Every file the command will write, so each can be checked before any work starts."""
+    paths = [getattr(args, "json", None), getattr(args, "markdown", None)]
+    if getattr(args, "plot_default", None) is not None:
+        paths.append(_plot_path(args))
+    if args.command == "collect":
+        paths.append(args.out)
+    return [p for p in paths if p]
 
 
 def _bench_model_accuracy(args: argparse.Namespace) -> int:
@@ -419,7 +440,7 @@ def _bench_model_accuracy(args: argparse.Namespace) -> int:
     with Console(stderr=True).status("model accuracy") as status:
         result = bench.run_benchmark(cfg, policies, progress=lambda m: status.update(f"model accuracy: {m}"))
     _write_json(args.json, result)
-    bench.plot(result, Path(_plot_path(args, "model_accuracy.png")))
+    bench.plot(result, Path(_plot_path(args)))
     for env_id, env in result["envs"].items():
         rows = [
             [name, _num(r["one_step"]), _num(r["k_step"]), f"{r['fit_wall_s']:.1f}", f"{r['parameters']:,}"]
@@ -460,7 +481,7 @@ def _bench_learning_curves(args: argparse.Namespace) -> int:
             cfg, Path(args.out), args.workers, progress=lambda m: status.update(f"learning curves: {m}")
         )
     _write_json(args.json, result)
-    bench.plot(result, Path(_plot_path(args, str(Path(args.out) / "learning_curves.png"))))
+    bench.plot(result, Path(_plot_path(args)))
     rows = []
     for algo, r in result["algos"].items():
         reached = ", ".join("-" if x is None else f"{x:,}" for x in r["steps_to_threshold"])
@@ -498,7 +519,7 @@ def _bench_controller_latency(args: argparse.Namespace) -> int:
     with Console(stderr=True).status("controller latency") as status:
         result = bench.run_benchmark(cfg, progress=lambda m: status.update(f"controller latency: {m}"))
     _write_json(args.json, result)
-    bench.plot(result, Path(_plot_path(args, "controller_latency.png")))
+    bench.plot(result, Path(_plot_path(args)))
     rows = []
     for r in result["results"]:
         c, solve, ratio = r["compute_us"], r["solve_us"]["median"], r.get("ratio_vs_cvxpy")
@@ -582,12 +603,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--horizon", type=int, default=10, help="MPC horizon")
     p.add_argument("--plot", metavar="PNG", help="write the plot here (default: beside --json, or finetune.png)")
     p.add_argument("--json", metavar="PATH", help="write the result as JSON")
-    p.set_defaults(func=cmd_finetune)
+    p.set_defaults(func=cmd_finetune, plot_default="finetune.png")
 
     p = sub.add_parser("evaluate", help="the scenario x controller matrix with recovery ratios")
     p.add_argument("--policy", default=None, help="policy artifact or run folder (default: the shipped IDP one)")
     p.add_argument("--model", default=None, help="take the dynamics model from this artifact instead")
-    p.add_argument("--scenarios", default="*", help="comma-separated globs over the env's scenario names")
+    p.add_argument(
+        "--scenarios", default="*", help="comma-separated globs over the env's scenario names, or scenario file paths"
+    )
     p.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated settings (see finetune)")
     p.add_argument("--episodes", type=int, default=5)
     p.add_argument("--max-steps", type=int, default=1000, help="step limit per episode")
@@ -603,7 +626,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="another policy run alone on every scenario (repeatable), e.g. dr-sac=runs/idp-dr",
     )
     p.add_argument("--json", metavar="PATH", help="write the result as JSON")
-    p.set_defaults(func=cmd_evaluate)
+    p.set_defaults(func=cmd_evaluate, plot_default="evaluate.png")
 
     p = sub.add_parser("scenarios", help="list or show perturbation scenarios")
     ssub = p.add_subparsers(dest="action", required=True)
@@ -636,6 +659,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--seed", type=int, default=0)
     q.add_argument("--plot", metavar="PNG", help="write a bar chart (default: beside --json)")
     q.add_argument("--json", metavar="PATH", help="write the result as JSON")
+    q.set_defaults(plot_default="controller_latency.png")
     q = bsub.add_parser("model-accuracy", help="one- and k-step prediction error of each model form")
     q.add_argument("--env", default="InvertedPendulum-v5,Hopper-v5", help="comma-separated env ids")
     q.add_argument("--random-steps", type=int, default=10_000, help="smooth random transitions per env")
@@ -644,6 +668,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--seed", type=int, default=0)
     q.add_argument("--plot", metavar="PNG", help="write a bar chart (default: beside --json)")
     q.add_argument("--json", metavar="PATH", help="write the result as JSON")
+    q.set_defaults(plot_default="model_accuracy.png")
     q = bsub.add_parser("learning-curves", help="learning curves of algorithms side by side (seeds in parallel)")
     q.add_argument("--env", default="InvertedPendulum-v5")
     q.add_argument("--algos", default="sac,sac-utd,dim-sac", help="comma-separated: sac, sac-utd, dim-sac")
@@ -658,6 +683,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--out", default="runs/learning-curves", help="folder for the runs")
     q.add_argument("--plot", metavar="PNG", help="write the curves (default: beside --json)")
     q.add_argument("--json", metavar="PATH", help="write the result as JSON")
+    q.set_defaults(plot_default="{out}/learning_curves.png")
 
     p = sub.add_parser("collect", help="record transitions for model fitting")
     p.add_argument("--env", required=True)
@@ -688,6 +714,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `dimctrl` command."""
     args = build_parser().parse_args(argv)
     try:
+        for path in _output_files(args):  # refuse a bad path before the work, not after it
+            atomic.prepare_output(path)
         return int(args.func(args))
     except DimctrlError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -201,6 +201,7 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         _require(self.steps > 0, "steps", "a positive integer")
+        _require(0 <= self.seed < 2**32, "seed", "an integer in [0, 2**32)")
         _require(self.learning_starts >= 0, "learning_starts", "a non-negative integer")
         _require(self.updates_per_step >= 1, "updates_per_step", "an integer >= 1")
         _require(self.buffer_size > 0, "buffer_size", "a positive integer")

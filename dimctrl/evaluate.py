@@ -25,8 +25,9 @@ from typing import Any
 import numpy as np
 
 from dimctrl.errors import DimctrlError
-from dimctrl.finetune import FinetuneConfig, ctrl_env_id, shown_path
+from dimctrl.finetune import FinetuneConfig, ctrl_env_id
 from dimctrl.finetune import run as run_finetune
+from dimctrl.resources import shown_path
 
 
 @dataclass(frozen=True)
@@ -36,7 +37,8 @@ class EvaluateConfig:
     base: FinetuneConfig = field(default_factory=FinetuneConfig)
     """Policy, controllers, episodes, seeds (its scenario is replaced per row)."""
     scenarios: str = "*"
-    """Glob over the names of the scenarios written for the policy's environment."""
+    """Comma-separated globs over the names of the scenarios written for the policy's
+    environment, and paths of scenario files (``.toml``)."""
     min_loss: float = 0.05
     """Smallest loss of return (share of nominal) for which a recovery ratio is reported."""
     baselines: tuple[tuple[str, str], ...] = ()
@@ -45,16 +47,33 @@ class EvaluateConfig:
     the pretrained policy fine-tuned on each). Tracked against the same model as the main policy."""
 
 
-def matching_scenarios(env_id: str, pattern: str) -> list[str]:
-    """Names of the scenarios for ``env_id`` matching ``pattern`` (comma-separated globs)."""
-    from dimctrl.scenarios import list_scenarios
+def matching_scenarios(env_id: str, pattern: str) -> dict[str, str]:
+    """The scenarios for ``env_id`` that ``pattern`` selects: name -> name or file path.
+
+    ``pattern`` is comma-separated; each entry is a glob over the names on the search path
+    or, written as a path (``.toml`` suffix or a folder separator), a scenario file.
+
+    Raises
+    ------
+    DimctrlError
+        If nothing matches, or a file is written for another environment.
+    """
+    from dimctrl.scenarios import get_scenario, list_scenarios, looks_like_path
 
     names = sorted(s.name for s in list_scenarios(env=env_id))
-    globs = [p.strip() for p in pattern.split(",") if p.strip()]
-    chosen = [n for n in names if any(fnmatch.fnmatch(n, g) for g in globs)]
+    entries = [p.strip() for p in pattern.split(",") if p.strip()]
+    chosen: dict[str, str] = {}
+    for entry in entries:
+        if looks_like_path(entry):
+            scenario = get_scenario(entry)
+            if scenario.env not in (None, env_id):
+                raise DimctrlError(f"scenario file {entry} is written for {scenario.env}, not for {env_id}")
+            chosen[scenario.name] = entry
+        else:
+            chosen.update({n: n for n in names if fnmatch.fnmatch(n, entry)})
     if not chosen:
         raise DimctrlError(f"no scenario for {env_id} matches {pattern!r}; there are: {', '.join(names)}")
-    return chosen
+    return dict(sorted(chosen.items()))
 
 
 def recovery(ret: float, pretrained: float, nominal: float, min_loss: float) -> float | None:
@@ -73,7 +92,7 @@ def run(cfg: EvaluateConfig, progress: Callable[[str], None] | None = None) -> d
     for column, path in cfg.baselines:
         if column in cfg.base.controllers:
             raise DimctrlError(f"baseline name {column!r} is also a controller setting; choose another")
-        for name in scenarios:  # a "{scenario}" in the path: one policy per scenario
+        for name in scenarios:  # a "{scenario}" in the path: one policy per scenario (by name)
             if ctrl_env_id(replace(cfg.base, policy=path.format(scenario=name))) != env_id:
                 raise DimctrlError(f"baseline {column!r} ({path.format(scenario=name)}) is not a policy for {env_id}")
     controllers = tuple(dict.fromkeys(("none", *cfg.base.controllers)))
@@ -85,17 +104,17 @@ def run(cfg: EvaluateConfig, progress: Callable[[str], None] | None = None) -> d
         cell["recovery"] = None
     nominal = on_nominal["none"]
     rows: dict[str, Any] = {}
-    for name in scenarios:
+    for name, spec in scenarios.items():
 
         def tell(message: str, scenario: str = name) -> None:
             say(f"{scenario}: {message}")
 
-        result = run_finetune(replace(cfg.base, scenario=name, controllers=controllers), progress=tell)
+        result = run_finetune(replace(cfg.base, scenario=spec, controllers=controllers), progress=tell)
         cells = result["controllers"]
         for column, path in cfg.baselines:
             model = cfg.base.model or cfg.base.policy  # the main policy's model tracks the baseline too
             policy = path.format(scenario=name)
-            alone = replace(cfg.base, policy=policy, model=model, scenario=name, controllers=("none",))
+            alone = replace(cfg.base, policy=policy, model=model, scenario=spec, controllers=("none",))
             cells[column] = run_finetune(alone, progress=tell)["controllers"]["none"]
         pretrained = cells["none"]["return_mean"]
         for cell in cells.values():

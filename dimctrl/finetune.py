@@ -33,12 +33,12 @@ import numpy as np
 from dimctrl.controllers.identification import IdentificationConfig
 from dimctrl.controllers.residual import ResidualConfig, ResidualController
 from dimctrl.envs import make_env
+from dimctrl.resources import shown_path
 
 CONTROLLERS = ("none", "gain", "lqr", "mpc", "lqr-drift", "mfac")
-POLICY_DIR = Path(__file__).resolve().parent.parent / "policies"
 # The embedded default: the shipped DIM-SAC InvertedDoublePendulum policy (return 9357) and its
 # deep incremental model, on the weakened cart motor (where the policy falls on its own).
-DEFAULT_POLICY = POLICY_DIR / "dim-sac-InvertedDoublePendulum-v5"
+DEFAULT_POLICY = "dim-sac-InvertedDoublePendulum-v5"
 DEFAULT_SCENARIO = "idp-weak-actuator"
 
 
@@ -46,8 +46,8 @@ DEFAULT_SCENARIO = "idp-weak-actuator"
 class FinetuneConfig:
     """What ``dimctrl finetune`` runs."""
 
-    policy: str = str(DEFAULT_POLICY)
-    """Policy artifact (with a dynamics model, or see model)."""
+    policy: str = DEFAULT_POLICY
+    """Policy artifact or shipped policy name (with a dynamics model, or see model)."""
     scenario: str | None = DEFAULT_SCENARIO
     """Scenario name or TOML path (None: the nominal robot)."""
     controllers: tuple[str, ...] = CONTROLLERS
@@ -68,6 +68,8 @@ class FinetuneConfig:
             raise ValueError(f"controllers must be among {', '.join(CONTROLLERS)}, got {self.controllers}")
         if self.episodes < 1 or self.max_steps < 1:
             raise ValueError("episodes and max_steps must be >= 1")
+        if not 0 <= self.seed < 2**32 - self.episodes:
+            raise ValueError(f"seed must be a non-negative integer (seeds {self.seed}.. are used), got {self.seed}")
 
 
 def controller_config(name: str, base: ResidualConfig) -> ResidualConfig:
@@ -96,16 +98,6 @@ class Episode:
     latency_us: list[float]
     errors: list[float]
     gain: list[float] | None
-
-
-def shown_path(path: str | None) -> str | None:
-    """A path for results: relative to the package's checkout when inside it (no machine paths)."""
-    if path is None:
-        return None
-    try:
-        return str(Path(path).resolve().relative_to(POLICY_DIR.parent.resolve()))
-    except ValueError:
-        return str(path)
 
 
 def make_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[], tuple[float, bool, Any]]]:

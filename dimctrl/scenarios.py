@@ -36,10 +36,11 @@ elements its entry names.
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import tomllib
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -280,10 +281,14 @@ def load_scenario(path: str | os.PathLike[str]) -> Scenario:
         If the file is missing, is not valid TOML, or fails validation.
     """
     path = Path(path)
+    if path.is_dir():
+        raise ScenarioError(f"{path}: is a folder, not a scenario file")
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ScenarioError(f"{path}: cannot read scenario file ({exc.strerror or exc})") from exc
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{path}: not a UTF-8 text file (byte {exc.start}: {exc.reason})") from exc
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -298,51 +303,112 @@ def load_scenario(path: str | os.PathLike[str]) -> Scenario:
 def scenario_dirs() -> list[Path]:
     """Folders searched for scenario files, in order.
 
-    ``$DIMCTRL_SCENARIO_PATH`` (``os.pathsep``-separated) first, then the ``scenarios/``
-    folder shipped beside the package.
+    ``$DIMCTRL_SCENARIO_PATH`` (``os.pathsep``-separated) first, then the scenarios shipped
+    with the package (:func:`dimctrl.resources.shipped_scenarios_dir`).
     """
+    from dimctrl.resources import shipped_scenarios_dir
+
     dirs = [Path(p) for p in os.environ.get("DIMCTRL_SCENARIO_PATH", "").split(os.pathsep) if p]
-    dirs.append(Path(__file__).resolve().parent.parent / "scenarios")
+    shipped = shipped_scenarios_dir()
+    if shipped is not None:
+        dirs.append(shipped)
     return [d for d in dirs if d.is_dir()]
 
 
-def _scenario_files() -> Iterator[Path]:
-    seen: set[str] = set()
+def is_shipped(scenario: Scenario) -> bool:
+    """True for a scenario loaded from the files shipped with dimctrl."""
+    from dimctrl.resources import shipped_scenarios_dir
+
+    shipped = shipped_scenarios_dir()
+    return shipped is not None and scenario.source is not None and scenario.source.parent == shipped
+
+
+@dataclass(frozen=True)
+class Registry:
+    """What the search path holds: the scenarios by name, and what could not be used.
+
+    Attributes
+    ----------
+    scenarios : dict
+        Name -> scenario; where two files carry the same name, the one found first on the
+        search path (:func:`scenario_dirs`) is used.
+    shadowed : tuple of Scenario
+        Scenarios hidden by an earlier one of the same name (e.g. a shipped one that a
+        user's file overrides).
+    broken : dict
+        Files that failed to load -> their error; other scenarios stay usable.
+    """
+
+    scenarios: dict[str, Scenario]
+    shadowed: tuple[Scenario, ...]
+    broken: dict[Path, ScenarioError]
+
+
+def scan_scenarios() -> Registry:
+    """Load every file on the search path; a broken file is recorded, not raised."""
+    scenarios: dict[str, Scenario] = {}
+    shadowed: list[Scenario] = []
+    broken: dict[Path, ScenarioError] = {}
     for d in scenario_dirs():
         for path in sorted(d.glob("*.toml")):
-            if path.stem not in seen:
-                seen.add(path.stem)
-                yield path
+            if not path.is_file():
+                continue
+            try:
+                scenario = load_scenario(path)
+            except ScenarioError as exc:
+                broken[path] = exc
+                continue
+            if scenario.name in scenarios:
+                shadowed.append(scenario)
+            else:
+                scenarios[scenario.name] = scenario
+    return Registry(scenarios, tuple(shadowed), broken)
 
 
 def list_scenarios(env: str | None = None) -> list[Scenario]:
-    """Every scenario on the search path (optionally only those written for ``env``)."""
-    scenarios = [load_scenario(p) for p in _scenario_files()]
+    """Every usable scenario on the search path (optionally only those written for ``env``).
+
+    Files that fail to load are left out (:func:`scan_scenarios` reports them).
+    """
+    scenarios = scan_scenarios().scenarios.values()
     return [s for s in scenarios if env is None or s.env in (None, env)]
+
+
+def looks_like_path(text: str) -> bool:
+    """True when ``text`` is written as a file path (a ``.toml`` suffix or a folder separator)."""
+    return text.endswith(".toml") or "/" in text or os.sep in text
 
 
 def get_scenario(name_or_path: str | os.PathLike[str] | Scenario) -> Scenario:
     """Resolve a scenario by registry name or file path.
 
+    A name is looked up on the search path first (a folder of that name in the working
+    directory does not hide it); text with a ``.toml`` suffix or a folder separator, or
+    naming an existing file and no scenario, is loaded as a file.
+
     Raises
     ------
     UnknownNameError
         If it is neither a known name nor an existing file; lists the known names.
+    ScenarioError
+        If the file (or the search-path file of that name) is malformed.
     """
     if isinstance(name_or_path, Scenario):
         return name_or_path
     text = str(name_or_path)
-    path = Path(text)
-    if path.suffix == ".toml" or path.exists():
-        return load_scenario(path)
-    files = {p.stem: p for p in _scenario_files()}
-    by_name = {s.name: s for s in (load_scenario(p) for p in files.values())}
-    if text in by_name:
-        return by_name[text]
-    if text in files:
-        return load_scenario(files[text])
-    known = ", ".join(sorted(by_name)) or "(none found)"
-    raise UnknownNameError(f"unknown scenario {text!r}; known scenarios: {known}")
+    if isinstance(name_or_path, os.PathLike) or looks_like_path(text):
+        return load_scenario(text)
+    registry = scan_scenarios()
+    if text in registry.scenarios:
+        return registry.scenarios[text]
+    for path, error in registry.broken.items():
+        if path.stem == text:
+            raise error
+    if Path(text).is_file():
+        return load_scenario(text)
+    known = ", ".join(sorted(registry.scenarios)) or "(none found)"
+    skipped = f"; files that failed to load: {', '.join(map(str, registry.broken))}" if registry.broken else ""
+    raise UnknownNameError(f"unknown scenario {text!r}; known scenarios: {known}{skipped}")
 
 
 # -- applying to a compiled model ------------------------------------------------------------
@@ -380,6 +446,26 @@ def _index(model: mujoco.MjModel, table: str) -> dict[str, list[int]]:
                     index.setdefault(joint, []).append(a)
         return index
     raise ValueError(f"unknown model table {table!r}")
+
+
+def _row_name(model: mujoco.MjModel, table: str, row: int) -> str:
+    """The MuJoCo name behind row ``row`` of ``table``'s array (dofs go by their joint)."""
+    if table in ("joint_damping", "joint_armature"):
+        obj, index = mujoco.mjtObj.mjOBJ_JOINT, int(model.dof_jntid[row])
+    else:
+        obj = {"body_mass": mujoco.mjtObj.mjOBJ_BODY, "geom_friction": mujoco.mjtObj.mjOBJ_GEOM}.get(
+            table, mujoco.mjtObj.mjOBJ_ACTUATOR
+        )
+        index = row
+    name = mujoco.mj_id2name(model, obj, index)
+    if (
+        name is None
+        and obj == mujoco.mjtObj.mjOBJ_ACTUATOR
+        and model.actuator_trntype[row] == mujoco.mjtTrn.mjTRN_JOINT
+    ):
+        joint = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, int(model.actuator_trnid[row, 0]))
+        name = f"the actuator of {joint}" if joint else None
+    return name or f"#{index}"
 
 
 _ELEMENT = {
@@ -428,6 +514,63 @@ class ModelPerturber:
                     f"have; valid {_ELEMENT[change.field]}: {valid}, or '*' for all"
                 )
             self._rows.append((change, rows))
+        self._check_ranges(where)
+
+    def _arrays(self, values: Mapping[str, float]) -> dict[str, np.ndarray]:
+        """Every perturbable array, nominal changed by ``values``."""
+        arrays = {table: self.nominal[table].copy() for table in _MODEL_ARRAY}
+        for change, rows in self._rows:
+            v = values[f"{change.field}[{change.target}]"]
+            arr = arrays[change.field]
+            view = arr[:, 0] if arr.ndim == 2 else arr  # friction: sliding; gear: first component
+            view[rows] = view[rows] * v if change.op == "scale" else view[rows] + v
+        return arrays
+
+    def _problems(self, arrays: Mapping[str, np.ndarray]) -> list[str]:
+        """What in ``arrays`` no robot can have: a mass <= 0, a negative friction, damping or
+        armature, an actuator whose gear is zero or has changed sign (dead or reversed)."""
+        first = {t: (a[:, 0] if a.ndim == 2 else a) for t, a in arrays.items()}  # the component changed
+        nominal_gear = self.nominal["actuator_gear"][:, 0]
+        bad = {
+            "body_mass": (first["body_mass"] <= 0) & (np.arange(self.model.nbody) > 0),  # the world has no mass
+            "geom_friction": first["geom_friction"] < 0,
+            "joint_damping": first["joint_damping"] < 0,
+            "joint_armature": first["joint_armature"] < 0,
+            "actuator_gear": (nominal_gear != 0) & (first["actuator_gear"] * nominal_gear <= 0),
+        }
+        what = {"body_mass": "mass <= 0", "geom_friction": "friction < 0", "joint_damping": "damping < 0",
+                "joint_armature": "armature < 0", "actuator_gear": "gear zero or reversed"}  # fmt: skip
+        return [
+            f"{what[table]} for {_row_name(self.model, table, int(row))!r} ({first[table][row]:g})"
+            for table, rows in bad.items()
+            for row in np.flatnonzero(rows)
+        ]
+
+    def _check_ranges(self, where: str) -> None:
+        """Refuse a scenario whose ranges can reach an invalid model at some episode's draw.
+
+        Every combination of range ends is tried (the changed values are monotone in each
+        drawn value, so the corners bound them); constants sit at their value.
+        """
+        ranged = [c for c in self.scenario.changes if isinstance(c.value, Range)]
+        fixed = {
+            f"{c.field}[{c.target}]": float(c.value) for c in self.scenario.changes if not isinstance(c.value, Range)
+        }
+        if len(ranged) > 12:  # 4096 corners; beyond that check each range on its own
+            corners: list[tuple[float, ...]] = []
+            mids = [(c.value.low + c.value.high) / 2 for c in ranged]  # type: ignore[union-attr]
+            for i, c in enumerate(ranged):
+                for end in (c.value.low, c.value.high):  # type: ignore[union-attr]
+                    corners.append(tuple(end if j == i else mids[j] for j in range(len(ranged))))
+        else:
+            corners = list(itertools.product(*((c.value.low, c.value.high) for c in ranged)))  # type: ignore[union-attr]
+        for corner in corners:
+            drawn = {f"{c.field}[{c.target}]": v for c, v in zip(ranged, corner, strict=True)}
+            problems = self._problems(self._arrays({**fixed, **drawn}))
+            if problems:
+                at = ", ".join(f"{k} = {v:g}" for k, v in drawn.items())
+                kind = f"draws can reach ({at})" if drawn else "values give"
+                raise ScenarioError(f"{where}: its {kind} a model no robot has: {'; '.join(problems)}")
 
     def apply(self, values: Mapping[str, float]) -> None:
         """Set the model to nominal changed by ``values`` (from :meth:`Scenario.sample`).
@@ -435,25 +578,13 @@ class ModelPerturber:
         Call before ``reset``: ``mj_setConst`` (run when masses change) resets ``qpos``.
         """
         m, nom = self.model, self.nominal
-        arrays = {table: nom[table].copy() for table in _MODEL_ARRAY}
-        for change, rows in self._rows:
-            v = values[f"{change.field}[{change.target}]"]
-            arr = arrays[change.field]
-            view = arr[:, 0] if arr.ndim == 2 else arr  # friction: sliding; gear: first component
-            view[rows] = view[rows] * v if change.op == "scale" else view[rows] + v
-        mass = arrays["body_mass"]
-        if (
-            np.any(mass[1:] <= 0)
-            or np.any(arrays["geom_friction"][:, 0] < 0)
-            or np.any(arrays["joint_damping"] < 0)
-            or np.any(arrays["joint_armature"] < 0)
-        ):
-            raise ScenarioError(
-                f"scenario {self.scenario.name!r} drives a mass to <= 0 or a friction/damping/armature below 0 "
-                f"(values {dict(values)})"
-            )
+        arrays = self._arrays(values)
+        problems = self._problems(arrays)
+        if problems:  # construction checked the ranges; this guards values passed by hand
+            raise ScenarioError(f"scenario {self.scenario.name!r}: values {dict(values)} give {'; '.join(problems)}")
         for table, attr in _MODEL_ARRAY.items():
             getattr(m, attr)[:] = arrays[table]
+        mass = arrays["body_mass"]
         ratio = np.divide(mass, nom["body_mass"], out=np.ones_like(mass), where=nom["body_mass"] > 0)
         m.body_inertia[:] = nom["body_inertia"] * ratio[:, None]
         mujoco.mj_setConst(m, self.data)

@@ -83,11 +83,18 @@ def test_wrong_env_and_newer_format_are_refused(saved):
         load_policy(path)
 
 
+def _resign(path, meta):
+    """Write metadata with a matching checksum: a consistent artifact whose content is wrong."""
+    meta = {k: v for k, v in meta.items() if k != "metadata_sha256"}
+    meta["metadata_sha256"] = artifacts._metadata_digest(meta)
+    (path / "metadata.json").write_text(json.dumps(meta))
+
+
 def test_architecture_mismatch_is_refused(saved):
     path = saved[0]
     meta = json.loads((path / "metadata.json").read_text())
     meta["actor"]["hidden"] = [64, 64]
-    (path / "metadata.json").write_text(json.dumps(meta))
+    _resign(path, meta)
     with pytest.raises(ArtifactError, match="do not fit the recorded architecture"):
         load_policy(path)
 
@@ -123,3 +130,75 @@ def test_resaving_replaces_and_cleans_up(saved):
     np.testing.assert_allclose(
         load_policy(path).act(np.zeros(11)), torch.tanh(other(torch.zeros(1, 11))[0][0]).detach().numpy(), atol=1e-6
     )
+
+
+def test_bounds_that_no_actuator_has_are_refused(saved):
+    path = saved[0]
+    meta = json.loads((path / "metadata.json").read_text())
+    meta["action"]["low"] = meta["action"]["high"]
+    _resign(path, meta)
+    with pytest.raises(ArtifactError, match="action bounds must be finite with low < high"):
+        load_policy(path)
+
+
+def test_edited_metadata_is_reported_like_edited_weights(saved):
+    path = saved[0]
+    meta = json.loads((path / "metadata.json").read_text())
+    meta["action"]["low"], meta["action"]["high"] = [-1000.0] * 3, [1000.0] * 3
+    (path / "metadata.json").write_text(json.dumps(meta))
+    with pytest.raises(ArtifactError, match="metadata checksum mismatch; the file was changed after saving"):
+        load_policy(path)
+
+
+def test_a_weights_file_name_outside_the_artifact_is_refused(saved, tmp_path):
+    path = saved[0]
+    outside = tmp_path / "outside.safetensors"
+    weights = next(path.glob("actor-*.safetensors"))
+    outside.write_bytes(weights.read_bytes())
+    meta = json.loads((path / "metadata.json").read_text())
+    meta["files"]["actor"]["file"] = "../outside.safetensors"
+    _resign(path, meta)  # a consistent file: the name alone must be refused
+    with pytest.raises(ArtifactError, match=r"weights file of 'actor' is '\.\./outside\.safetensors'"):
+        load_policy(path)
+
+
+def test_a_format_1_artifact_is_refused_until_upgraded(saved):
+    from dimctrl.artifacts import upgrade_artifact
+
+    path = saved[0]
+    meta = json.loads((path / "metadata.json").read_text())
+    meta["format_version"] = 1
+    del meta["metadata_sha256"]
+    (path / "metadata.json").write_text(json.dumps(meta))
+    with pytest.raises(ArtifactError, match=r"has no metadata checksum.*upgrade_artifact"):
+        load_policy(path)
+    upgrade_artifact(path)
+    assert load_policy(path).env_id == "Hopper-v5"
+
+
+@pytest.mark.parametrize(
+    ("obs", "message"),
+    [
+        ("hello", "expects a numeric array, got str"),
+        (np.zeros(11, dtype=complex), "expects real numbers, got a complex array"),
+        (np.full(11, 1e300), "beyond float32 range"),
+    ],
+    ids=["text", "complex", "huge"],
+)
+def test_observations_that_are_not_real_float32_numbers_are_refused(saved, obs, message):
+    with pytest.raises(ObservationError, match=message):
+        load_policy(saved[0]).act(obs)
+
+
+def test_shipped_policies_load_by_name_from_any_folder(tmp_path, monkeypatch):
+    from dimctrl.resources import shipped_policies, shown_path
+
+    monkeypatch.chdir(tmp_path)
+    names = set(shipped_policies())
+    assert {"dim-sac-InvertedDoublePendulum-v5", "dim-sac-Hopper-v5", "sac-InvertedPendulum-v5"} <= names
+    for name in names:
+        assert load_policy(name).env_id in name
+        assert shown_path(shipped_policies()[name]) == name
+    assert load_policy("policies/dim-sac-Hopper-v5").env_id == "Hopper-v5"  # the documented form, outside a checkout
+    with pytest.raises(ArtifactError, match=r"shipped policies, usable by name: .*dim-sac-Hopper-v5"):
+        load_policy("dim-sac-Walker-v5")

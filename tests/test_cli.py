@@ -107,3 +107,101 @@ def test_pretrain_dim_sac_flags_reach_the_config(tmp_path):
         "diagonal": False,
     }
     assert meta["config"]["dyna"]["rollouts_per_step"] == 8
+
+
+# -- output paths are checked before the work, results are written before what can fail ----------
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    """Make every long job fail loudly if it starts: a bad output path must stop it first."""
+    from dimctrl import evaluate, finetune
+    from dimctrl.training import trainer
+
+    def started(*args, **kwargs):
+        raise AssertionError("the work started although an output path is bad")
+
+    monkeypatch.setattr(finetune, "run", started)
+    monkeypatch.setattr(evaluate, "run", started)
+    monkeypatch.setattr(trainer.Trainer, "run", started)
+
+
+def _bad_paths(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    return [str(blocker / "out.json"), str(tmp_path)]  # inside a file; a folder given as a file
+
+
+OUTPUT_FLAGS = (
+    [("finetune", f) for f in ("--json", "--plot")]
+    + [("evaluate", f) for f in ("--json", "--plot", "--markdown")]
+    + [("pretrain", "--json")]
+)
+
+
+@pytest.mark.parametrize(("command", "flag"), OUTPUT_FLAGS)
+def test_a_bad_output_path_is_refused_before_any_work(command, flag, no_work, tmp_path, capsys):
+    from dimctrl.cli import main
+
+    for bad in _bad_paths(tmp_path):
+        extra = ["--out", str(tmp_path / "run"), "--steps", "10"] if command == "pretrain" else []
+        assert main([command, flag, bad, *extra]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"error: {bad}") and ("cannot write there" in err or "is a folder" in err), err
+
+
+def test_missing_output_folders_are_created_before_the_work(no_work, tmp_path):
+    from dimctrl.cli import main
+
+    out = tmp_path / "new" / "deeper" / "ft.json"
+    with pytest.raises(AssertionError, match="work started"):  # the path was fine, so the (patched) work ran
+        main(["finetune", "--json", str(out)])
+    assert out.parent.is_dir() and not out.exists()
+
+
+def test_finetune_results_survive_a_failing_plot(ip_artifact, tmp_path, monkeypatch, capsys):
+    from dimctrl import finetune
+    from dimctrl.cli import main
+
+    def broken_plot(*args, **kwargs):
+        raise RuntimeError("no fonts")
+
+    monkeypatch.setattr(finetune, "plot", broken_plot)
+    out = tmp_path / "ft.json"
+    args = ["finetune", "--policy", str(ip_artifact), "--scenario", "ip-weak-actuator", "--controller", "none",
+            "--episodes", "1", "--max-steps", "5"]  # fmt: skip
+    with pytest.raises(RuntimeError, match="no fonts"):
+        main([*args, "--json", str(out)])
+    assert json.loads(out.read_text())["controllers"]["none"]["steps"] == [5]
+    assert "none" in capsys.readouterr().out  # the table was printed before the plot
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["finetune", "--horizon", "0", "--controller", "none"], "--horizon 0: config field 'horizon' must be >= 1"),
+        (["finetune", "--seed", "-1", "--controller", "none"], "seed must be a non-negative integer"),
+        (["evaluate", "--seed", "-3"], "seed must be a non-negative integer"),
+        (["pretrain", "--seed", "-1", "--steps", "10"], "'seed' must be an integer in [0, 2**32)"),
+    ],
+)
+def test_bad_numbers_are_one_clear_line(args, message, tmp_path):
+    if args[0] == "pretrain":
+        args = [*args, "--out", str(tmp_path / "r"), "--no-progress"]
+    r = dimctrl(*args)
+    assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_scenarios_list_says_which_file_overrides_a_shipped_one(tmp_path):
+    import os
+
+    (tmp_path / "mine.toml").write_text(
+        'name = "ip-heavy-pole"\nenv = "InvertedPendulum-v5"\n[body_mass]\npole = 3.0\n'
+    )
+    (tmp_path / "broken.toml").write_text("[body_mass\n")
+    env = {**os.environ, "DIMCTRL_SCENARIO_PATH": str(tmp_path), "COLUMNS": "200"}
+    r = subprocess.run([sys.executable, "-m", "dimctrl.cli", "scenarios", "list", "--env", "InvertedPendulum-v5"],
+                       capture_output=True, text=True, timeout=120, env=env)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.count("ip-heavy-pole") == 1 and "ip-weak-actuator" in r.stdout
+    assert "ip-heavy-pole.toml is not used" in r.stderr and "skipped" in r.stderr and "broken.toml" in r.stderr

@@ -9,6 +9,7 @@ import sys
 import numpy as np
 import pytest
 
+from dimctrl.errors import DimctrlError
 from dimctrl.finetune import FinetuneConfig, controller_config, plot, run
 from tests.conftest import IP_POLICY
 
@@ -99,3 +100,27 @@ def test_default_run_uses_the_shipped_policy_and_model():
     result = run(cfg)
     assert result["env_id"] == "InvertedDoublePendulum-v5" and result["scenario"] == "idp-weak-actuator"
     assert abs(result["controllers"]["gain"]["identified_gain"][0] - 0.3) < 0.1
+
+
+def test_evaluate_takes_scenario_files_beside_globs(ip_artifact, tmp_path):
+    from dimctrl.evaluate import EvaluateConfig, matching_scenarios
+    from dimctrl.evaluate import run as evaluate
+
+    path = tmp_path / "my-pole.toml"
+    path.write_text('env = "InvertedPendulum-v5"\n[body_mass]\npole = 3.0\n')
+    assert matching_scenarios("InvertedPendulum-v5", f"ip-weak*,{path}") == {
+        "ip-weak-actuator": "ip-weak-actuator",
+        "my-pole": str(path),
+    }
+    base = FinetuneConfig(policy=str(ip_artifact), controllers=("gain",), episodes=1, max_steps=10)
+    result = evaluate(EvaluateConfig(base=base, scenarios=str(path)))
+    assert list(result["scenarios"]) == ["my-pole"]
+    other = tmp_path / "hopper.toml"
+    other.write_text('env = "Hopper-v5"\n[body_mass]\ntorso = 2.0\n')
+    with pytest.raises(DimctrlError, match="written for Hopper-v5, not for InvertedPendulum-v5"):
+        matching_scenarios("InvertedPendulum-v5", str(other))
+
+
+def test_finetune_refuses_a_negative_seed():
+    with pytest.raises(ValueError, match="seed must be a non-negative integer"):
+        FinetuneConfig(seed=-1)

@@ -207,3 +207,86 @@ def test_loguniform_range_stays_in_bounds():
     draws = [r.draw(np.random.default_rng(i)) for i in range(200)]
     assert min(draws) >= 0.5 and max(draws) <= 2.0
     assert abs(np.median(np.log(draws))) < 0.2  # log-symmetric around 1
+
+
+# -- ranges and values that no robot can have -----------------------------------------------
+
+
+def test_a_range_that_can_reach_a_negative_mass_is_refused_at_creation(write_toml):
+    # Hopper's torso is 3.7 kg: add = [-5.1, 10] would fail at whichever reset draws below -3.5.
+    path = write_toml('env = "Hopper-v5"\n[body_mass]\ntorso = { add = [-5.1, 10] }\n')
+    with pytest.raises(ScenarioError, match=r"body_mass\[torso\] = -5.1.*mass <= 0 for 'torso'"):
+        make_env("Hopper-v5", scenario=path)
+
+
+def test_ranges_are_checked_in_combination(write_toml):
+    # Each range alone is fine on the 1 kg-ish IP pole; together their low ends are not.
+    env = make_env("InvertedPendulum-v5")
+    model, _ = mujoco_handles(env)
+    pole = model.body_mass[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "pole")]
+    text = f"[body_mass]\npole = {{ scale = [0.1, 1.0] }}\n'*' = {{ add = [{-0.5 * pole:.6f}, 0.0] }}\n"
+    with pytest.raises(ScenarioError, match="mass <= 0 for 'pole'"):
+        make_env("InvertedPendulum-v5", scenario=write_toml(text))
+
+
+@pytest.mark.parametrize(
+    "entry", ["{ add = -200 }", "{ add = -300 }", "{ add = [-250, 0] }"], ids=["dead", "reversed", "range"]
+)
+def test_an_actuator_gear_offset_that_kills_or_reverses_a_motor_is_refused(write_toml, entry):
+    # Hopper's gears are 200: -200 gives a dead motor, -300 a reversed one.
+    path = write_toml(f"[actuator_gear]\nthigh_joint = {entry}\n")
+    with pytest.raises(ScenarioError, match="gear zero or reversed for 'the actuator of thigh_joint'"):
+        make_env("Hopper-v5", scenario=path)
+    ok = write_toml("[actuator_gear]\nthigh_joint = { add = -100 }\n", "ok.toml")
+    make_env("Hopper-v5", scenario=ok).close()  # halving a motor is a real robot
+
+
+def test_valid_ranges_still_load(write_toml):
+    path = write_toml('[body_mass]\ntorso = { add = [-3.0, 10] }\n[joint_damping]\n"*" = { add = [0, 2] }\n')
+    env = make_env("Hopper-v5", scenario=path, seed=0)
+    for seed in range(5):
+        env.reset(seed=seed)
+    env.close()
+
+
+# -- looking scenarios up by name ----------------------------------------------------------
+
+
+def test_a_folder_named_like_a_scenario_does_not_hide_it(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "ip-heavy-pole").mkdir()
+    assert get_scenario("ip-heavy-pole").source == SCENARIO_DIR / "ip-heavy-pole.toml"
+    make_env("InvertedPendulum-v5", scenario="ip-heavy-pole").close()
+
+
+def test_a_broken_user_file_does_not_break_other_lookups(tmp_path, monkeypatch):
+    (tmp_path / "mine.toml").write_text("[body_mass\n")
+    monkeypatch.setenv("DIMCTRL_SCENARIO_PATH", str(tmp_path))
+    assert get_scenario("ip-heavy-pole").name == "ip-heavy-pole"
+    assert "ip-heavy-pole" in {s.name for s in list_scenarios()}
+    with pytest.raises(ScenarioError, match=r"mine\.toml: not valid TOML"):
+        get_scenario("mine")  # the broken file itself still says what is wrong
+    from dimctrl.scenarios import scan_scenarios
+
+    assert tmp_path / "mine.toml" in scan_scenarios().broken
+
+
+def test_a_user_file_with_a_shipped_name_overrides_it_and_is_listed_once(tmp_path, monkeypatch):
+    (tmp_path / "heavier.toml").write_text(
+        'name = "ip-heavy-pole"\nenv = "InvertedPendulum-v5"\n[body_mass]\npole = 3.0\n'
+    )
+    monkeypatch.setenv("DIMCTRL_SCENARIO_PATH", str(tmp_path))
+    names = [s.name for s in list_scenarios()]
+    assert names.count("ip-heavy-pole") == 1
+    chosen = get_scenario("ip-heavy-pole")
+    assert chosen.source == tmp_path / "heavier.toml" and chosen.changes[0].value == 3.0
+    from dimctrl.scenarios import scan_scenarios
+
+    assert [s.source for s in scan_scenarios().shadowed] == [SCENARIO_DIR / "ip-heavy-pole.toml"]
+
+
+def test_a_non_utf8_file_is_reported(write_toml):
+    path = write_toml("")
+    path.write_bytes(b'description = "caf\xe9"\n')
+    with pytest.raises(ScenarioError, match=r"case\.toml: not a UTF-8 text file"):
+        load_scenario(path)

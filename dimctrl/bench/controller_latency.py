@@ -38,7 +38,6 @@ from dimctrl.models.data import collect
 from dimctrl.models.fit import fit_model
 from dimctrl.models.incremental import IncrementalModel
 
-POLICY_DIR = Path(__file__).resolve().parent.parent.parent / "policies"
 SCENARIOS = {"InvertedPendulum-v5": "ip-weak-actuator", "Hopper-v5": "hopper-weak-actuators"}
 
 
@@ -96,7 +95,7 @@ def _stats(seconds: list[float]) -> dict[str, float | None]:
 def benchmark_model(env_id: str, cfg: LatencyConfig) -> tuple[Any, IncrementalModel]:
     """The shipped policy for ``env_id`` and an affine model fitted on its noisy data."""
     torch.manual_seed(cfg.seed)
-    policy = load_policy(POLICY_DIR / f"sac-{env_id}", env_id)
+    policy = load_policy(f"sac-{env_id}", env_id)
     env = make_env(env_id, seed=cfg.seed)
     data = collect(env, cfg.data_steps, policy.act, seed=cfg.seed, action_noise=0.2)
     env.close()

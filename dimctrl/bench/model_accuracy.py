@@ -34,8 +34,7 @@ from dimctrl.models.ensemble import ProbabilisticEnsemble
 from dimctrl.models.fit import fit_model
 from dimctrl.models.incremental import IncrementalModel
 from dimctrl.models.scoring import score
-
-POLICY_DIR = Path(__file__).resolve().parent.parent.parent / "policies"
+from dimctrl.resources import shipped_policies
 
 
 @dataclass(frozen=True)
@@ -63,8 +62,7 @@ class AccuracyConfig:
 
 
 def _policy_path(env_id: str) -> Path | None:
-    path = POLICY_DIR / f"sac-{env_id}"
-    return path if (path / "metadata.json").exists() else None
+    return shipped_policies().get(f"sac-{env_id}")
 
 
 def build_dataset(env_id: str, cfg: AccuracyConfig, policy: str | Path | None = None) -> tuple[TransitionData, str]:

@@ -11,14 +11,15 @@ import numpy as np
 from dimctrl.scenarios import ModelPerturber, Range, Scenario
 
 
-class ScenarioWrapper(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray]):
+class ScenarioWrapper(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray], gym.utils.RecordConstructorArgs):
     """Applies a :class:`~dimctrl.scenarios.Scenario` to a MuJoCo environment.
 
     The scenario is applied at construction; on every ``reset`` values given as ranges
     are drawn anew and the compiled model is set to nominal-changed-by-them before the
     inner reset. Actions reach
     the robot ``action_delay`` steps late (zeros fill the first steps); observations get
-    Gaussian noise. ``info["scenario"]`` carries the values in force.
+    Gaussian noise. ``info["scenario"]`` carries the values in force (a fresh copy at every
+    reset and step).
 
     Parameters
     ----------
@@ -34,6 +35,7 @@ class ScenarioWrapper(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
     """
 
     def __init__(self, env: gym.Env[Any, Any], scenario: Scenario, env_id: str = "", seed: int | None = None) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, scenario=scenario, env_id=env_id, seed=seed)
         super().__init__(env)
         model, data = env.unwrapped.model, env.unwrapped.data  # type: ignore[attr-defined]
         box = env.action_space
@@ -72,7 +74,7 @@ class ScenarioWrapper(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
             self._queue.append(np.array(action, copy=True))
             action = self._queue.popleft()
         obs, reward, terminated, truncated, info = self.env.step(action)
-        info["scenario"] = self.values
+        info["scenario"] = dict(self.values)  # a copy: a caller's edit must not change the robot
         return self._noisy(obs), float(reward), terminated, truncated, info
 
     def _noisy(self, obs: np.ndarray) -> np.ndarray:

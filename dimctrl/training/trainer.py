@@ -3,7 +3,8 @@
 A run folder holds everything about one run::
 
     RUN/
-      run.json          config and status (running / interrupted / finished)
+      run.json          config and status (running / interrupted / failed / finished)
+      run.lock          held by the process training the run (a second one is refused)
       train.csv         training metrics every `log_every` steps
       eval.csv          deterministic evaluations every `eval_every` steps
       tb/               TensorBoard events
@@ -13,7 +14,8 @@ A run folder holds everything about one run::
       learning_curve.png  evaluation return against environment steps
 
 Ctrl-C or SIGTERM writes a checkpoint at the current step and stops; :meth:`Trainer.resume`
-continues from the last checkpoint (after a SIGKILL that is the last periodic one). The
+continues from the last checkpoint (after a SIGKILL that is the last periodic one; a run
+killed before its first checkpoint starts again from step 0 with its recorded settings). The
 environment starts a fresh episode on resume; transitions already in the buffer are kept,
 and the networks, optimiser and random generators continue exactly where they were.
 """
@@ -22,6 +24,9 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import fcntl
+import json
+import os
 import signal
 import time
 from collections import deque
@@ -82,6 +87,30 @@ class Progress:
 
 
 @contextlib.contextmanager
+def _run_lock(run_dir: Path) -> Iterator[None]:
+    """Hold ``RUN/run.lock`` (an advisory ``flock``) while training; refuse a second holder."""
+    with (run_dir / "run.lock").open("a+", encoding="utf-8") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            holder = f.read().strip() or "unknown"
+            raise DimctrlError(
+                f"{run_dir} is being trained by another process (pid {holder}); wait for it or stop it first"
+            ) from None
+        f.seek(0)
+        f.truncate()
+        f.write(f"{os.getpid()}\n")
+        f.flush()
+        try:
+            yield
+        finally:
+            f.seek(0)
+            f.truncate()
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+@contextlib.contextmanager
 def _stop_on_signals() -> Iterator[Callable[[], bool]]:
     """Turn SIGINT/SIGTERM into a flag the loop polls, so it can checkpoint and stop."""
     flag = {"stop": False}
@@ -119,10 +148,15 @@ class Trainer:
         run_dir: str | Path,
         show_progress: bool = True,
         _checkpoint: dict[str, Any] | None = None,
+        _restart: bool = False,
     ) -> None:
         self.run_dir = Path(run_dir)
         self.show_progress = show_progress
-        if _checkpoint is None and ((self.run_dir / "run.json").exists() or (self.run_dir / CHECKPOINT).exists()):
+        self._loaded_step = None if _checkpoint is None else int(_checkpoint["progress"]["step"])
+        self._restart = _restart
+        if self.run_dir.exists() and not self.run_dir.is_dir():
+            raise DimctrlError(f"{self.run_dir}: is a file, not a run folder")
+        if _checkpoint is None and not _restart and _holds_run(self.run_dir):
             raise DimctrlError(
                 f"{self.run_dir} already holds a run; pass --resume {self.run_dir} to continue it, "
                 "or choose another --out"
@@ -161,6 +195,11 @@ class Trainer:
         steps : int, optional
             A new, larger step budget (to extend a finished run); by default the saved one.
         """
+        if not (Path(run_dir) / CHECKPOINT).exists() and (Path(run_dir) / "run.json").exists():
+            # Killed before its first checkpoint: start again from step 0 with the recorded settings.
+            saved = from_dict(TrainConfig, _read_run_record(run_dir)["config"])
+            config = dataclasses.replace(saved, steps=steps) if steps is not None else saved
+            return cls(config, run_dir, show_progress=show_progress, _restart=True)
         checkpoint = load_checkpoint(run_dir)
         saved = from_dict(TrainConfig, checkpoint["config"])
         if steps is not None and steps < checkpoint["progress"]["step"]:
@@ -211,11 +250,24 @@ class Trainer:
         atomic.write_with(path, lambda f: torch.save(state, f))
         return path
 
-    def _write_status(self, status: str) -> None:
-        atomic.write_json(
-            self.run_dir / "run.json",
-            {"status": status, "step": self.progress.step, "config": to_dict(self.config)},
-        )
+    def _write_status(self, status: str, error: str | None = None) -> None:
+        record: dict[str, Any] = {"status": status, "step": self.progress.step, "config": to_dict(self.config)}
+        if error is not None:
+            record["error"] = error
+        atomic.write_json(self.run_dir / "run.json", record)
+
+    def _check_unchanged(self) -> None:
+        """Under the lock: the folder still holds what this trainer was built from."""
+        on_disk = (self.run_dir / CHECKPOINT).exists()
+        if self._loaded_step is None and not self._restart and _holds_run(self.run_dir):
+            raise DimctrlError(f"{self.run_dir}: another process started a run here; choose another --out")
+        if self._loaded_step is not None:
+            step = int(load_checkpoint(self.run_dir)["progress"]["step"]) if on_disk else None
+            if step != self._loaded_step:
+                raise DimctrlError(
+                    f"{self.run_dir}: the checkpoint changed since it was loaded (step {self._loaded_step} -> {step}); "
+                    f"another process trained this run; --resume {self.run_dir} again"
+                )
 
     # -- the loop ----------------------------------------------------------------------
 
@@ -229,10 +281,32 @@ class Trainer:
         )
 
     def run(self) -> dict[str, Any]:
-        """Train to ``config.steps`` and return the summary (also written to summary.json)."""
+        """Train to ``config.steps`` and return the summary (also written to summary.json).
+
+        Raises
+        ------
+        DimctrlError
+            If another process is training the same run folder.
+        TrainingInterrupted
+            On SIGINT/SIGTERM, after writing a checkpoint.
+        """
+        try:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise DimctrlError(f"{self.run_dir}: cannot create the run folder ({exc.strerror or exc})") from exc
+        with _run_lock(self.run_dir):
+            self._check_unchanged()
+            try:
+                return self._train()
+            except TrainingInterrupted:
+                raise
+            except BaseException as exc:  # the record must not say "running" after a crash
+                self._write_status("failed", error=f"{type(exc).__name__}: {exc}")
+                raise
+
+    def _train(self) -> dict[str, Any]:
         cfg, prog = self.config, self.progress
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        resume_step = prog.step if prog.step > 0 else None
+        resume_step = prog.step if prog.step > 0 else (0 if self._restart else None)
         keys = list(SAC.metric_keys) + (list(Dyna.metric_keys) if self.dyna is not None else [])
         logger = RunLogger(self.run_dir, keys, resume_step=resume_step)
         self._write_status("running")
@@ -347,6 +421,21 @@ class Trainer:
         atomic.write_json(self.run_dir / "summary.json", summary)
         self._write_status("finished")
         return summary
+
+
+def _holds_run(run_dir: Path) -> bool:
+    return (run_dir / "run.json").exists() or (run_dir / CHECKPOINT).exists()
+
+
+def _read_run_record(run_dir: str | Path) -> dict[str, Any]:
+    path = Path(run_dir) / "run.json"
+    try:
+        record = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ArtifactError(f"{path}: unreadable run record ({exc})") from exc
+    if not isinstance(record, dict) or not isinstance(record.get("config"), dict):
+        raise ArtifactError(f"{path}: run record holds no config")
+    return record
 
 
 def load_checkpoint(run_dir: str | Path) -> dict[str, Any]:

@@ -136,7 +136,15 @@ def test_unstabilisable_configuration_is_rejected_with_the_reason():
 
 @pytest.mark.parametrize(
     ("obs", "message"),
-    [(np.zeros(5), "shape"), (np.full(6, np.nan), "non-finite"), (np.zeros((2, 6)), "one observation")],
+    [
+        (np.zeros(5), "shape"),
+        (np.full(6, np.nan), "non-finite"),
+        (np.zeros((2, 6)), "one observation"),
+        ("hello", "expects a numeric array, got str"),
+        (np.zeros(6, dtype=complex) + 1j, "expects real numbers, got a complex array"),
+        (np.full(6, 1e300), "beyond float32 range"),
+    ],
+    ids=["shape", "nan", "batch", "text", "complex", "huge"],
 )
 def test_bad_observations_are_refused(obs, message):
     ctrl = controller(make_plant(), ResidualConfig())

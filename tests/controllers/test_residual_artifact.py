@@ -8,7 +8,7 @@ import pytest
 from dimctrl.controllers.lqr import ControllerError
 from dimctrl.controllers.residual import ResidualConfig, ResidualController
 from dimctrl.envs import make_env
-from dimctrl.errors import ArtifactError
+from dimctrl.errors import ArtifactError, ObservationError
 from tests.conftest import IP_POLICY
 
 
@@ -53,3 +53,12 @@ def test_artifact_for_another_env_or_without_a_model_is_refused(ip_artifact):
         ResidualController.from_artifact(IP_POLICY)
     with pytest.raises(ControllerError, match="twin"):
         ResidualController.from_artifact(ip_artifact, twin="oracle")
+
+
+def test_a_huge_observation_is_named_as_such_not_as_a_policy_failure(ip_artifact):
+    ctrl = ResidualController.from_artifact(ip_artifact, mode="mpc", env_id="InvertedPendulum-v5")
+    obs = np.zeros(4)
+    ctrl.reset(obs)
+    with pytest.raises(ObservationError, match=r"beyond float32 range \(.*index \[1\]\)"):
+        ctrl.compute(np.array([0.0, 1e300, 0.0, 0.0]))
+    assert np.all(np.isfinite(ctrl.compute(obs)))  # the controller is still usable

@@ -81,3 +81,46 @@ def test_gym_make_kwargs_pass_through():
         *_, term, trunc, _ = env.step(env.action_space.sample())
         done, n = term or trunc, n + 1
     assert n == 7 and isinstance(env, gym.Env)
+
+
+def _shipped_scenarios():
+    from dimctrl.scenarios import list_scenarios
+
+    return [s.name for s in list_scenarios() if s.env]
+
+
+@pytest.mark.parametrize("name", _shipped_scenarios())
+def test_gymnasium_env_checker_passes_on_every_shipped_scenario(name):
+    import warnings
+
+    from gymnasium.utils.env_checker import check_env
+
+    from dimctrl.scenarios import get_scenario
+
+    env = make_env(get_scenario(name).env, scenario=name)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the checker's advice on observation bounds of MuJoCo tasks
+        check_env(env, skip_render_check=True)
+    env.close()
+
+
+def test_gymnasium_env_checker_passes_on_the_dm_control_adapter():
+    import warnings
+
+    from gymnasium.utils.env_checker import check_env
+
+    env = make_env("dmc:cartpole-balance")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        check_env(env, skip_render_check=True)
+
+
+def test_editing_a_steps_info_does_not_change_the_perturbation():
+    env = make_env("Hopper-v5", scenario="hopper-weak-actuators", seed=0)
+    env.reset(seed=0)
+    _, _, _, _, first = env.step(env.action_space.sample())
+    first["scenario"]["actuator_gear[*]"] = 5.0
+    _, _, _, _, second = env.step(env.action_space.sample())
+    assert second["scenario"]["actuator_gear[*]"] == 0.6 and first["scenario"] is not second["scenario"]
+    model, _ = mujoco_handles(env)
+    assert model.actuator_gear[0, 0] == pytest.approx(0.6 * 200)

@@ -158,3 +158,69 @@ def test_init_from_starts_with_the_other_runs_agent_and_checks_the_env(tmp_path)
             tmp_path / "bad",
             show_progress=False,
         )
+
+
+def _crash_at(trainer, step):
+    """Make the trainer's environment raise at ``step``, as a bad reset or a simulator error would."""
+    inner = trainer.env.step
+    count = {"n": 0}
+
+    def step_or_crash(action):
+        count["n"] += 1
+        if count["n"] == step:
+            raise RuntimeError("simulator exploded")
+        return inner(action)
+
+    trainer.env.step = step_or_crash
+
+
+def test_a_crash_marks_the_run_failed_not_running(tmp_path):
+    trainer = Trainer(_config(steps=300), tmp_path / "run", show_progress=False)
+    _crash_at(trainer, 50)
+    with pytest.raises(RuntimeError, match="simulator exploded"):
+        trainer.run()
+    record = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert record["status"] == "failed" and "simulator exploded" in record["error"]
+
+
+def test_a_run_that_died_before_its_first_checkpoint_can_be_resumed(tmp_path):
+    trainer = Trainer(_config(steps=300, checkpoint_every=1000), tmp_path / "run", show_progress=False)
+    _crash_at(trainer, 120)
+    with pytest.raises(RuntimeError):
+        trainer.run()
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+    with pytest.raises(DimctrlError, match="already holds a run; pass --resume"):
+        Trainer(_config(steps=300), tmp_path / "run", show_progress=False)
+    summary = Trainer.resume(tmp_path / "run", show_progress=False).run()  # starts again from step 0
+    assert summary["steps"] == 300 and load_checkpoint(tmp_path / "run")["buffer"]["size"] == 300
+    assert _csv_steps(tmp_path / "run" / "train.csv") == list(range(50, 301, 50))  # logged once
+
+
+def test_a_second_process_cannot_train_the_same_run(tmp_path):
+    run = tmp_path / "run"
+    Trainer(_config(steps=150), run, show_progress=False).run()
+    holder = subprocess.Popen(  # another process holding the run's lock, as a running pretrain does
+        [sys.executable, "-c", "import fcntl, sys, time; f = open(sys.argv[1], 'a+'); f.write('4242'); f.flush(); "
+         "fcntl.flock(f, fcntl.LOCK_EX); print('locked', flush=True); time.sleep(60)", str(run / "run.lock")],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        before = (run / "checkpoint.pt").read_bytes()
+        with pytest.raises(DimctrlError, match=r"being trained by another process \(pid 4242\)"):
+            Trainer.resume(run, steps=300, show_progress=False).run()
+        assert (run / "checkpoint.pt").read_bytes() == before
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_a_resume_from_a_checkpoint_that_moved_on_is_refused(tmp_path):
+    run = tmp_path / "run"
+    Trainer(_config(steps=150), run, show_progress=False).run()
+    first = Trainer.resume(run, steps=300, show_progress=False)
+    second = Trainer.resume(run, steps=450, show_progress=False)
+    first.run()
+    with pytest.raises(DimctrlError, match=r"checkpoint changed since it was loaded \(step 150 -> 300\)"):
+        second.run()
+    assert load_checkpoint(run)["progress"]["step"] == 300
