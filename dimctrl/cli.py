@@ -4,6 +4,7 @@
     dimctrl pretrain --resume runs/ip
     dimctrl scenarios list [--env Hopper-v5]
     dimctrl scenarios show hopper-weak-actuators
+    dimctrl policies
     dimctrl envs
     dimctrl bench sac-throughput --json sac_throughput.json
 
@@ -304,6 +305,26 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
         console.print(f"  - {escape(line)}")
     if scenario.source:
         console.print(f"file: {escape(str(scenario.source))}")
+    return 0
+
+
+def cmd_policies(args: argparse.Namespace) -> int:
+    from dimctrl.artifacts import read_metadata
+    from dimctrl.resources import shipped_policies
+
+    rows, listed = [], []
+    for name, path in shipped_policies().items():
+        meta = read_metadata(path)
+        training = meta.get("training", {})
+        ret = training.get("eval_return_mean")
+        entry = {"name": name, "env_id": meta["env_id"], "algo": meta.get("algo"), "model": "model" in meta,
+                 "eval_return_mean": ret, "steps": training.get("steps")}  # fmt: skip
+        listed.append(entry)
+        rows.append([name, entry["env_id"], str(entry["algo"]), "yes" if entry["model"] else "no",
+                     "-" if ret is None else f"{ret:.1f}", f"{entry['steps'] or 0:,}"])  # fmt: skip
+    _write_json(args.json, listed)
+    columns = ["name", "env", "algo", "dynamics model", "eval return", "env steps"]
+    _results_table("Shipped policies (use the name wherever a policy path is taken)", columns, rows, unwrapped=1)
     return 0
 
 
@@ -637,6 +658,10 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("name", help="scenario name or TOML path")
     q.add_argument("--json", metavar="PATH", help="write the scenario as JSON")
     p.set_defaults(func=cmd_scenarios)
+
+    p = sub.add_parser("policies", help="list the policies shipped with dimctrl (usable by name)")
+    p.add_argument("--json", metavar="PATH", help="write the list as JSON")
+    p.set_defaults(func=cmd_policies)
 
     p = sub.add_parser("envs", help="list the environment ids make_env accepts")
     p.add_argument("--json", metavar="PATH", help="write the list as JSON")

@@ -205,3 +205,13 @@ def test_scenarios_list_says_which_file_overrides_a_shipped_one(tmp_path):
     assert r.returncode == 0, r.stderr
     assert r.stdout.count("ip-heavy-pole") == 1 and "ip-weak-actuator" in r.stdout
     assert "ip-heavy-pole.toml is not used" in r.stderr and "skipped" in r.stderr and "broken.toml" in r.stderr
+
+
+def test_policies_lists_the_shipped_ones_by_name(tmp_path):
+    out = tmp_path / "policies.json"
+    r = dimctrl("policies", "--json", str(out))
+    assert r.returncode == 0, r.stderr
+    listed = {p["name"]: p for p in json.loads(out.read_text())}
+    idp = listed["dim-sac-InvertedDoublePendulum-v5"]
+    assert idp["env_id"] == "InvertedDoublePendulum-v5" and idp["model"] and idp["eval_return_mean"] > 9000
+    assert not listed["sac-Hopper-v5"]["model"]

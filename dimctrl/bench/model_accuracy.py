@@ -77,7 +77,7 @@ def build_dataset(env_id: str, cfg: AccuracyConfig, policy: str | Path | None = 
         path = Path(policy) if policy else _policy_path(env_id)
         if path is None:
             raise DimctrlError(
-                f"no trained policy for {env_id}: expected policies/sac-{env_id}/ or pass one "
+                f"no trained policy for {env_id}: expected a shipped policy sac-{env_id} or pass one "
                 "(dimctrl pretrain --env ... --out DIR), or use --policy-steps 0"
             )
         pi = load_policy(path, env_id=env_id)

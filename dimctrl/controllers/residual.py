@@ -203,7 +203,7 @@ class ResidualController:
 
     Examples
     --------
-    >>> ctrl = ResidualController.from_artifact("policies/dim-sac-InvertedDoublePendulum-v5")  # doctest: +SKIP
+    >>> ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5")  # doctest: +SKIP
     >>> obs, _ = env.reset(seed=0); ctrl.reset(obs)                                       # doctest: +SKIP
     >>> obs, *_ = env.step(ctrl.compute(obs))                                             # doctest: +SKIP
     """
