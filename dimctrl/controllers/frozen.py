@@ -111,3 +111,12 @@ class FrozenPolicy:
         return np.minimum(np.maximum(action, self._low), self._high)
 
     act = __call__
+
+    def with_jacobian(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The action for one observation ``(n,)`` and its Jacobian ``d action / d obs`` ``(m, n)``."""
+        m = self.action_dim
+        out, dmu = self._net.with_jacobian(np.asarray(obs, float), slice(0, self.obs_dim), slice(0, m))
+        t = np.tanh(out[:m])
+        half = 0.5 * (self._high - self._low)
+        action = np.minimum(np.maximum(self._low + (t + 1.0) * half, self._low), self._high)
+        return action, (half * (1.0 - t * t))[:, None] * dmu

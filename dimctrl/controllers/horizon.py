@@ -1,0 +1,382 @@
+r"""The horizon residual: track the nominal closed loop over a horizon on the real robot.
+
+Each control step, from the measured observation :math:`s_k`:
+
+1. **Identify** from the last step (:math:`s_{k-1}`, the applied :math:`a_{k-1}`, and
+   :math:`s_k`): the per-actuator input gain :math:`\gamma`
+   (:class:`~dimctrl.controllers.identification.GainIdentifier`, regressing the nominal
+   simulator's one-step error in the gear, :class:`~dimctrl.controllers.correction.GearIdentifier`),
+   which scales the predictor's actuator gears; then the correction :math:`\Theta [s; a; 1]` of the
+   gear-scaled simulator (:class:`~dimctrl.controllers.correction.TwinCorrection`).
+2. **Reference**: the nominal closed loop :math:`r_0 = s_k`, :math:`r_{j+1} = f(r_j, \pi(r_j))`,
+   the nominal simulator rolled :math:`H` steps with the pretrained policy in the loop.
+3. **Prediction**: the real robot's closed loop without residual,
+   :math:`\bar x_0 = s_k`, :math:`\bar x_{j+1} = \hat f_\gamma(\bar x_j, \bar a_j) + \Theta \phi`,
+   :math:`\bar a_j = \pi(\bar x_j)`.
+4. **Linearise** along it: :math:`A_j = \partial \hat f_\gamma / \partial s + \Theta_s` (finite
+   differences through the simulator, at the first point and held over the horizon, or at
+   every point), :math:`B_j = L_\theta(\bar x_j, \bar a_{j-1})\,\mathrm{diag}(\gamma) + \Theta_a`
+   (the deep incremental model as the input matrix), the policy's feedback
+   :math:`F_j = \partial \pi / \partial s` analytically; the closed loop is
+   :math:`A_j + B_j F_j`.
+5. **Solve** for the residual sequence that brings the prediction onto the reference
+   (:mod:`~dimctrl.controllers.horizon_solvers`: time-varying LQR, or OSQP MPC within the
+   actuator range and an optional slew limit, falling back to the LQR solution unless OSQP
+   reports "solved"); apply :math:`a_k = \mathrm{clip}(\pi(s_k) + u_0)`.
+
+The paper's one-step error model :math:`e_{k+1} = e_k + L\,\Delta a_e` is the special case
+:math:`H = 1`, :math:`A = I` without policy feedback (see
+:class:`~dimctrl.controllers.residual.ResidualController`, ``error_model="paper"``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from dimctrl.artifacts import check_single_observation
+from dimctrl.controllers.correction import CorrectionConfig, GearConfig, GearIdentifier, TwinCorrection
+from dimctrl.controllers.horizon_solvers import HorizonMPC, plan_lqr
+from dimctrl.controllers.lqr import ControllerError
+from dimctrl.controllers.simulator import BatchSimulator
+from dimctrl.controllers.twin import CONSTANT_SCALE
+
+
+@dataclass(frozen=True)
+class HorizonConfig:
+    """Settings of the horizon residual."""
+
+    solver: Literal["lqr", "mpc", "none"] = "lqr"
+    """lqr (time-varying Riccati), mpc (OSQP, constrained) or none (the pretrained policy)."""
+    horizon: int = 10
+    """Steps of the reference and the prediction."""
+    effort: float = 0.01
+    """Weight of the residual (per actuator, relative to a normalised tracking error of 1)."""
+    linearize: Literal["first", "each"] = "first"
+    """State Jacobian at the first predicted point, held over the horizon, or at every point."""
+    fd_step: float = 1e-4
+    """Finite-difference step of the state Jacobian (observation units)."""
+    input_matrix: Literal["model", "simulator"] = "model"
+    """B from the deep incremental model's L(theta) (times the gain), or by finite differences
+    through the gear-scaled simulator."""
+    slew: float | None = None
+    """MPC: largest change of the applied action per step, as a share of the actuator range."""
+    time_limit: float = 0.005
+    """MPC: seconds per OSQP solve."""
+    gear: GearConfig = field(default_factory=GearConfig)
+    """The per-actuator gain of the predictor's gears."""
+    correction: CorrectionConfig = field(default_factory=CorrectionConfig)
+    """The twin correction linear in [s, a, 1]."""
+    correction_reset_gain: float = 0.05
+    """Restart the correction when an identified gain moves by more than this share (the
+    correction fitted on top of the old gears would count the change twice)."""
+
+    def __post_init__(self) -> None:
+        if self.solver not in ("lqr", "mpc", "none"):
+            raise ValueError(f"config field 'solver' must be lqr, mpc or none, got {self.solver!r}")
+        if self.horizon < 1:
+            raise ValueError("config field 'horizon' must be >= 1")
+        if self.effort <= 0 or self.fd_step <= 0 or self.time_limit <= 0:
+            raise ValueError("config fields 'effort', 'fd_step' and 'time_limit' must be positive")
+        if self.linearize not in ("first", "each"):
+            raise ValueError("config field 'linearize' must be first or each")
+        if self.slew is not None and not 0 < self.slew <= 2:
+            raise ValueError("config field 'slew' must be in (0, 2] (share of the actuator range)")
+
+
+@dataclass
+class HorizonState:
+    """What one control step hands to the next (everything else is recomputed)."""
+
+    last_obs: np.ndarray | None = None
+    last_action: np.ndarray | None = None
+    """The action applied at the last step (absolute)."""
+    action_before: np.ndarray | None = None
+    """The action applied the step before (the learned model's ``a_prev`` for the last step)."""
+    steps: int = 0
+
+
+@dataclass(frozen=True)
+class HorizonDiagnostics:
+    """The last ``compute()`` call."""
+
+    residual: np.ndarray
+    """The residual applied, ``clip(pi + u_0) - pi``."""
+    gain: np.ndarray
+    """The identified actuator gains."""
+    tracking_error: float
+    """Normalised RMS deviation of the predicted closed loop from the reference, without residual."""
+    solver: str
+    status: str
+    fallback: bool
+    """True when the MPC did not report solved and the LQR solution was used."""
+    timings_us: dict[str, float]
+    """identification, reference (both rollouts), jacobians, solve, total."""
+
+
+class HorizonController:
+    """Pretrained policy + horizon residual on the real robot; ``reset``/``compute``.
+
+    The reference, the prediction and the residual's tracking problem live in the simulator
+    state ``x = [qpos, qvel]`` (angles as angles, velocities unclipped); the policy sees the
+    observation of each state.
+
+    Parameters
+    ----------
+    policy : FrozenPolicy
+        The pretrained policy, with ``with_jacobian(obs)``.
+    model_twin : ModelTwin
+        The deep incremental model: its ``L(theta)`` is the input matrix.
+    env_id : str
+        The task (the nominal simulator is built for it).
+    low, high : ndarray
+        Actuator range.
+    config : HorizonConfig
+        Horizon, solver, identification.
+    seed : int
+        Seed of the short nominal run that sets the tracking weights.
+    """
+
+    def __init__(
+        self, policy: Any, model_twin: Any, env_id: str, low: np.ndarray, high: np.ndarray,
+        config: HorizonConfig | None = None, seed: int = 0,
+    ) -> None:  # fmt: skip
+        self.config = cfg = config or HorizonConfig()
+        self.policy, self.model_twin, self.env_id = policy, model_twin, env_id
+        self.low, self.high = np.asarray(low, float), np.asarray(high, float)
+        self.nominal = BatchSimulator(env_id)
+        self.predictor = BatchSimulator(env_id)
+        self.n, self.m, self.nx = self.nominal.obs_dim, self.nominal.action_dim, self.nominal.state_dim
+        if (policy.obs_dim, policy.action_dim) != (self.n, self.m):
+            raise ControllerError(f"the policy's sizes {(policy.obs_dim, policy.action_dim)} are not {env_id}'s")
+        self.scale, self.weight = state_scale(self.nominal, policy, seed)
+        self.Q = np.diag(self.weight**2)
+        self.R = cfg.effort * np.eye(self.m)
+        self.gain_id = GearIdentifier(self.m, cfg.gear)
+        self.correction = TwinCorrection(self.nx, self.m, self.scale, cfg.correction)
+        self._correction_gain = self.gain_id.used_gain.copy()  # the gears the correction is fitted on top of
+        self.predictor.set_gain(self._correction_gain)
+        slew = None if cfg.slew is None else cfg.slew * (self.high - self.low)
+        self.mpc = HorizonMPC(cfg.horizon, self.m, self.low, self.high, slew, cfg.time_limit)
+        self.state = HorizonState()
+        self.diagnostics: HorizonDiagnostics | None = None
+
+    @classmethod
+    def from_artifact(
+        cls, path: Any, solver: str | None = None, env_id: str | None = None, config: HorizonConfig | None = None,
+        model_path: Any | None = None,
+    ) -> HorizonController:  # fmt: skip
+        """Build from a policy artifact with a deep incremental model (``--algo dim-sac``).
+
+        Parameters
+        ----------
+        path : path or str
+            The artifact, a run folder, or a shipped policy's name.
+        solver : str, optional
+            lqr, mpc or none; overrides ``config.solver``.
+        env_id : str, optional
+            The environment it will run on; must match the artifact's.
+        config : HorizonConfig, optional
+            Everything else.
+        model_path : path, optional
+            Take the model from this artifact instead.
+        """
+        from dataclasses import replace
+
+        from dimctrl.artifacts import load_model, load_policy
+        from dimctrl.controllers.frozen import FrozenPolicy
+        from dimctrl.controllers.twin import ModelTwin
+
+        policy = load_policy(path, env_id=env_id)
+        model = ModelTwin(load_model(model_path or path, policy.env_id))
+        cfg = config or HorizonConfig()
+        if solver is not None:
+            cfg = replace(cfg, solver=solver)  # type: ignore[arg-type]
+        spec = policy.action_spec
+        return cls(FrozenPolicy(policy), model, policy.env_id, spec.low, spec.high, cfg)
+
+    # -- the protocol ----------------------------------------------------------------------
+
+    def reset(self, obs: Any, keep_identification: bool = True) -> None:
+        """Start an episode at ``obs``; the identification is kept unless asked otherwise."""
+        check_single_observation(obs, self.n, "HorizonController")
+        if not keep_identification:
+            self.gain_id.reset()
+            self.correction.reset()
+            self._correction_gain = self.gain_id.used_gain.copy()
+            self.predictor.set_gain(self._correction_gain)
+        self.state = HorizonState()
+        self.mpc.reset()
+
+    def compute(self, obs: Any) -> np.ndarray:
+        """The action for observation ``obs``: the pretrained one plus the horizon residual."""
+        s = check_single_observation(obs, self.n, "HorizonController")
+        start = time.perf_counter()
+        x = self.nominal.state_of(s)[0]
+        self._identify(x, s)
+        t_id = time.perf_counter()
+        ref, xb, actions = self._rollouts(x, s)
+        t_roll = time.perf_counter()
+        A, B, F = self._linearize(xb, actions)
+        t_jac = time.perf_counter()
+        d = [xb[j + 1] - ref[j + 1] for j in range(self.config.horizon)]
+        u0, status, fallback = self._solve(A, B, d, F, actions)
+        t_solve = time.perf_counter()
+        action = np.clip(actions[0] + u0, self.low, self.high)
+        if not np.all(np.isfinite(action)):  # never emit NaN: the pretrained action instead
+            action, status, fallback = np.clip(actions[0], self.low, self.high), "non-finite", True
+        st = self.state
+        st.action_before, st.last_obs, st.last_action = st.last_action, s, action
+        st.steps += 1
+        err = float(np.sqrt(np.mean([np.mean((self.weight * dj) ** 2) for dj in d])))
+        timings = {"identification": t_id - start, "rollouts": t_roll - t_id, "jacobians": t_jac - t_roll,
+                   "solve": t_solve - t_jac, "total": time.perf_counter() - start}  # fmt: skip
+        self.diagnostics = HorizonDiagnostics(
+            action - actions[0],
+            self.gain_id.gain.copy(),
+            err,
+            self.config.solver,
+            status,
+            fallback,
+            {k: v * 1e6 for k, v in timings.items()},
+        )
+        return action
+
+    act = compute
+
+    # -- the parts -------------------------------------------------------------------------
+
+    def _input_matrix(self, obs: np.ndarray, a_prev: np.ndarray) -> np.ndarray:
+        """The learned ``L(theta)`` at ``(obs, a_prev)``, mapped to simulator-state coordinates."""
+        L = self.model_twin.local(obs, a_prev, with_A=False).B
+        return np.asarray(self.nominal.state_jacobian(obs) @ L)
+
+    def _identify(self, x: np.ndarray, s: np.ndarray) -> None:
+        st = self.state
+        if st.last_obs is None or st.last_action is None:
+            return
+        x_last = self.nominal.state_of(st.last_obs)[0]
+        if self.config.gear.enabled:
+            gain = self.gain_id.gain
+            dg = 1e-3 * np.maximum(gain, 0.1)
+            stepped = np.empty((self.m + 2, self.nx))
+            for i in range(self.m + 1):  # the simulator at the estimate, and one step up per actuator
+                self.predictor.set_gain(gain + (dg * np.eye(self.m)[i - 1] if i else 0.0))
+                stepped[i] = self.predictor.step(x_last, st.last_action)[0]
+            stepped[-1] = self.nominal.step(x_last, st.last_action)[0]
+            J = (stepped[1 : self.m + 1] - stepped[:1]).T / dg[None, :]
+            w = self.weight
+            self.gain_id.update(w * (x - stepped[0]), w[:, None] * J, nominal_residual=w * (x - stepped[-1]))
+            used = self.gain_id.used_gain
+            self.predictor.set_gain(used)
+            moved = np.max(np.abs(used / self._correction_gain - 1.0))
+            if moved > self.config.correction_reset_gain:
+                # The correction was fitted on top of other gears: start it again from the prior.
+                self.correction.reset()
+                self._correction_gain = used.copy()
+        if self.config.correction.enabled:
+            predicted = self.predictor.step(x_last, st.last_action)[0]
+            self.correction.update(x_last, st.last_action, x - predicted)
+
+    def _rollouts(self, x: np.ndarray, s: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
+        """The nominal closed loop (reference) and the predicted real one, H steps from ``x``."""
+        H = self.config.horizon
+        ref, xb = [x], [x]
+        actions = np.empty((H, self.m))
+        for j in range(H):
+            seen = np.stack([s, s]) if j == 0 else self.nominal.obs_of(np.stack([ref[j], xb[j]]))
+            both = self.policy(seen)
+            actions[j] = both[1]
+            ref.append(self.nominal.step(ref[j], both[0])[0])
+            xb.append(self.predictor.step(xb[j], both[1])[0] + self.correction(xb[j], both[1]))
+        return ref, xb, actions
+
+    def _closed_loop_jacobian(self, x: np.ndarray) -> np.ndarray:
+        """``d/dx [f(x, pi(obs(x))) + c(x, pi(obs(x)))]`` by forward differences (policy feedback included)."""
+        h = self.config.fd_step
+        probes = np.concatenate([x[None], x[None] + h * np.eye(self.nx)])
+        a = self.policy(self.nominal.obs_of(probes))
+        nxt = self.predictor.step(probes, a) + self.correction(probes, a)
+        return np.asarray((nxt[1:] - nxt[:1]).T / h)
+
+    def _linearize(
+        self, xb: list[np.ndarray], actions: np.ndarray
+    ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+        """Closed-loop Jacobians, input matrices and policy Jacobians along the prediction."""
+        cfg, H = self.config, self.config.horizon
+        last = self.state.last_action if self.state.last_action is not None else actions[0]
+        Acl: list[np.ndarray] = []
+        Bs: list[np.ndarray] = []
+        Fs: list[np.ndarray] = []
+        gain = self.gain_id.used_gain
+        for j in range(H):
+            fresh = j == 0 or cfg.linearize == "each"
+            if fresh:
+                Acl.append(self._closed_loop_jacobian(xb[j]))
+                obs = self.nominal.obs_of(xb[j])[0]
+                if cfg.input_matrix == "model":
+                    a_prev = last if j == 0 else actions[j - 1]
+                    B = self._input_matrix(obs, a_prev) * gain[None, :] + self.correction.action_jacobian
+                else:
+                    hu = cfg.fd_step * (self.high - self.low)
+                    probes = np.repeat(xb[j][None], self.m + 1, 0)
+                    stepped = self.predictor.step(probes, actions[j][None] + np.vstack([np.zeros(self.m), np.diag(hu)]))
+                    B = (stepped[1:] - stepped[:1]).T / hu[None, :] + self.correction.action_jacobian
+                Bs.append(B)
+                if cfg.solver == "mpc":
+                    _, F_obs = self.policy.with_jacobian(obs)
+                    Fs.append(F_obs @ self.nominal.obs_jacobian(xb[j]))
+                else:
+                    Fs.append(np.zeros((self.m, self.nx)))
+            else:
+                Acl.append(Acl[-1])
+                Bs.append(Bs[-1])
+                Fs.append(Fs[-1])
+        return Acl, Bs, Fs
+
+    def _solve(
+        self, A: list[np.ndarray], B: list[np.ndarray], d: list[np.ndarray], F: list[np.ndarray], actions: np.ndarray
+    ) -> tuple[np.ndarray, str, bool]:
+        cfg = self.config
+        if cfg.solver == "none":
+            return np.zeros(self.m), "off", False
+        u = plan_lqr(A, B, d, self.Q, self.R)
+        if cfg.solver == "lqr":
+            return u[0], "lqr", False
+        previous = self.state.last_action if self.state.last_action is not None else actions[0]
+        result = self.mpc.solve(A, B, d, self.Q, self.R, F, actions, previous)
+        if not result.solved:
+            return u[0], result.status, True
+        return result.u[0], result.status, False
+
+
+def state_scale(sim: BatchSimulator, policy: Any, seed: int, steps: int = 1000) -> tuple[np.ndarray, np.ndarray]:
+    """Typical one-step change of each state coordinate under the policy on the nominal robot,
+    and its inverse as the tracking weight (0 for coordinates that never change, such as
+    Reacher's target, and for Hopper's x position, which the task does not track).
+
+    Measured on a seeded run of ``steps`` steps with small action noise (restarted where the
+    task would end: a state whose observation leaves the policy's training range)."""
+    import gymnasium as gym
+
+    env = gym.make(sim.env_id)
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    changes = []
+    for _ in range(steps):
+        x = sim.state_of(obs)[0]
+        a = np.clip(policy(obs[None])[0] + 0.05 * rng.normal(size=sim.action_dim), -1e9, 1e9)
+        obs, _, terminated, truncated, _ = env.step(a.astype(np.float32))
+        changes.append(sim.state_of(obs)[0] - x)
+        if terminated or truncated:
+            obs, _ = env.reset()
+    env.close()
+    raw = np.std(np.array(changes), 0)
+    constant = raw <= CONSTANT_SCALE * raw.max()
+    if sim.env_id.startswith("Hopper"):
+        constant[0] = True  # the x position: progress, not a deviation to correct
+    scale = np.where(constant, 1.0, np.maximum(raw, 1e-12))
+    return scale, np.where(constant, 0.0, 1.0 / scale)

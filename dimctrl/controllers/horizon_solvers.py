@@ -1,0 +1,212 @@
+r"""Solvers of the horizon residual's tracking problem: time-varying LQR and constrained MPC.
+
+Along the predicted real closed loop :math:`\bar x_0, \dots, \bar x_H` (no residual) the
+deviation :math:`\delta x` caused by a residual sequence :math:`u_0, \dots, u_{H-1}` obeys
+
+.. math::
+
+    \delta x_{j+1} = A_j\,\delta x_j + B_j\,u_j, \qquad \delta x_0 = 0,
+
+with :math:`A_j` the closed-loop Jacobian (the policy's feedback included) and :math:`B_j`
+the input matrix. With :math:`d_l = \bar x_l - r_l` the predicted deviation from the
+reference, the residual minimises
+
+.. math::
+
+    J = \sum_{l=1}^{H} (\delta x_l + d_l)^T Q_l (\delta x_l + d_l) + \sum_{j=0}^{H-1} u_j^T R\,u_j,
+
+:math:`Q_l = Q` for :math:`l < H` and :math:`Q_H = Q + P_T` (an optional terminal weight).
+
+* :func:`plan_lqr`: the finite-horizon LQ tracking solution by the backward Riccati
+  recursion :math:`S_j = R + B_j^T P_{j+1} B_j`, :math:`K_j = S_j^{-1} B_j^T P_{j+1} A_j`,
+  :math:`k_j = S_j^{-1} B_j^T p_{j+1}`, :math:`P_j = Q + A_j^T P_{j+1} (A_j - B_j K_j)`,
+  :math:`p_j = Q d_j + (A_j - B_j K_j)^T p_{j+1}`; :math:`u_j = -K_j \delta x_j - k_j`
+  (python-control's sign convention, ``u = -K x``).
+* :class:`HorizonMPC`: the same cost over the condensed variables :math:`U` (the
+  deviations are :math:`\delta X = G U`), with the applied action
+  :math:`\bar a_j + F_j \delta x_j + u_j` (:math:`F_j` the policy's Jacobian) kept inside
+  the actuator range and, optionally, within a slew limit of the previous one; solved by
+  OSQP, warm-started, with a time limit. Unconstrained, it equals :func:`plan_lqr`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+_SOLVED = ("solved",)
+
+
+def plan_lqr(
+    A: list[np.ndarray], B: list[np.ndarray], d: list[np.ndarray], Q: np.ndarray, R: np.ndarray,
+    P_terminal: np.ndarray | None = None,
+) -> np.ndarray:  # fmt: skip
+    """The LQ-optimal residual sequence ``(H, m)`` for the problem in the module docstring.
+
+    Parameters
+    ----------
+    A, B : list of ndarray
+        ``H`` closed-loop Jacobians ``(n, n)`` and input matrices ``(n, m)``.
+    d : list of ndarray
+        ``H`` predicted deviations ``d_1 .. d_H`` ``(n,)``.
+    Q, R : ndarray
+        State ``(n, n)`` and residual ``(m, m)`` weights.
+    P_terminal : ndarray, optional
+        Extra weight on the last deviation.
+    """
+    H = len(A)
+    P = Q + (P_terminal if P_terminal is not None else 0.0)
+    p = P @ d[H - 1]
+    gains: list[tuple[np.ndarray, np.ndarray]] = []
+    for j in range(H - 1, -1, -1):
+        Aj, Bj = A[j], B[j]
+        PB = P @ Bj
+        S = R + Bj.T @ PB
+        K = np.linalg.solve(S, PB.T @ Aj)
+        k = np.linalg.solve(S, Bj.T @ p)
+        gains.append((K, k))
+        if j > 0:
+            closed = Aj - Bj @ K
+            P = Q + Aj.T @ P @ closed
+            P = 0.5 * (P + P.T)
+            p = Q @ d[j - 1] + closed.T @ p
+    gains.reverse()
+    u = np.empty((H, B[0].shape[1]))
+    dx = np.zeros(A[0].shape[0])
+    for j, (K, k) in enumerate(gains):
+        u[j] = -K @ dx - k
+        dx = A[j] @ dx + B[j] @ u[j]
+    return u
+
+
+def condense(A: list[np.ndarray], B: list[np.ndarray]) -> np.ndarray:
+    """``G`` ``(H n, H m)`` with ``delta x_{l}`` (rows ``(l-1) n .. l n``) ``= G_l U``."""
+    H, (n, m) = len(A), B[0].shape
+    G = np.zeros((H * n, H * m))
+    for j in range(H):
+        M = B[j]
+        for ell in range(j + 1, H + 1):  # delta x_ell depends on u_j for ell > j
+            if ell > j + 1:
+                M = A[ell - 1] @ M
+            G[(ell - 1) * n : ell * n, j * m : (j + 1) * m] = M
+    return G
+
+
+@dataclass(frozen=True)
+class HorizonMPCResult:
+    """One MPC solve."""
+
+    u: np.ndarray
+    """``(H, m)`` residual sequence (zeros where not solved)."""
+    status: str
+    solved: bool
+    iterations: int
+    solve_s: float
+
+
+class HorizonMPC:
+    """The condensed, constrained horizon problem, solved by OSQP.
+
+    Parameters
+    ----------
+    horizon, m : int
+        Horizon and action width.
+    low, high : ndarray
+        Actuator range ``(m,)``.
+    slew : ndarray, optional
+        Largest change of the applied action per step ``(m,)`` (None: no slew limit).
+    time_limit : float
+        Seconds per solve.
+    """
+
+    def __init__(
+        self, horizon: int, m: int, low: np.ndarray, high: np.ndarray, slew: np.ndarray | None = None,
+        time_limit: float = 0.005, eps: float = 1e-5, max_iter: int = 4000,
+    ) -> None:  # fmt: skip
+        self.H, self.m = horizon, m
+        self.low, self.high = np.asarray(low, float), np.asarray(high, float)
+        self.slew = None if slew is None else np.asarray(slew, float)
+        self.time_limit, self.eps, self.max_iter = time_limit, eps, max_iter
+        size = horizon * m
+        rows = size * (2 if slew is not None else 1)
+        self._P_pattern = sp.triu(np.ones((size, size)), format="csc")
+        self._A_pattern = sp.csc_matrix(np.ones((rows, size)))
+        self._solver: osqp.OSQP | None = None
+
+    def solve(
+        self, A: list[np.ndarray], B: list[np.ndarray], d: list[np.ndarray], Q: np.ndarray, R: np.ndarray,
+        F: list[np.ndarray], actions: np.ndarray, previous: np.ndarray, P_terminal: np.ndarray | None = None,
+    ) -> HorizonMPCResult:  # fmt: skip
+        """Solve for one linearisation.
+
+        Parameters
+        ----------
+        A, B, d, Q, R, P_terminal
+            As in :func:`plan_lqr`.
+        F : list of ndarray
+            ``H`` policy Jacobians ``(m, n)`` along the predicted trajectory.
+        actions : ndarray
+            ``(H, m)`` the policy's actions along it (without residual).
+        previous : ndarray
+            ``(m,)`` the action applied last (for the slew limit).
+        """
+        H, m, n = self.H, self.m, A[0].shape[0]
+        G = condense(A, B)
+        weights = np.tile(np.diag(Q), H)
+        if P_terminal is not None:  # the terminal weight is used through its diagonal here
+            weights[-n:] += np.diag(P_terminal)
+        D = np.concatenate(d)
+        WG = weights[:, None] * G
+        hess = 2.0 * (G.T @ WG + np.kron(np.eye(H), R))
+        q = 2.0 * (WG.T @ D)
+        # Applied action at step j: actions_j + F_j delta x_j + u_j = actions_j + C_j U.
+        C = np.zeros((H * m, H * m))
+        C[:m, :m] = np.eye(m)
+        for j in range(1, H):
+            C[j * m : (j + 1) * m] = F[j] @ G[(j - 1) * n : j * n]
+            C[j * m : (j + 1) * m, j * m : (j + 1) * m] += np.eye(m)
+        flat = actions.reshape(-1)
+        lo, hi = np.tile(self.low, H) - flat, np.tile(self.high, H) - flat
+        blocks = [C]
+        if self.slew is not None:
+            change = C.copy()
+            change[m:] -= C[:-m]
+            step = np.concatenate([actions[:1] - previous[None], np.diff(actions, axis=0)]).reshape(-1)
+            bound = np.tile(self.slew, H)
+            blocks.append(change)
+            lo, hi = np.concatenate([lo, -bound - step]), np.concatenate([hi, bound - step])
+        Acon = np.vstack(blocks)
+        px = _triu_values(hess)
+        ax = Acon.T.reshape(-1)  # column-major, matching the dense CSC pattern
+        start = time.perf_counter()
+        if self._solver is None:
+            self._solver = osqp.OSQP()
+            P = sp.csc_matrix((px, self._P_pattern.indices, self._P_pattern.indptr), shape=self._P_pattern.shape)
+            Am = sp.csc_matrix((ax, self._A_pattern.indices, self._A_pattern.indptr), shape=self._A_pattern.shape)
+            self._solver.setup(
+                P=P, q=q, A=Am, l=lo, u=hi, verbose=False, warm_starting=True, polishing=False,
+                eps_abs=self.eps, eps_rel=self.eps, max_iter=self.max_iter, time_limit=self.time_limit,
+            )  # fmt: skip
+        else:
+            self._solver.update(Px=px, Ax=ax, q=q, l=lo, u=hi)
+        res = self._solver.solve(raise_error=False)
+        elapsed = time.perf_counter() - start
+        status = str(res.info.status)
+        ok = status in _SOLVED and res.x is not None and bool(np.all(np.isfinite(res.x)))
+        u = np.asarray(res.x, float).reshape(H, m).copy() if ok else np.zeros((H, m))
+        return HorizonMPCResult(u, status, ok, int(res.info.iter), elapsed)
+
+    def reset(self) -> None:
+        """Drop the solver (no warm start at the next solve)."""
+        self._solver = None
+
+
+def _triu_values(M: np.ndarray) -> np.ndarray:
+    """The upper triangle of ``M`` in CSC order (column by column, rows 0..j)."""
+    size = M.shape[0]
+    cols = [M[: j + 1, j] for j in range(size)]
+    return np.concatenate(cols)

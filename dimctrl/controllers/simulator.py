@@ -1,0 +1,174 @@
+r"""The nominal MuJoCo simulator as a batched, observation-space step function.
+
+The horizon residual rolls the nominal closed loop, the predicted real closed loop and their
+finite-difference perturbations forward. :class:`BatchSimulator` steps a batch of
+observations (the control step's ``frame_skip`` physics steps each) on one private
+``MjData``, mapping observations to simulator states and back with vectorised, per-task
+functions. A plain loop over ``mj_step`` is used rather than MuJoCo's ``rollout`` module:
+measured on this project's 2-core machines, ``rollout`` costs about 80 µs per call before
+any physics and more per state than the loop at the batch sizes used here (10 states of
+InvertedDoublePendulum: 526 µs against 380 µs).
+
+==========================  ===================================================================
+InvertedPendulum-v5         ``obs = [qpos, qvel]``
+InvertedDoublePendulum-v5   ``obs = [x, sin q1, sin q2, cos q1, cos q2, clip(qvel), f_c]``; the
+                            angles come back by ``arctan2``; the cart's constraint force ``f_c``
+                            (non-zero only at the end of the rail) is not predicted (0)
+Hopper-v5                   ``obs = [qpos[1:], clip(qvel)]``; the x position does not affect
+                            the dynamics (0)
+Reacher-v5                  ``obs = [cos q, sin q, target, qdot, fingertip - target]``; the
+                            fingertip by the arm's forward kinematics (links 0.1 and 0.11 m) of
+                            the new state; Gymnasium reports the kinematics of RK4's last stage,
+                            about 1e-3 m away while the arm moves
+==========================  ===================================================================
+
+``actuator_gear`` of the private model can be scaled per actuator (:meth:`set_gain`): the
+predictor of a robot whose motors are stronger or weaker than nominal is the simulator with
+its gears scaled, the structure a gain change has.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from dimctrl.controllers.lqr import ControllerError
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """How one task's observation maps to the simulator state and back."""
+
+    to_state: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+    """(B, n) observations -> (B, nq) qpos, (B, nv) qvel."""
+    to_obs: Callable[[np.ndarray, np.ndarray], np.ndarray]
+    """qpos, qvel -> (B, n) observations."""
+
+
+def _ip() -> _Layout:
+    return _Layout(lambda o: (o[:, :2], o[:, 2:4]), lambda q, v: np.concatenate([q, v], 1))
+
+
+def _idp() -> _Layout:
+    def to_state(o: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        q = np.stack([o[:, 0], np.arctan2(o[:, 1], o[:, 3]), np.arctan2(o[:, 2], o[:, 4])], 1)
+        return q, o[:, 5:8]
+
+    def to_obs(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        zero = np.zeros((q.shape[0], 1))
+        return np.concatenate([q[:, :1], np.sin(q[:, 1:]), np.cos(q[:, 1:]), np.clip(v, -10, 10), zero], 1)
+
+    return _Layout(to_state, to_obs)
+
+
+def _hopper() -> _Layout:
+    def to_state(o: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return np.concatenate([np.zeros((o.shape[0], 1)), o[:, :5]], 1), o[:, 5:11]
+
+    return _Layout(to_state, lambda q, v: np.concatenate([q[:, 1:], np.clip(v, -10, 10)], 1))
+
+
+def _reacher() -> _Layout:
+    def to_state(o: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        theta = np.arctan2(o[:, 2:4], o[:, 0:2])
+        q = np.concatenate([theta, o[:, 4:6]], 1)
+        return q, np.concatenate([o[:, 6:8], np.zeros((o.shape[0], 2))], 1)
+
+    def to_obs(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        elbow = q[:, 0] + q[:, 1]
+        tip = np.stack([0.1 * np.cos(q[:, 0]) + 0.11 * np.cos(elbow), 0.1 * np.sin(q[:, 0]) + 0.11 * np.sin(elbow)], 1)
+        return np.concatenate([np.cos(q[:, :2]), np.sin(q[:, :2]), q[:, 2:], v[:, :2], tip - q[:, 2:4]], 1)
+
+    return _Layout(to_state, to_obs)
+
+
+LAYOUTS: dict[str, Callable[[], _Layout]] = {
+    "InvertedPendulum-v5": _ip,
+    "InvertedDoublePendulum-v5": _idp,
+    "Hopper-v5": _hopper,
+    "Reacher-v5": _reacher,
+}
+"""Tasks whose observation determines the simulator state."""
+
+
+class BatchSimulator:
+    """Steps batches of simulator states through a private copy of the nominal simulator.
+
+    States are ``x = [qpos, qvel]`` (``nx = nq + nv``); :meth:`state_of` and :meth:`obs_of`
+    convert from and to the task's observations.
+
+    Parameters
+    ----------
+    env_id : str
+        A task of :data:`LAYOUTS`.
+
+    Raises
+    ------
+    ControllerError
+        For a task whose observation does not determine the simulator state.
+    """
+
+    def __init__(self, env_id: str) -> None:
+        import gymnasium as gym
+
+        if env_id not in LAYOUTS:
+            raise ControllerError(
+                f"the simulator twin maps observations to simulator states for {', '.join(sorted(LAYOUTS))}; "
+                f"not for {env_id} (use the learned model as the twin)"
+            )
+        self.env_id = env_id
+        self._layout = LAYOUTS[env_id]()
+        env = gym.make(env_id)
+        inner = env.unwrapped
+        self.model = mujoco.MjModel.from_xml_path(inner.fullpath)  # type: ignore[attr-defined]
+        self.frame_skip = int(inner.frame_skip)  # type: ignore[attr-defined]
+        obs_space, act_space = env.observation_space, env.action_space
+        self.obs_dim = int(obs_space.shape[0])  # type: ignore[index]
+        self.action_dim = int(act_space.shape[0])  # type: ignore[index]
+        env.close()
+        self.nq, self.nv = int(self.model.nq), int(self.model.nv)
+        self.state_dim = self.nq + self.nv
+        self._data = mujoco.MjData(self.model)
+        self._nominal_gear = self.model.actuator_gear[:, 0].copy()
+
+    def set_gain(self, gain: np.ndarray) -> None:
+        """Scale each actuator's gear by ``gain`` relative to nominal (1: the nominal robot)."""
+        self.model.actuator_gear[:, 0] = self._nominal_gear * np.asarray(gain, float)
+
+    def state_of(self, obs: np.ndarray) -> np.ndarray:
+        """``(B, nx)`` simulator states of ``(B, n)`` observations."""
+        q, v = self._layout.to_state(np.atleast_2d(obs))
+        return np.concatenate([q, v], 1)
+
+    def obs_of(self, x: np.ndarray) -> np.ndarray:
+        """``(B, n)`` observations of ``(B, nx)`` states."""
+        x = np.atleast_2d(x)
+        return self._layout.to_obs(x[:, : self.nq], x[:, self.nq :])
+
+    def step(self, x: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """Next states of a batch: ``(B, nx)`` states, ``(B, m)`` actions -> ``(B, nx)``."""
+        x = np.atleast_2d(x)
+        action = np.atleast_2d(action)
+        out = np.empty_like(x)
+        m, d, step, nq = self.model, self._data, mujoco.mj_step, self.nq
+        for i in range(x.shape[0]):
+            d.qpos[:], d.qvel[:], d.ctrl[:] = x[i, :nq], x[i, nq:], action[i]
+            for _ in range(self.frame_skip):
+                step(m, d)
+            out[i, :nq], out[i, nq:] = d.qpos, d.qvel
+        return out
+
+    def state_jacobian(self, obs: np.ndarray, h: float = 1e-6) -> np.ndarray:
+        """``(nx, n)`` derivative of :meth:`state_of` at one observation (central differences)."""
+        probes = np.concatenate([obs[None] + h * np.eye(self.obs_dim), obs[None] - h * np.eye(self.obs_dim)])
+        x = self.state_of(probes)
+        return ((x[: self.obs_dim] - x[self.obs_dim :]) / (2 * h)).T
+
+    def obs_jacobian(self, x: np.ndarray, h: float = 1e-6) -> np.ndarray:
+        """``(n, nx)`` derivative of :meth:`obs_of` at one state (central differences)."""
+        eye = np.eye(self.state_dim)
+        o = self.obs_of(np.concatenate([x[None] + h * eye, x[None] - h * eye]))
+        return ((o[: self.state_dim] - o[self.state_dim :]) / (2 * h)).T
