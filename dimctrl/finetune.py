@@ -17,6 +17,10 @@ Controller settings:
                feedback on the measured one-step error, which the defaults leave to the policy
 ``mfac``       the classical anchor: a model-free adaptive (MFAC) incremental residual,
                pseudo-Jacobian by normalised LMS (:mod:`dimctrl.controllers.mfac`)
+``h-lqr``      the horizon residual (:mod:`dimctrl.controllers.horizon`): the nominal
+               closed loop as the reference, the identified real robot as the predictor,
+               time-varying LQR over 10 steps; identification kept across the episodes
+``h-mpc``      the same with the OSQP MPC (actuator range as constraints)
 =============  ===========================================================================
 """
 
@@ -35,7 +39,8 @@ from dimctrl.controllers.residual import ResidualConfig, ResidualController
 from dimctrl.envs import make_env
 from dimctrl.resources import shown_path
 
-CONTROLLERS = ("none", "gain", "lqr", "mpc", "lqr-drift", "mfac")
+CONTROLLERS = ("none", "gain", "lqr", "mpc", "lqr-drift", "mfac", "h-lqr", "h-mpc")
+HORIZON = ("h-lqr", "h-mpc")
 # The embedded default: the shipped DIM-SAC InvertedDoublePendulum policy (return 9357) and its
 # deep incremental model, on the weakened cart motor (where the policy falls on its own).
 DEFAULT_POLICY = "dim-sac-InvertedDoublePendulum-v5"
@@ -126,10 +131,28 @@ def make_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[], t
     return ctrl, read
 
 
-def run_episode(cfg: FinetuneConfig, name: str, index: int) -> Episode:
-    """One episode of controller setting ``name`` with seed ``cfg.seed + index``."""
+def horizon_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[], tuple[float, bool, Any]]]:
+    """The horizon residual controller for ``h-lqr`` / ``h-mpc``, and its reader."""
+    from dimctrl.controllers.horizon import HorizonController
+
+    ctrl = HorizonController.from_artifact(cfg.policy, solver=name.removeprefix("h-"), model_path=cfg.model)
+
+    def read() -> tuple[float, bool, Any]:
+        d = ctrl.diagnostics
+        assert d is not None
+        return d.tracking_error, d.clipped, [float(g) for g in d.gain]
+
+    return ctrl, read
+
+
+def run_episode(cfg: FinetuneConfig, name: str, index: int, made: Any = None) -> Episode:
+    """One episode of controller setting ``name`` with seed ``cfg.seed + index``.
+
+    ``made`` is a ``(controller, reader)`` pair to reuse (the horizon controllers keep their
+    identification from one episode to the next, as on a real robot); None makes a new one.
+    """
     seed = cfg.seed + index
-    ctrl, read = make_controller(cfg, name)
+    ctrl, read = made if made is not None else make_controller(cfg, name)
     env = make_env(ctrl_env_id(cfg), scenario=cfg.scenario, seed=seed)
     try:
         obs, _ = env.reset(seed=seed)
@@ -170,9 +193,10 @@ def run(cfg: FinetuneConfig, progress: Callable[[str], None] | None = None) -> d
     traces: dict[str, list[list[float]]] = {}
     for name in cfg.controllers:
         episodes = []
+        kept = horizon_controller(cfg, name) if name in HORIZON else None
         for i in range(cfg.episodes):
             say(f"{name}: episode {i + 1}/{cfg.episodes}")
-            episodes.append(run_episode(cfg, name, i))
+            episodes.append(run_episode(cfg, name, i, kept))
         returns = np.array([e.ret for e in episodes])
         latency = np.concatenate([e.latency_us for e in episodes])
         traces[name] = [e.errors for e in episodes]

@@ -51,6 +51,11 @@ class CorrectionConfig:
     """Reset when the corrected error exceeds this multiple of the uncorrected one."""
     trust_ratio: float = 0.5
     """Use the correction while its windowed error is below this multiple of the uncorrected one."""
+    floor: float = 0.05
+    """Errors below this size (RMS over the coordinates, in typical one-step changes) carry no
+    verdict: a robot that balances quietly neither earns nor loses the correction's trust
+    (without it, long quiet stretches of InvertedDoublePendulum reset a correction that the
+    next disturbance needed)."""
 
     def __post_init__(self) -> None:
         if not 0.0 < self.forgetting <= 1.0:
@@ -79,6 +84,7 @@ class TwinCorrection:
     def __init__(self, n: int, m: int, scale: np.ndarray, config: CorrectionConfig) -> None:
         self.n, self.m, self.config = n, m, config
         self._limit = config.bound * np.asarray(scale, float)
+        self._weight = 1.0 / np.asarray(scale, float)
         self.resets = 0
         self.reset()
 
@@ -119,7 +125,8 @@ class TwinCorrection:
             return False
         phi = np.concatenate([s, a, [1.0]])
         miss = residual - np.clip(self.theta @ phi, -self._limit, self._limit)
-        self._window.append((float(miss @ miss), float(residual @ residual)))
+        wm, wr = self._weight * miss, self._weight * residual
+        self._window.append((float(wm @ wm), float(wr @ wr)))
         self.updates += 1
         lam = self.config.forgetting
         Pphi = self.P @ phi
@@ -130,13 +137,16 @@ class TwinCorrection:
         trace = float(np.trace(self.P))
         if trace > self._trace_cap:  # no excitation: forgetting would wind the covariance up
             self.P *= self._trace_cap / trace
+        cfg = self.config
         corrected = sum(e for e, _ in self._window)
         uncorrected = sum(r for _, r in self._window)
-        if len(self._window) == self.config.reset_window and corrected > self.config.reset_ratio * uncorrected + 1e-12:
+        floor = len(self._window) * self.n * cfg.floor**2
+        if len(self._window) == cfg.reset_window and corrected > cfg.reset_ratio * uncorrected + floor:
             self.reset()
             self.resets += 1
             return True
-        self.trusted = self.updates >= self.theta.shape[1] and corrected < self.config.trust_ratio * uncorrected
+        if max(corrected, uncorrected) > floor:  # a verdict only where the errors are not noise
+            self.trusted = self.updates >= self.theta.shape[1] and corrected < cfg.trust_ratio * uncorrected
         return False
 
     def state_dict(self) -> dict[str, Any]:

@@ -113,6 +113,8 @@ class HorizonDiagnostics:
     status: str
     fallback: bool
     """True when the MPC did not report solved and the LQR solution was used."""
+    clipped: bool
+    """True when the actuator range cut the residual."""
     timings_us: dict[str, float]
     """identification, reference (both rollouts), jacobians, solve, total."""
 
@@ -226,6 +228,7 @@ class HorizonController:
         u0, status, fallback = self._solve(A, B, d, F, actions)
         t_solve = time.perf_counter()
         action = np.clip(actions[0] + u0, self.low, self.high)
+        clipped = bool(np.any(np.abs(action - actions[0] - u0) > 1e-12))
         if not np.all(np.isfinite(action)):  # never emit NaN: the pretrained action instead
             action, status, fallback = np.clip(actions[0], self.low, self.high), "non-finite", True
         st = self.state
@@ -236,11 +239,12 @@ class HorizonController:
                    "solve": t_solve - t_jac, "total": time.perf_counter() - start}  # fmt: skip
         self.diagnostics = HorizonDiagnostics(
             action - actions[0],
-            self.gain_id.gain.copy(),
+            self.gain_id.used_gain,
             err,
             self.config.solver,
             status,
             fallback,
+            clipped,
             {k: v * 1e6 for k, v in timings.items()},
         )
         return action

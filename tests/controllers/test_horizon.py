@@ -1,0 +1,187 @@
+"""The horizon residual: simulator stepping, solvers, identification, and the controller on MuJoCo."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from dimctrl.controllers.correction import CorrectionConfig, GearConfig, GearIdentifier, TwinCorrection
+from dimctrl.controllers.horizon import HorizonConfig, HorizonController
+from dimctrl.controllers.horizon_solvers import HorizonMPC, condense, plan_lqr
+from dimctrl.controllers.simulator import BatchSimulator
+from dimctrl.envs import make_env
+from dimctrl.errors import ObservationError
+
+TASKS = ["InvertedPendulum-v5", "InvertedDoublePendulum-v5", "Hopper-v5", "Reacher-v5"]
+
+
+@pytest.mark.parametrize("env_id", TASKS)
+def test_the_batch_simulator_steps_like_the_environment(env_id):
+    sim = BatchSimulator(env_id)
+    env = make_env(env_id, seed=0)
+    obs, _ = env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for _ in range(60):
+        a = rng.uniform(env.action_space.low, env.action_space.high)
+        nxt, _, terminated, truncated, _ = env.step(a)
+        predicted = sim.obs_of(sim.step(sim.state_of(obs), a[None]))[0]
+        keep = np.arange(len(obs)) != 8 if env_id.startswith("InvertedDouble") else slice(None)  # f_c
+        worst = max(worst, float(np.abs(predicted - nxt)[keep].max()))
+        obs = nxt
+        if terminated or truncated:
+            obs, _ = env.reset()
+    # Reacher's fingertip: Gymnasium reports RK4's last-stage kinematics, about 1e-3 m off.
+    assert worst < (3e-3 if env_id == "Reacher-v5" else 1e-9)
+
+
+def test_gear_scaling_is_the_actuator_strength():
+    sim = BatchSimulator("InvertedPendulum-v5")
+    x = np.zeros((1, 4))
+    half = sim.step(x, np.array([[1.0]]))
+    sim.set_gain(np.array([0.5]))
+    np.testing.assert_allclose(sim.step(x, np.array([[2.0]])), half, atol=1e-12)  # 2 x 0.5 = 1 x 1
+    sim.set_gain(np.ones(1))
+    np.testing.assert_allclose(sim.step(x, np.array([[1.0]])), half)
+
+
+def _problem(seed, n=4, m=2, H=6):
+    rng = np.random.default_rng(seed)
+    A = [np.eye(n) + 0.1 * rng.normal(size=(n, n)) for _ in range(H)]
+    B = [rng.normal(size=(n, m)) for _ in range(H)]
+    d = [rng.normal(size=n) for _ in range(H)]
+    return A, B, d, np.diag(rng.uniform(0.5, 2.0, n)), 0.1 * np.eye(m)
+
+
+def test_the_riccati_recursion_is_the_least_squares_optimum():
+    A, B, d, Q, R = _problem(0)
+    H, m = len(A), B[0].shape[1]
+    G = condense(A, B)
+    w = np.tile(np.diag(Q), H)
+    U = np.linalg.solve(G.T @ (w[:, None] * G) + np.kron(np.eye(H), R), -G.T @ (w * np.concatenate(d)))
+    np.testing.assert_allclose(plan_lqr(A, B, d, Q, R), U.reshape(H, m), atol=1e-10)
+
+
+def test_finite_horizon_lqr_equals_unconstrained_mpc():
+    A, B, d, Q, R = _problem(1)
+    H, m, n = len(A), B[0].shape[1], A[0].shape[0]
+    mpc = HorizonMPC(H, m, -1e3 * np.ones(m), 1e3 * np.ones(m))
+    result = mpc.solve(A, B, d, Q, R, [np.zeros((m, n))] * H, np.zeros((H, m)), np.zeros(m))
+    assert result.solved
+    np.testing.assert_allclose(result.u, plan_lqr(A, B, d, Q, R), atol=2e-3)
+
+
+def test_mpc_keeps_the_applied_actions_in_range_and_slew():
+    A, B, d, Q, R = _problem(2)
+    H, m, n = len(A), B[0].shape[1], A[0].shape[0]
+    d = [10 * x for x in d]  # a deviation the unconstrained residual would answer with large actions
+    base = np.full((H, m), 0.5)
+    mpc = HorizonMPC(H, m, -np.ones(m), np.ones(m), slew=np.full(m, 0.2))
+    result = mpc.solve(A, B, d, Q, R, [np.zeros((m, n))] * H, base, np.full(m, 0.5))
+    applied = base + result.u
+    assert result.solved and np.all(applied <= 1 + 1e-4) and np.all(applied >= -1 - 1e-4)
+    steps = np.diff(np.vstack([np.full((1, m), 0.5), applied]), axis=0)
+    assert np.all(np.abs(steps) <= 0.2 + 1e-4)
+    assert np.abs(plan_lqr(A, B, d, Q, R)).max() > 1.0  # the constraints did bind
+
+
+def test_the_twin_correction_identifies_a_linear_mismatch_and_earns_trust():
+    rng = np.random.default_rng(0)
+    n, m = 3, 1
+    truth = 0.05 * rng.normal(size=(n, n + m + 1))
+    corr = TwinCorrection(n, m, np.ones(n), CorrectionConfig(forgetting=1.0))
+    assert not corr.trusted and np.all(corr(np.ones(n), np.ones(m)) == 0)
+    for _ in range(200):
+        s, a = rng.normal(size=n), rng.normal(size=m)
+        corr.update(s, a, truth @ np.concatenate([s, a, [1.0]]))
+    assert corr.trusted
+    np.testing.assert_allclose(corr.theta, truth, rtol=1e-3, atol=1e-5)  # the prior P0 biases it slightly
+    restored = TwinCorrection(n, m, np.ones(n), CorrectionConfig())
+    restored.load_state_dict(corr.state_dict())
+    np.testing.assert_array_equal(restored.theta, corr.theta)
+
+
+def test_a_correction_that_predicts_worse_is_reset():
+    n, m = 2, 1
+    corr = TwinCorrection(n, m, np.ones(n), CorrectionConfig(reset_window=10))
+    corr.theta[:] = 5.0  # a diverged estimate
+    fired = [corr.update(np.ones(n), np.ones(m), np.full(n, 0.5)) for _ in range(10)]
+    assert any(fired) and corr.resets == 1 and np.all(corr.theta == 0)
+
+
+def test_the_gear_identifier_finds_the_gain_and_distrusts_what_gears_do_not_explain():
+    gear = GearIdentifier(1, GearConfig())
+    J = np.array([[0.5], [1.0]])
+    for _ in range(100):  # residual of a robot at gain 0.3, seen at the current estimate
+        gear.update(J @ (0.3 - gear.gain), J, nominal_residual=J @ np.array([0.3 - 1.0]))
+    assert gear.trusted and abs(gear.gain[0] - 0.3) < 0.02
+    drift = GearIdentifier(1, GearConfig())
+    for k in range(30):  # an error orthogonal to what a gear change does: not a gain
+        r = np.array([1.0, -0.5]) * (1 if k % 2 else -1)
+        drift.update(r, J, nominal_residual=r)
+    assert not drift.trusted and np.all(drift.used_gain == 1.0)
+
+
+@pytest.fixture(scope="module")
+def idp():
+    return HorizonController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
+
+
+def _episode(ctrl, scenario, seed, steps):
+    env = make_env("InvertedDoublePendulum-v5", scenario=scenario, seed=seed)
+    obs, _ = env.reset(seed=seed)
+    ctrl.reset(obs)
+    total = 0.0
+    for _ in range(steps):
+        a = ctrl.compute(obs)
+        assert np.all(np.isfinite(a)) and np.all(np.abs(a) <= 1.0)
+        obs, r, terminated, truncated, _ = env.step(a)
+        total += r
+        if terminated or truncated:
+            break
+    return total
+
+
+def test_on_the_nominal_robot_the_residual_stays_small(idp):
+    ctrl = HorizonController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
+    total = _episode(ctrl, None, 0, 150)
+    assert total > 0.99 * 150 * 9.35  # the nominal return per step, kept
+    assert np.all(np.abs(ctrl.diagnostics.residual) < 0.05)
+
+
+@pytest.mark.slow
+def test_the_horizon_residual_recovers_the_weakened_motor():
+    ctrl = HorizonController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
+    assert _episode(ctrl, "idp-weak-actuator", 1, 300) > 0.99 * 300 * 9.35  # pretrained alone falls in ~15 steps
+    assert abs(ctrl.gain_id.gain[0] - 0.3) < 0.02
+
+
+def test_bad_observations_are_refused(idp):
+    idp.reset(np.zeros(9))
+    with pytest.raises(ObservationError, match="shape"):
+        idp.compute(np.zeros(8))
+    with pytest.raises(ObservationError, match="non-finite"):
+        idp.compute(np.full(9, np.nan))
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 10_000), st.floats(0.2, 3.0))
+def test_every_action_is_finite_and_in_range(seed, gain):
+    ctrl = HorizonController.from_artifact("dim-sac-InvertedPendulum-v5", solver="mpc")
+    ctrl.predictor.set_gain(np.array([gain]))  # a wrong or extreme identification
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(0, 0.3, 4)
+    ctrl.reset(obs)
+    for _ in range(3):
+        a = ctrl.compute(obs)
+        assert np.all(np.isfinite(a)) and np.all(np.abs(a) <= 3.0)
+        obs = obs + rng.normal(0, 0.05, 4)
+
+
+def test_config_is_checked():
+    with pytest.raises(ValueError, match="horizon"):
+        HorizonConfig(horizon=0)
+    with pytest.raises(ValueError, match="solver"):
+        HorizonConfig(solver="pid")  # type: ignore[arg-type]
