@@ -21,6 +21,8 @@ Controller settings:
                closed loop as the reference, the identified real robot as the predictor,
                time-varying LQR over 10 steps; identification kept across the episodes
 ``h-mpc``      the same with the OSQP MPC (actuator range as constraints)
+``h-oracle``   evaluation only: ``h-mpc`` predicting with the perturbed simulator itself (no
+               identification), the ceiling of the control structure
 =============  ===========================================================================
 """
 
@@ -39,8 +41,8 @@ from dimctrl.controllers.residual import ResidualConfig, ResidualController
 from dimctrl.envs import make_env
 from dimctrl.resources import shown_path
 
-CONTROLLERS = ("none", "gain", "lqr", "mpc", "lqr-drift", "mfac", "h-lqr", "h-mpc")
-HORIZON = ("h-lqr", "h-mpc")
+CONTROLLERS = ("none", "gain", "lqr", "mpc", "lqr-drift", "mfac", "h-lqr", "h-mpc", "h-oracle")
+HORIZON = ("h-lqr", "h-mpc", "h-oracle")
 # The embedded default: the shipped DIM-SAC InvertedDoublePendulum policy (return 9357) and its
 # deep incremental model, on the weakened cart motor (where the policy falls on its own).
 DEFAULT_POLICY = "dim-sac-InvertedDoublePendulum-v5"
@@ -135,7 +137,10 @@ def horizon_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[]
     """The horizon residual controller for ``h-lqr`` / ``h-mpc``, and its reader."""
     from dimctrl.controllers.horizon import HorizonController
 
-    ctrl = HorizonController.from_artifact(cfg.policy, solver=name.removeprefix("h-"), model_path=cfg.model)
+    solver = "mpc" if name == "h-oracle" else name.removeprefix("h-")
+    ctrl = HorizonController.from_artifact(cfg.policy, solver=solver, model_path=cfg.model)
+    if name == "h-oracle" and cfg.scenario is not None:
+        ctrl.use_oracle(cfg.scenario, seed=cfg.seed)
 
     def read() -> tuple[float, bool, Any]:
         d = ctrl.diagnostics

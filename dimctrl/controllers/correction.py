@@ -51,6 +51,8 @@ class CorrectionConfig:
     """Reset when the corrected error exceeds this multiple of the uncorrected one."""
     trust_ratio: float = 0.5
     """Use the correction while its windowed error is below this multiple of the uncorrected one."""
+    trust_window: int = 50
+    """Steps over which trust is judged (the latest ones; at most reset_window)."""
     floor: float = 0.05
     """Errors below this size (RMS over the coordinates, in typical one-step changes) carry no
     verdict: a robot that balances quietly neither earns nor loses the correction's trust
@@ -145,7 +147,9 @@ class TwinCorrection:
             self.reset()
             self.resets += 1
             return True
-        if max(corrected, uncorrected) > floor:  # a verdict only where the errors are not noise
+        recent = list(self._window)[-cfg.trust_window :]
+        corrected, uncorrected = sum(e for e, _ in recent), sum(r for _, r in recent)
+        if max(corrected, uncorrected) > len(recent) * self.n * cfg.floor**2:  # a verdict only above noise
             self.trusted = self.updates >= self.theta.shape[1] and corrected < cfg.trust_ratio * uncorrected
         return False
 

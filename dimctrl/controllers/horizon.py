@@ -200,6 +200,30 @@ class HorizonController:
         spec = policy.action_spec
         return cls(FrozenPolicy(policy), model, policy.env_id, spec.low, spec.high, cfg)
 
+    def use_oracle(self, scenario: Any, seed: int = 0) -> None:
+        """Evaluation only: predict with the perturbed simulator itself (the scenario's changes
+        applied to the predictor's model, its ranges drawn once with ``seed``), no identification.
+
+        This is the ceiling of the control structure: what the horizon residual reaches with a
+        perfect model of the real robot's dynamics (delay and sensor noise are not modelled).
+        """
+        from dataclasses import replace
+
+        from dimctrl.scenarios import ModelPerturber, get_scenario
+
+        spec = get_scenario(scenario)
+        perturber = ModelPerturber(self.predictor.model, self.predictor._data, spec, self.env_id)
+        perturber.apply(spec.sample(np.random.default_rng(seed)))
+        self.predictor._nominal_gear = self.predictor.model.actuator_gear[:, 0].copy()
+        self.config = replace(
+            self.config,
+            gear=replace(self.config.gear, enabled=False),
+            correction=replace(self.config.correction, enabled=False),
+        )
+        self.gain_id.reset()
+        self.correction.reset()
+        self._correction_gain = np.ones(self.m)
+
     # -- the protocol ----------------------------------------------------------------------
 
     def reset(self, obs: Any, keep_identification: bool = True) -> None:
