@@ -37,8 +37,11 @@ import numpy as np
 class CorrectionConfig:
     """Settings of the online twin correction."""
 
-    enabled: bool = True
-    """Identify the correction (False: the gain-scaled twin alone predicts the robot)."""
+    enabled: bool = False
+    """Identify and use the correction. Off by default: on top of the identified physical
+    parameters it cost InvertedDoublePendulum under 20x damping 2 of 10 episodes (MPC, seeds
+    0-9: 7 held with it, 9 without); it is what remains for mismatches outside the simulator's
+    parameters."""
     forgetting: float = 0.995
     """Exponential forgetting per step (memory of about 1 / (1 - forgetting) steps)."""
     prior_variance: float = 100.0
@@ -165,106 +168,4 @@ class TwinCorrection:
             raise ValueError(f"correction state of shapes {theta.shape}, {P.shape}; expected {self.theta.shape}")
         self.theta, self.P, self.resets = theta.copy(), P.copy(), int(state.get("resets", 0))
         self.updates, self.trusted = int(state.get("updates", 0)), bool(state.get("trusted", False))
-        self._window.clear()
-
-
-@dataclass(frozen=True)
-class GearConfig:
-    """Settings of the online actuator-gain (gear) identification."""
-
-    enabled: bool = True
-    """Identify the gains (False: the nominal gears)."""
-    forgetting: float = 0.98
-    """Exponential forgetting of the normal equations per step."""
-    prior_weight: float = 1.0
-    """Pull towards the nominal gain 1, in units of one step's weighted information (absolute,
-    so that steps without excitation leave the estimate where it is)."""
-    bounds: tuple[float, float] = (0.2, 5.0)
-    """Bounds of each gain."""
-    initial: float = 1.0
-    """Estimate before the first data."""
-    window: int = 25
-    """Steps over which the identified and the nominal gears' predictions are compared."""
-    trust_ratio: float = 0.7
-    """The identified gains are used while their windowed error is below this multiple of the
-    nominal gears' (a drift mismatch such as damping pulls the estimate off 1 without the
-    gears explaining the error: measured on InvertedDoublePendulum with 20x damping, using the
-    estimate (about 0.92) lost 3 of 4 episodes that the nominal gears plus the twin correction
-    recover)."""
-
-    def __post_init__(self) -> None:
-        if not 0.0 < self.forgetting <= 1.0:
-            raise ValueError("config field 'forgetting' must be in (0, 1]")
-        if not 0.0 < self.bounds[0] < 1.0 < self.bounds[1] or not self.bounds[0] <= self.initial <= self.bounds[1]:
-            raise ValueError("config fields need 0 < bounds[0] < 1 < bounds[1] and initial within bounds")
-        if self.prior_weight < 0:
-            raise ValueError("config field 'prior_weight' must be >= 0")
-        if self.window < 1 or not 0.0 < self.trust_ratio <= 1.0:
-            raise ValueError("config fields need window >= 1 and trust_ratio in (0, 1]")
-
-
-class GearIdentifier:
-    r"""Recursive Gauss-Newton estimate of each actuator's gain :math:`\gamma` relative to nominal.
-
-    The predictor is the simulator with its gears scaled by :math:`\gamma`; one step's
-    weighted error :math:`W (x_{k+1} - f_\gamma(x_k, a_k))` is linearised in :math:`\gamma`
-    by a forward difference per actuator, :math:`J = \partial f_\gamma / \partial \gamma`,
-    and the exponentially weighted normal equations
-    :math:`\sum \lambda^i J^T W^2 J\,\gamma = \sum \lambda^i J^T W^2 (r + J \gamma_k)` give the
-    estimate, pulled towards 1 by ``prior_weight`` and clipped to ``bounds``. Unlike a
-    regression on the learned input matrix, this uses the simulator's own response to a
-    changed gear over the whole control step (which is not linear in the gear when the
-    motor moves the robot within the step).
-    """
-
-    def __init__(self, m: int, config: GearConfig) -> None:
-        self.m, self.config = m, config
-        self.reset()
-
-    def reset(self) -> None:
-        """Back to the initial guess; no data."""
-        self.gain = np.full(self.m, self.config.initial)
-        self._info = np.zeros((self.m, self.m))
-        self._moment = np.zeros(self.m)
-        self._window: deque[tuple[float, float]] = deque(maxlen=self.config.window)
-        self.updates = 0
-        self.trusted = False
-
-    @property
-    def used_gain(self) -> np.ndarray:
-        """The gains the predictor uses: the estimate while trusted, else the nominal 1."""
-        return self.gain.copy() if self.trusted else np.ones(self.m)
-
-    def update(
-        self, weighted_residual: np.ndarray, weighted_jacobian: np.ndarray, nominal_residual: np.ndarray
-    ) -> None:
-        """One step: ``W r`` ``(n,)`` at the current estimate, ``W J`` ``(n, m)``, and ``W r`` with
-        the nominal gears (for the trust test, judged on this step before learning from it)."""
-        arrays = (weighted_residual, weighted_jacobian, nominal_residual)
-        if not all(np.isfinite(a).all() for a in arrays):
-            return
-        self._window.append((float(weighted_residual @ weighted_residual), float(nominal_residual @ nominal_residual)))
-        identified = sum(e for e, _ in self._window)
-        nominal = sum(e for _, e in self._window)
-        self.trusted = self.updates > 0 and identified < self.config.trust_ratio * nominal
-        cfg, J = self.config, weighted_jacobian
-        lam = cfg.forgetting
-        target = weighted_residual + J @ self.gain  # r + J gamma_k: the data's gamma, linearised
-        self._info = lam * self._info + J.T @ J
-        self._moment = lam * self._moment + J.T @ target
-        self.updates += 1
-        reg = cfg.prior_weight * np.eye(self.m) * max(float(np.trace(J.T @ J)) / self.m, 1e-12)
-        estimate = np.linalg.solve(self._info + reg, self._moment + reg @ np.ones(self.m))
-        self.gain = np.clip(estimate, cfg.bounds[0], cfg.bounds[1])
-
-    def state_dict(self) -> dict[str, Any]:
-        return {"gain": self.gain.copy(), "info": self._info.copy(), "moment": self._moment.copy(),
-                "updates": self.updates, "trusted": self.trusted}  # fmt: skip
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.gain = np.asarray(state["gain"], float).copy()
-        self._info = np.asarray(state["info"], float).copy()
-        self._moment = np.asarray(state["moment"], float).copy()
-        self.updates = int(state["updates"])
-        self.trusted = bool(state.get("trusted", False))
         self._window.clear()

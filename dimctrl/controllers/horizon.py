@@ -3,11 +3,10 @@ r"""The horizon residual: track the nominal closed loop over a horizon on the re
 Each control step, from the measured observation :math:`s_k`:
 
 1. **Identify** from the last step (:math:`s_{k-1}`, the applied :math:`a_{k-1}`, and
-   :math:`s_k`): the per-actuator input gain :math:`\gamma`
-   (:class:`~dimctrl.controllers.identification.GainIdentifier`, regressing the nominal
-   simulator's one-step error in the gear, :class:`~dimctrl.controllers.correction.GearIdentifier`),
-   which scales the predictor's actuator gears; then the correction :math:`\Theta [s; a; 1]` of the
-   gear-scaled simulator (:class:`~dimctrl.controllers.correction.TwinCorrection`).
+   :math:`s_k`): scales of the predictor's physical parameters, a private copy of the
+   simulator (gears, i.e. the input gains :math:`\gamma`, damping, armature, masses,
+   friction; :class:`~dimctrl.controllers.physics_id.PhysicsIdentifier`); then a correction
+   :math:`\Theta [x; a; 1]` of what they leave (:class:`~dimctrl.controllers.correction.TwinCorrection`).
 2. **Reference**: the nominal closed loop :math:`r_0 = s_k`, :math:`r_{j+1} = f(r_j, \pi(r_j))`,
    the nominal simulator rolled :math:`H` steps with the pretrained policy in the loop.
 3. **Prediction**: the real robot's closed loop without residual,
@@ -38,9 +37,10 @@ from typing import Any, Literal
 import numpy as np
 
 from dimctrl.artifacts import check_single_observation
-from dimctrl.controllers.correction import CorrectionConfig, GearConfig, GearIdentifier, TwinCorrection
+from dimctrl.controllers.correction import CorrectionConfig, TwinCorrection
 from dimctrl.controllers.horizon_solvers import HorizonMPC, plan_lqr
 from dimctrl.controllers.lqr import ControllerError
+from dimctrl.controllers.physics_id import PhysicalModel, PhysicsConfig, PhysicsIdentifier, parameters_of
 from dimctrl.controllers.simulator import BatchSimulator
 from dimctrl.controllers.twin import CONSTANT_SCALE
 
@@ -59,20 +59,22 @@ class HorizonConfig:
     """State Jacobian at the first predicted point, held over the horizon, or at every point."""
     fd_step: float = 1e-4
     """Finite-difference step of the state Jacobian (observation units)."""
-    input_matrix: Literal["model", "simulator"] = "model"
-    """B from the deep incremental model's L(theta) (times the gain), or by finite differences
-    through the gear-scaled simulator."""
+    input_matrix: Literal["model", "simulator"] = "simulator"
+    """B by forward differences through the identified simulator (default), or the deep
+    incremental model's L(theta) times the identified gains. Measured on InvertedDoublePendulum
+    under 20x damping with the perturbed simulator as the predictor (10 starts): 9 held with the
+    simulator's B, 4 with L(theta), whose nominal input response is not the damped robot's."""
     slew: float | None = None
     """MPC: largest change of the applied action per step, as a share of the actuator range."""
     time_limit: float = 0.005
     """MPC: seconds per OSQP solve."""
-    gear: GearConfig = field(default_factory=GearConfig)
-    """The per-actuator gain of the predictor's gears."""
+    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+    """The physical parameters of the predictor (gears, damping, armature, masses, friction)."""
     correction: CorrectionConfig = field(default_factory=CorrectionConfig)
     """The twin correction linear in [s, a, 1]."""
-    correction_reset_gain: float = 0.05
-    """Restart the correction when an identified gain moves by more than this share (the
-    correction fitted on top of the old gears would count the change twice)."""
+    correction_reset: float = 0.05
+    """Restart the correction when an identified scale in use moves by more than this share
+    (the correction fitted on top of the old parameters would count the change twice)."""
 
     def __post_init__(self) -> None:
         if self.solver not in ("lqr", "mpc", "none"):
@@ -157,10 +159,12 @@ class HorizonController:
         self.scale, self.weight = state_scale(self.nominal, policy, seed)
         self.Q = np.diag(self.weight**2)
         self.R = cfg.effort * np.eye(self.m)
-        self.gain_id = GearIdentifier(self.m, cfg.gear)
+        params = parameters_of(self.predictor.model, cfg.physics.quantities) if cfg.physics.enabled else []
+        self.physical = PhysicalModel(self.predictor.model, params)
+        self.identifier = PhysicsIdentifier(params, cfg.physics)
+        self._gears = [i for i, p in enumerate(params) if p.quantity == "actuator_gear"]
         self.correction = TwinCorrection(self.nx, self.m, self.scale, cfg.correction)
-        self._correction_gain = self.gain_id.used_gain.copy()  # the gears the correction is fitted on top of
-        self.predictor.set_gain(self._correction_gain)
+        self._correction_scales = self.identifier.used_scales  # what the correction is fitted on top of
         slew = None if cfg.slew is None else cfg.slew * (self.high - self.low)
         self.mpc = HorizonMPC(cfg.horizon, self.m, self.low, self.high, slew, cfg.time_limit)
         self.state = HorizonState()
@@ -214,15 +218,12 @@ class HorizonController:
         spec = get_scenario(scenario)
         perturber = ModelPerturber(self.predictor.model, self.predictor._data, spec, self.env_id)
         perturber.apply(spec.sample(np.random.default_rng(seed)))
-        self.predictor._nominal_gear = self.predictor.model.actuator_gear[:, 0].copy()
-        self.config = replace(
-            self.config,
-            gear=replace(self.config.gear, enabled=False),
-            correction=replace(self.config.correction, enabled=False),
-        )
-        self.gain_id.reset()
+        self.config = replace(self.config, correction=replace(self.config.correction, enabled=False))
+        self.physical = PhysicalModel(self.predictor.model, [])
+        self.identifier = PhysicsIdentifier([], self.config.physics)
+        self._gears = []
         self.correction.reset()
-        self._correction_gain = np.ones(self.m)
+        self._correction_scales = self.identifier.used_scales
 
     # -- the protocol ----------------------------------------------------------------------
 
@@ -230,10 +231,10 @@ class HorizonController:
         """Start an episode at ``obs``; the identification is kept unless asked otherwise."""
         check_single_observation(obs, self.n, "HorizonController")
         if not keep_identification:
-            self.gain_id.reset()
+            self.identifier.reset()
             self.correction.reset()
-            self._correction_gain = self.gain_id.used_gain.copy()
-            self.predictor.set_gain(self._correction_gain)
+            self._correction_scales = self.identifier.used_scales
+            self.physical.apply(self._correction_scales)
         self.state = HorizonState()
         self.mpc.reset()
 
@@ -263,7 +264,7 @@ class HorizonController:
                    "solve": t_solve - t_jac, "total": time.perf_counter() - start}  # fmt: skip
         self.diagnostics = HorizonDiagnostics(
             action - actions[0],
-            self.gain_id.used_gain,
+            self.gain,
             err,
             self.config.solver,
             status,
@@ -277,6 +278,15 @@ class HorizonController:
 
     # -- the parts -------------------------------------------------------------------------
 
+    @property
+    def gain(self) -> np.ndarray:
+        """The actuator gains the predictor uses (the identified gear scales, or 1)."""
+        used = self.identifier.used_scales
+        gains = np.ones(self.m)
+        for k, i in enumerate(self._gears):
+            gains[k] = used[i]
+        return gains
+
     def _input_matrix(self, obs: np.ndarray, a_prev: np.ndarray) -> np.ndarray:
         """The learned ``L(theta)`` at ``(obs, a_prev)``, mapped to simulator-state coordinates."""
         L = self.model_twin.local(obs, a_prev, with_A=False).B
@@ -287,24 +297,14 @@ class HorizonController:
         if st.last_obs is None or st.last_action is None:
             return
         x_last = self.nominal.state_of(st.last_obs)[0]
-        if self.config.gear.enabled:
-            gain = self.gain_id.gain
-            dg = 1e-3 * np.maximum(gain, 0.1)
-            stepped = np.empty((self.m + 2, self.nx))
-            for i in range(self.m + 1):  # the simulator at the estimate, and one step up per actuator
-                self.predictor.set_gain(gain + (dg * np.eye(self.m)[i - 1] if i else 0.0))
-                stepped[i] = self.predictor.step(x_last, st.last_action)[0]
-            stepped[-1] = self.nominal.step(x_last, st.last_action)[0]
-            J = (stepped[1 : self.m + 1] - stepped[:1]).T / dg[None, :]
-            w = self.weight
-            self.gain_id.update(w * (x - stepped[0]), w[:, None] * J, nominal_residual=w * (x - stepped[-1]))
-            used = self.gain_id.used_gain
-            self.predictor.set_gain(used)
-            moved = np.max(np.abs(used / self._correction_gain - 1.0))
-            if moved > self.config.correction_reset_gain:
-                # The correction was fitted on top of other gears: start it again from the prior.
+        if self.identifier.p:
+            nominal_next = self.nominal.step(x_last, st.last_action)[0]
+            self.identifier.observe(self.predictor, self.physical, x_last, st.last_action, x, self.weight, nominal_next)
+            used = self.identifier.used_scales
+            if np.max(np.abs(used / self._correction_scales - 1.0)) > self.config.correction_reset:
+                # The correction was fitted on top of other parameters: start it again from the prior.
                 self.correction.reset()
-                self._correction_gain = used.copy()
+                self._correction_scales = used
         if self.config.correction.enabled:
             predicted = self.predictor.step(x_last, st.last_action)[0]
             self.correction.update(x_last, st.last_action, x - predicted)
@@ -339,7 +339,7 @@ class HorizonController:
         Acl: list[np.ndarray] = []
         Bs: list[np.ndarray] = []
         Fs: list[np.ndarray] = []
-        gain = self.gain_id.used_gain
+        gain = self.gain
         for j in range(H):
             fresh = j == 0 or cfg.linearize == "each"
             if fresh:

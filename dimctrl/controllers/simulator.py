@@ -22,9 +22,9 @@ Reacher-v5                  ``obs = [cos q, sin q, target, qdot, fingertip - tar
                             about 1e-3 m away while the arm moves
 ==========================  ===================================================================
 
-``actuator_gear`` of the private model can be scaled per actuator (:meth:`set_gain`): the
-predictor of a robot whose motors are stronger or weaker than nominal is the simulator with
-its gears scaled, the structure a gain change has.
+The private model's physical parameters can be changed (``model``; see
+:class:`~dimctrl.controllers.physics_id.PhysicalModel`): the predictor of a robot whose
+motors, damping or masses differ from nominal is the simulator with them scaled.
 """
 
 from __future__ import annotations
@@ -132,11 +132,6 @@ class BatchSimulator:
         self.nq, self.nv = int(self.model.nq), int(self.model.nv)
         self.state_dim = self.nq + self.nv
         self._data = mujoco.MjData(self.model)
-        self._nominal_gear = self.model.actuator_gear[:, 0].copy()
-
-    def set_gain(self, gain: np.ndarray) -> None:
-        """Scale each actuator's gear by ``gain`` relative to nominal (1: the nominal robot)."""
-        self.model.actuator_gear[:, 0] = self._nominal_gear * np.asarray(gain, float)
 
     def state_of(self, obs: np.ndarray) -> np.ndarray:
         """``(B, nx)`` simulator states of ``(B, n)`` observations."""

@@ -7,9 +7,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dimctrl.controllers.correction import CorrectionConfig, GearConfig, GearIdentifier, TwinCorrection
+from dimctrl.controllers.correction import CorrectionConfig, TwinCorrection
 from dimctrl.controllers.horizon import HorizonConfig, HorizonController
 from dimctrl.controllers.horizon_solvers import HorizonMPC, condense, plan_lqr
+from dimctrl.controllers.physics_id import QUANTITIES, PhysicalModel, PhysicsConfig, PhysicsIdentifier, parameters_of
 from dimctrl.controllers.simulator import BatchSimulator
 from dimctrl.envs import make_env
 from dimctrl.errors import ObservationError
@@ -39,11 +40,12 @@ def test_the_batch_simulator_steps_like_the_environment(env_id):
 
 def test_gear_scaling_is_the_actuator_strength():
     sim = BatchSimulator("InvertedPendulum-v5")
+    physical = PhysicalModel(sim.model, parameters_of(sim.model, ("actuator_gear",)))
     x = np.zeros((1, 4))
     half = sim.step(x, np.array([[1.0]]))
-    sim.set_gain(np.array([0.5]))
+    physical.apply(np.array([0.5]))
     np.testing.assert_allclose(sim.step(x, np.array([[2.0]])), half, atol=1e-12)  # 2 x 0.5 = 1 x 1
-    sim.set_gain(np.ones(1))
+    physical.apply(np.ones(1))
     np.testing.assert_allclose(sim.step(x, np.array([[1.0]])), half)
 
 
@@ -91,7 +93,7 @@ def test_the_twin_correction_identifies_a_linear_mismatch_and_earns_trust():
     rng = np.random.default_rng(0)
     n, m = 3, 1
     truth = 0.05 * rng.normal(size=(n, n + m + 1))
-    corr = TwinCorrection(n, m, np.ones(n), CorrectionConfig(forgetting=1.0))
+    corr = TwinCorrection(n, m, np.ones(n), CorrectionConfig(enabled=True, forgetting=1.0))
     assert not corr.trusted and np.all(corr(np.ones(n), np.ones(m)) == 0)
     for _ in range(200):
         s, a = rng.normal(size=n), rng.normal(size=m)
@@ -105,23 +107,65 @@ def test_the_twin_correction_identifies_a_linear_mismatch_and_earns_trust():
 
 def test_a_correction_that_predicts_worse_is_reset():
     n, m = 2, 1
-    corr = TwinCorrection(n, m, np.ones(n), CorrectionConfig(reset_window=10))
+    corr = TwinCorrection(n, m, np.ones(n), CorrectionConfig(enabled=True, reset_window=10))
     corr.theta[:] = 5.0  # a diverged estimate
     fired = [corr.update(np.ones(n), np.ones(m), np.full(n, 0.5)) for _ in range(10)]
     assert any(fired) and corr.resets == 1 and np.all(corr.theta == 0)
 
 
-def test_the_gear_identifier_finds_the_gain_and_distrusts_what_gears_do_not_explain():
-    gear = GearIdentifier(1, GearConfig())
-    J = np.array([[0.5], [1.0]])
-    for _ in range(100):  # residual of a robot at gain 0.3, seen at the current estimate
-        gear.update(J @ (0.3 - gear.gain), J, nominal_residual=J @ np.array([0.3 - 1.0]))
-    assert gear.trusted and abs(gear.gain[0] - 0.3) < 0.02
-    drift = GearIdentifier(1, GearConfig())
-    for k in range(30):  # an error orthogonal to what a gear change does: not a gain
-        r = np.array([1.0, -0.5]) * (1 if k % 2 else -1)
-        drift.update(r, J, nominal_residual=r)
-    assert not drift.trusted and np.all(drift.used_gain == 1.0)
+def _identify(quantity, scale, quantities=QUANTITIES, steps=200, seed=0):
+    """Drive the identifier with transitions of an IDP whose ``quantity`` is scaled by ``scale``;
+    returns it, the true scales, and the one-step error on new transitions with the identified
+    and with the nominal parameters."""
+    env_id = "InvertedDoublePendulum-v5"
+    nominal, real, predictor = (BatchSimulator(env_id) for _ in range(3))
+    params = parameters_of(predictor.model, quantities)
+    truth = np.array([scale if p.quantity == quantity else 1.0 for p in params])
+    all_params = parameters_of(real.model, (quantity,))
+    PhysicalModel(real.model, all_params).apply(np.full(len(all_params), scale))
+    physical, ident = PhysicalModel(predictor.model, params), PhysicsIdentifier(params, PhysicsConfig())
+    rng = np.random.default_rng(seed)
+    weight = np.ones(nominal.state_dim)
+
+    def transition():
+        x = np.concatenate([rng.normal(0, 0.3, 3), rng.normal(0, 1.0, 3)])
+        a = rng.uniform(-1, 1, (1, 1))
+        return x, a, real.step(x, a)[0]
+
+    for _ in range(steps):
+        x, a, nxt = transition()
+        ident.observe(predictor, physical, x, a, nxt, weight, nominal.step(x, a)[0])
+    errors = np.zeros(2)
+    for _ in range(50):
+        x, a, nxt = transition()
+        errors += [np.sum((predictor.step(x, a)[0] - nxt) ** 2), np.sum((nominal.step(x, a)[0] - nxt) ** 2)]
+    return ident, truth, errors
+
+
+def test_the_input_gain_alone_is_identified_exactly():
+    ident, truth, _ = _identify("actuator_gear", 0.3, quantities=("actuator_gear",))
+    assert ident.trusted
+    np.testing.assert_allclose(ident.scales, truth, rtol=0.03)  # the prior pulls it a little towards 1
+
+
+@pytest.mark.parametrize(("quantity", "scale"), [("actuator_gear", 0.3), ("joint_damping", 20.0), ("body_mass", 3.0)])
+def test_the_identified_physics_predicts_the_perturbed_robot(quantity, scale):
+    # With every scale free, a weaker motor and heavier bodies look alike in one step's data, so
+    # the scales need not match the truth one by one; the predictions must.
+    ident, _, (identified, nominal) = _identify(quantity, scale)
+    assert ident.trusted and identified < 0.05 * nominal
+
+
+def test_a_mismatch_the_parameters_cannot_explain_is_not_trusted():
+    params = parameters_of(BatchSimulator("InvertedPendulum-v5").model, PhysicsConfig().quantities)
+    ident = PhysicsIdentifier(params, PhysicsConfig())
+    rng = np.random.default_rng(0)
+    for _ in range(30):  # errors orthogonal to anything a parameter does, no better than nominal
+        J = rng.normal(size=(4, len(params)))
+        noise = rng.normal(size=4)
+        r = noise - J @ np.linalg.lstsq(J, noise, rcond=None)[0]
+        ident.update(r, J, nominal_residual=r)
+    assert not ident.trusted and np.all(ident.used_scales == 1.0)
 
 
 @pytest.fixture(scope="module")
@@ -155,7 +199,7 @@ def test_on_the_nominal_robot_the_residual_stays_small(idp):
 def test_the_horizon_residual_recovers_the_weakened_motor():
     ctrl = HorizonController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
     assert _episode(ctrl, "idp-weak-actuator", 1, 300) > 0.99 * 300 * 9.35  # pretrained alone falls in ~15 steps
-    assert abs(ctrl.gain_id.gain[0] - 0.3) < 0.02
+    assert abs(ctrl.gain[0] - 0.3) < 0.02
 
 
 def test_bad_observations_are_refused(idp):
@@ -170,7 +214,7 @@ def test_bad_observations_are_refused(idp):
 @given(st.integers(0, 10_000), st.floats(0.2, 3.0))
 def test_every_action_is_finite_and_in_range(seed, gain):
     ctrl = HorizonController.from_artifact("dim-sac-InvertedPendulum-v5", solver="mpc")
-    ctrl.predictor.set_gain(np.array([gain]))  # a wrong or extreme identification
+    ctrl.physical.apply(np.array([gain if p.quantity == "actuator_gear" else 1.0 for p in ctrl.identifier.parameters]))
     rng = np.random.default_rng(seed)
     obs = rng.normal(0, 0.3, 4)
     ctrl.reset(obs)

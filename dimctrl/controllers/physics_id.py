@@ -1,0 +1,240 @@
+r"""Online identification of the real robot's physical parameters in the simulator twin.
+
+The predictor of the real robot is a private copy of the nominal simulator whose physical
+parameters are scaled: each actuator's gear, each joint's damping and armature, each
+body's mass (inertia follows), and the contacts' sliding friction (one scale for all
+geoms). These are the quantities a motor, a load, wear or a floor change; a robot whose
+mismatch lies among them is predicted exactly once they are identified, and so are the
+Jacobians the horizon residual plans with (a correction linear in ``[x; a; 1]`` matches one
+step's prediction but not the sensitivities, measured: with the perturbed simulator's own
+Jacobians the horizon residual held InvertedDoublePendulum under 20x damping from 9 of 10
+starts, with the learned input matrix 4 of 10).
+
+Identification is recursive Gauss-Newton in the logarithms :math:`\phi = \log \theta` of
+the scales: one control step's weighted error :math:`W (x_{k+1} - f_\theta(x_k, a_k))` is
+linearised by a forward difference per parameter, and exponentially weighted normal
+equations, pulled towards :math:`\phi = 0` (the nominal robot) by ``prior_weight`` and kept
+within ``bounds``, give the estimate. It is used only while it predicts better than the
+nominal parameters over a window of steps (each judged before learning from it).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import mujoco
+import numpy as np
+
+QUANTITIES = ("actuator_gear", "joint_damping", "joint_armature", "body_mass", "geom_friction")
+
+
+@dataclass(frozen=True)
+class PhysicsConfig:
+    """Settings of the physical-parameter identification."""
+
+    enabled: bool = True
+    """Identify (False: the nominal simulator predicts the robot)."""
+    quantities: tuple[str, ...] = QUANTITIES
+    """Which scales are identified (those a model does not have are skipped)."""
+    forgetting: float = 0.98
+    """Exponential forgetting of the normal equations per step."""
+    prior_weight: float = 1.0
+    """Pull of each parameter towards nominal, in units of one step's information about it
+    (per parameter: a scale the data say little about per step, such as a joint's damping
+    beside the motor's gear, is not pinned by the others' information)."""
+    bounds: tuple[float, float] = (0.02, 50.0)
+    """Bounds of each scale factor."""
+    window: int = 25
+    """Steps over which identified and nominal predictions are compared."""
+    trust_ratio: float = 0.7
+    """Identified parameters are used while their windowed error is below this multiple of the
+    nominal parameters' (a mismatch they cannot explain must not move the predictor)."""
+    fd_step: float = 1e-3
+    """Forward-difference step in log-scale."""
+
+    def __post_init__(self) -> None:
+        unknown = set(self.quantities) - set(QUANTITIES)
+        if unknown:
+            raise ValueError(f"config field 'quantities': unknown {sorted(unknown)}; known: {', '.join(QUANTITIES)}")
+        if not 0.0 < self.forgetting <= 1.0:
+            raise ValueError("config field 'forgetting' must be in (0, 1]")
+        if not 0.0 < self.bounds[0] < 1.0 < self.bounds[1]:
+            raise ValueError("config field 'bounds' must satisfy 0 < low < 1 < high")
+        if self.prior_weight < 0 or self.window < 1 or not 0.0 < self.trust_ratio <= 1.0 or self.fd_step <= 0:
+            raise ValueError("config fields need prior_weight >= 0, window >= 1, trust_ratio in (0, 1], fd_step > 0")
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """One identified scale: a quantity of some model elements."""
+
+    name: str
+    """``quantity[element]``, e.g. ``joint_damping[hinge]``."""
+    quantity: str
+    rows: tuple[int, ...]
+    """Rows of the ``MjModel`` array it scales."""
+
+
+def parameters_of(model: mujoco.MjModel, quantities: tuple[str, ...]) -> list[Parameter]:
+    """The scales a model has among ``quantities``: elements whose nominal value is not zero
+    (a scale of zero changes nothing); bodies lighter than 1% of the heaviest are left out."""
+    out: list[Parameter] = []
+
+    def name(obj: mujoco.mjtObj, i: int) -> str:
+        return mujoco.mj_id2name(model, obj, i) or f"#{i}"
+
+    if "actuator_gear" in quantities:
+        for a in range(model.nu):
+            if model.actuator_gear[a, 0] != 0:
+                out.append(Parameter(f"actuator_gear[{name(mujoco.mjtObj.mjOBJ_ACTUATOR, a)}]", "actuator_gear", (a,)))
+    for quantity, array in (("joint_damping", model.dof_damping), ("joint_armature", model.dof_armature)):
+        if quantity not in quantities:
+            continue
+        for j in range(model.njnt):
+            start = int(model.jnt_dofadr[j])
+            width = {0: 6, 1: 3}.get(int(model.jnt_type[j]), 1)
+            rows = tuple(range(start, start + width))
+            if np.any(array[list(rows)] != 0):
+                out.append(Parameter(f"{quantity}[{name(mujoco.mjtObj.mjOBJ_JOINT, j)}]", quantity, rows))
+    if "body_mass" in quantities:
+        heaviest = float(model.body_mass.max())
+        for b in range(1, model.nbody):
+            if model.body_mass[b] >= 0.01 * heaviest:
+                out.append(Parameter(f"body_mass[{name(mujoco.mjtObj.mjOBJ_BODY, b)}]", "body_mass", (b,)))
+    if "geom_friction" in quantities and np.any(model.geom_contype | model.geom_conaffinity):
+        out.append(Parameter("geom_friction[*]", "geom_friction", tuple(range(model.ngeom))))
+    return out
+
+
+class PhysicalModel:
+    """Sets a simulator model's parameters to nominal times per-parameter scales."""
+
+    def __init__(self, model: mujoco.MjModel, parameters: list[Parameter]) -> None:
+        self.model, self.parameters = model, parameters
+        self._nominal = {
+            "actuator_gear": model.actuator_gear[:, 0].copy(),
+            "joint_damping": model.dof_damping.copy(),
+            "joint_armature": model.dof_armature.copy(),
+            "body_mass": model.body_mass.copy(),
+            "body_inertia": model.body_inertia.copy(),
+            "geom_friction": model.geom_friction[:, 0].copy(),
+        }
+
+    def apply(self, scales: np.ndarray) -> None:
+        """Nominal values times ``scales`` (one per parameter; 1 everywhere is the nominal robot).
+
+        Body inertia scales with mass. ``mj_setConst`` is not run: the quantities it derives
+        (subtree masses, solver scalings) do not enter the smooth dynamics of a step.
+        """
+        m, nom = self.model, self._nominal
+        gear, damping = nom["actuator_gear"].copy(), nom["joint_damping"].copy()
+        armature, mass, inertia = nom["joint_armature"].copy(), nom["body_mass"].copy(), nom["body_inertia"].copy()
+        friction = nom["geom_friction"].copy()
+        arrays = {"actuator_gear": gear, "joint_damping": damping, "joint_armature": armature, "body_mass": mass,
+                  "geom_friction": friction}  # fmt: skip
+        for p, scale in zip(self.parameters, scales, strict=True):
+            rows = list(p.rows)
+            arrays[p.quantity][rows] *= scale
+            if p.quantity == "body_mass":
+                inertia[rows] *= scale
+        m.actuator_gear[:, 0], m.dof_damping[:], m.dof_armature[:] = gear, damping, armature
+        m.body_mass[:], m.body_inertia[:], m.geom_friction[:, 0] = mass, inertia, friction
+
+
+class PhysicsIdentifier:
+    r"""Recursive Gauss-Newton estimate of the physical scales (see the module docstring).
+
+    Parameters
+    ----------
+    parameters : list of Parameter
+        What is identified.
+    config : PhysicsConfig
+        Forgetting, prior, bounds, trust rule.
+    """
+
+    def __init__(self, parameters: list[Parameter], config: PhysicsConfig) -> None:
+        self.parameters, self.config = parameters, config
+        self.p = len(parameters)
+        self._log_bounds = np.log(np.asarray(config.bounds, float))
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the nominal robot; no data."""
+        self.log_scale = np.zeros(self.p)
+        self._info = np.zeros((self.p, self.p))
+        self._moment = np.zeros(self.p)
+        self._energy = np.zeros(self.p)
+        self._window: deque[tuple[float, float]] = deque(maxlen=self.config.window)
+        self.updates = 0
+        self.trusted = False
+
+    @property
+    def scales(self) -> np.ndarray:
+        """The estimate's scale factors."""
+        return np.exp(self.log_scale)
+
+    @property
+    def used_scales(self) -> np.ndarray:
+        """What the predictor uses: the estimate while trusted, else the nominal 1."""
+        return self.scales if self.trusted else np.ones(self.p)
+
+    def observe(
+        self, sim: Any, physical: PhysicalModel, x: np.ndarray, a: np.ndarray, x_next: np.ndarray,
+        weight: np.ndarray, nominal_next: np.ndarray,
+    ) -> None:  # fmt: skip
+        """Learn from one real transition ``(x, a) -> x_next``.
+
+        ``sim`` steps states with ``physical``'s model (a
+        :class:`~dimctrl.controllers.simulator.BatchSimulator`); ``nominal_next`` is the nominal
+        robot's prediction (for the trust test); ``weight`` scales each state coordinate.
+        Leaves ``physical`` set to :attr:`used_scales`.
+        """
+        if self.p:
+            h = self.config.fd_step
+            stepped = np.empty((self.p + 1, len(x)))
+            for i in range(self.p + 1):  # at the estimate, and one step up per parameter
+                physical.apply(np.exp(self.log_scale + (h * np.eye(self.p)[i - 1] if i else 0.0)))
+                stepped[i] = sim.step(x, a)[0]
+            J = weight[:, None] * (stepped[1:] - stepped[:1]).T / h
+            self.update(weight * (x_next - stepped[0]), J, nominal_residual=weight * (x_next - nominal_next))
+        physical.apply(self.used_scales)
+
+    def update(self, residual: np.ndarray, jacobian: np.ndarray, nominal_residual: np.ndarray) -> None:
+        """One step of data, all weighted: the error at the estimate ``(n,)``, its Jacobian in the
+        log-scales ``(n, p)``, and the error with the nominal parameters ``(n,)``."""
+        if not all(np.isfinite(a).all() for a in (residual, jacobian, nominal_residual)) or self.p == 0:
+            return
+        cfg, J = self.config, jacobian
+        self._window.append((float(residual @ residual), float(nominal_residual @ nominal_residual)))
+        identified = sum(e for e, _ in self._window)
+        nominal = sum(e for _, e in self._window)
+        self.trusted = self.updates > 0 and identified < cfg.trust_ratio * nominal
+        lam = cfg.forgetting
+        target = residual + J @ self.log_scale  # the data's log-scales, linearised
+        self._info = lam * self._info + J.T @ J
+        self._moment = lam * self._moment + J.T @ target
+        self._energy = lam * self._energy + np.sum(J * J, axis=0)
+        self.updates += 1
+        average = self._energy * (1.0 - lam) if lam < 1.0 else self._energy / self.updates
+        reg = cfg.prior_weight * np.diag(np.maximum(average, 1e-12))
+        estimate = np.linalg.solve(self._info + reg, self._moment)
+        self.log_scale = np.clip(estimate, self._log_bounds[0], self._log_bounds[1])
+
+    def state_dict(self) -> dict[str, Any]:
+        """The identification state, to keep or save."""
+        return {"log_scale": self.log_scale.copy(), "info": self._info.copy(), "moment": self._moment.copy(),
+                "energy": self._energy.copy(), "updates": self.updates, "trusted": self.trusted}  # fmt: skip
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a :meth:`state_dict` (the comparison window starts empty)."""
+        log_scale = np.asarray(state["log_scale"], float)
+        if log_scale.shape != (self.p,):
+            raise ValueError(f"identification state for {log_scale.shape} parameters; this robot has {self.p}")
+        self.log_scale = log_scale.copy()
+        self._info = np.asarray(state["info"], float).copy()
+        self._moment = np.asarray(state["moment"], float).copy()
+        self._energy, self.updates = np.asarray(state["energy"], float).copy(), int(state["updates"])
+        self.trusted = bool(state["trusted"])
+        self._window.clear()
