@@ -141,6 +141,14 @@ def horizon_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[]
     ctrl = HorizonController.from_artifact(cfg.policy, solver=solver, model_path=cfg.model)
     if name == "h-oracle" and cfg.scenario is not None:
         ctrl.use_oracle(cfg.scenario, seed=cfg.seed)
+    if cfg.scenario is not None:  # the robot's actuator limits are known (its datasheet)
+        from dimctrl.scenarios import get_scenario
+
+        spec = get_scenario(cfg.scenario)
+        if spec.action_range != 1.0 or spec.action_slew is not None:
+            centre, half = (ctrl.high + ctrl.low) / 2, (ctrl.high - ctrl.low) / 2
+            slew = None if spec.action_slew is None else spec.action_slew * (ctrl.high - ctrl.low)
+            ctrl.set_actuator_limits(centre - spec.action_range * half, centre + spec.action_range * half, slew)
 
     def read() -> tuple[float, bool, Any]:
         d = ctrl.diagnostics

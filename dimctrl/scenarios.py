@@ -25,6 +25,8 @@ MuJoCo model by MuJoCo names and can delay actions or add observation noise::
 
     [action]
     delay = 1                             # the robot applies the action of k steps ago
+    range = 0.6                           # its actuators reach 0.6x the simulator's range
+    slew = 0.05                           # and change by at most 5% of the full range a step
 
     [observation]
     noise_std = 0.01                      # Gaussian sensor noise; a number or [low, high]
@@ -125,6 +127,12 @@ class Scenario:
         Model changes, applied in order.
     action_delay : int
         Steps by which actions reach the robot late (0: none).
+    action_range : float
+        Share of the simulator's actuator range the robot's actuators reach (1: all);
+        commands beyond it are clipped, around the range's centre.
+    action_slew : float or None
+        Largest change of the applied command per step, as a share of the full range
+        (None: no limit).
     observation_noise : float or Range
         Standard deviation of additive Gaussian observation noise.
     source : Path or None
@@ -136,6 +144,8 @@ class Scenario:
     description: str = ""
     changes: tuple[Change, ...] = ()
     action_delay: int = 0
+    action_range: float = 1.0
+    action_slew: float | None = None
     observation_noise: Value = 0.0
     source: Path | None = field(default=None, compare=False)
 
@@ -144,7 +154,8 @@ class Scenario:
         """True when the scenario changes nothing."""
         noise = self.observation_noise
         no_noise = not isinstance(noise, Range) and noise == 0.0
-        return not self.changes and self.action_delay == 0 and no_noise
+        limits = self.action_range == 1.0 and self.action_slew is None
+        return not self.changes and self.action_delay == 0 and no_noise and limits
 
     def sample(self, rng: np.random.Generator) -> dict[str, float]:
         """Draw this episode's values: one per change, plus the noise level.
@@ -164,6 +175,10 @@ class Scenario:
         lines = [c.describe() for c in self.changes]
         if self.action_delay:
             lines.append(f"action delay {self.action_delay} step(s)")
+        if self.action_range != 1.0:
+            lines.append(f"actuator range x{self.action_range:g}")
+        if self.action_slew is not None:
+            lines.append(f"actuator slew <= {self.action_slew:g} of the range per step")
         if isinstance(self.observation_noise, Range) or self.observation_noise:
             lines.append(f"observation noise std {_describe(self.observation_noise)}")
         return lines or ["nominal (no change)"]
@@ -250,11 +265,17 @@ def parse_scenario(data: Mapping[str, Any], where: str, default_name: str) -> Sc
         for target, raw in entries.items():
             changes.append(_parse_change(where, table, target, raw))
     action = data.get("action", {})
-    if not isinstance(action, dict) or set(action) - {"delay"}:
-        raise _fail(where, "[action]", "a table with the key 'delay'", action)
+    if not isinstance(action, dict) or set(action) - {"delay", "range", "slew"}:
+        raise _fail(where, "[action]", "a table with the keys 'delay', 'range', 'slew'", action)
     delay = action.get("delay", 0)
     if not isinstance(delay, int) or isinstance(delay, bool) or not 0 <= delay <= 100:
         raise _fail(where, "[action].delay", "an integer number of steps in [0, 100]", delay)
+    action_range = action.get("range", 1.0)
+    if not _number(action_range) or not 0 < action_range <= 1:
+        raise _fail(where, "[action].range", "a share of the actuator range in (0, 1]", action_range)
+    slew = action.get("slew")
+    if slew is not None and (not _number(slew) or not 0 < slew <= 2):
+        raise _fail(where, "[action].slew", "a share of the actuator range per step in (0, 2]", slew)
     observation = data.get("observation", {})
     if not isinstance(observation, dict) or set(observation) - {"noise_std"}:
         raise _fail(where, "[observation]", "a table with the key 'noise_std'", observation)
@@ -268,6 +289,8 @@ def parse_scenario(data: Mapping[str, Any], where: str, default_name: str) -> Sc
         description=data.get("description", ""),
         changes=tuple(changes),
         action_delay=delay,
+        action_range=float(action_range),
+        action_slew=None if slew is None else float(slew),
         observation_noise=noise,
     )
 

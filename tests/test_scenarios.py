@@ -161,7 +161,9 @@ BAD = [
     ("[body_mass]\npole = { scale = 2, add = 1 }", "exactly one of 'scale' or 'add'"),
     ("[body_mass]\npole = { scale = [0.5, 2], dist = 'normal' }", "dist = 'uniform' or 'loguniform'"),
     ("[action]\ndelay = 1.5", r"\[action\]\.delay: expected an integer"),
-    ("[action]\nlag = 1", r"\[action\]: expected a table with the key 'delay'"),
+    ("[action]\nlag = 1", r"\[action\]: expected a table with the keys 'delay', 'range', 'slew'"),
+    ("[action]\nrange = 1.5", r"\[action\]\.range: expected a share of the actuator range in \(0, 1\]"),
+    ("[action]\nslew = 0", r"\[action\]\.slew: expected a share of the actuator range per step"),
     ("[observation]\nnoise_std = -0.1", r"\[observation\]\.noise_std"),
     ("body_mass = 3", r"\[body_mass\]: expected a table"),
     ("name = 3", "name: expected a string"),
@@ -290,3 +292,19 @@ def test_a_non_utf8_file_is_reported(write_toml):
     path.write_bytes(b'description = "caf\xe9"\n')
     with pytest.raises(ScenarioError, match=r"case\.toml: not a UTF-8 text file"):
         load_scenario(path)
+
+
+def test_actuator_range_and_slew_limit_what_the_robot_applies(write_toml):
+    path = write_toml('env = "InvertedPendulum-v5"\n[action]\nrange = 0.5\nslew = 0.1\n')
+    env = make_env("InvertedPendulum-v5", scenario=path, seed=0)
+    env.reset(seed=0)
+    model, data = mujoco_handles(env)
+    full = float(model.actuator_ctrlrange[0, 1])  # 3: the range is [-3, 3]
+    applied = []
+    for command in (3.0, 3.0, -3.0, 0.05):
+        env.step(np.array([command], dtype=np.float32))
+        applied.append(float(data.ctrl[0]))
+    # clipped to half the range, then moving by at most 0.1 x 6 = 0.6 per step
+    np.testing.assert_allclose(applied, [0.5 * full, 0.5 * full, 0.5 * full - 0.6, 0.5 * full - 1.2], atol=1e-6)
+    low, high, slew = env.actuator_limits()
+    np.testing.assert_allclose([low[0], high[0], slew[0]], [-1.5, 1.5, 0.6])

@@ -2,22 +2,24 @@ r"""The horizon residual: track the nominal closed loop over a horizon on the re
 
 Each control step, from the measured observation :math:`s_k`:
 
-1. **Identify** from the last step (:math:`s_{k-1}`, the applied :math:`a_{k-1}`, and
-   :math:`s_k`): scales of the predictor's physical parameters, a private copy of the
-   simulator (gears, i.e. the input gains :math:`\gamma`, damping, armature, masses,
-   friction; :class:`~dimctrl.controllers.physics_id.PhysicsIdentifier`); then a correction
-   :math:`\Theta [x; a; 1]` of what they leave (:class:`~dimctrl.controllers.correction.TwinCorrection`).
-2. **Reference**: the nominal closed loop :math:`r_0 = s_k`, :math:`r_{j+1} = f(r_j, \pi(r_j))`,
+1. **Identify** from the last step (:math:`x_{k-1}`, the applied :math:`a_{k-1}`, and
+   :math:`x_k`): scales :math:`\theta` of the physical parameters of a private copy of the
+   simulator, the predictor :math:`\hat f_\theta` (gears, i.e. the input gains, damping,
+   armature, masses, friction; :class:`~dimctrl.controllers.physics_id.PhysicsIdentifier`);
+   optionally a correction :math:`\Theta [x; a; 1]` of what they leave
+   (:class:`~dimctrl.controllers.correction.TwinCorrection`, off by default).
+2. **Reference**: the nominal closed loop :math:`r_0 = x_k`, :math:`r_{j+1} = f(r_j, \pi(r_j))`,
    the nominal simulator rolled :math:`H` steps with the pretrained policy in the loop.
 3. **Prediction**: the real robot's closed loop without residual,
-   :math:`\bar x_0 = s_k`, :math:`\bar x_{j+1} = \hat f_\gamma(\bar x_j, \bar a_j) + \Theta \phi`,
+   :math:`\bar x_0 = x_k`, :math:`\bar x_{j+1} = \hat f_\theta(\bar x_j, \bar a_j)`,
    :math:`\bar a_j = \pi(\bar x_j)`.
-4. **Linearise** along it: :math:`A_j = \partial \hat f_\gamma / \partial s + \Theta_s` (finite
-   differences through the simulator, at the first point and held over the horizon, or at
-   every point), :math:`B_j = L_\theta(\bar x_j, \bar a_{j-1})\,\mathrm{diag}(\gamma) + \Theta_a`
-   (the deep incremental model as the input matrix), the policy's feedback
-   :math:`F_j = \partial \pi / \partial s` analytically; the closed loop is
-   :math:`A_j + B_j F_j`.
+4. **Linearise** along it: the closed-loop Jacobian
+   :math:`A_j = \partial \hat f_\theta(x, \pi(x)) / \partial x` (forward differences through
+   the simulator, the policy's feedback included; at the first point and held over the
+   horizon, or at every point) and the input matrix :math:`B_j = \partial \hat f_\theta / \partial a`
+   (forward differences, or the deep incremental model's :math:`L_\theta` times the identified
+   gains with ``input_matrix="model"``); for the MPC's constraints the policy's Jacobian
+   :math:`F_j = \partial \pi / \partial x` analytically.
 5. **Solve** for the residual sequence that brings the prediction onto the reference
    (:mod:`~dimctrl.controllers.horizon_solvers`: time-varying LQR, or OSQP MPC within the
    actuator range and an optional slew limit, falling back to the LQR solution unless OSQP
@@ -68,6 +70,11 @@ class HorizonConfig:
     """MPC: largest change of the applied action per step, as a share of the actuator range."""
     time_limit: float = 0.005
     """MPC: seconds per OSQP solve."""
+    lqr_bounds: bool = False
+    """LQR: clamp each stage's residual to what the actuators leave in the backward pass
+    (control-limited DDP's rule). Measured on InvertedDoublePendulum, seeds 0-9: the weakened
+    motor 4 of 10 episodes with and without it, 20x damping 8 with, 9 without; the MPC holds 9
+    of 10 on both."""
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
     """The physical parameters of the predictor (gears, damping, armature, masses, friction)."""
     correction: CorrectionConfig = field(default_factory=CorrectionConfig)
@@ -118,7 +125,8 @@ class HorizonDiagnostics:
     clipped: bool
     """True when the actuator range cut the residual."""
     timings_us: dict[str, float]
-    """identification, reference (both rollouts), jacobians, solve, total."""
+    """Microseconds spent in identification, rollouts (reference and prediction), jacobians,
+    solve, and in total."""
 
 
 class HorizonController:
@@ -151,22 +159,26 @@ class HorizonController:
         self.config = cfg = config or HorizonConfig()
         self.policy, self.model_twin, self.env_id = policy, model_twin, env_id
         self.low, self.high = np.asarray(low, float), np.asarray(high, float)
+        self.policy_low, self.policy_high = self.low.copy(), self.high.copy()
         self.nominal = BatchSimulator(env_id)
         self.predictor = BatchSimulator(env_id)
         self.n, self.m, self.nx = self.nominal.obs_dim, self.nominal.action_dim, self.nominal.state_dim
         if (policy.obs_dim, policy.action_dim) != (self.n, self.m):
             raise ControllerError(f"the policy's sizes {(policy.obs_dim, policy.action_dim)} are not {env_id}'s")
-        self.scale, self.weight = state_scale(self.nominal, policy, seed)
+        self.scale, self.weight, contacts = state_scale(self.nominal, policy, seed)
         self.Q = np.diag(self.weight**2)
         self.R = cfg.effort * np.eye(self.m)
-        params = parameters_of(self.predictor.model, cfg.physics.quantities) if cfg.physics.enabled else []
+        # Friction is identifiable only where something touches (Hopper's foot), not in free swinging.
+        quantities = tuple(q for q in cfg.physics.quantities if contacts or q != "geom_friction")
+        params = parameters_of(self.predictor.model, quantities) if cfg.physics.enabled else []
         self.physical = PhysicalModel(self.predictor.model, params)
         self.identifier = PhysicsIdentifier(params, cfg.physics)
         self._gears = [i for i, p in enumerate(params) if p.quantity == "actuator_gear"]
         self.correction = TwinCorrection(self.nx, self.m, self.scale, cfg.correction)
+        self._oracle = False
         self._correction_scales = self.identifier.used_scales  # what the correction is fitted on top of
-        slew = None if cfg.slew is None else cfg.slew * (self.high - self.low)
-        self.mpc = HorizonMPC(cfg.horizon, self.m, self.low, self.high, slew, cfg.time_limit)
+        self.slew = None if cfg.slew is None else cfg.slew * (self.high - self.low)
+        self.mpc = HorizonMPC(cfg.horizon, self.m, self.low, self.high, self.slew, cfg.time_limit)
         self.state = HorizonState()
         self.diagnostics: HorizonDiagnostics | None = None
 
@@ -222,8 +234,25 @@ class HorizonController:
         self.physical = PhysicalModel(self.predictor.model, [])
         self.identifier = PhysicsIdentifier([], self.config.physics)
         self._gears = []
+        self._oracle = True
         self.correction.reset()
         self._correction_scales = self.identifier.used_scales
+
+    def set_actuator_limits(self, low: np.ndarray, high: np.ndarray, slew: np.ndarray | None = None) -> None:
+        """The real robot's actuator range and slew per step (its datasheet), if narrower than the
+        simulator's: the prediction, the MPC's constraints and the output respect them."""
+        self.low, self.high = np.asarray(low, float), np.asarray(high, float)
+        self.slew = None if slew is None else np.asarray(slew, float)
+        self.mpc = HorizonMPC(self.config.horizon, self.m, self.low, self.high, self.slew, self.config.time_limit)
+
+    def _actuate(self, commands: np.ndarray, previous: np.ndarray | None) -> np.ndarray:
+        """What the robot's actuators make of a sequence of commands ``(k, m)``: range, then slew."""
+        out = np.clip(commands, self.low, self.high)
+        if self.slew is not None and previous is not None:
+            for j in range(len(out)):
+                out[j] = np.clip(out[j], previous - self.slew, previous + self.slew)
+                previous = out[j]
+        return out
 
     # -- the protocol ----------------------------------------------------------------------
 
@@ -252,7 +281,7 @@ class HorizonController:
         d = [xb[j + 1] - ref[j + 1] for j in range(self.config.horizon)]
         u0, status, fallback = self._solve(A, B, d, F, actions)
         t_solve = time.perf_counter()
-        action = np.clip(actions[0] + u0, self.low, self.high)
+        action = self._actuate((actions[0] + u0)[None], self.state.last_action)[0]
         clipped = bool(np.any(np.abs(action - actions[0] - u0) > 1e-12))
         if not np.all(np.isfinite(action)):  # never emit NaN: the pretrained action instead
             action, status, fallback = np.clip(actions[0], self.low, self.high), "non-finite", True
@@ -314,21 +343,34 @@ class HorizonController:
         H = self.config.horizon
         ref, xb = [x], [x]
         actions = np.empty((H, self.m))
+        limited = self.slew is not None or np.any(self.low > self.policy_low) or np.any(self.high < self.policy_high)
+        if (
+            not limited
+            and not self._oracle
+            and np.all(self.identifier.used_scales == 1.0)
+            and not self.correction.trusted
+        ):
+            for j in range(H):  # the predictor is the nominal robot: one rollout serves both
+                actions[j] = self.policy((s if j == 0 else self.nominal.obs_of(ref[j])[0])[None])[0]
+                ref.append(self.nominal.step(ref[j], actions[j])[0])
+            return ref, list(ref), actions
+        previous = self.state.last_action
         for j in range(H):
             seen = np.stack([s, s]) if j == 0 else self.nominal.obs_of(np.stack([ref[j], xb[j]]))
             both = self.policy(seen)
-            actions[j] = both[1]
+            actions[j] = previous = self._actuate(both[1][None], previous)[0]  # the robot's actuators
             ref.append(self.nominal.step(ref[j], both[0])[0])
-            xb.append(self.predictor.step(xb[j], both[1])[0] + self.correction(xb[j], both[1]))
+            xb.append(self.predictor.step(xb[j], actions[j])[0] + self.correction(xb[j], actions[j]))
         return ref, xb, actions
 
-    def _closed_loop_jacobian(self, x: np.ndarray) -> np.ndarray:
-        """``d/dx [f(x, pi(obs(x))) + c(x, pi(obs(x)))]`` by forward differences (policy feedback included)."""
+    def _closed_loop_jacobian(self, x: np.ndarray, x_next: np.ndarray) -> np.ndarray:
+        """``d/dx [f(x, pi(obs(x))) + c(x, pi(obs(x)))]`` by forward differences (policy feedback
+        included); ``x_next`` is the unperturbed value (the prediction's next state)."""
         h = self.config.fd_step
-        probes = np.concatenate([x[None], x[None] + h * np.eye(self.nx)])
+        probes = x[None] + h * np.eye(self.nx)
         a = self.policy(self.nominal.obs_of(probes))
         nxt = self.predictor.step(probes, a) + self.correction(probes, a)
-        return np.asarray((nxt[1:] - nxt[:1]).T / h)
+        return np.asarray((nxt - x_next[None]).T / h)
 
     def _linearize(
         self, xb: list[np.ndarray], actions: np.ndarray
@@ -343,16 +385,16 @@ class HorizonController:
         for j in range(H):
             fresh = j == 0 or cfg.linearize == "each"
             if fresh:
-                Acl.append(self._closed_loop_jacobian(xb[j]))
+                uncorrected = xb[j + 1] - self.correction(xb[j], actions[j])
+                Acl.append(self._closed_loop_jacobian(xb[j], xb[j + 1]))
                 obs = self.nominal.obs_of(xb[j])[0]
                 if cfg.input_matrix == "model":
                     a_prev = last if j == 0 else actions[j - 1]
                     B = self._input_matrix(obs, a_prev) * gain[None, :] + self.correction.action_jacobian
                 else:
                     hu = cfg.fd_step * (self.high - self.low)
-                    probes = np.repeat(xb[j][None], self.m + 1, 0)
-                    stepped = self.predictor.step(probes, actions[j][None] + np.vstack([np.zeros(self.m), np.diag(hu)]))
-                    B = (stepped[1:] - stepped[:1]).T / hu[None, :] + self.correction.action_jacobian
+                    pushed = self.predictor.step(np.repeat(xb[j][None], self.m, 0), actions[j][None] + np.diag(hu))
+                    B = (pushed - uncorrected[None]).T / hu[None, :] + self.correction.action_jacobian
                 Bs.append(B)
                 if cfg.solver == "mpc":
                     _, F_obs = self.policy.with_jacobian(obs)
@@ -371,7 +413,8 @@ class HorizonController:
         cfg = self.config
         if cfg.solver == "none":
             return np.zeros(self.m), "off", False
-        u = plan_lqr(A, B, d, self.Q, self.R)
+        bounds = (self.low[None] - actions, self.high[None] - actions) if cfg.lqr_bounds else (None, None)
+        u = plan_lqr(A, B, d, self.Q, self.R, lower=bounds[0], upper=bounds[1])
         if cfg.solver == "lqr":
             return u[0], "lqr", False
         previous = self.state.last_action if self.state.last_action is not None else actions[0]
@@ -381,10 +424,11 @@ class HorizonController:
         return result.u[0], result.status, False
 
 
-def state_scale(sim: BatchSimulator, policy: Any, seed: int, steps: int = 1000) -> tuple[np.ndarray, np.ndarray]:
+def state_scale(sim: BatchSimulator, policy: Any, seed: int, steps: int = 1000) -> tuple[np.ndarray, np.ndarray, bool]:
     """Typical one-step change of each state coordinate under the policy on the nominal robot,
-    and its inverse as the tracking weight (0 for coordinates that never change, such as
-    Reacher's target, and for Hopper's x position, which the task does not track).
+    its inverse as the tracking weight (0 for coordinates that never change, such as
+    Reacher's target, and for Hopper's x position, which the task does not track), and
+    whether any contact occurred.
 
     Measured on a seeded run of ``steps`` steps with small action noise (restarted where the
     task would end: a state whose observation leaves the policy's training range)."""
@@ -393,12 +437,13 @@ def state_scale(sim: BatchSimulator, policy: Any, seed: int, steps: int = 1000) 
     env = gym.make(sim.env_id)
     obs, _ = env.reset(seed=seed)
     rng = np.random.default_rng(seed)
-    changes = []
+    changes, contacts = [], False
     for _ in range(steps):
         x = sim.state_of(obs)[0]
         a = np.clip(policy(obs[None])[0] + 0.05 * rng.normal(size=sim.action_dim), -1e9, 1e9)
         obs, _, terminated, truncated, _ = env.step(a.astype(np.float32))
         changes.append(sim.state_of(obs)[0] - x)
+        contacts = contacts or int(env.unwrapped.data.ncon) > 0  # type: ignore[attr-defined]
         if terminated or truncated:
             obs, _ = env.reset()
     env.close()
@@ -407,4 +452,4 @@ def state_scale(sim: BatchSimulator, policy: Any, seed: int, steps: int = 1000) 
     if sim.env_id.startswith("Hopper"):
         constant[0] = True  # the x position: progress, not a deviation to correct
     scale = np.where(constant, 1.0, np.maximum(raw, 1e-12))
-    return scale, np.where(constant, 0.0, 1.0 / scale)
+    return scale, np.where(constant, 0.0, 1.0 / scale), contacts

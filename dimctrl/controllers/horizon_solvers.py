@@ -21,7 +21,8 @@ reference, the residual minimises
   recursion :math:`S_j = R + B_j^T P_{j+1} B_j`, :math:`K_j = S_j^{-1} B_j^T P_{j+1} A_j`,
   :math:`k_j = S_j^{-1} B_j^T p_{j+1}`, :math:`P_j = Q + A_j^T P_{j+1} (A_j - B_j K_j)`,
   :math:`p_j = Q d_j + (A_j - B_j K_j)^T p_{j+1}`; :math:`u_j = -K_j \delta x_j - k_j`
-  (python-control's sign convention, ``u = -K x``).
+  (python-control's sign convention, ``u = -K x``); optionally with the residuals' bounds
+  clamped in the backward pass.
 * :class:`HorizonMPC`: the same cost over the condensed variables :math:`U` (the
   deviations are :math:`\delta X = G U`), with the applied action
   :math:`\bar a_j + F_j \delta x_j + u_j` (:math:`F_j` the policy's Jacobian) kept inside
@@ -43,7 +44,7 @@ _SOLVED = ("solved",)
 
 def plan_lqr(
     A: list[np.ndarray], B: list[np.ndarray], d: list[np.ndarray], Q: np.ndarray, R: np.ndarray,
-    P_terminal: np.ndarray | None = None,
+    P_terminal: np.ndarray | None = None, lower: np.ndarray | None = None, upper: np.ndarray | None = None,
 ) -> np.ndarray:  # fmt: skip
     """The LQ-optimal residual sequence ``(H, m)`` for the problem in the module docstring.
 
@@ -57,28 +58,42 @@ def plan_lqr(
         State ``(n, n)`` and residual ``(m, m)`` weights.
     P_terminal : ndarray, optional
         Extra weight on the last deviation.
+    lower, upper : ndarray, optional
+        ``(H, m)`` bounds of each residual. Where given, the backward pass clamps each
+        stage's feed-forward residual to them and drops the feedback of the clamped actuators
+        (as control-limited DDP does, Tassa, Mansard and Todorov 2014), so the plan knows what
+        the actuators cannot do; the value recursion then is
+        :math:`P_j = Q + (A - BK)^T P (A - BK) + K^T R K`,
+        :math:`p_j = Q d_j + (A - BK)^T (P B u_{ff} + p) - K^T R u_{ff}`. Unbounded, this is the
+        plain Riccati recursion.
     """
     H = len(A)
     P = Q + (P_terminal if P_terminal is not None else 0.0)
     p = P @ d[H - 1]
-    gains: list[tuple[np.ndarray, np.ndarray]] = []
+    plan: list[tuple[np.ndarray, np.ndarray]] = []
     for j in range(H - 1, -1, -1):
         Aj, Bj = A[j], B[j]
         PB = P @ Bj
         S = R + Bj.T @ PB
         K = np.linalg.solve(S, PB.T @ Aj)
-        k = np.linalg.solve(S, Bj.T @ p)
-        gains.append((K, k))
+        ff = -np.linalg.solve(S, Bj.T @ p)
+        if lower is not None and upper is not None:
+            clamped = (ff < lower[j]) | (ff > upper[j])
+            ff = np.clip(ff, lower[j], upper[j])
+            K[clamped] = 0.0
+        plan.append((K, ff))
         if j > 0:
             closed = Aj - Bj @ K
-            P = Q + Aj.T @ P @ closed
+            P = Q + closed.T @ P @ closed + K.T @ R @ K
             P = 0.5 * (P + P.T)
-            p = Q @ d[j - 1] + closed.T @ p
-    gains.reverse()
+            p = Q @ d[j - 1] + closed.T @ (PB @ ff + p) - K.T @ R @ ff
+    plan.reverse()
     u = np.empty((H, B[0].shape[1]))
     dx = np.zeros(A[0].shape[0])
-    for j, (K, k) in enumerate(gains):
-        u[j] = -K @ dx - k
+    for j, (K, ff) in enumerate(plan):
+        u[j] = ff - K @ dx
+        if lower is not None and upper is not None:
+            u[j] = np.clip(u[j], lower[j], upper[j])
         dx = A[j] @ dx + B[j] @ u[j]
     return u
 

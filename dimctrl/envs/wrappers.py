@@ -16,10 +16,11 @@ class ScenarioWrapper(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
 
     The scenario is applied at construction; on every ``reset`` values given as ranges
     are drawn anew and the compiled model is set to nominal-changed-by-them before the
-    inner reset. Actions reach
-    the robot ``action_delay`` steps late (zeros fill the first steps); observations get
-    Gaussian noise. ``info["scenario"]`` carries the values in force (a fresh copy at every
-    reset and step).
+    inner reset. Actions reach the robot ``action_delay`` steps late (zeros fill the first
+    steps), then meet its actuators' limits (``action_range`` around the range's centre,
+    ``action_slew`` per step from the command applied last); observations get Gaussian
+    noise. ``info["scenario"]`` carries the values in force (a fresh copy at every reset and
+    step).
 
     Parameters
     ----------
@@ -42,6 +43,10 @@ class ScenarioWrapper(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
         if not isinstance(box, gym.spaces.Box):
             raise TypeError(f"scenarios need a Box action space, got {box}")
         self._zero_action = np.zeros(box.shape, dtype=box.dtype)
+        centre, half = (box.high + box.low) / 2, (box.high - box.low) / 2
+        self._low, self._high = centre - scenario.action_range * half, centre + scenario.action_range * half
+        self._slew = None if scenario.action_slew is None else scenario.action_slew * (box.high - box.low)
+        self._applied: np.ndarray | None = None
         self.scenario = scenario
         self.perturber = ModelPerturber(model, data, scenario, env_id)
         self._rng = self._make_rng(seed)
@@ -66,6 +71,7 @@ class ScenarioWrapper(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
             self.values = {**self.values, "observation_noise": values["observation_noise"]}
         obs, info = self.env.reset(seed=seed, options=options)
         self._queue = deque([self._zero_action] * self.scenario.action_delay)
+        self._applied = None
         info["scenario"] = dict(self.values)
         return self._noisy(obs), info
 
@@ -73,9 +79,25 @@ class ScenarioWrapper(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
         if self.scenario.action_delay:
             self._queue.append(np.array(action, copy=True))
             action = self._queue.popleft()
+        action = self._actuate(np.asarray(action))
         obs, reward, terminated, truncated, info = self.env.step(action)
         info["scenario"] = dict(self.values)  # a copy: a caller's edit must not change the robot
         return self._noisy(obs), float(reward), terminated, truncated, info
+
+    def _actuate(self, command: np.ndarray) -> np.ndarray:
+        """What the robot's actuators do with a command: their range, then their slew rate."""
+        sc = self.scenario
+        if sc.action_range == 1.0 and sc.action_slew is None:
+            return command
+        applied = np.clip(command, self._low, self._high)
+        if self._slew is not None and self._applied is not None:
+            applied = np.clip(applied, self._applied - self._slew, self._applied + self._slew)
+        self._applied = applied.astype(command.dtype)
+        return self._applied
+
+    def actuator_limits(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """The robot's actuator range ``(low, high)`` and slew per step (None: none): its datasheet."""
+        return self._low.copy(), self._high.copy(), None if self._slew is None else self._slew.copy()
 
     def _noisy(self, obs: np.ndarray) -> np.ndarray:
         std = self.values.get("observation_noise", 0.0)

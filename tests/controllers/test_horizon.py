@@ -66,6 +66,17 @@ def test_the_riccati_recursion_is_the_least_squares_optimum():
     np.testing.assert_allclose(plan_lqr(A, B, d, Q, R), U.reshape(H, m), atol=1e-10)
 
 
+def test_the_clamped_riccati_plan_respects_bounds_and_is_plain_where_they_do_not_bind():
+    A, B, d, Q, R = _problem(3)
+    H, m = len(A), B[0].shape[1]
+    free = plan_lqr(A, B, d, Q, R)
+    wide = np.full((H, m), 1e6)
+    np.testing.assert_allclose(plan_lqr(A, B, d, Q, R, lower=-wide, upper=wide), free, atol=1e-10)
+    bound = 0.5 * np.abs(free).max()
+    tight = plan_lqr(A, B, d, Q, R, lower=np.full((H, m), -bound), upper=np.full((H, m), bound))
+    assert np.all(np.abs(tight) <= bound + 1e-12) and not np.allclose(tight, np.clip(free, -bound, bound))
+
+
 def test_finite_horizon_lqr_equals_unconstrained_mpc():
     A, B, d, Q, R = _problem(1)
     H, m, n = len(A), B[0].shape[1], A[0].shape[0]
