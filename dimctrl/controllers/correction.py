@@ -1,6 +1,6 @@
 r"""An online correction of the twin, linear in features of (s, a), by recursive least squares.
 
-The predictor of the real robot is the twin (gear-scaled by the identified gain) plus
+The predictor of the real robot is the twin (with its identified physical parameters) plus
 
 .. math::
 

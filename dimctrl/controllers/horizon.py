@@ -103,8 +103,6 @@ class HorizonState:
     last_obs: np.ndarray | None = None
     last_action: np.ndarray | None = None
     """The action applied at the last step (absolute)."""
-    action_before: np.ndarray | None = None
-    """The action applied the step before (the learned model's ``a_prev`` for the last step)."""
     steps: int = 0
 
 
@@ -286,7 +284,7 @@ class HorizonController:
         if not np.all(np.isfinite(action)):  # never emit NaN: the pretrained action instead
             action, status, fallback = np.clip(actions[0], self.low, self.high), "non-finite", True
         st = self.state
-        st.action_before, st.last_obs, st.last_action = st.last_action, s, action
+        st.last_obs, st.last_action = s, action
         st.steps += 1
         err = float(np.sqrt(np.mean([np.mean((self.weight * dj) ** 2) for dj in d])))
         timings = {"identification": t_id - start, "rollouts": t_roll - t_id, "jacobians": t_jac - t_roll,
