@@ -544,11 +544,16 @@ def _bench_controller_latency(args: argparse.Namespace) -> int:
     rows = []
     for r in result["results"]:
         c, solve, ratio = r["compute_us"], r["solve_us"]["median"], r.get("ratio_vs_cvxpy")
+        split = r.get("split_us")
+        parts = (
+            "" if split is None else " / ".join(f"{split[k]:.0f}" for k in ("identification", "rollouts", "jacobians"))
+        )
         rows.append(
             [r["env"], r["setting"], f"{c['median']:.0f}", f"{c['p99']:.0f}", "-" if solve is None else f"{solve:.0f}",
-             "" if ratio is None else f"{ratio:.1f}", str(r["fallbacks"])]
+             "" if ratio is None else f"{ratio:.1f}", str(r["fallbacks"]), parts]
         )  # fmt: skip
-    columns = ["env", "setting", "compute median us", "p99 us", "solve median us", "ratio_vs_cvxpy", "fallbacks"]
+    columns = ["env", "setting", "compute median us", "p99 us", "solve median us", "ratio_vs_cvxpy", "fallbacks",
+               "identify / rollouts / jacobians us"]  # fmt: skip
     _results_table("ResidualController.compute() per call", columns, rows)
     return 0
 
@@ -675,7 +680,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--updates-per-round", type=int, default=40, help="updates timed per round (default: 40)")
     q.add_argument("--no-sb3", action="store_true", help="time dimctrl's SAC only")
     q.add_argument("--json", metavar="PATH", help="write the result as JSON")
-    q = bsub.add_parser("controller-latency", help="ResidualController.compute() time, LQR and MPC, vs cvxpy")
+    q = bsub.add_parser(
+        "controller-latency", help="ResidualController / HorizonController compute() time, LQR and MPC, vs cvxpy"
+    )
     q.add_argument("--env", default="InvertedPendulum-v5,Hopper-v5", help="comma-separated env ids")
     q.add_argument("--steps", type=int, default=2000, help="timed calls per setting (default: 2000)")
     q.add_argument("--cvxpy-samples", type=int, default=100, help="MPC problems re-solved by cvxpy per setting")

@@ -11,6 +11,12 @@ controller solved is re-solved by the cvxpy formulation
 (:class:`~dimctrl.controllers.mpc_reference.ReferenceMPC`, parametrised, compiled once);
 ``ratio_vs_cvxpy`` is the cvxpy re-solve median over OSQP's median on the same problems.
 
+The horizon residual (``horizon lqr``, ``horizon mpc``,
+:class:`~dimctrl.controllers.horizon.HorizonController`) is timed with the shipped DIM-SAC
+policy of each task and its defaults, with the split of each call into identification,
+rollouts, Jacobians and solve (``split_us``, medians). Tasks without a shipped SAC policy
+(InvertedDoublePendulum, Reacher) get the horizon settings only.
+
     dimctrl bench controller-latency --json latency.json
 """
 
@@ -37,8 +43,15 @@ from dimctrl.envs import make_env
 from dimctrl.models.data import collect
 from dimctrl.models.fit import fit_model
 from dimctrl.models.incremental import IncrementalModel
+from dimctrl.resources import shipped_policies
 
-SCENARIOS = {"InvertedPendulum-v5": "ip-weak-actuator", "Hopper-v5": "hopper-weak-actuators"}
+SCENARIOS = {
+    "InvertedPendulum-v5": "ip-weak-actuator",
+    "InvertedDoublePendulum-v5": "idp-damped",
+    "Hopper-v5": "hopper-weak-actuators",
+    "Reacher-v5": "reacher-weak-actuators",
+}
+HORIZON_SETTINGS = ("horizon lqr", "horizon mpc")
 
 
 @dataclass(frozen=True)
@@ -171,6 +184,50 @@ def time_setting(
     return row
 
 
+def time_horizon(env_id: str, name: str, cfg: LatencyConfig) -> dict[str, Any]:
+    """Closed loop of the horizon residual (shipped DIM-SAC policy) on the perturbed task."""
+    from dimctrl.controllers.horizon import HorizonController
+
+    solver = name.split()[-1]
+    ctrl = HorizonController.from_artifact(f"dim-sac-{env_id}", solver=solver, env_id=env_id)
+    env = make_env(env_id, scenario=SCENARIOS.get(env_id), seed=cfg.seed)
+    obs, _ = env.reset(seed=cfg.seed)
+    ctrl.reset(obs)
+    compute, parts, fallbacks, episode = [], [], 0, 0
+    for k in range(cfg.warmup + cfg.steps):
+        start = time.perf_counter()
+        action = ctrl.compute(obs)
+        elapsed = time.perf_counter() - start
+        d = ctrl.diagnostics
+        assert d is not None
+        if k >= cfg.warmup:
+            compute.append(elapsed)
+            parts.append(d.timings_us)
+            fallbacks += int(d.fallback)
+        obs, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            episode += 1
+            obs, _ = env.reset(seed=cfg.seed + episode)
+            ctrl.reset(obs)
+    env.close()
+    split = {key: float(np.median([p[key] for p in parts])) for key in parts[0] if key != "total"}
+    return {
+        "env": env_id,
+        "setting": name,
+        "mode": f"horizon-{solver}",
+        "horizon": ctrl.config.horizon,
+        "obs_dim": ctrl.n,
+        "action_dim": ctrl.m,
+        "calls": len(compute),
+        "episodes": episode + 1,
+        "compute_us": _stats(compute),
+        "split_us": split,
+        "solve_us": {"median": split["solve"], "p99": None, "mean": None},
+        "fallbacks": fallbacks,
+        "identified_scales": len(ctrl.identifier.parameters),
+    }
+
+
 def _replay(ctrl: ResidualController, trace: list[tuple[np.ndarray, bool]], warmup: int) -> list[float]:
     """The same observations fed back to back to a fresh controller (no simulator in between):
     the controller's own cost, without the cache traffic of the simulator step between calls."""
@@ -218,11 +275,17 @@ def run_benchmark(cfg: LatencyConfig, progress: Callable[[str], None] | None = N
     rows = []
     torch.set_num_threads(1)
     for env_id in cfg.envs:
-        say(f"{env_id}: fitting the benchmark model")
-        policy, model = benchmark_model(env_id, cfg)
-        for setting in [s for s in settings() if cfg.only in s.name]:
-            say(f"{env_id}: {setting.name}")
-            rows.append(time_setting(env_id, policy, model, setting, cfg))
+        chosen = [s for s in settings() if cfg.only in s.name]
+        if chosen and f"sac-{env_id}" in shipped_policies():
+            say(f"{env_id}: fitting the benchmark model")
+            policy, model = benchmark_model(env_id, cfg)
+            for setting in chosen:
+                say(f"{env_id}: {setting.name}")
+                rows.append(time_setting(env_id, policy, model, setting, cfg))
+        for name in [h for h in HORIZON_SETTINGS if cfg.only in h]:
+            if f"dim-sac-{env_id}" in shipped_policies():
+                say(f"{env_id}: {name}")
+                rows.append(time_horizon(env_id, name, cfg))
     return {
         "benchmark": "controller-latency",
         "machine": {

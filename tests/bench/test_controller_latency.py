@@ -13,8 +13,13 @@ def test_small_run_reports_every_setting_with_sane_numbers(tmp_path):
     cfg = LatencyConfig(envs=("InvertedPendulum-v5",), steps=40, warmup=5, cvxpy_samples=4, data_steps=400)
     result = run_benchmark(cfg)
     rows = result["results"]
-    assert {r["mode"] for r in rows} == {"lqr", "mpc", "none"}
+    assert {r["mode"] for r in rows} == {"lqr", "mpc", "none", "horizon-lqr", "horizon-mpc"}
     for r in rows:
+        if r["mode"].startswith("horizon"):
+            parts = r["split_us"]
+            assert r["calls"] == 40 and 0 < r["compute_us"]["median"] <= r["compute_us"]["p99"]
+            assert 0 < sum(parts.values()) <= 1.01 * r["compute_us"]["p99"] and r["identified_scales"] > 0
+            continue
         c = r["compute_us"]
         assert r["calls"] == 40 and 0 < c["median"] <= c["p99"] and math.isfinite(r["compute_replayed_us"]["median"])
         assert sum(r["statuses"].values()) == 40
@@ -31,3 +36,10 @@ def test_cli_writes_json_and_plot(tmp_path):
     rows = json.loads(out.read_text())["results"]
     assert [r["setting"] for r in rows] == ["mpc H=10", "mpc H=10 paper error model"]
     assert (tmp_path / "lat.png").exists()  # the plot goes beside the JSON
+
+
+def test_tasks_without_a_sac_policy_get_the_horizon_settings(tmp_path):
+    cfg = LatencyConfig(envs=("InvertedDoublePendulum-v5",), steps=10, warmup=2, only="horizon mpc")
+    rows = run_benchmark(cfg)["results"]
+    assert [(r["env"], r["setting"]) for r in rows] == [("InvertedDoublePendulum-v5", "horizon mpc")]
+    assert set(rows[0]["split_us"]) == {"identification", "rollouts", "jacobians", "solve"}
