@@ -45,6 +45,7 @@ from dimctrl.controllers.lqr import ControllerError
 from dimctrl.controllers.physics_id import PhysicalModel, PhysicsConfig, PhysicsIdentifier, parameters_of
 from dimctrl.controllers.simulator import BatchSimulator
 from dimctrl.controllers.twin import CONSTANT_SCALE
+from dimctrl.envs.wrappers import actuate
 
 
 @dataclass(frozen=True)
@@ -100,7 +101,8 @@ class HorizonConfig:
 class HorizonState:
     """What one control step hands to the next (everything else is recomputed)."""
 
-    last_obs: np.ndarray | None = None
+    last_state: np.ndarray | None = None
+    """The simulator state of the last observation."""
     last_action: np.ndarray | None = None
     """The action applied at the last step (absolute)."""
     steps: int = 0
@@ -245,11 +247,9 @@ class HorizonController:
 
     def _actuate(self, commands: np.ndarray, previous: np.ndarray | None) -> np.ndarray:
         """What the robot's actuators make of a sequence of commands ``(k, m)``: range, then slew."""
-        out = np.clip(commands, self.low, self.high)
-        if self.slew is not None and previous is not None:
-            for j in range(len(out)):
-                out[j] = np.clip(out[j], previous - self.slew, previous + self.slew)
-                previous = out[j]
+        out = np.empty_like(commands)
+        for j, command in enumerate(commands):
+            out[j] = previous = actuate(command, self.low, self.high, self.slew, previous)
         return out
 
     # -- the protocol ----------------------------------------------------------------------
@@ -284,7 +284,7 @@ class HorizonController:
         if not np.all(np.isfinite(action)):  # never emit NaN: the pretrained action instead
             action, status, fallback = np.clip(actions[0], self.low, self.high), "non-finite", True
         st = self.state
-        st.last_obs, st.last_action = s, action
+        st.last_state, st.last_action = x, action
         st.steps += 1
         err = float(np.sqrt(np.mean([np.mean((self.weight * dj) ** 2) for dj in d])))
         timings = {"identification": t_id - start, "rollouts": t_roll - t_id, "jacobians": t_jac - t_roll,
@@ -321,9 +321,9 @@ class HorizonController:
 
     def _identify(self, x: np.ndarray, s: np.ndarray) -> None:
         st = self.state
-        if st.last_obs is None or st.last_action is None:
+        if st.last_state is None or st.last_action is None:
             return
-        x_last = self.nominal.state_of(st.last_obs)[0]
+        x_last = st.last_state
         if self.identifier.p:
             nominal_next = self.nominal.step(x_last, st.last_action)[0]
             self.identifier.observe(self.predictor, self.physical, x_last, st.last_action, x, self.weight, nominal_next)

@@ -11,6 +11,17 @@ import numpy as np
 from dimctrl.scenarios import ModelPerturber, Range, Scenario
 
 
+def actuate(
+    command: np.ndarray, low: np.ndarray, high: np.ndarray, slew: np.ndarray | None, previous: np.ndarray | None
+) -> np.ndarray:
+    """What actuators with range ``[low, high]`` and a slew limit per step (None: none) do with
+    ``command``, given the command they applied last (None: no limit on the first)."""
+    applied = np.clip(command, low, high)
+    if slew is not None and previous is not None:
+        applied = np.clip(applied, previous - slew, previous + slew)
+    return np.asarray(applied)
+
+
 class ScenarioWrapper(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray], gym.utils.RecordConstructorArgs):
     """Applies a :class:`~dimctrl.scenarios.Scenario` to a MuJoCo environment.
 
@@ -89,10 +100,7 @@ class ScenarioWrapper(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
         sc = self.scenario
         if sc.action_range == 1.0 and sc.action_slew is None:
             return command
-        applied = np.clip(command, self._low, self._high)
-        if self._slew is not None and self._applied is not None:
-            applied = np.clip(applied, self._applied - self._slew, self._applied + self._slew)
-        self._applied = applied.astype(command.dtype)
+        self._applied = actuate(command, self._low, self._high, self._slew, self._applied).astype(command.dtype)
         return self._applied
 
     def actuator_limits(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
