@@ -27,11 +27,14 @@ from dimctrl.errors import ArtifactError, DimctrlError, ObservationError, Scenar
 from dimctrl.scenarios import Scenario, get_scenario, list_scenarios, load_scenario
 
 if TYPE_CHECKING:
-    from dimctrl.controllers.residual import ResidualConfig, ResidualController
+    from dimctrl.controllers.horizon import ResidualConfig, ResidualController
+    from dimctrl.controllers.one_step import OneStepConfig, OneStepController
 
 _LAZY = {
-    "ResidualController": "dimctrl.controllers.residual",
-    "ResidualConfig": "dimctrl.controllers.residual",
+    "ResidualController": "dimctrl.controllers.horizon",
+    "ResidualConfig": "dimctrl.controllers.horizon",
+    "OneStepController": "dimctrl.controllers.one_step",
+    "OneStepConfig": "dimctrl.controllers.one_step",
 }
 
 
@@ -47,6 +50,8 @@ __all__ = [
     "ArtifactError",
     "DimctrlError",
     "ObservationError",
+    "OneStepConfig",
+    "OneStepController",
     "Policy",
     "ResidualConfig",
     "ResidualController",

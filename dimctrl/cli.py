@@ -211,10 +211,10 @@ def cmd_finetune(args: argparse.Namespace) -> int:
 
     from dimctrl import finetune
     from dimctrl.controllers.mpc import MPCConfig
-    from dimctrl.controllers.residual import ResidualConfig
+    from dimctrl.controllers.one_step import OneStepConfig
 
     try:
-        residual = ResidualConfig(mpc=MPCConfig(horizon=args.horizon))
+        residual = OneStepConfig(mpc=MPCConfig(horizon=args.horizon))
     except ValueError as exc:
         raise DimctrlError(f"--horizon {args.horizon}: {exc}") from exc
     cfg = _finetune_config(
@@ -554,7 +554,7 @@ def _bench_controller_latency(args: argparse.Namespace) -> int:
         )  # fmt: skip
     columns = ["env", "setting", "compute median us", "p99 us", "solve median us", "ratio_vs_cvxpy", "fallbacks",
                "identify / rollouts / jacobians us"]  # fmt: skip
-    _results_table("ResidualController.compute() per call", columns, rows)
+    _results_table("OneStepController.compute() per call", columns, rows)
     return 0
 
 
@@ -681,7 +681,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--no-sb3", action="store_true", help="time dimctrl's SAC only")
     q.add_argument("--json", metavar="PATH", help="write the result as JSON")
     q = bsub.add_parser(
-        "controller-latency", help="ResidualController / HorizonController compute() time, LQR and MPC, vs cvxpy"
+        "controller-latency", help="OneStepController / ResidualController compute() time, LQR and MPC, vs cvxpy"
     )
     q.add_argument("--env", default="InvertedPendulum-v5,Hopper-v5", help="comma-separated env ids")
     q.add_argument("--steps", type=int, default=2000, help="timed calls per setting (default: 2000)")

@@ -2,7 +2,7 @@
 
 ``dimctrl finetune`` in library form: for each controller setting and episode, one run of
 the pretrained policy (plus, for the residual settings, the
-:class:`~dimctrl.controllers.residual.ResidualController`) on the scenario, recording the
+:class:`~dimctrl.controllers.one_step.OneStepController`) on the scenario, recording the
 return, the tracking error against the twin's nominal response, the share of steps whose
 residual was clipped, and the time per ``compute()`` call.
 
@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from dimctrl.controllers.identification import IdentificationConfig
-from dimctrl.controllers.residual import ResidualConfig, ResidualController
+from dimctrl.controllers.one_step import OneStepConfig, OneStepController
 from dimctrl.envs import make_env
 from dimctrl.resources import shown_path
 
@@ -66,7 +66,7 @@ class FinetuneConfig:
     model: str | None = None
     """Take the dynamics model from this artifact instead of the policy's (None: the policy's own)."""
     twin: str = "model"
-    residual: ResidualConfig = field(default_factory=ResidualConfig)
+    residual: OneStepConfig = field(default_factory=OneStepConfig)
     """Settings of the residual controller (its mode is set per controller)."""
 
     def __post_init__(self) -> None:
@@ -79,7 +79,7 @@ class FinetuneConfig:
             raise ValueError(f"seed must be a non-negative integer (seeds {self.seed}.. are used), got {self.seed}")
 
 
-def controller_config(name: str, base: ResidualConfig) -> ResidualConfig:
+def controller_config(name: str, base: OneStepConfig) -> OneStepConfig:
     """The residual configuration behind a controller setting's name."""
     if name == "none":
         return replace(base, mode="none", identification=IdentificationConfig(mode="off"))
@@ -121,7 +121,7 @@ def make_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[], t
         spec = policy.action_spec
         mfac = MFACController(FrozenPolicy(policy), twin, spec.low, spec.high)
         return mfac, lambda: (mfac.diagnostics["error_rms"], mfac.diagnostics["saturated"], None)
-    ctrl = ResidualController.from_artifact(
+    ctrl = OneStepController.from_artifact(
         cfg.policy, twin=cfg.twin, config=controller_config(name, cfg.residual), model_path=cfg.model
     )
 
@@ -135,10 +135,10 @@ def make_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[], t
 
 def horizon_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[], tuple[float, bool, Any]]]:
     """The horizon residual controller for ``h-lqr`` / ``h-mpc``, and its reader."""
-    from dimctrl.controllers.horizon import HorizonController
+    from dimctrl.controllers.horizon import ResidualController
 
     solver = "mpc" if name == "h-oracle" else name.removeprefix("h-")
-    ctrl = HorizonController.from_artifact(cfg.policy, solver=solver, model_path=cfg.model)
+    ctrl = ResidualController.from_artifact(cfg.policy, mode=solver, model_path=cfg.model)
     if name == "h-oracle" and cfg.scenario is not None:
         ctrl.use_oracle(cfg.scenario, seed=cfg.seed)
     if cfg.scenario is not None:  # the robot's actuator limits are known (its datasheet)

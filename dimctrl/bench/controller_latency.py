@@ -1,4 +1,4 @@
-"""Benchmark: time per ``ResidualController.compute()`` call, LQR and MPC, with cvxpy for comparison.
+"""Benchmark: time per ``OneStepController.compute()`` call, LQR and MPC, with cvxpy for comparison.
 
 For each environment the shipped SAC policy is paired with an affine incremental model
 (3x200, the DIM-SAC default) fitted briefly on the policy's own noisy data, so the
@@ -12,7 +12,7 @@ controller solved is re-solved by the cvxpy formulation
 ``ratio_vs_cvxpy`` is the cvxpy re-solve median over OSQP's median on the same problems.
 
 The horizon residual (``horizon lqr``, ``horizon mpc``,
-:class:`~dimctrl.controllers.horizon.HorizonController`) is timed with the shipped DIM-SAC
+:class:`~dimctrl.controllers.horizon.ResidualController`) is timed with the shipped DIM-SAC
 policy of each task and its defaults, with the split of each call into identification,
 rollouts, Jacobians and solve (``split_us``, medians). Tasks without a shipped SAC policy
 (InvertedDoublePendulum, Reacher) get the horizon settings only.
@@ -37,7 +37,7 @@ from dimctrl.config import FitConfig, ModelConfig
 from dimctrl.controllers.frozen import FrozenPolicy
 from dimctrl.controllers.mpc import MPCConfig
 from dimctrl.controllers.mpc_reference import ReferenceMPC
-from dimctrl.controllers.residual import ResidualConfig, ResidualController
+from dimctrl.controllers.one_step import OneStepConfig, OneStepController
 from dimctrl.controllers.twin import ModelTwin
 from dimctrl.envs import make_env
 from dimctrl.models.data import collect
@@ -75,12 +75,12 @@ class LatencyConfig:
 @dataclass(frozen=True)
 class Setting:
     name: str
-    config: ResidualConfig
+    config: OneStepConfig
 
 
 def settings() -> list[Setting]:
     """The controller settings timed: gain-update choices, both error models, MPC horizons."""
-    base = ResidualConfig()
+    base = OneStepConfig()
     out = [
         Setting("lqr (riccati step, default)", replace(base, mode="lqr")),
         Setting("lqr (cached dlqr)", replace(base, mode="lqr", gain_update="cached")),
@@ -124,7 +124,7 @@ def time_setting(
     """Closed loop on the perturbed task; per-call times and what the solver did."""
     env = make_env(env_id, scenario=SCENARIOS.get(env_id), seed=cfg.seed)
     spec = policy.action_spec
-    ctrl = ResidualController(FrozenPolicy(policy), ModelTwin(model), spec.low, spec.high, setting.config)
+    ctrl = OneStepController(FrozenPolicy(policy), ModelTwin(model), spec.low, spec.high, setting.config)
     compute, solve, iters, problems = [], [], [], []
     statuses: dict[str, int] = {}
     obs, _ = env.reset(seed=cfg.seed)
@@ -155,7 +155,7 @@ def time_setting(
             ctrl.reset(obs)
         trace.append((obs, terminated or truncated))
     env.close()
-    fresh = ResidualController(FrozenPolicy(policy), ModelTwin(model), spec.low, spec.high, setting.config)
+    fresh = OneStepController(FrozenPolicy(policy), ModelTwin(model), spec.low, spec.high, setting.config)
     replayed = _replay(fresh, trace[:-1], cfg.warmup)
     d = ctrl.diagnostics
     assert d is not None
@@ -186,10 +186,10 @@ def time_setting(
 
 def time_horizon(env_id: str, name: str, cfg: LatencyConfig) -> dict[str, Any]:
     """Closed loop of the horizon residual (shipped DIM-SAC policy) on the perturbed task."""
-    from dimctrl.controllers.horizon import HorizonController
+    from dimctrl.controllers.horizon import ResidualController
 
     solver = name.split()[-1]
-    ctrl = HorizonController.from_artifact(f"dim-sac-{env_id}", solver=solver, env_id=env_id)
+    ctrl = ResidualController.from_artifact(f"dim-sac-{env_id}", mode=solver, env_id=env_id)
     env = make_env(env_id, scenario=SCENARIOS.get(env_id), seed=cfg.seed)
     obs, _ = env.reset(seed=cfg.seed)
     ctrl.reset(obs)
@@ -228,7 +228,7 @@ def time_horizon(env_id: str, name: str, cfg: LatencyConfig) -> dict[str, Any]:
     }
 
 
-def _replay(ctrl: ResidualController, trace: list[tuple[np.ndarray, bool]], warmup: int) -> list[float]:
+def _replay(ctrl: OneStepController, trace: list[tuple[np.ndarray, bool]], warmup: int) -> list[float]:
     """The same observations fed back to back to a fresh controller (no simulator in between):
     the controller's own cost, without the cache traffic of the simulator step between calls."""
     times = []

@@ -27,7 +27,7 @@ Each control step, from the measured observation :math:`s_k`:
 
 The paper's one-step error model :math:`e_{k+1} = e_k + L\,\Delta a_e` is the special case
 :math:`H = 1`, :math:`A = I` without policy feedback (see
-:class:`~dimctrl.controllers.residual.ResidualController`, ``error_model="paper"``).
+:class:`~dimctrl.controllers.one_step.OneStepController`, ``error_model="paper"``).
 """
 
 from __future__ import annotations
@@ -49,10 +49,10 @@ from dimctrl.envs.wrappers import actuate
 
 
 @dataclass(frozen=True)
-class HorizonConfig:
+class ResidualConfig:
     """Settings of the horizon residual."""
 
-    solver: Literal["lqr", "mpc", "none"] = "lqr"
+    mode: Literal["lqr", "mpc", "none"] = "lqr"
     """lqr (time-varying Riccati), mpc (OSQP, constrained) or none (the pretrained policy)."""
     horizon: int = 10
     """Steps of the reference and the prediction."""
@@ -85,8 +85,8 @@ class HorizonConfig:
     (the correction fitted on top of the old parameters would count the change twice)."""
 
     def __post_init__(self) -> None:
-        if self.solver not in ("lqr", "mpc", "none"):
-            raise ValueError(f"config field 'solver' must be lqr, mpc or none, got {self.solver!r}")
+        if self.mode not in ("lqr", "mpc", "none"):
+            raise ValueError(f"config field 'mode' must be lqr, mpc or none, got {self.mode!r}")
         if self.horizon < 1:
             raise ValueError("config field 'horizon' must be >= 1")
         if self.effort <= 0 or self.fd_step <= 0 or self.time_limit <= 0:
@@ -98,7 +98,7 @@ class HorizonConfig:
 
 
 @dataclass
-class HorizonState:
+class ResidualState:
     """What one control step hands to the next (everything else is recomputed)."""
 
     last_state: np.ndarray | None = None
@@ -109,7 +109,7 @@ class HorizonState:
 
 
 @dataclass(frozen=True)
-class HorizonDiagnostics:
+class ResidualDiagnostics:
     """The last ``compute()`` call."""
 
     residual: np.ndarray
@@ -129,7 +129,7 @@ class HorizonDiagnostics:
     solve, and in total."""
 
 
-class HorizonController:
+class ResidualController:
     """Pretrained policy + horizon residual on the real robot; ``reset``/``compute``.
 
     The reference, the prediction and the residual's tracking problem live in the simulator
@@ -146,7 +146,7 @@ class HorizonController:
         The task (the nominal simulator is built for it).
     low, high : ndarray
         Actuator range.
-    config : HorizonConfig
+    config : ResidualConfig
         Horizon, solver, identification.
     seed : int
         Seed of the short nominal run that sets the tracking weights.
@@ -154,9 +154,9 @@ class HorizonController:
 
     def __init__(
         self, policy: Any, model_twin: Any, env_id: str, low: np.ndarray, high: np.ndarray,
-        config: HorizonConfig | None = None, seed: int = 0,
+        config: ResidualConfig | None = None, seed: int = 0,
     ) -> None:  # fmt: skip
-        self.config = cfg = config or HorizonConfig()
+        self.config = cfg = config or ResidualConfig()
         self.policy, self.model_twin, self.env_id = policy, model_twin, env_id
         self.low, self.high = np.asarray(low, float), np.asarray(high, float)
         self.policy_low, self.policy_high = self.low.copy(), self.high.copy()
@@ -179,25 +179,25 @@ class HorizonController:
         self._correction_scales = self.identifier.used_scales  # what the correction is fitted on top of
         self.slew = None if cfg.slew is None else cfg.slew * (self.high - self.low)
         self.mpc = HorizonMPC(cfg.horizon, self.m, self.low, self.high, self.slew, cfg.time_limit)
-        self.state = HorizonState()
-        self.diagnostics: HorizonDiagnostics | None = None
+        self.state = ResidualState()
+        self.diagnostics: ResidualDiagnostics | None = None
 
     @classmethod
     def from_artifact(
-        cls, path: Any, solver: str | None = None, env_id: str | None = None, config: HorizonConfig | None = None,
+        cls, path: Any, mode: str | None = None, env_id: str | None = None, config: ResidualConfig | None = None,
         model_path: Any | None = None,
-    ) -> HorizonController:  # fmt: skip
+    ) -> ResidualController:  # fmt: skip
         """Build from a policy artifact with a deep incremental model (``--algo dim-sac``).
 
         Parameters
         ----------
         path : path or str
             The artifact, a run folder, or a shipped policy's name.
-        solver : str, optional
-            lqr, mpc or none; overrides ``config.solver``.
+        mode : str, optional
+            lqr, mpc or none; overrides ``config.mode``.
         env_id : str, optional
             The environment it will run on; must match the artifact's.
-        config : HorizonConfig, optional
+        config : ResidualConfig, optional
             Everything else.
         model_path : path, optional
             Take the model from this artifact instead.
@@ -210,9 +210,9 @@ class HorizonController:
 
         policy = load_policy(path, env_id=env_id)
         model = ModelTwin(load_model(model_path or path, policy.env_id))
-        cfg = config or HorizonConfig()
-        if solver is not None:
-            cfg = replace(cfg, solver=solver)  # type: ignore[arg-type]
+        cfg = config or ResidualConfig()
+        if mode is not None:
+            cfg = replace(cfg, mode=mode)  # type: ignore[arg-type]
         spec = policy.action_spec
         return cls(FrozenPolicy(policy), model, policy.env_id, spec.low, spec.high, cfg)
 
@@ -256,18 +256,18 @@ class HorizonController:
 
     def reset(self, obs: Any, keep_identification: bool = True) -> None:
         """Start an episode at ``obs``; the identification is kept unless asked otherwise."""
-        check_single_observation(obs, self.n, "HorizonController")
+        check_single_observation(obs, self.n, "ResidualController")
         if not keep_identification:
             self.identifier.reset()
             self.correction.reset()
             self._correction_scales = self.identifier.used_scales
             self.physical.apply(self._correction_scales)
-        self.state = HorizonState()
+        self.state = ResidualState()
         self.mpc.reset()
 
     def compute(self, obs: Any) -> np.ndarray:
         """The action for observation ``obs``: the pretrained one plus the horizon residual."""
-        s = check_single_observation(obs, self.n, "HorizonController")
+        s = check_single_observation(obs, self.n, "ResidualController")
         start = time.perf_counter()
         x = self.nominal.state_of(s)[0]
         self._identify(x, s)
@@ -289,11 +289,11 @@ class HorizonController:
         err = float(np.sqrt(np.mean([np.mean((self.weight * dj) ** 2) for dj in d])))
         timings = {"identification": t_id - start, "rollouts": t_roll - t_id, "jacobians": t_jac - t_roll,
                    "solve": t_solve - t_jac, "total": time.perf_counter() - start}  # fmt: skip
-        self.diagnostics = HorizonDiagnostics(
+        self.diagnostics = ResidualDiagnostics(
             action - actions[0],
             self.gain,
             err,
-            self.config.solver,
+            self.config.mode,
             status,
             fallback,
             clipped,
@@ -394,7 +394,7 @@ class HorizonController:
                     pushed = self.predictor.step(np.repeat(xb[j][None], self.m, 0), actions[j][None] + np.diag(hu))
                     B = (pushed - uncorrected[None]).T / hu[None, :] + self.correction.action_jacobian
                 Bs.append(B)
-                if cfg.solver == "mpc":
+                if cfg.mode == "mpc":
                     _, F_obs = self.policy.with_jacobian(obs)
                     Fs.append(F_obs @ self.nominal.obs_jacobian(xb[j]))
                 else:
@@ -409,11 +409,11 @@ class HorizonController:
         self, A: list[np.ndarray], B: list[np.ndarray], d: list[np.ndarray], F: list[np.ndarray], actions: np.ndarray
     ) -> tuple[np.ndarray, str, bool]:
         cfg = self.config
-        if cfg.solver == "none":
+        if cfg.mode == "none":
             return np.zeros(self.m), "off", False
         bounds = (self.low[None] - actions, self.high[None] - actions) if cfg.lqr_bounds else (None, None)
         u = plan_lqr(A, B, d, self.Q, self.R, lower=bounds[0], upper=bounds[1])
-        if cfg.solver == "lqr":
+        if cfg.mode == "lqr":
             return u[0], "lqr", False
         previous = self.state.last_action if self.state.last_action is not None else actions[0]
         result = self.mpc.solve(A, B, d, self.Q, self.R, F, actions, previous)

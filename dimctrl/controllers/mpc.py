@@ -45,7 +45,7 @@ class MPCConfig:
     horizon: int = 10
     """Prediction horizon H."""
     soft_coords: tuple[int, ...] = ()
-    """State coordinates with soft bounds |e_i| <= e_max (empty: none). In the ResidualController
+    """State coordinates with soft bounds |e_i| <= e_max (empty: none). In the OneStepController
     the states are normalised errors: positions in the paper model's coords, or error
     coordinates of the linearized model with resync_every > 1."""
     e_max: float = 1.0

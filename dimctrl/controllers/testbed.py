@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dimctrl.controllers.residual import ResidualConfig, ResidualController
+from dimctrl.controllers.one_step import OneStepConfig, OneStepController
 from dimctrl.controllers.twin import LinearTwin
 
 DT, OMEGA = 0.05, 0.8
@@ -66,14 +66,14 @@ START = np.array([0.5, 0.0, -0.5, 0.0, 1.0, 0.0])
 
 
 def controller(
-    plant: Plant, config: ResidualConfig, pol: Callable[[np.ndarray], np.ndarray] = policy
-) -> ResidualController:
+    plant: Plant, config: OneStepConfig, pol: Callable[[np.ndarray], np.ndarray] = policy
+) -> OneStepController:
     """A residual controller for the test bed, with the nominal model as its twin."""
-    return ResidualController(pol, LinearTwin(plant.A, plant.B), -BOUND * np.ones(2), BOUND * np.ones(2), config)
+    return OneStepController(pol, LinearTwin(plant.A, plant.B), -BOUND * np.ones(2), BOUND * np.ones(2), config)
 
 
 def run(
-    plant: Plant, ctrl: ResidualController, steps: int, s: np.ndarray | None = None
+    plant: Plant, ctrl: OneStepController, steps: int, s: np.ndarray | None = None
 ) -> tuple[np.ndarray, list[np.ndarray]]:
     """Closed loop from ``s`` (default START, with reset); returns the states and actions."""
     if s is None:

@@ -14,17 +14,17 @@ from __future__ import annotations
 import numpy as np
 
 from dimctrl.controllers.identification import IdentificationConfig
-from dimctrl.controllers.residual import ResidualConfig
+from dimctrl.controllers.one_step import OneStepConfig
 from dimctrl.controllers.testbed import controller, make_plant, nominal, run
 
-PRETRAINED_ONLY = ResidualConfig(mode="none", identification=IdentificationConfig(mode="off"))
+PRETRAINED_ONLY = OneStepConfig(mode="none", identification=IdentificationConfig(mode="off"))
 SETTINGS = {
     # The drift here is within the inputs' reach, so the linearized error model is asked to
-    # cancel it (cancel_drift; off by default, see ResidualConfig).
-    "lqr": ResidualConfig(mode="lqr", cancel_drift=True),
-    "mpc": ResidualConfig(mode="mpc", cancel_drift=True),
-    "lqr paper": ResidualConfig(mode="lqr", error_model="paper"),
-    "gain only": ResidualConfig(mode="none"),
+    # cancel it (cancel_drift; off by default, see OneStepConfig).
+    "lqr": OneStepConfig(mode="lqr", cancel_drift=True),
+    "mpc": OneStepConfig(mode="mpc", cancel_drift=True),
+    "lqr paper": OneStepConfig(mode="lqr", error_model="paper"),
+    "gain only": OneStepConfig(mode="none"),
 }
 
 

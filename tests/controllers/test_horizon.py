@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dimctrl.controllers.correction import CorrectionConfig, TwinCorrection
-from dimctrl.controllers.horizon import HorizonConfig, HorizonController
+from dimctrl.controllers.horizon import ResidualConfig, ResidualController
 from dimctrl.controllers.horizon_solvers import HorizonMPC, condense, plan_lqr
 from dimctrl.controllers.physics_id import QUANTITIES, PhysicalModel, PhysicsConfig, PhysicsIdentifier, parameters_of
 from dimctrl.controllers.simulator import BatchSimulator
@@ -181,7 +181,7 @@ def test_a_mismatch_the_parameters_cannot_explain_is_not_trusted():
 
 @pytest.fixture(scope="module")
 def idp():
-    return HorizonController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
+    return ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
 
 
 def _episode(ctrl, scenario, seed, steps):
@@ -200,7 +200,7 @@ def _episode(ctrl, scenario, seed, steps):
 
 
 def test_on_the_nominal_robot_the_residual_stays_small(idp):
-    ctrl = HorizonController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
+    ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
     total = _episode(ctrl, None, 0, 150)
     assert total > 0.99 * 150 * 9.35  # the nominal return per step, kept
     assert np.all(np.abs(ctrl.diagnostics.residual) < 0.05)
@@ -208,7 +208,7 @@ def test_on_the_nominal_robot_the_residual_stays_small(idp):
 
 @pytest.mark.slow
 def test_the_horizon_residual_recovers_the_weakened_motor():
-    ctrl = HorizonController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
+    ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
     assert _episode(ctrl, "idp-weak-actuator", 1, 300) > 0.99 * 300 * 9.35  # pretrained alone falls in ~15 steps
     assert abs(ctrl.gain[0] - 0.3) < 0.02
 
@@ -224,7 +224,7 @@ def test_bad_observations_are_refused(idp):
 @settings(max_examples=15, deadline=None)
 @given(st.integers(0, 10_000), st.floats(0.2, 3.0))
 def test_every_action_is_finite_and_in_range(seed, gain):
-    ctrl = HorizonController.from_artifact("dim-sac-InvertedPendulum-v5", solver="mpc")
+    ctrl = ResidualController.from_artifact("dim-sac-InvertedPendulum-v5", mode="mpc")
     ctrl.physical.apply(np.array([gain if p.quantity == "actuator_gear" else 1.0 for p in ctrl.identifier.parameters]))
     rng = np.random.default_rng(seed)
     obs = rng.normal(0, 0.3, 4)
@@ -237,6 +237,6 @@ def test_every_action_is_finite_and_in_range(seed, gain):
 
 def test_config_is_checked():
     with pytest.raises(ValueError, match="horizon"):
-        HorizonConfig(horizon=0)
-    with pytest.raises(ValueError, match="solver"):
-        HorizonConfig(solver="pid")  # type: ignore[arg-type]
+        ResidualConfig(horizon=0)
+    with pytest.raises(ValueError, match="mode"):
+        ResidualConfig(mode="pid")  # type: ignore[arg-type]

@@ -8,7 +8,7 @@ import pytest
 from dimctrl.controllers.identification import IdentificationConfig
 from dimctrl.controllers.lqr import ControllerError
 from dimctrl.controllers.mfac import MFACConfig, MFACController
-from dimctrl.controllers.residual import ResidualConfig
+from dimctrl.controllers.one_step import OneStepConfig
 from dimctrl.controllers.testbed import BOUND, START, controller, make_plant, nominal, policy, run
 from dimctrl.controllers.twin import LinearTwin
 from dimctrl.errors import ObservationError
@@ -45,10 +45,10 @@ def test_mfac_helps_but_less_than_the_identified_residual(gain):
     def deviation(states):
         return np.abs(states[-200:, :4] - ideal[-200:, :4]).mean()
 
-    alone = controller(plant, ResidualConfig(mode="none", identification=IdentificationConfig(mode="off")))
+    alone = controller(plant, OneStepConfig(mode="none", identification=IdentificationConfig(mode="off")))
     pretrained = deviation(run(plant, alone, 600)[0])
     anchor = deviation(closed_loop(plant, mfac(plant))[0])
-    ours = deviation(run(plant, controller(plant, ResidualConfig(mode="lqr", cancel_drift=True)), 600)[0])
+    ours = deviation(run(plant, controller(plant, OneStepConfig(mode="lqr", cancel_drift=True)), 600)[0])
     assert anchor < pretrained / 2 and ours < anchor
 
 

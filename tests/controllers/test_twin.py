@@ -10,7 +10,7 @@ from dimctrl.artifacts import load_model, load_policy
 from dimctrl.config import ModelConfig
 from dimctrl.controllers.frozen import FrozenMLP, FrozenPolicy
 from dimctrl.controllers.lqr import ControllerError
-from dimctrl.controllers.residual import ResidualConfig, ResidualController
+from dimctrl.controllers.one_step import OneStepConfig, OneStepController
 from dimctrl.controllers.twin import LinearTwin, ModelTwin, SimulatorTwin, error_scale
 from dimctrl.envs import make_env
 from dimctrl.models.incremental import IncrementalModel
@@ -127,7 +127,7 @@ def test_coordinates_that_never_change_are_left_out_of_the_error():
         return np.array([-s[0] - s[1]])
 
     def actions(goal_noise):
-        ctrl = ResidualController(policy, twin, [-1.0], [1.0], ResidualConfig(mode="lqr"))
+        ctrl = OneStepController(policy, twin, [-1.0], [1.0], OneStepConfig(mode="lqr"))
         s = np.array([0.3, 0.0, 2.0])
         ctrl.reset(s)
         out, rng = [], np.random.default_rng(0)

@@ -1,4 +1,4 @@
-"""ResidualController built from an artifact, in the real MuJoCo task."""
+"""OneStepController built from an artifact, in the real MuJoCo task."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from dimctrl.controllers.lqr import ControllerError
-from dimctrl.controllers.residual import ResidualConfig, ResidualController
+from dimctrl.controllers.one_step import OneStepConfig, OneStepController
 from dimctrl.envs import make_env
 from dimctrl.errors import ArtifactError, ObservationError
 from tests.conftest import IP_POLICY
@@ -19,8 +19,8 @@ from tests.conftest import IP_POLICY
 @pytest.mark.parametrize("scenario", [None, "ip-weak-actuator"])
 def test_controller_balances_the_pendulum_and_identifies_the_gain(ip_artifact, mode, twin, error_model, scenario):
     env = make_env("InvertedPendulum-v5", scenario=scenario, seed=1)
-    ctrl = ResidualController.from_artifact(
-        ip_artifact, mode=mode, env_id="InvertedPendulum-v5", twin=twin, config=ResidualConfig(error_model=error_model)
+    ctrl = OneStepController.from_artifact(
+        ip_artifact, mode=mode, env_id="InvertedPendulum-v5", twin=twin, config=OneStepConfig(error_model=error_model)
     )
     obs, _ = env.reset(seed=1)
     ctrl.reset(obs)
@@ -40,7 +40,7 @@ def test_controller_balances_the_pendulum_and_identifies_the_gain(ip_artifact, m
 
 
 def test_policy_and_model_from_separate_artifacts(ip_artifact):
-    ctrl = ResidualController.from_artifact(IP_POLICY, model_path=ip_artifact)
+    ctrl = OneStepController.from_artifact(IP_POLICY, model_path=ip_artifact)
     obs = np.zeros(4)
     ctrl.reset(obs)
     assert ctrl.compute(obs).shape == (1,)
@@ -48,15 +48,15 @@ def test_policy_and_model_from_separate_artifacts(ip_artifact):
 
 def test_artifact_for_another_env_or_without_a_model_is_refused(ip_artifact):
     with pytest.raises(ArtifactError, match="not for Hopper-v5"):
-        ResidualController.from_artifact(ip_artifact, env_id="Hopper-v5")
+        OneStepController.from_artifact(ip_artifact, env_id="Hopper-v5")
     with pytest.raises(ArtifactError, match="no dynamics model"):
-        ResidualController.from_artifact(IP_POLICY)
+        OneStepController.from_artifact(IP_POLICY)
     with pytest.raises(ControllerError, match="twin"):
-        ResidualController.from_artifact(ip_artifact, twin="oracle")
+        OneStepController.from_artifact(ip_artifact, twin="oracle")
 
 
 def test_a_huge_observation_is_named_as_such_not_as_a_policy_failure(ip_artifact):
-    ctrl = ResidualController.from_artifact(ip_artifact, mode="mpc", env_id="InvertedPendulum-v5")
+    ctrl = OneStepController.from_artifact(ip_artifact, mode="mpc", env_id="InvertedPendulum-v5")
     obs = np.zeros(4)
     ctrl.reset(obs)
     with pytest.raises(ObservationError, match=r"beyond float32 range \(.*index \[1\]\)"):

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from dimctrl.controllers.identification import IdentificationConfig
 from dimctrl.controllers.lqr import ControllerError
 from dimctrl.controllers.mpc import MPCConfig
-from dimctrl.controllers.residual import ResidualConfig
+from dimctrl.controllers.one_step import OneStepConfig
 from dimctrl.controllers.testbed import BOUND, START, controller, make_plant, nominal, policy, run
 from dimctrl.errors import ObservationError
 
@@ -22,7 +22,7 @@ SETTINGS = [("lqr", "linearized"), ("mpc", "linearized"), ("lqr", "paper"), ("mp
 @pytest.mark.parametrize(("mode", "error_model"), SETTINGS)
 def test_nominal_robot_gets_exactly_the_pretrained_action(mode, error_model):
     plant = make_plant()
-    exact = ResidualConfig(mode=mode, error_model=error_model, identification=IdentificationConfig(initial_gain=1.0))
+    exact = OneStepConfig(mode=mode, error_model=error_model, identification=IdentificationConfig(initial_gain=1.0))
     states, actions = run(plant, controller(plant, exact), 100)
     prev = [START, *states[:-1]]
     atol = 1e-9 if mode == "lqr" else 10 * MPCConfig().eps * BOUND  # OSQP: exact to its tolerance
@@ -30,7 +30,7 @@ def test_nominal_robot_gets_exactly_the_pretrained_action(mode, error_model):
         np.testing.assert_allclose(a, policy(s), atol=atol)
     # With the default cautious start (gain assumed 1.5 before any data) the first action is
     # a_d / 1.5; the residual then removes the error it caused and the pretrained action returns.
-    states, actions = run(plant, controller(plant, ResidualConfig(mode=mode, error_model=error_model)), 100)
+    states, actions = run(plant, controller(plant, OneStepConfig(mode=mode, error_model=error_model)), 100)
     prev = [START, *states[:-1]]
     np.testing.assert_allclose(actions[0], policy(START) / 1.5, atol=atol)
     for s, a in zip(prev[60:], actions[60:], strict=True):
@@ -41,7 +41,7 @@ def test_nominal_robot_gets_exactly_the_pretrained_action(mode, error_model):
 @pytest.mark.parametrize(("mode", "error_model"), SETTINGS[:3])
 def test_gain_is_identified_and_the_loop_then_matches_the_nominal_one(gain, mode, error_model):
     plant = make_plant(gain)
-    ctrl = controller(plant, ResidualConfig(mode=mode, error_model=error_model))
+    ctrl = controller(plant, OneStepConfig(mode=mode, error_model=error_model))
     states, _ = run(plant, ctrl, 300)
     assert ctrl.diagnostics is not None and ctrl.diagnostics.gain is not None
     np.testing.assert_allclose(ctrl.diagnostics.gain, gain, rtol=0.05)
@@ -52,7 +52,7 @@ def test_gain_is_identified_and_the_loop_then_matches_the_nominal_one(gain, mode
     deviation = np.abs(real[:, :4] - ideal[:, :4]).max()
     assert deviation < 0.02 * np.abs(ideal[:, :4]).max()
     # Without it the pretrained policy alone deviates several times more (the test can fail).
-    alone = controller(plant, ResidualConfig(mode="none", identification=IdentificationConfig(mode="off")))
+    alone = controller(plant, OneStepConfig(mode="none", identification=IdentificationConfig(mode="off")))
     alone.reset(s)
     off, _ = run(plant, alone, 200, s=s)
     assert np.abs(off[:, :4] - ideal[:, :4]).max() > 5 * deviation
@@ -69,17 +69,17 @@ def test_error_feedback_rejects_a_drift_the_gain_cannot_explain(mode, error_mode
         return np.abs(states[-200:, :4] - ideal[-200:, :4]).mean()
 
     # The test bed's drift is within the inputs' reach: ask the linearized model to cancel it.
-    config = ResidualConfig(mode=mode, error_model=error_model, disturbance=disturbance, cancel_drift=True)
+    config = OneStepConfig(mode=mode, error_model=error_model, disturbance=disturbance, cancel_drift=True)
     with_residual = deviation(config)
-    gain_only = deviation(ResidualConfig(mode="none"))
+    gain_only = deviation(OneStepConfig(mode="none"))
     assert with_residual < gain_only / 5
     if error_model == "linearized" and not disturbance:  # the default leaves the drift to the policy
-        assert deviation(ResidualConfig(mode=mode)) > 10 * with_residual
+        assert deviation(OneStepConfig(mode=mode)) > 10 * with_residual
 
 
 def test_full_rls_correction_also_converges():
     plant = make_plant((0.5, 2.0))
-    ctrl = controller(plant, ResidualConfig(identification=IdentificationConfig(mode="rls")))
+    ctrl = controller(plant, OneStepConfig(identification=IdentificationConfig(mode="rls")))
     states, _ = run(plant, ctrl, 400)
     ideal = nominal(plant, states[-1], 100)
     real, _ = run(plant, ctrl, 100, s=states[-1])
@@ -90,9 +90,9 @@ def test_full_rls_correction_also_converges():
 def test_wrong_signed_robot_is_caught_and_stays_bounded(mode, error_model):
     # A robot that stays stable under the flipped policy, so "bounded" is a fair demand.
     plant = make_plant((-1.0, -1.0), spring=6.0, damping=4.0)
-    ctrl = controller(plant, ResidualConfig(mode=mode, error_model=error_model))
+    ctrl = controller(plant, OneStepConfig(mode=mode, error_model=error_model))
     states, actions = run(plant, ctrl, 600)
-    alone = controller(plant, ResidualConfig(mode="none", identification=IdentificationConfig(mode="off")))
+    alone = controller(plant, OneStepConfig(mode="none", identification=IdentificationConfig(mode="off")))
     reference, _ = run(plant, alone, 600)
     d = ctrl.diagnostics
     assert d is not None and d.gain is not None
@@ -104,7 +104,7 @@ def test_wrong_signed_robot_is_caught_and_stays_bounded(mode, error_model):
 
 def test_mpc_that_does_not_solve_falls_back_to_saturated_lqr():
     plant = make_plant((0.5, 0.5), drift=0.01)
-    cfg = ResidualConfig(mode="mpc", mpc=MPCConfig(horizon=10, max_iter=1))
+    cfg = OneStepConfig(mode="mpc", mpc=MPCConfig(horizon=10, max_iter=1))
     ctrl = controller(plant, cfg)
     _, actions = run(plant, ctrl, 50)
     d = ctrl.diagnostics
@@ -116,8 +116,8 @@ def test_soft_state_bounds_in_the_controller():
     plant = make_plant((0.5, 0.5), drift=0.01)
     soft = MPCConfig(horizon=10, soft_coords=(0,), e_max=0.05)
     with pytest.raises(ControllerError, match="soft state bounds"):
-        controller(plant, ResidualConfig(mode="mpc", mpc=soft)).reset(START)
-    ctrl = controller(plant, ResidualConfig(mode="mpc", error_model="paper", mpc=soft))
+        controller(plant, OneStepConfig(mode="mpc", mpc=soft)).reset(START)
+    ctrl = controller(plant, OneStepConfig(mode="mpc", error_model="paper", mpc=soft))
     states, actions = run(plant, ctrl, 100)
     assert ctrl.diagnostics is not None and ctrl.diagnostics.counts["fallbacks"] == 0
     assert np.all(np.isfinite(states)) and np.all(np.abs(actions) <= BOUND)
@@ -125,11 +125,11 @@ def test_soft_state_bounds_in_the_controller():
 
 def test_unstabilisable_configuration_is_rejected_with_the_reason():
     plant = make_plant()
-    ctrl = controller(plant, ResidualConfig(error_model="paper", coords=(0, 1, 2)))
+    ctrl = controller(plant, OneStepConfig(error_model="paper", coords=(0, 1, 2)))
     with pytest.raises(ControllerError, match=r"not stabilisable.*at most m = 2"):
         ctrl.reset(START)
     # Re-syncing less often makes A matter: the oscillator's modes cannot be reached.
-    ctrl = controller(plant, ResidualConfig(error_model="linearized", resync_every=5))
+    ctrl = controller(plant, OneStepConfig(error_model="linearized", resync_every=5))
     with pytest.raises(ControllerError, match="not stabilisable"):
         ctrl.reset(START)
 
@@ -147,7 +147,7 @@ def test_unstabilisable_configuration_is_rejected_with_the_reason():
     ids=["shape", "nan", "batch", "text", "complex", "huge"],
 )
 def test_bad_observations_are_refused(obs, message):
-    ctrl = controller(make_plant(), ResidualConfig())
+    ctrl = controller(make_plant(), OneStepConfig())
     ctrl.reset(START)
     with pytest.raises((ObservationError, ControllerError), match=message):
         ctrl.compute(obs)
@@ -156,13 +156,13 @@ def test_bad_observations_are_refused(obs, message):
 def test_bad_configuration_is_refused():
     plant = make_plant()
     with pytest.raises(ControllerError, match="reset"):
-        controller(plant, ResidualConfig()).compute(START)
+        controller(plant, OneStepConfig()).compute(START)
     with pytest.raises(ControllerError, match="error_weight"):
-        controller(plant, ResidualConfig(error_weight=(1.0, -1.0, 1.0, 1.0, 1.0, 1.0))).reset(START)
+        controller(plant, OneStepConfig(error_weight=(1.0, -1.0, 1.0, 1.0, 1.0, 1.0))).reset(START)
     with pytest.raises(ValueError, match="input_weight"):
-        ResidualConfig(input_weight=0.0)
+        OneStepConfig(input_weight=0.0)
     with pytest.raises(ValueError, match="mode"):
-        ResidualConfig(mode="pid")
+        OneStepConfig(mode="pid")
 
 
 @settings(max_examples=40, deadline=None)
@@ -173,7 +173,7 @@ def test_bad_configuration_is_refused():
 )
 def test_output_is_always_finite_and_inside_the_actuator_range(state, gain, mode):
     plant = make_plant(gain, drift=0.05)
-    ctrl = controller(plant, ResidualConfig(mode=mode[0], error_model=mode[1]))
+    ctrl = controller(plant, OneStepConfig(mode=mode[0], error_model=mode[1]))
     s = np.asarray(state)
     ctrl.reset(s)
     for _ in range(15):
@@ -185,7 +185,7 @@ def test_output_is_always_finite_and_inside_the_actuator_range(state, gain, mode
 @pytest.mark.parametrize("mode", ["lqr", "mpc"])
 def test_ten_thousand_steps_do_not_grow_memory(mode):
     plant = make_plant((0.5, 2.0), drift=0.01)
-    ctrl = controller(plant, ResidualConfig(mode=mode, mpc=MPCConfig(horizon=10)))
+    ctrl = controller(plant, OneStepConfig(mode=mode, mpc=MPCConfig(horizon=10)))
     s = START.copy()
     ctrl.reset(s)
 

@@ -81,7 +81,7 @@ ERROR_MODELS = ("paper", "linearized")
 
 
 @dataclass(frozen=True)
-class ResidualConfig:
+class OneStepConfig:
     """Settings of the residual controller (weights in normalised units)."""
 
     mode: str = "lqr"
@@ -147,8 +147,8 @@ class ResidualConfig:
 
 
 @dataclass(frozen=True)
-class Diagnostics:
-    """What happened in the last :meth:`ResidualController.compute` call."""
+class OneStepDiagnostics:
+    """What happened in the last :meth:`OneStepController.compute` call."""
 
     step: int
     solver: str
@@ -182,7 +182,7 @@ class Diagnostics:
     """Totals since construction: steps, fallbacks, saturated, gain recomputes, supervisor trips."""
 
 
-class ResidualController:
+class OneStepController:
     """A pretrained policy plus a residual on the incremental error model.
 
     Parameters
@@ -195,7 +195,7 @@ class ResidualController:
         :class:`~dimctrl.controllers.twin.LinearTwin`.
     action_low, action_high : array_like
         The actuator range (MuJoCo ctrlrange); finite.
-    config : ResidualConfig
+    config : OneStepConfig
         Mode, error model, weights, bounds, identification, supervisor.
     linearizer : Twin, optional
         Where ``A`` and ``B`` come from when they should not come from ``twin`` (e.g. the
@@ -203,7 +203,7 @@ class ResidualController:
 
     Examples
     --------
-    >>> ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5")  # doctest: +SKIP
+    >>> ctrl = OneStepController.from_artifact("dim-sac-InvertedDoublePendulum-v5")  # doctest: +SKIP
     >>> obs, _ = env.reset(seed=0); ctrl.reset(obs)                                       # doctest: +SKIP
     >>> obs, *_ = env.step(ctrl.compute(obs))                                             # doctest: +SKIP
     """
@@ -214,10 +214,10 @@ class ResidualController:
         twin: Twin,
         action_low: Any,
         action_high: Any,
-        config: ResidualConfig | None = None,
+        config: OneStepConfig | None = None,
         linearizer: Twin | None = None,
     ) -> None:
-        self.config = config = config or ResidualConfig()
+        self.config = config = config or OneStepConfig()
         self.policy, self.twin = policy, twin
         self.linearizer = linearizer or twin
         self.n, self.m = int(twin.obs_dim), int(twin.action_dim)
@@ -245,7 +245,7 @@ class ResidualController:
         self._mpc: IncrementalMPC | None = None
         self._coords: np.ndarray | None = None
         self._ready = False
-        self.diagnostics: Diagnostics | None = None
+        self.diagnostics: OneStepDiagnostics | None = None
 
     # -- construction ------------------------------------------------------------------------
 
@@ -256,9 +256,9 @@ class ResidualController:
         mode: str | None = None,
         env_id: str | None = None,
         twin: str = "model",
-        config: ResidualConfig | None = None,
+        config: OneStepConfig | None = None,
         model_path: Any | None = None,
-    ) -> ResidualController:
+    ) -> OneStepController:
         """Build from a policy artifact that carries a dynamics model (``--algo dim-sac``).
 
         Parameters
@@ -272,7 +272,7 @@ class ResidualController:
         twin : str
             model (the learned model) or simulator (the nominal MuJoCo simulator as the
             reference; the learned model still gives A where the simulator cannot).
-        config : ResidualConfig, optional
+        config : OneStepConfig, optional
             Everything else.
         model_path : path, optional
             Take the dynamics model from this artifact instead (``dimctrl fit-model`` output,
@@ -284,7 +284,7 @@ class ResidualController:
 
         policy = load_policy(path, env_id)
         model = load_model(path if model_path is None else model_path, policy.env_id)
-        config = config or ResidualConfig()
+        config = config or OneStepConfig()
         if mode is not None:
             config = replace(config, mode=mode)
         model_twin = ModelTwin(model)
@@ -506,7 +506,7 @@ class ResidualController:
         self._a_prev, self._saturated = action, saturated
         self._k += 1
         self._count(fallback, saturated, recomputed, weight)
-        self.diagnostics = Diagnostics(
+        self.diagnostics = OneStepDiagnostics(
             step=self._k, solver=solver, status=status, iterations=iters, solve_time=solve_time,
             compute_time=time.perf_counter() - start, fallback=fallback, saturated=saturated,
             gain_recomputed=recomputed, weight=weight, supervisor_reason=self.supervisor.reason or "",
@@ -521,7 +521,7 @@ class ResidualController:
     # -- pieces ------------------------------------------------------------------------------------
 
     def _check(self, obs: Any) -> np.ndarray:
-        return check_single_observation(obs, self.n, "ResidualController")
+        return check_single_observation(obs, self.n, "OneStepController")
 
     @property
     def _needs_A(self) -> bool:
