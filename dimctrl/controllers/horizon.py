@@ -40,7 +40,7 @@ import numpy as np
 
 from dimctrl.artifacts import check_single_observation
 from dimctrl.controllers.correction import CorrectionConfig, TwinCorrection
-from dimctrl.controllers.horizon_solvers import HorizonMPC, plan_lqr
+from dimctrl.controllers.horizon_solvers import HorizonMPC, plan_clamped_lqr, plan_lqr
 from dimctrl.controllers.lqr import ControllerError
 from dimctrl.controllers.physics_id import PhysicalModel, PhysicsConfig, PhysicsIdentifier, parameters_of
 from dimctrl.controllers.simulator import BatchSimulator
@@ -71,11 +71,10 @@ class ResidualConfig:
     """MPC: largest change of the applied action per step, as a share of the actuator range."""
     time_limit: float = 0.005
     """MPC: seconds per OSQP solve."""
-    lqr_bounds: bool = False
-    """LQR: clamp each stage's residual to what the actuators leave in the backward pass
-    (control-limited DDP's rule). Measured on InvertedDoublePendulum, seeds 0-9: the weakened
-    motor 4 of 10 episodes with and without it, 20x damping 8 with, 9 without; the MPC holds 9
-    of 10 on both."""
+    lqr_limits: bool = True
+    """LQR: plan with the applied actions inside the actuator range (control-limited DDP's
+    clamping, :func:`~dimctrl.controllers.horizon_solvers.plan_clamped_lqr`) instead of
+    clipping the unconstrained plan's first residual."""
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
     """The physical parameters of the predictor (gears, damping, armature, masses, friction)."""
     correction: CorrectionConfig = field(default_factory=CorrectionConfig)
@@ -105,6 +104,8 @@ class ResidualState:
     """The simulator state of the last observation."""
     last_action: np.ndarray | None = None
     """The action applied at the last step (absolute)."""
+    held: np.ndarray | None = None
+    """The clamped LQR's held actuators at the last step (its warm start)."""
     steps: int = 0
 
 
@@ -394,7 +395,7 @@ class ResidualController:
                     pushed = self.predictor.step(np.repeat(xb[j][None], self.m, 0), actions[j][None] + np.diag(hu))
                     B = (pushed - uncorrected[None]).T / hu[None, :] + self.correction.action_jacobian
                 Bs.append(B)
-                if cfg.mode == "mpc":
+                if cfg.mode == "mpc" or cfg.lqr_limits:
                     _, F_obs = self.policy.with_jacobian(obs)
                     Fs.append(F_obs @ self.nominal.obs_jacobian(xb[j]))
                 else:
@@ -411,15 +412,22 @@ class ResidualController:
         cfg = self.config
         if cfg.mode == "none":
             return np.zeros(self.m), "off", False
-        bounds = (self.low[None] - actions, self.high[None] - actions) if cfg.lqr_bounds else (None, None)
-        u = plan_lqr(A, B, d, self.Q, self.R, lower=bounds[0], upper=bounds[1])
-        if cfg.mode == "lqr":
-            return u[0], "lqr", False
-        previous = self.state.last_action if self.state.last_action is not None else actions[0]
-        result = self.mpc.solve(A, B, d, self.Q, self.R, F, actions, previous)
-        if not result.solved:
-            return u[0], result.status, True
-        return result.u[0], result.status, False
+        status = "lqr"
+        if cfg.mode == "mpc":
+            previous = self.state.last_action if self.state.last_action is not None else actions[0]
+            result = self.mpc.solve(A, B, d, self.Q, self.R, F, actions, previous)
+            if result.solved:
+                return result.u[0], result.status, False
+            status = result.status  # fall back to the LQR plan
+        if cfg.lqr_limits:
+            guess = self.state.held
+            if guess is not None:  # last step's held actuators, a step on
+                guess = np.concatenate([guess[1:], guess[-1:]])
+            u, held, _ = plan_clamped_lqr(A, B, d, self.Q, self.R, F, actions, self.low, self.high, active=guess)
+            self.state.held = held
+        else:
+            u = plan_lqr(A, B, d, self.Q, self.R)
+        return u[0], status, cfg.mode == "mpc"
 
 
 def state_scale(sim: BatchSimulator, policy: Any, seed: int, steps: int = 1000) -> tuple[np.ndarray, np.ndarray, bool]:

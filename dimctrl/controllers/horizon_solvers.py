@@ -21,8 +21,9 @@ reference, the residual minimises
   recursion :math:`S_j = R + B_j^T P_{j+1} B_j`, :math:`K_j = S_j^{-1} B_j^T P_{j+1} A_j`,
   :math:`k_j = S_j^{-1} B_j^T p_{j+1}`, :math:`P_j = Q + A_j^T P_{j+1} (A_j - B_j K_j)`,
   :math:`p_j = Q d_j + (A_j - B_j K_j)^T p_{j+1}`; :math:`u_j = -K_j \delta x_j - k_j`
-  (python-control's sign convention, ``u = -K x``); optionally with the residuals' bounds
-  clamped in the backward pass.
+  (python-control's sign convention, ``u = -K x``).
+* :func:`plan_clamped_lqr`: the same recursion with the applied actions kept inside the
+  actuator range (control-limited DDP's clamping, iterated).
 * :class:`HorizonMPC`: the same cost over the condensed variables :math:`U` (the
   deviations are :math:`\delta X = G U`), with the applied action
   :math:`\bar a_j + F_j \delta x_j + u_j` (:math:`F_j` the policy's Jacobian) kept inside
@@ -39,12 +40,14 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from dimctrl.controllers.small_linalg import solve
+
 _SOLVED = ("solved",)
 
 
 def plan_lqr(
     A: list[np.ndarray], B: list[np.ndarray], d: list[np.ndarray], Q: np.ndarray, R: np.ndarray,
-    P_terminal: np.ndarray | None = None, lower: np.ndarray | None = None, upper: np.ndarray | None = None,
+    P_terminal: np.ndarray | None = None,
 ) -> np.ndarray:  # fmt: skip
     """The LQ-optimal residual sequence ``(H, m)`` for the problem in the module docstring.
 
@@ -58,14 +61,6 @@ def plan_lqr(
         State ``(n, n)`` and residual ``(m, m)`` weights.
     P_terminal : ndarray, optional
         Extra weight on the last deviation.
-    lower, upper : ndarray, optional
-        ``(H, m)`` bounds of each residual. Where given, the backward pass clamps each
-        stage's feed-forward residual to them and drops the feedback of the clamped actuators
-        (as control-limited DDP does, Tassa, Mansard and Todorov 2014), so the plan knows what
-        the actuators cannot do; the value recursion then is
-        :math:`P_j = Q + (A - BK)^T P (A - BK) + K^T R K`,
-        :math:`p_j = Q d_j + (A - BK)^T (P B u_{ff} + p) - K^T R u_{ff}`. Unbounded, this is the
-        plain Riccati recursion.
     """
     H = len(A)
     P = Q + (P_terminal if P_terminal is not None else 0.0)
@@ -77,10 +72,6 @@ def plan_lqr(
         S = R + Bj.T @ PB
         K = np.linalg.solve(S, PB.T @ Aj)
         ff = -np.linalg.solve(S, Bj.T @ p)
-        if lower is not None and upper is not None:
-            clamped = (ff < lower[j]) | (ff > upper[j])
-            ff = np.clip(ff, lower[j], upper[j])
-            K[clamped] = 0.0
         plan.append((K, ff))
         if j > 0:
             closed = Aj - Bj @ K
@@ -92,10 +83,129 @@ def plan_lqr(
     dx = np.zeros(A[0].shape[0])
     for j, (K, ff) in enumerate(plan):
         u[j] = ff - K @ dx
-        if lower is not None and upper is not None:
-            u[j] = np.clip(u[j], lower[j], upper[j])
         dx = A[j] @ dx + B[j] @ u[j]
     return u
+
+
+def plan_clamped_lqr(
+    A: list[np.ndarray], B: list[np.ndarray], d: list[np.ndarray], Q: np.ndarray, R: np.ndarray,
+    F: list[np.ndarray], actions: np.ndarray, low: np.ndarray, high: np.ndarray, iterations: int = 10,
+    active: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, int]:  # fmt: skip
+    r"""The LQ residual sequence with the applied actions kept inside the actuator range.
+
+    The applied action at stage :math:`j` is :math:`\bar a_j + v_j` with
+    :math:`v_j = F_j \delta x_j + u_j` (the policy's feedback plus the residual). In :math:`v`
+    the deviation dynamics are open loop, :math:`\delta x_{j+1} = (A_j - B_j F_j)\,\delta x_j
+    + B_j v_j`, the effort is :math:`(v_j - F_j \delta x_j)^T R\,(v_j - F_j \delta x_j)`, and the
+    range is a box on :math:`v_j`. The box is handled as control-limited DDP does (Tassa,
+    Mansard and Todorov 2014): the backward Riccati pass holds the actuators whose stage
+    optimum (at the last forward pass's deviation) lies outside the box at the violated bound
+    and solves for the others; the forward pass clips; the two repeat until the set of held
+    actuators stops changing (at most ``iterations`` times). At convergence this is the
+    box-constrained optimum, the MPC's solution without a slew limit; where no bound binds,
+    it is :func:`plan_lqr`.
+
+    Parameters
+    ----------
+    A, B, d, Q, R
+        As in :func:`plan_lqr` (``A`` closed loop).
+    F : list of ndarray
+        ``H`` policy Jacobians ``(m, n)``.
+    actions : ndarray
+        ``(H, m)`` the predicted actions without residual.
+    low, high : ndarray
+        ``(m,)`` actuator range.
+    iterations : int
+        Most backward/forward passes.
+    active : ndarray, optional
+        ``(H, m)`` a guess of the held actuators for the first pass (-1 at the lower bound,
+        +1 at the upper, 0 free), e.g. the last call's, shifted by a step.
+
+    Returns
+    -------
+    u : ndarray
+        ``(H, m)`` residuals.
+    active : ndarray
+        ``(H, m)`` the held actuators of the last pass.
+    passes : int
+        Backward/forward passes used.
+    """
+    H, (n, m) = len(A), B[0].shape
+    A_open = [A[j] - B[j] @ F[j] for j in range(H)]
+    RF = [R @ Fj for Fj in F]
+    FRF = [Fj.T @ RFj for Fj, RFj in zip(F, RF, strict=True)]
+    lo, hi = low[None] - actions, high[None] - actions
+    dx = np.zeros((H + 1, n))
+    held = np.zeros((H, m), dtype=int) if active is None else np.asarray(active, int).copy()
+    u = np.zeros((H, m))
+    K_plan, k_plan = np.empty((H, m, n)), np.empty((H, m))
+    passes = 0
+    while passes < iterations:
+        passes += 1
+        decide = passes > 1 or active is None
+        P, p = Q, Q @ d[H - 1]
+        new_held = np.zeros((H, m), dtype=int)
+        for j in range(H - 1, -1, -1):
+            Aj, Bj = A_open[j], B[j]
+            PB = P @ Bj
+            Qvv = R + Bj.T @ PB
+            Qvx = PB.T @ Aj - RF[j]
+            Qv = Bj.T @ p
+            hold = _box_stage(Qvv, Qvx @ dx[j] + Qv, lo[j], hi[j]) if decide else held[j]
+            fixed = hold != 0
+            if not fixed.any():
+                gains = solve(Qvv, np.column_stack([Qvx, Qv]))
+                K, k = -gains[:, :n], -gains[:, n]
+            else:
+                value = np.where(hold > 0, hi[j], lo[j])
+                K, k = np.zeros((m, n)), np.where(fixed, value, 0.0)
+                free = ~fixed
+                if free.any():
+                    rhs = np.column_stack([Qvx[free], Qv[free] + Qvv[np.ix_(free, fixed)] @ value[fixed]])
+                    g = solve(Qvv[np.ix_(free, free)], rhs)
+                    K[free], k[free] = -g[:, :n], -g[:, n]
+            new_held[j] = hold
+            K_plan[j], k_plan[j] = K, k
+            if j > 0:
+                QvvK = Qvv @ K
+                P = Aj.T @ P @ Aj + FRF[j] + Q + K.T @ QvvK + K.T @ Qvx + Qvx.T @ K
+                P = 0.5 * (P + P.T)
+                p = Aj.T @ p + Q @ d[j - 1] + QvvK.T @ k + K.T @ Qv + Qvx.T @ k
+        for j in range(H):
+            v = np.clip(K_plan[j] @ dx[j] + k_plan[j], lo[j], hi[j])
+            u[j] = v - F[j] @ dx[j]
+            dx[j + 1] = A_open[j] @ dx[j] + B[j] @ v
+        if decide and np.array_equal(new_held, held):
+            break
+        held = new_held
+    return u, held, passes
+
+
+def _box_stage(H: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Which coordinates of ``argmin 0.5 v'H v + g'v, lo <= v <= hi`` sit on a bound (-1 lower,
+    +1 upper, 0 free), by a small active-set iteration (``H`` positive definite, a few
+    coordinates)."""
+    m = len(g)
+    hold = np.zeros(m, dtype=int)
+    for _ in range(2 * m + 2):
+        fixed = hold != 0
+        v = np.where(hold > 0, hi, lo).astype(float)
+        free = ~fixed
+        if free.any():
+            v[free] = solve(H[np.ix_(free, free)], -(g[free] + H[np.ix_(free, fixed)] @ v[fixed]))
+        grad = H @ v + g
+        # Release a held coordinate whose gradient points into the box; hold a free one outside it.
+        release = fixed & (((hold > 0) & (grad > 0)) | ((hold < 0) & (grad < 0)))
+        above, below = free & (v > hi), free & (v < lo)
+        if not (release.any() or above.any() or below.any()):
+            break
+        if above.any() or below.any():
+            worst = np.argmax(np.where(above, v - hi, 0.0) + np.where(below, lo - v, 0.0))
+            hold[worst] = 1 if above[worst] else -1
+        else:
+            hold[np.argmax(np.abs(np.where(release, grad, 0.0)))] = 0
+    return hold
 
 
 def condense(A: list[np.ndarray], B: list[np.ndarray]) -> np.ndarray:

@@ -38,8 +38,13 @@ class PhysicsConfig:
     """Identify (False: the nominal simulator predicts the robot)."""
     quantities: tuple[str, ...] = QUANTITIES
     """Which scales are identified (those a model does not have are skipped)."""
-    forgetting: float = 0.98
-    """Exponential forgetting of the normal equations per step."""
+    forgetting: float = 0.999
+    """Exponential forgetting of the normal equations per step. Measured on
+    InvertedDoublePendulum (seeds 1000-1009, identification kept over the episodes, the
+    clipped LQR): with 0.98 a balanced robot's uninformative data drag the estimate off
+    between episodes (motor 0.3x 0.60, 20x damping 0.80), with 0.999 they do not (0.70 / 0.90).
+    Forgetting faster while the estimate still moves (0.98 above a change of 0.01 per step)
+    was measured worse (with the clamped LQR: 0.80 / 0.80 against 1.00 / 0.90)."""
     prior_weight: float = 1.0
     """Pull of each parameter towards nominal, in units of one step's information about it
     (per parameter: a scale the data say little about per step, such as a joint's damping

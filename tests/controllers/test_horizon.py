@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from dimctrl.controllers.correction import CorrectionConfig, TwinCorrection
 from dimctrl.controllers.horizon import ResidualConfig, ResidualController
-from dimctrl.controllers.horizon_solvers import HorizonMPC, condense, plan_lqr
+from dimctrl.controllers.horizon_solvers import HorizonMPC, condense, plan_clamped_lqr, plan_lqr
 from dimctrl.controllers.physics_id import QUANTITIES, PhysicalModel, PhysicsConfig, PhysicsIdentifier, parameters_of
 from dimctrl.controllers.simulator import BatchSimulator
 from dimctrl.envs import make_env
@@ -66,15 +66,58 @@ def test_the_riccati_recursion_is_the_least_squares_optimum():
     np.testing.assert_allclose(plan_lqr(A, B, d, Q, R), U.reshape(H, m), atol=1e-10)
 
 
-def test_the_clamped_riccati_plan_respects_bounds_and_is_plain_where_they_do_not_bind():
+def _feedback(seed, n=4, m=2, H=6):
+    rng = np.random.default_rng(seed)
+    return [0.3 * rng.normal(size=(m, n)) for _ in range(H)], rng.uniform(-0.5, 0.5, (H, m))
+
+
+def test_the_clamped_riccati_plan_is_plain_where_no_bound_binds():
     A, B, d, Q, R = _problem(3)
-    H, m = len(A), B[0].shape[1]
-    free = plan_lqr(A, B, d, Q, R)
-    wide = np.full((H, m), 1e6)
-    np.testing.assert_allclose(plan_lqr(A, B, d, Q, R, lower=-wide, upper=wide), free, atol=1e-10)
-    bound = 0.5 * np.abs(free).max()
-    tight = plan_lqr(A, B, d, Q, R, lower=np.full((H, m), -bound), upper=np.full((H, m), bound))
-    assert np.all(np.abs(tight) <= bound + 1e-12) and not np.allclose(tight, np.clip(free, -bound, bound))
+    F, actions = _feedback(3)
+    m = B[0].shape[1]
+    u, held, passes = plan_clamped_lqr(A, B, d, Q, R, F, actions, -1e6 * np.ones(m), 1e6 * np.ones(m))
+    np.testing.assert_allclose(u, plan_lqr(A, B, d, Q, R), atol=1e-9)
+    assert not held.any() and passes == 1
+
+
+def _applied_and_cost(u, A, B, d, Q, R, F, actions, clip=False):
+    """Simulate the linear deviation model; the applied actions and the tracking cost."""
+    dx, cost, applied = np.zeros(len(d[0])), 0.0, []
+    for j in range(len(A)):
+        a = actions[j] + F[j] @ dx + u[j]
+        if clip:
+            a = np.clip(a, -1.0, 1.0)
+        r = a - actions[j] - F[j] @ dx
+        applied.append(a)
+        dx = A[j] @ dx + B[j] @ r
+        cost += r @ R @ r + (dx + d[j]) @ Q @ (dx + d[j])
+    return np.array(applied), cost
+
+
+@pytest.mark.parametrize("m", [1, 2, 3])
+@pytest.mark.parametrize("seed", range(5))
+def test_the_clamped_riccati_plan_reaches_the_range_constrained_mpc(seed, m):
+    A, B, d, Q, R = _problem(seed, m=m)
+    F, actions = _feedback(seed, m=m)
+    H = len(A)
+    d = [10 * x for x in d]  # so large that the range binds
+    low, high = -np.ones(m), np.ones(m)
+    u, held, cold = plan_clamped_lqr(A, B, d, Q, R, F, actions, low, high, iterations=20)
+    mpc = HorizonMPC(H, m, low, high, eps=1e-9, max_iter=100000, time_limit=10.0)
+    result = mpc.solve(A, B, d, Q, R, F, actions, actions[0])
+    assert result.solved and held.any()
+    applied, cost = _applied_and_cost(u, A, B, d, Q, R, F, actions)
+    assert np.all(applied >= low - 1e-9) and np.all(applied <= high + 1e-9)  # policy feedback included
+    _, optimum = _applied_and_cost(result.u, A, B, d, Q, R, F, actions)
+    _, clipped = _applied_and_cost(plan_lqr(A, B, d, Q, R), A, B, d, Q, R, F, actions, clip=True)
+    # Stage-wise clamping is not a QP solver: measured within 3% of the optimum on these problems
+    # (equal on 14 of 15), and better than clipping the unconstrained plan.
+    assert optimum - 1e-6 <= cost <= 1.03 * optimum and cost < clipped
+    if m == 1:
+        np.testing.assert_allclose(u, result.u, atol=1e-5)
+    again, _, passes = plan_clamped_lqr(A, B, d, Q, R, F, actions, low, high, active=held)
+    if cold < 20:  # it converged (the one it did not cycles between two held sets)
+        assert passes <= 2 and _applied_and_cost(again, A, B, d, Q, R, F, actions)[1] <= 1.03 * optimum
 
 
 def test_finite_horizon_lqr_equals_unconstrained_mpc():
@@ -163,7 +206,9 @@ def test_the_input_gain_alone_is_identified_exactly():
 def test_the_identified_physics_predicts_the_perturbed_robot(quantity, scale):
     # With every scale free, a weaker motor and heavier bodies look alike in one step's data, so
     # the scales need not match the truth one by one; the predictions must.
-    ident, _, (identified, nominal) = _identify(quantity, scale)
+    # 400 transitions: with the slow default forgetting the first, far-off linearisations fade
+    # slowly (20x damping: 6% of the nominal error left after 200, 3% after 400).
+    ident, _, (identified, nominal) = _identify(quantity, scale, steps=400)
     assert ident.trusted and identified < 0.05 * nominal
 
 
