@@ -362,14 +362,21 @@ class ResidualController:
             xb.append(self.predictor.step(xb[j], actions[j])[0] + self.correction(xb[j], actions[j]))
         return ref, xb, actions
 
-    def _closed_loop_jacobian(self, x: np.ndarray, x_next: np.ndarray) -> np.ndarray:
-        """``d/dx [f(x, pi(obs(x))) + c(x, pi(obs(x)))]`` by forward differences (policy feedback
-        included); ``x_next`` is the unperturbed value (the prediction's next state)."""
-        h = self.config.fd_step
+    def _jacobians(self, x: np.ndarray, x_next: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """At ``(x, a)``, by forward differences in one batch: the closed-loop Jacobian
+        ``d/dx [f(x, pi(obs(x))) + c(x, pi(obs(x)))]`` (policy feedback included), the input
+        matrix ``d f / d a`` and the policy's Jacobian ``F = d pi(obs(x)) / d x`` (from the same
+        probes); ``x_next`` is the unperturbed prediction."""
+        h, hu = self.config.fd_step, self.config.fd_step * (self.high - self.low)
         probes = x[None] + h * np.eye(self.nx)
-        a = self.policy(self.nominal.obs_of(probes))
-        nxt = self.predictor.step(probes, a) + self.correction(probes, a)
-        return np.asarray((nxt - x_next[None]).T / h)
+        seen = self.policy(self.nominal.obs_of(np.concatenate([x[None], probes])))
+        pi, a_probes = seen[0], seen[1:]
+        states = np.concatenate([probes, np.repeat(x[None], self.m, 0)])
+        nxt = self.predictor.step(states, np.concatenate([a_probes, a[None] + np.diag(hu)]))
+        uncorrected = x_next - self.correction(x[None], a[None])[0]
+        A = (nxt[: self.nx] + self.correction(probes, a_probes) - x_next[None]).T / h
+        B = (nxt[self.nx :] - uncorrected[None]).T / hu[None, :] + self.correction.action_jacobian
+        return A, B, (a_probes - pi[None]).T / h
 
     def _linearize(
         self, xb: list[np.ndarray], actions: np.ndarray
@@ -380,26 +387,16 @@ class ResidualController:
         Acl: list[np.ndarray] = []
         Bs: list[np.ndarray] = []
         Fs: list[np.ndarray] = []
-        gain = self.gain
         for j in range(H):
-            fresh = j == 0 or cfg.linearize == "each"
-            if fresh:
-                uncorrected = xb[j + 1] - self.correction(xb[j], actions[j])
-                Acl.append(self._closed_loop_jacobian(xb[j], xb[j + 1]))
-                obs = self.nominal.obs_of(xb[j])[0]
+            if j == 0 or cfg.linearize == "each":
+                A, B, F = self._jacobians(xb[j], xb[j + 1], actions[j])
                 if cfg.input_matrix == "model":
                     a_prev = last if j == 0 else actions[j - 1]
-                    B = self._input_matrix(obs, a_prev) * gain[None, :] + self.correction.action_jacobian
-                else:
-                    hu = cfg.fd_step * (self.high - self.low)
-                    pushed = self.predictor.step(np.repeat(xb[j][None], self.m, 0), actions[j][None] + np.diag(hu))
-                    B = (pushed - uncorrected[None]).T / hu[None, :] + self.correction.action_jacobian
+                    obs = self.nominal.obs_of(xb[j])[0]
+                    B = self._input_matrix(obs, a_prev) * self.gain[None, :] + self.correction.action_jacobian
+                Acl.append(A)
                 Bs.append(B)
-                if cfg.mode == "mpc" or cfg.lqr_limits:
-                    _, F_obs = self.policy.with_jacobian(obs)
-                    Fs.append(F_obs @ self.nominal.obs_jacobian(xb[j]))
-                else:
-                    Fs.append(np.zeros((self.m, self.nx)))
+                Fs.append(F)
             else:
                 Acl.append(Acl[-1])
                 Bs.append(Bs[-1])

@@ -102,7 +102,8 @@ def plan_clamped_lqr(
     Mansard and Todorov 2014): the backward Riccati pass holds the actuators whose stage
     optimum (at the last forward pass's deviation) lies outside the box at the violated bound
     and solves for the others; the forward pass clips; the two repeat until the set of held
-    actuators stops changing (at most ``iterations`` times). At convergence this is the
+    actuators stops changing (at most ``iterations`` times; where the sets cycle, the cheapest
+    plan seen is returned). At convergence this is the
     box-constrained optimum, the MPC's solution without a slew limit; where no bound binds,
     it is :func:`plan_lqr`.
 
@@ -140,46 +141,55 @@ def plan_clamped_lqr(
     held = np.zeros((H, m), dtype=int) if active is None else np.asarray(active, int).copy()
     u = np.zeros((H, m))
     K_plan, k_plan = np.empty((H, m, n)), np.empty((H, m))
-    passes = 0
+    stages: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = [None] * H  # type: ignore[list-item]
+    passes, best_cost, best_u, best_held = 0, np.inf, u, held
     while passes < iterations:
         passes += 1
-        decide = passes > 1 or active is None
+        # Backward: the Riccati recursion with the held actuators at their bounds. With the free
+        # actuators optimal, the value update reduces to P = Qxx + Qvx' K, p = Qx + Qvx' k.
         P, p = Q, Q @ d[H - 1]
-        new_held = np.zeros((H, m), dtype=int)
         for j in range(H - 1, -1, -1):
             Aj, Bj = A_open[j], B[j]
-            PB = P @ Bj
+            PA, PB = P @ Aj, P @ Bj
             Qvv = R + Bj.T @ PB
-            Qvx = PB.T @ Aj - RF[j]
+            Qvx = Bj.T @ PA - RF[j]
             Qv = Bj.T @ p
-            hold = _box_stage(Qvv, Qvx @ dx[j] + Qv, lo[j], hi[j]) if decide else held[j]
-            fixed = hold != 0
-            if not fixed.any():
-                gains = solve(Qvv, np.column_stack([Qvx, Qv]))
-                K, k = -gains[:, :n], -gains[:, n]
-            else:
+            gains = solve(Qvv, np.column_stack([Qvx, Qv]))
+            K, k = -gains[:, :n], -gains[:, n]
+            stages[j] = (Qvv, Qvx, Qv, K, k)
+            hold = held[j]
+            if hold.any():
+                fixed, free = hold != 0, hold == 0
                 value = np.where(hold > 0, hi[j], lo[j])
                 K, k = np.zeros((m, n)), np.where(fixed, value, 0.0)
-                free = ~fixed
                 if free.any():
                     rhs = np.column_stack([Qvx[free], Qv[free] + Qvv[np.ix_(free, fixed)] @ value[fixed]])
                     g = solve(Qvv[np.ix_(free, free)], rhs)
                     K[free], k[free] = -g[:, :n], -g[:, n]
-            new_held[j] = hold
             K_plan[j], k_plan[j] = K, k
             if j > 0:
-                QvvK = Qvv @ K
-                P = Aj.T @ P @ Aj + FRF[j] + Q + K.T @ QvvK + K.T @ Qvx + Qvx.T @ K
+                P = Aj.T @ PA + FRF[j] + Q + Qvx.T @ K
                 P = 0.5 * (P + P.T)
-                p = Aj.T @ p + Q @ d[j - 1] + QvvK.T @ k + K.T @ Qv + Qvx.T @ k
+                p = Aj.T @ p + Q @ d[j - 1] + Qvx.T @ k
+        # Forward: clip, and decide at each stage which actuators its optimum holds.
+        new_held = np.zeros((H, m), dtype=int)
+        cost = 0.0
         for j in range(H):
             v = np.clip(K_plan[j] @ dx[j] + k_plan[j], lo[j], hi[j])
             u[j] = v - F[j] @ dx[j]
             dx[j + 1] = A_open[j] @ dx[j] + B[j] @ v
-        if decide and np.array_equal(new_held, held):
-            break
+            e = dx[j + 1] + d[j]
+            cost += float(u[j] @ R @ u[j] + e @ Q @ e)
+            Qvv, Qvx, Qv, K, k = stages[j]
+            best = K @ dx[j] + k
+            if np.any(best < lo[j]) or np.any(best > hi[j]):
+                new_held[j] = _box_stage(Qvv, Qvx @ dx[j] + Qv, lo[j], hi[j])
+        if cost < best_cost:
+            best_cost, best_u, best_held = cost, u.copy(), held.copy()
+        if np.array_equal(new_held, held):
+            break  # the held set is its own answer
         held = new_held
-    return u, held, passes
+    return best_u, best_held, passes
 
 
 def _box_stage(H: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

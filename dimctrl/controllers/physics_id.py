@@ -126,26 +126,30 @@ class PhysicalModel:
             "body_inertia": model.body_inertia.copy(),
             "geom_friction": model.geom_friction[:, 0].copy(),
         }
+        arrays = {"actuator_gear": model.actuator_gear[:, 0], "joint_damping": model.dof_damping,
+                  "joint_armature": model.dof_armature, "body_mass": model.body_mass,
+                  "geom_friction": model.geom_friction[:, 0]}  # fmt: skip
+        self._writes: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]] = []
+        for p in parameters:
+            rows = np.array(p.rows)
+            inertia = p.quantity == "body_mass"
+            self._writes.append((
+                arrays[p.quantity], self._nominal[p.quantity][rows], rows,
+                model.body_inertia if inertia else None, self._nominal["body_inertia"][rows] if inertia else None,
+            ))  # fmt: skip
 
     def apply(self, scales: np.ndarray) -> None:
         """Nominal values times ``scales`` (one per parameter; 1 everywhere is the nominal robot).
 
-        Body inertia scales with mass. ``mj_setConst`` is not run: the quantities it derives
-        (subtree masses, solver scalings) do not enter the smooth dynamics of a step.
+        Only the parameters' own entries are written (the identification's finite differences
+        call this once per parameter and step). Body inertia scales with mass. ``mj_setConst``
+        is not run: the quantities it derives (subtree masses, solver scalings) do not enter
+        the smooth dynamics of a step.
         """
-        m, nom = self.model, self._nominal
-        gear, damping = nom["actuator_gear"].copy(), nom["joint_damping"].copy()
-        armature, mass, inertia = nom["joint_armature"].copy(), nom["body_mass"].copy(), nom["body_inertia"].copy()
-        friction = nom["geom_friction"].copy()
-        arrays = {"actuator_gear": gear, "joint_damping": damping, "joint_armature": armature, "body_mass": mass,
-                  "geom_friction": friction}  # fmt: skip
-        for p, scale in zip(self.parameters, scales, strict=True):
-            rows = list(p.rows)
-            arrays[p.quantity][rows] *= scale
-            if p.quantity == "body_mass":
-                inertia[rows] *= scale
-        m.actuator_gear[:, 0], m.dof_damping[:], m.dof_armature[:] = gear, damping, armature
-        m.body_mass[:], m.body_inertia[:], m.geom_friction[:, 0] = mass, inertia, friction
+        for (target, nominal, rows, twin, twin_nominal), scale in zip(self._writes, scales, strict=True):
+            target[rows] = nominal * scale
+            if twin is not None:
+                twin[rows] = twin_nominal * scale
 
 
 class PhysicsIdentifier:

@@ -148,11 +148,10 @@ class BatchSimulator:
         x = np.atleast_2d(x)
         action = np.atleast_2d(action)
         out = np.empty_like(x)
-        m, d, step, nq = self.model, self._data, mujoco.mj_step, self.nq
+        m, d, step, nq, skip = self.model, self._data, mujoco.mj_step, self.nq, self.frame_skip
         for i in range(x.shape[0]):
             d.qpos[:], d.qvel[:], d.ctrl[:] = x[i, :nq], x[i, nq:], action[i]
-            for _ in range(self.frame_skip):
-                step(m, d)
+            step(m, d, skip)
             out[i, :nq], out[i, nq:] = d.qpos, d.qvel
         return out
 
