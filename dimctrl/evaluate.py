@@ -102,6 +102,8 @@ def run(cfg: EvaluateConfig, progress: Callable[[str], None] | None = None) -> d
     for cell in on_nominal.values():
         cell.pop("error_trace", None)
         cell["recovery"] = None
+        if "distance_return_mean" in cell:
+            cell["recovery_distance"] = None
     nominal = on_nominal["none"]
     rows: dict[str, Any] = {}
     for name, spec in scenarios.items():
@@ -120,6 +122,11 @@ def run(cfg: EvaluateConfig, progress: Callable[[str], None] | None = None) -> d
         for cell in cells.values():
             cell.pop("error_trace", None)
             cell["recovery"] = recovery(cell["return_mean"], pretrained, nominal["return_mean"], cfg.min_loss)
+            if "distance_return_mean" in cell and "distance_return_mean" in nominal:
+                cell["recovery_distance"] = recovery(
+                    cell["distance_return_mean"], cells["none"]["distance_return_mean"],
+                    nominal["distance_return_mean"], cfg.min_loss,
+                )  # fmt: skip
         rows[name] = cells
     return {
         "env_id": env_id,
@@ -182,6 +189,25 @@ def markdown(result: dict[str, Any]) -> str:
             r = cells[c]["recovery"]
             out.append(f"{cells[c]['return_mean']:.1f}" + ("" if c == "none" or r is None else f" ({r:+.2f})"))
         lines.append(f"| {name} | " + " | ".join(out) + " |")
+    if any("distance_mean" in cell for cells in result["scenarios"].values() for cell in cells.values()):
+        lines += [
+            "",
+            "Distance to the target (mean per step, m; recovery by distance), the task's purpose: the "
+            "return also charges the squared command, which a weaker arm must spend more of:",
+            "",
+            "| scenario | " + " | ".join(controllers) + " |",
+            "|---|" + "---|" * len(controllers),
+        ]
+        if on_nominal:
+            lines.append(
+                "| nominal robot | " + " | ".join(nominal_cell(c, "distance_mean", ".4f") for c in controllers) + " |"
+            )
+        for name, cells in result["scenarios"].items():
+            out = []
+            for c in controllers:
+                r = cells[c].get("recovery_distance")
+                out.append(f"{cells[c]['distance_mean']:.4f}" + ("" if c == "none" or r is None else f" ({r:+.2f})"))
+            lines.append(f"| {name} | " + " | ".join(out) + " |")
     reference = result.get("nominal_tracking_rms")
     reference_text = "" if reference is None else f" {reference:.3f} on the nominal robot;"
     lines += [

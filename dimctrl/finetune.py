@@ -105,6 +105,9 @@ class Episode:
     latency_us: list[float]
     errors: list[float]
     gain: list[float] | None
+    distance_return: float | None = None
+    """Where the task reports it (Reacher's ``reward_dist``): the episode's sum of the negative
+    distance to the target, the task's purpose without the reward's charge for the command."""
 
 
 def make_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[], tuple[float, bool, Any]]]:
@@ -171,6 +174,7 @@ def run_episode(cfg: FinetuneConfig, name: str, index: int, made: Any = None) ->
         obs, _ = env.reset(seed=seed)
         ctrl.reset(obs)
         total, latency, errors, saturated, at_limit, steps, gain = 0.0, [], [], 0, 0, 0, None
+        distance: float | None = None
         low, high = env.action_space.low, env.action_space.high  # type: ignore[attr-defined]
         margin = 1e-3 * (high - low)  # "at the limit": within 0.1% of the range (solver tolerances)
         for steps in range(1, cfg.max_steps + 1):  # noqa: B007 (steps is used after the loop)
@@ -181,14 +185,18 @@ def run_episode(cfg: FinetuneConfig, name: str, index: int, made: Any = None) ->
             errors.append(error)
             saturated += int(clipped)
             at_limit += int(bool(np.any((action <= low + margin) | (action >= high - margin))))
-            obs, reward, terminated, truncated, _ = env.step(action)
+            obs, reward, terminated, truncated, info = env.step(action)
             total += float(reward)
+            if "reward_dist" in info:
+                distance = (distance or 0.0) + float(info["reward_dist"])
             if terminated or truncated:
                 break
     finally:
         env.close()
     rms = float(np.sqrt(np.mean(np.square(errors[1:])))) if len(errors) > 1 else 0.0
-    return Episode(total, steps, rms, saturated / max(steps, 1), at_limit / max(steps, 1), latency, errors, gain)
+    return Episode(
+        total, steps, rms, saturated / max(steps, 1), at_limit / max(steps, 1), latency, errors, gain, distance
+    )
 
 
 def ctrl_env_id(cfg: FinetuneConfig) -> str:
@@ -225,6 +233,10 @@ def run(cfg: FinetuneConfig, progress: Callable[[str], None] | None = None) -> d
             "latency_us_p99": float(np.percentile(latency, 99)),
             "identified_gain": episodes[-1].gain,
         }
+        if all(e.distance_return is not None for e in episodes):
+            distance = np.array([e.distance_return for e in episodes], float)
+            rows[name]["distance_return_mean"] = float(distance.mean())
+            rows[name]["distance_mean"] = float(np.mean([-e.distance_return / e.steps for e in episodes]))  # type: ignore[operator]
     # The error over time is shown for the episode some controller kept going longest.
     shown = int(np.argmax([max(rows[n]["steps"][i] for n in rows) for i in range(cfg.episodes)]))
     for name in rows:

@@ -271,6 +271,8 @@ class ResidualController:
         s = check_single_observation(obs, self.n, "ResidualController")
         start = time.perf_counter()
         x = self.nominal.state_of(s)[0]
+        if self.state.last_state is not None:
+            x = self.nominal.unwrap(x, self.state.last_state)
         self._identify(x, s)
         t_id = time.perf_counter()
         ref, xb, actions = self._rollouts(x, s)
@@ -278,7 +280,12 @@ class ResidualController:
         A, B, F = self._linearize(xb, actions)
         t_jac = time.perf_counter()
         d = [xb[j + 1] - ref[j + 1] for j in range(self.config.horizon)]
-        u0, status, fallback = self._solve(A, B, d, F, actions)
+        u0, status, fallback = np.zeros(self.m), "non-finite", True  # the pretrained action
+        try:
+            if all(np.isfinite(M).all() for M in (*A, *B, *F, *d)):
+                u0, status, fallback = self._solve(A, B, d, F, actions)
+        except np.linalg.LinAlgError:  # a predictor gone stiff
+            status = "singular"
         t_solve = time.perf_counter()
         action = self._actuate((actions[0] + u0)[None], self.state.last_action)[0]
         clipped = bool(np.any(np.abs(action - actions[0] - u0) > 1e-12))

@@ -49,7 +49,7 @@ class PhysicsConfig:
     """Pull of each parameter towards nominal, in units of one step's information about it
     (per parameter: a scale the data say little about per step, such as a joint's damping
     beside the motor's gear, is not pinned by the others' information)."""
-    bounds: tuple[float, float] = (0.02, 50.0)
+    bounds: tuple[float, float] = (0.05, 20.0)
     """Bounds of each scale factor."""
     window: int = 25
     """Steps over which identified and nominal predictions are compared."""
@@ -84,7 +84,10 @@ class Parameter:
 
 def parameters_of(model: mujoco.MjModel, quantities: tuple[str, ...]) -> list[Parameter]:
     """The scales a model has among ``quantities``: elements whose nominal value is not zero
-    (a scale of zero changes nothing); bodies lighter than 1% of the heaviest are left out."""
+    (a scale of zero changes nothing), and the masses of the bodies the actuators move whose
+    doubling changes the joint-space inertia by at least 1% (Reacher's links weigh 36 g beside
+    a reflected inertia that is nearly all of the arm's: their masses cannot be identified,
+    and an estimate driven to its bound made the predictor stiff)."""
     out: list[Parameter] = []
 
     def name(obj: mujoco.mjtObj, i: int) -> str:
@@ -104,13 +107,47 @@ def parameters_of(model: mujoco.MjModel, quantities: tuple[str, ...]) -> list[Pa
             if np.any(array[list(rows)] != 0):
                 out.append(Parameter(f"{quantity}[{name(mujoco.mjtObj.mjOBJ_JOINT, j)}]", quantity, rows))
     if "body_mass" in quantities:
-        heaviest = float(model.body_mass.max())
-        for b in range(1, model.nbody):
-            if model.body_mass[b] >= 0.01 * heaviest:
-                out.append(Parameter(f"body_mass[{name(mujoco.mjtObj.mjOBJ_BODY, b)}]", "body_mass", (b,)))
+        bodies = _massive(model)
+        out += [Parameter(f"body_mass[{name(mujoco.mjtObj.mjOBJ_BODY, b)}]", "body_mass", (b,)) for b in bodies]
     if "geom_friction" in quantities and np.any(model.geom_contype | model.geom_conaffinity):
         out.append(Parameter("geom_friction[*]", "geom_friction", tuple(range(model.ngeom))))
     return out
+
+
+def _massive(model: mujoco.MjModel, share: float = 0.01) -> list[int]:
+    """Bodies of a kinematic tree with an actuated joint (not Reacher's target) whose doubled mass and
+    inertia change the joint-space inertia matrix, restricted to those bodies' joints, by at
+    least ``share`` of its largest diagonal entry (at the model's reference pose)."""
+    actuated = {int(model.jnt_bodyid[model.actuator_trnid[a, 0]]) for a in range(model.nu)}
+    root = [b for b in range(model.nbody)]
+    for b in range(1, model.nbody):  # the body below the world that each body hangs from
+        while int(model.body_parentid[root[b]]) > 0:
+            root[b] = int(model.body_parentid[root[b]])
+    driven = {root[b] for b in actuated}
+    moved = [b for b in range(1, model.nbody) if root[b] in driven]
+    dofs = [d for d in range(model.nv) if int(model.dof_bodyid[d]) in moved]
+    data = mujoco.MjData(model)
+
+    def inertia() -> np.ndarray:
+        mujoco.mj_forward(model, data)
+        M = np.zeros((model.nv, model.nv))
+        try:
+            mujoco.mj_fullM(model, data, M)
+        except TypeError:  # MuJoCo before 3.3: (model, dst, qM)
+            mujoco.mj_fullM(model, M, data.qM)
+        return M[np.ix_(dofs, dofs)]
+
+    base = inertia()
+    scale = float(np.max(np.abs(np.diag(base)))) if dofs else 0.0
+    keep = []
+    for b in moved:
+        mass, body_inertia = float(model.body_mass[b]), model.body_inertia[b].copy()
+        model.body_mass[b], model.body_inertia[b] = 2 * mass, 2 * body_inertia
+        changed = float(np.max(np.abs(inertia() - base)))
+        model.body_mass[b], model.body_inertia[b] = mass, body_inertia
+        if mass > 0 and changed >= share * scale:
+            keep.append(b)
+    return keep
 
 
 class PhysicalModel:

@@ -46,6 +46,8 @@ class _Layout:
     """(B, n) observations -> (B, nq) qpos, (B, nv) qvel."""
     to_obs: Callable[[np.ndarray, np.ndarray], np.ndarray]
     """qpos, qvel -> (B, n) observations."""
+    angles: tuple[int, ...] = ()
+    """qpos coordinates the observation gives as cos/sin (recovered modulo 2 pi)."""
 
 
 def _ip() -> _Layout:
@@ -61,7 +63,7 @@ def _idp() -> _Layout:
         zero = np.zeros((q.shape[0], 1))
         return np.concatenate([q[:, :1], np.sin(q[:, 1:]), np.cos(q[:, 1:]), np.clip(v, -10, 10), zero], 1)
 
-    return _Layout(to_state, to_obs)
+    return _Layout(to_state, to_obs, angles=(1, 2))
 
 
 def _hopper() -> _Layout:
@@ -82,7 +84,7 @@ def _reacher() -> _Layout:
         tip = np.stack([0.1 * np.cos(q[:, 0]) + 0.11 * np.cos(elbow), 0.1 * np.sin(q[:, 0]) + 0.11 * np.sin(elbow)], 1)
         return np.concatenate([np.cos(q[:, :2]), np.sin(q[:, :2]), q[:, 2:], v[:, :2], tip - q[:, 2:4]], 1)
 
-    return _Layout(to_state, to_obs)
+    return _Layout(to_state, to_obs, angles=(0, 1))
 
 
 LAYOUTS: dict[str, Callable[[], _Layout]] = {
@@ -137,6 +139,15 @@ class BatchSimulator:
         """``(B, nx)`` simulator states of ``(B, n)`` observations."""
         q, v = self._layout.to_state(np.atleast_2d(obs))
         return np.concatenate([q, v], 1)
+
+    def unwrap(self, x: np.ndarray, near: np.ndarray) -> np.ndarray:
+        """``x`` ``(nx,)`` with the angles that observations give modulo 2 pi moved to within pi
+        of ``near``'s: a measured state continues the simulator's own (a revolving joint's
+        angle grows past pi in MuJoCo; its observation wraps)."""
+        out = x.copy()
+        for i in self._layout.angles:
+            out[i] = near[i] + (x[i] - near[i] + np.pi) % (2 * np.pi) - np.pi
+        return out
 
     def obs_of(self, x: np.ndarray) -> np.ndarray:
         """``(B, n)`` observations of ``(B, nx)`` states."""
