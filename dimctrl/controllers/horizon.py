@@ -52,8 +52,9 @@ from dimctrl.envs.wrappers import actuate
 class ResidualConfig:
     """Settings of the horizon residual."""
 
-    mode: Literal["lqr", "mpc", "none"] = "lqr"
-    """lqr (time-varying Riccati), mpc (OSQP, constrained) or none (the pretrained policy)."""
+    mode: Literal["lqr", "mpc", "none"] = "mpc"
+    """mpc (OSQP, the actuator range and slew as constraints), lqr (time-varying Riccati, the
+    range by clamping) or none (the pretrained policy)."""
     horizon: int = 10
     """Steps of the reference and the prediction."""
     effort: float = 0.01
@@ -106,6 +107,8 @@ class ResidualState:
     """The action applied at the last step (absolute)."""
     held: np.ndarray | None = None
     """The clamped LQR's held actuators at the last step (its warm start)."""
+    expected: np.ndarray | None = None
+    """The nominal closed loop's next state planned at the last step (the reference's first)."""
     steps: int = 0
 
 
@@ -118,7 +121,11 @@ class ResidualDiagnostics:
     gain: np.ndarray
     """The identified actuator gains."""
     tracking_error: float
-    """Normalised RMS deviation of the predicted closed loop from the reference, without residual."""
+    """How far the robot's last step went from the nominal closed loop's: the RMS, in typical
+    one-step changes, of the measured state minus the reference's first step planned at the
+    last call (0 at an episode's first step). The horizon residual departs from that step
+    where doing so brings the horizon back onto the reference, so this is not what it
+    minimises; it compares with the one-step controller's tracking error."""
     solver: str
     status: str
     fallback: bool
@@ -294,7 +301,8 @@ class ResidualController:
         st = self.state
         st.last_state, st.last_action = x, action
         st.steps += 1
-        err = float(np.sqrt(np.mean([np.mean((self.weight * dj) ** 2) for dj in d])))
+        err = 0.0 if st.expected is None else float(np.sqrt(np.mean((self.weight * (x - st.expected)) ** 2)))
+        st.expected = ref[1]
         timings = {"identification": t_id - start, "rollouts": t_roll - t_id, "jacobians": t_jac - t_roll,
                    "solve": t_solve - t_jac, "total": time.perf_counter() - start}  # fmt: skip
         self.diagnostics = ResidualDiagnostics(

@@ -266,17 +266,92 @@ def test_bad_observations_are_refused(idp):
         idp.compute(np.full(9, np.nan))
 
 
-@settings(max_examples=15, deadline=None)
-@given(st.integers(0, 10_000), st.floats(0.2, 3.0))
-def test_every_action_is_finite_and_in_range(seed, gain):
-    ctrl = ResidualController.from_artifact("dim-sac-InvertedPendulum-v5", mode="mpc")
+def _trajectory(ctrl, scenario, seed, steps):
+    """States of an IDP episode under ``ctrl`` (``reset``/``compute``)."""
+    env = make_env("InvertedDoublePendulum-v5", scenario=scenario, seed=seed)
+    obs, _ = env.reset(seed=seed)
+    ctrl.reset(obs)
+    states = [obs]
+    for _ in range(steps):
+        obs, _, terminated, _, _ = env.step(ctrl.compute(obs))
+        states.append(obs)
+        if terminated:
+            break
+    return np.array(states)
+
+
+class _Pretrained:
+    def __init__(self, ctrl):
+        self.policy = ctrl.policy
+
+    def reset(self, obs):
+        pass
+
+    def compute(self, obs):
+        return self.policy(obs[None])[0]
+
+
+def test_with_a_perfect_predictor_the_real_closed_loop_follows_the_nominal_one(idp):
+    # The weakened motor: the whole trajectory stays on the nominal robot's from the same start,
+    # which the pretrained policy alone leaves within ~20 steps (and falls).
+    nominal = _trajectory(_Pretrained(idp), None, 3, 60)
+    oracle = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
+    oracle.use_oracle("idp-weak-actuator")
+    tracked = _trajectory(oracle, "idp-weak-actuator", 3, 60)
+    alone = _trajectory(_Pretrained(idp), "idp-weak-actuator", 3, 60)
+    k = min(len(alone), len(nominal))
+    assert len(tracked) == len(nominal) == 61
+    scale = np.abs(nominal).max(0)[:8] + 1e-3
+    tracking = np.abs((tracked - nominal)[:, :8] / scale).max()
+    assert tracking < 0.1 * np.abs((alone[:k] - nominal[:k])[:, :8] / scale).max()
+
+
+def test_a_diverging_identification_falls_back_to_the_pretrained_action():
+    ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
+    p = ctrl.identifier.p
+    log_scale = np.array([np.log(4.0) if q.quantity == "actuator_gear" else 0.0 for q in ctrl.identifier.parameters])
+    wild = {
+        "log_scale": log_scale,
+        "info": 1e3 * np.eye(p),
+        "moment": 1e3 * log_scale,
+        "energy": np.ones(p),
+        "updates": 100,
+        "trusted": True,
+    }  # a motor four times too strong, believed
+    ctrl.identifier.load_state_dict(wild)
+    ctrl.physical.apply(ctrl.identifier.used_scales)
+    env = make_env("InvertedDoublePendulum-v5", seed=4)  # the nominal robot: every scale is 1
+    obs, _ = env.reset(seed=4)
+    ctrl.reset(obs)
+    residuals = []
+    for _ in range(40):
+        a = ctrl.compute(obs)
+        residuals.append(float(np.abs(ctrl.diagnostics.residual).max()))
+        obs, _, terminated, _, _ = env.step(a)
+        assert not terminated
+    assert residuals[0] > 0.01  # the wild estimate was used at first
+    assert not ctrl.identifier.trusted  # it predicts worse than nominal: dropped
+    assert max(residuals[-10:]) < 1e-9  # the nominal predictor: the pretrained action itself
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 10_000), st.floats(0.2, 3.0), st.floats(0.3, 1.0), st.sampled_from([None, 0.05, 0.5]),
+       st.sampled_from(["lqr", "mpc"]))  # fmt: skip
+def test_every_action_is_finite_and_in_range(seed, gain, share, slew, mode):
+    ctrl = ResidualController.from_artifact("dim-sac-InvertedPendulum-v5", mode=mode)
     ctrl.physical.apply(np.array([gain if p.quantity == "actuator_gear" else 1.0 for p in ctrl.identifier.parameters]))
+    low, high = -3.0 * share * np.ones(1), 3.0 * share * np.ones(1)
+    ctrl.set_actuator_limits(low, high, None if slew is None else np.full(1, slew * 6.0))
     rng = np.random.default_rng(seed)
     obs = rng.normal(0, 0.3, 4)
     ctrl.reset(obs)
-    for _ in range(3):
+    previous = None
+    for _ in range(4):
         a = ctrl.compute(obs)
-        assert np.all(np.isfinite(a)) and np.all(np.abs(a) <= 3.0)
+        assert np.all(np.isfinite(a)) and np.all(a >= low - 1e-9) and np.all(a <= high + 1e-9)
+        if slew is not None and previous is not None:
+            assert np.all(np.abs(a - previous) <= slew * 6.0 + 1e-9)
+        previous = a
         obs = obs + rng.normal(0, 0.05, 4)
 
 
