@@ -256,7 +256,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         if not sep or not column or not path:
             raise DimctrlError(f"--baseline takes NAME=POLICY_PATH, got {item!r}")
         baselines.append((column, path))
-    cfg = evaluate.EvaluateConfig(base=base, scenarios=args.scenarios, baselines=tuple(baselines))
+    try:
+        warmups = tuple(int(w) for w in args.warmup_steps.split(",") if w.strip()) if args.warmup_steps else ()
+    except ValueError as exc:
+        raise DimctrlError(f"--warmup-steps takes comma-separated step counts, got {args.warmup_steps!r}") from exc
+    if any(w < 0 for w in warmups):
+        raise DimctrlError(f"--warmup-steps must be >= 0, got {args.warmup_steps!r}")
+    cfg = evaluate.EvaluateConfig(base=base, scenarios=args.scenarios, baselines=tuple(baselines), warmups=warmups)
     with Console(stderr=True).status("evaluate") as status:
         result = evaluate.run(cfg, progress=lambda m: status.update(f"evaluate: {m}"))
     _write_json(args.json, result)  # results first: nothing after this can lose them
@@ -650,6 +656,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=[],
         metavar="NAME=POLICY",
         help="another policy run alone on every scenario (repeatable), e.g. dr-sac=runs/idp-dr",
+    )
+    p.add_argument(
+        "--warmup-steps",
+        default="",
+        metavar="N,N",
+        help="real-step budgets: the horizon settings again after N warm-up steps on the robot, "
+        "every measured episode starting from what those steps identified (columns NAME@N)",
     )
     p.add_argument("--json", metavar="PATH", help="write the result as JSON")
     p.set_defaults(func=cmd_evaluate, plot_default="evaluate.png")

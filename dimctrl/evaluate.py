@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from dimctrl.errors import DimctrlError
-from dimctrl.finetune import FinetuneConfig, ctrl_env_id
+from dimctrl.finetune import HORIZON, FinetuneConfig, ctrl_env_id
 from dimctrl.finetune import run as run_finetune
 from dimctrl.resources import shown_path
 
@@ -39,6 +39,9 @@ class EvaluateConfig:
     scenarios: str = "*"
     """Comma-separated globs over the names of the scenarios written for the policy's
     environment, and paths of scenario files (``.toml``)."""
+    warmups: tuple[int, ...] = ()
+    """Real-step budgets: for each, the horizon settings run again after that many warm-up
+    steps on the robot, as columns ``NAME@STEPS`` (see ``FinetuneConfig.warmup_steps``)."""
     min_loss: float = 0.05
     """Smallest loss of return (share of nominal) for which a recovery ratio is reported."""
     baselines: tuple[tuple[str, str], ...] = ()
@@ -113,6 +116,11 @@ def run(cfg: EvaluateConfig, progress: Callable[[str], None] | None = None) -> d
 
         result = run_finetune(replace(cfg.base, scenario=spec, controllers=controllers), progress=tell)
         cells = result["controllers"]
+        horizon = tuple(c for c in controllers if c in HORIZON)
+        for steps in cfg.warmups if horizon else ():
+            warmed = replace(cfg.base, scenario=spec, controllers=horizon, warmup_steps=steps)
+            for c, cell in run_finetune(warmed, progress=tell)["controllers"].items():
+                cells[f"{c}@{steps}"] = cell
         for column, path in cfg.baselines:
             model = cfg.base.model or cfg.base.policy  # the main policy's model tracks the baseline too
             policy = path.format(scenario=name)
@@ -134,7 +142,12 @@ def run(cfg: EvaluateConfig, progress: Callable[[str], None] | None = None) -> d
         "model": shown_path(cfg.base.model),
         "episodes": cfg.base.episodes,
         "seed": cfg.base.seed,
-        "controllers": [*controllers, *(column for column, _ in cfg.baselines)],
+        "controllers": [
+            *controllers,
+            *(f"{c}@{n}" for n in cfg.warmups for c in controllers if c in HORIZON),
+            *(column for column, _ in cfg.baselines),
+        ],
+        "warmups": list(cfg.warmups),
         "baselines": {column: shown_path(path) for column, path in cfg.baselines},
         "nominal_return": nominal["return_mean"],
         "nominal_return_std": nominal["return_std"],

@@ -67,7 +67,12 @@ class FinetuneConfig:
     """Take the dynamics model from this artifact instead of the policy's (None: the policy's own)."""
     twin: str = "model"
     residual: OneStepConfig = field(default_factory=OneStepConfig)
-    """Settings of the residual controller (its mode is set per controller)."""
+    """Settings of the one-step controller (its mode is set per controller)."""
+    warmup_steps: int | None = None
+    """None: the horizon controllers keep their identification from one measured episode to
+    the next (a robot running many). A number: they first run this many real steps on the
+    robot (their own episodes, seeds from 10000 on) and every measured episode starts from the
+    identification those steps left, so each is measured after exactly that experience."""
 
     def __post_init__(self) -> None:
         unknown = [c for c in self.controllers if c not in CONTROLLERS]
@@ -75,6 +80,8 @@ class FinetuneConfig:
             raise ValueError(f"controllers must be among {', '.join(CONTROLLERS)}, got {self.controllers}")
         if self.episodes < 1 or self.max_steps < 1:
             raise ValueError("episodes and max_steps must be >= 1")
+        if self.warmup_steps is not None and self.warmup_steps < 0:
+            raise ValueError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
         if not 0 <= self.seed < 2**32 - self.episodes:
             raise ValueError(f"seed must be a non-negative integer (seeds {self.seed}.. are used), got {self.seed}")
 
@@ -199,6 +206,18 @@ def run_episode(cfg: FinetuneConfig, name: str, index: int, made: Any = None) ->
     )
 
 
+def warm_up(cfg: FinetuneConfig, name: str, made: Any, steps: int) -> dict[str, Any]:
+    """Run the controller ``steps`` real steps on the robot (episodes from seed 10000 on, the
+    last one cut at the budget); returns the identification state they leave."""
+    ctrl = made[0]
+    left, index = steps, 0
+    while left > 0:
+        episode = run_episode(replace(cfg, seed=10_000, max_steps=min(cfg.max_steps, left)), name, index, made)
+        left -= episode.steps
+        index += 1
+    return dict(ctrl.identification_state())
+
+
 def ctrl_env_id(cfg: FinetuneConfig) -> str:
     """The environment of the policy artifact."""
     from dimctrl.artifacts import artifact_dir, read_metadata
@@ -215,8 +234,14 @@ def run(cfg: FinetuneConfig, progress: Callable[[str], None] | None = None) -> d
     for name in cfg.controllers:
         episodes = []
         kept = horizon_controller(cfg, name) if name in HORIZON else None
+        learned = None
+        if kept is not None and cfg.warmup_steps is not None:
+            say(f"{name}: {cfg.warmup_steps} warm-up steps")
+            learned = warm_up(cfg, name, kept, cfg.warmup_steps)
         for i in range(cfg.episodes):
             say(f"{name}: episode {i + 1}/{cfg.episodes}")
+            if learned is not None and kept is not None:
+                kept[0].load_identification(learned)
             episodes.append(run_episode(cfg, name, i, kept))
         returns = np.array([e.ret for e in episodes])
         latency = np.concatenate([e.latency_us for e in episodes])
@@ -249,6 +274,7 @@ def run(cfg: FinetuneConfig, progress: Callable[[str], None] | None = None) -> d
         "twin": cfg.twin,
         "episodes": cfg.episodes,
         "seed": cfg.seed,
+        "warmup_steps": cfg.warmup_steps,
         "trace_episode": shown,
         "controllers": rows,
     }

@@ -124,3 +124,56 @@ def test_evaluate_takes_scenario_files_beside_globs(ip_artifact, tmp_path):
 def test_finetune_refuses_a_negative_seed():
     with pytest.raises(ValueError, match="seed must be a non-negative integer"):
         FinetuneConfig(seed=-1)
+
+
+def test_a_warm_up_budget_is_run_and_every_measured_episode_starts_from_it(monkeypatch):
+    import dimctrl.finetune as finetune
+
+    seen, starts = [], []
+    real_run_episode = finetune.run_episode
+
+    def spy(cfg, name, index, made=None):
+        seen.append((cfg.seed + index, cfg.max_steps))
+        starts.append(made[0].identification_state()["log_scale"].copy())
+        return real_run_episode(cfg, name, index, made)
+
+    monkeypatch.setattr(finetune, "run_episode", spy)
+    cfg = FinetuneConfig("dim-sac-InvertedPendulum-v5", "ip-weak-actuator", controllers=("h-mpc",), episodes=2,
+                         max_steps=40, warmup_steps=70)  # fmt: skip
+    result = run(cfg)
+    warm = [s for s in seen if s[0] >= 10_000]
+    assert sum(steps for _, steps in warm) == 70 and warm[-1][1] == 30  # two episodes, the last cut at the budget
+    assert [s[0] for s in seen if s[0] < 10_000] == [0, 1]
+    np.testing.assert_array_equal(starts[-1], starts[-2])  # both measured episodes start from the warm-up's state
+    assert result["warmup_steps"] == 70 and np.any(starts[-1] != 0.0)
+    with pytest.raises(ValueError, match="warmup_steps"):
+        FinetuneConfig(warmup_steps=-1)
+
+
+def test_the_identification_state_round_trips_and_names_its_parameters():
+    from dimctrl.controllers.horizon import ResidualController
+    from dimctrl.controllers.lqr import ControllerError
+
+    a = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
+    state = a.identification_state()
+    state["log_scale"] = np.full_like(state["log_scale"], 0.1)
+    state["trusted"] = True
+    b = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
+    b.load_identification(json.loads(json.dumps(state, default=lambda v: v.tolist())))
+    np.testing.assert_allclose(b.identifier.used_scales, np.exp(0.1))
+    other = ResidualController.from_artifact("dim-sac-InvertedPendulum-v5")
+    with pytest.raises(ControllerError, match="parameters"):
+        other.load_identification(state)
+
+
+def test_reacher_reports_the_distance_to_the_target():
+    cfg = FinetuneConfig("dim-sac-Reacher-v5", "reacher-weak-actuators", controllers=("none",), episodes=1)
+    row = run(cfg)["controllers"]["none"]
+    assert 0.0 < row["distance_mean"] < 0.3 and row["distance_return_mean"] == pytest.approx(-50 * row["distance_mean"])
+
+
+def test_evaluate_refuses_a_malformed_budget():
+    r = _cli("evaluate", "--warmup-steps", "1000,lots")
+    assert r.returncode == 2 and "--warmup-steps takes comma-separated step counts" in r.stderr
+    r = _cli("evaluate", "--warmup-steps", "-5")
+    assert r.returncode == 2 and "must be >= 0" in r.stderr

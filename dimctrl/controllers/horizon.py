@@ -273,6 +273,27 @@ class ResidualController:
         self.state = ResidualState()
         self.mpc.reset()
 
+    def identification_state(self) -> dict[str, Any]:
+        """What the controller has learned about the robot (the physical scales' recursive
+        estimate), to keep between sessions; :meth:`load_identification` restores it."""
+        return {"parameters": [p.name for p in self.identifier.parameters], **self.identifier.state_dict()}
+
+    def load_identification(self, state: dict[str, Any]) -> None:
+        """Restore an :meth:`identification_state` (of a controller for the same robot model).
+
+        Raises
+        ------
+        ControllerError
+            If it names other parameters.
+        """
+        names = [p.name for p in self.identifier.parameters]
+        if list(state.get("parameters", [])) != names:
+            raise ControllerError(
+                f"identification state for parameters {state.get('parameters')}; this one has {names}"
+            )
+        self.identifier.load_state_dict({k: v for k, v in state.items() if k != "parameters"})
+        self.physical.apply(self.identifier.used_scales)
+
     def compute(self, obs: Any) -> np.ndarray:
         """The action for observation ``obs``: the pretrained one plus the horizon residual."""
         s = check_single_observation(obs, self.n, "ResidualController")
