@@ -171,75 +171,80 @@ def scenario_cost(result: dict[str, Any], name: str) -> tuple[float, float | Non
     return loss, ratio
 
 
+def _table(caption: str, headers: list[str], rows: list[list[str]]) -> list[str]:
+    """A markdown table under a caption line, as lines."""
+    return [caption, "", "| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)] + [
+        "| " + " | ".join(row) + " |" for row in rows
+    ]
+
+
 def markdown(result: dict[str, Any]) -> str:
-    """The matrix as markdown tables: mean return (recovery ratio) per cell, then tracking error.
+    """The matrix as markdown tables: mean return (recovery ratio) per cell, the distance to the
+    target where the task reports it, then tracking error.
 
     Each row starts with what the scenario costs the pretrained policy alone (share of the
     nominal return lost; tracking error as a multiple of the nominal robot's). The first row
     is every controller on the nominal robot (baselines trained per scenario have none).
     """
     controllers = result["controllers"]
-    lines = [
+    on_nominal = result.get("nominal", {})
+    scenarios = result["scenarios"]
+
+    def nominal_row(first: list[str], key: str, fmt: str) -> list[list[str]]:
+        if not on_nominal:
+            return []
+        return [
+            [
+                "nominal robot",
+                *first,
+                *(format(on_nominal[c][key], fmt) if c in on_nominal else "-" for c in controllers),
+            ]
+        ]
+
+    def with_ratio(cell: dict[str, Any], key: str, ratio: str, fmt: str, c: str) -> str:
+        r = cell.get(ratio)
+        return format(cell[key], fmt) + ("" if c == "none" or r is None else f" ({r:+.2f})")
+
+    lines = _table(
         f"{result['env_id']}, nominal return {result['nominal_return']:.1f} ± {result['nominal_return_std']:.1f} "
         f"(pretrained, {result['episodes']} episodes); cells: mean return (recovery ratio); "
         "loss: share of the nominal return the scenario costs the pretrained policy",
-        "",
-        "| scenario | loss | " + " | ".join(controllers) + " |",
-        "|---|---|" + "---|" * len(controllers),
-    ]
-    on_nominal = result.get("nominal", {})
-
-    def nominal_cell(c: str, key: str, fmt: str) -> str:
-        return format(on_nominal[c][key], fmt) if c in on_nominal else "-"
-
-    if on_nominal:
-        lines.append(
-            "| nominal robot | - | " + " | ".join(nominal_cell(c, "return_mean", ".1f") for c in controllers) + " |"
-        )
-    for name, cells in result["scenarios"].items():
-        out = [f"{scenario_cost(result, name)[0]:.0%}"]
-        for c in controllers:
-            r = cells[c]["recovery"]
-            out.append(f"{cells[c]['return_mean']:.1f}" + ("" if c == "none" or r is None else f" ({r:+.2f})"))
-        lines.append(f"| {name} | " + " | ".join(out) + " |")
-    if any("distance_mean" in cell for cells in result["scenarios"].values() for cell in cells.values()):
-        lines += [
-            "",
+        ["scenario", "loss", *controllers],
+        nominal_row(["-"], "return_mean", ".1f")
+        + [
+            [name, f"{scenario_cost(result, name)[0]:.0%}", *(with_ratio(cells[c], "return_mean", "recovery", ".1f", c)
+                                                              for c in controllers)]
+            for name, cells in scenarios.items()
+        ],
+    )  # fmt: skip
+    if any("distance_mean" in cell for cells in scenarios.values() for cell in cells.values()):
+        lines.append("")
+        lines += _table(
             "Distance to the target (mean per step, m; recovery by distance), the task's purpose: the "
             "return also charges the squared command, which a weaker arm must spend more of:",
-            "",
-            "| scenario | " + " | ".join(controllers) + " |",
-            "|---|" + "---|" * len(controllers),
-        ]
-        if on_nominal:
-            lines.append(
-                "| nominal robot | " + " | ".join(nominal_cell(c, "distance_mean", ".4f") for c in controllers) + " |"
-            )
-        for name, cells in result["scenarios"].items():
-            out = []
-            for c in controllers:
-                r = cells[c].get("recovery_distance")
-                out.append(f"{cells[c]['distance_mean']:.4f}" + ("" if c == "none" or r is None else f" ({r:+.2f})"))
-            lines.append(f"| {name} | " + " | ".join(out) + " |")
+            ["scenario", *controllers],
+            nominal_row([], "distance_mean", ".4f")
+            + [
+                [name, *(with_ratio(cells[c], "distance_mean", "recovery_distance", ".4f", c) for c in controllers)]
+                for name, cells in scenarios.items()
+            ],
+        )
     reference = result.get("nominal_tracking_rms")
     reference_text = "" if reference is None else f" {reference:.3f} on the nominal robot;"
-    lines += [
-        "",
+    ratios = {name: scenario_cost(result, name)[1] for name in scenarios}
+    lines.append("")
+    lines += _table(
         "Tracking error (RMS of the error against the twin's nominal response, normalised by the typical "
         f"one-step change;{reference_text} the measure to read where the return saturates; "
         "x nominal: the pretrained policy's as a multiple of the nominal robot's):",
-        "",
-        "| scenario | x nominal | " + " | ".join(controllers) + " |",
-        "|---|---|" + "---|" * len(controllers),
-    ]
-    if on_nominal:
-        lines.append(
-            "| nominal robot | 1.0 | " + " | ".join(nominal_cell(c, "tracking_rms", ".3f") for c in controllers) + " |"
-        )
-    for name, cells in result["scenarios"].items():
-        ratio = scenario_cost(result, name)[1]
-        out = ["-" if ratio is None else f"{ratio:.1f}", *(f"{cells[c]['tracking_rms']:.3f}" for c in controllers)]
-        lines.append(f"| {name} | " + " | ".join(out) + " |")
+        ["scenario", "x nominal", *controllers],
+        nominal_row(["1.0"], "tracking_rms", ".3f")
+        + [
+            [name, "-" if ratios[name] is None else f"{ratios[name]:.1f}",
+             *(f"{cells[c]['tracking_rms']:.3f}" for c in controllers)]
+            for name, cells in scenarios.items()
+        ],
+    )  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
