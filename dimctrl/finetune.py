@@ -155,6 +155,7 @@ def horizon_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[]
         from dimctrl.scenarios import get_scenario
 
         spec = get_scenario(cfg.scenario)
+        ctrl.set_action_delay(spec.action_delay)  # and its delay
         if spec.action_range != 1.0 or spec.action_slew is not None:
             centre, half = (ctrl.high + ctrl.low) / 2, (ctrl.high - ctrl.low) / 2
             slew = None if spec.action_slew is None else spec.action_slew * (ctrl.high - ctrl.low)

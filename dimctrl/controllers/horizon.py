@@ -104,7 +104,11 @@ class ResidualState:
     last_state: np.ndarray | None = None
     """The simulator state of the last observation."""
     last_action: np.ndarray | None = None
-    """The action applied at the last step (absolute)."""
+    """The latest action sent (absolute): the one the robot applies just before the next."""
+    applied: np.ndarray | None = None
+    """The action the robot applied during the last step (with a delay, one sent earlier)."""
+    pending: list[np.ndarray] = field(default_factory=list)
+    """Actions sent but not yet applied (as many as the robot's action delay), oldest first."""
     held: np.ndarray | None = None
     """The clamped LQR's held actuators at the last step (its warm start)."""
     expected: np.ndarray | None = None
@@ -123,7 +127,7 @@ class ResidualDiagnostics:
     tracking_error: float
     """How far the robot's last step went from the nominal closed loop's: the RMS, in typical
     one-step changes, of the measured state minus the reference's first step planned at the
-    last call (0 at an episode's first step). The horizon residual departs from that step
+    last call (0 at an episode's first step and with an action delay). The horizon residual departs from that step
     where doing so brings the horizon back onto the reference, so this is not what it
     minimises; it compares with the one-step controller's tracking error."""
     solver: str
@@ -187,6 +191,7 @@ class ResidualController:
         self._correction_scales = self.identifier.used_scales  # what the correction is fitted on top of
         self.slew = None if cfg.slew is None else cfg.slew * (self.high - self.low)
         self.mpc = HorizonMPC(cfg.horizon, self.m, self.low, self.high, self.slew, cfg.time_limit)
+        self.delay = 0
         self.state = ResidualState()
         self.diagnostics: ResidualDiagnostics | None = None
 
@@ -270,8 +275,17 @@ class ResidualController:
             self.correction.reset()
             self._correction_scales = self.identifier.used_scales
             self.physical.apply(self._correction_scales)
-        self.state = ResidualState()
+        self.state = ResidualState(pending=[np.clip(np.zeros(self.m), self.low, self.high)] * self.delay)
         self.mpc.reset()
+
+    def set_action_delay(self, steps: int) -> None:
+        """The robot applies each action ``steps`` control steps after it is sent (known from its
+        datasheet or measured). The actions sent but not yet applied become part of the state:
+        each step the identified predictor rolls the measured state through them, and the
+        policy and the residual act on that predicted state. Takes effect at the next ``reset``."""
+        if steps < 0:
+            raise ControllerError(f"the action delay must be >= 0 steps, got {steps}")
+        self.delay = int(steps)
 
     def identification_state(self) -> dict[str, Any]:
         """What the controller has learned about the robot (the physical scales' recursive
@@ -298,10 +312,16 @@ class ResidualController:
         """The action for observation ``obs``: the pretrained one plus the horizon residual."""
         s = check_single_observation(obs, self.n, "ResidualController")
         start = time.perf_counter()
-        x = self.nominal.state_of(s)[0]
-        if self.state.last_state is not None:
-            x = self.nominal.unwrap(x, self.state.last_state)
-        self._identify(x, s)
+        st = self.state
+        measured = self.nominal.state_of(s)[0]
+        if st.last_state is not None:
+            measured = self.nominal.unwrap(measured, st.last_state)
+        self._identify(measured, s)
+        x = measured
+        for a in st.pending:  # where the robot will be when this action reaches it
+            x = self.predictor.step(x, a)[0] + self.correction(x, a)
+        if st.pending:
+            s = self.nominal.obs_of(x)[0]
         t_id = time.perf_counter()
         ref, xb, actions = self._rollouts(x, s)
         t_roll = time.perf_counter()
@@ -315,15 +335,16 @@ class ResidualController:
         except np.linalg.LinAlgError:  # a predictor gone stiff
             status = "singular"
         t_solve = time.perf_counter()
-        action = self._actuate((actions[0] + u0)[None], self.state.last_action)[0]
+        action = self._actuate((actions[0] + u0)[None], st.last_action)[0]
         clipped = bool(np.any(np.abs(action - actions[0] - u0) > 1e-12))
         if not np.all(np.isfinite(action)):  # never emit NaN: the pretrained action instead
             action, status, fallback = np.clip(actions[0], self.low, self.high), "non-finite", True
-        st = self.state
-        st.last_state, st.last_action = x, action
+        err = 0.0 if st.expected is None else float(np.sqrt(np.mean((self.weight * (measured - st.expected)) ** 2)))
+        st.pending.append(action)
+        st.applied = st.pending.pop(0)
+        st.last_state, st.last_action = measured, action
+        st.expected = ref[1] if len(st.pending) == 0 else None
         st.steps += 1
-        err = 0.0 if st.expected is None else float(np.sqrt(np.mean((self.weight * (x - st.expected)) ** 2)))
-        st.expected = ref[1]
         timings = {"identification": t_id - start, "rollouts": t_roll - t_id, "jacobians": t_jac - t_roll,
                    "solve": t_solve - t_jac, "total": time.perf_counter() - start}  # fmt: skip
         self.diagnostics = ResidualDiagnostics(
@@ -358,20 +379,20 @@ class ResidualController:
 
     def _identify(self, x: np.ndarray, s: np.ndarray) -> None:
         st = self.state
-        if st.last_state is None or st.last_action is None:
+        if st.last_state is None or st.applied is None:
             return
-        x_last = st.last_state
+        x_last, applied = st.last_state, st.applied
         if self.identifier.p:
-            nominal_next = self.nominal.step(x_last, st.last_action)[0]
-            self.identifier.observe(self.predictor, self.physical, x_last, st.last_action, x, self.weight, nominal_next)
+            nominal_next = self.nominal.step(x_last, applied)[0]
+            self.identifier.observe(self.predictor, self.physical, x_last, applied, x, self.weight, nominal_next)
             used = self.identifier.used_scales
             if np.max(np.abs(used / self._correction_scales - 1.0)) > self.config.correction_reset:
                 # The correction was fitted on top of other parameters: start it again from the prior.
                 self.correction.reset()
                 self._correction_scales = used
         if self.config.correction.enabled:
-            predicted = self.predictor.step(x_last, st.last_action)[0]
-            self.correction.update(x_last, st.last_action, x - predicted)
+            predicted = self.predictor.step(x_last, applied)[0]
+            self.correction.update(x_last, applied, x - predicted)
 
     def _rollouts(self, x: np.ndarray, s: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
         """The nominal closed loop (reference) and the predicted real one, H steps from ``x``."""

@@ -360,3 +360,16 @@ def test_config_is_checked():
         ResidualConfig(horizon=0)
     with pytest.raises(ValueError, match="mode"):
         ResidualConfig(mode="pid")  # type: ignore[arg-type]
+
+
+def test_a_known_action_delay_is_carried_in_the_predictor(idp):
+    from dimctrl.controllers.lqr import ControllerError
+
+    alone = _episode(_Pretrained(idp), "idp-delay", 0, 200)  # one step late: falls at once
+    ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
+    ctrl.set_action_delay(1)
+    held = _episode(ctrl, "idp-delay", 0, 200)
+    assert alone < 20 * 9.35 and held > 0.99 * 200 * 9.35
+    assert len(ctrl.state.pending) == 1  # the action sent but not yet applied
+    with pytest.raises(ControllerError, match="delay"):
+        ctrl.set_action_delay(-1)
