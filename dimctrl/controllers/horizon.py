@@ -38,7 +38,6 @@ from typing import Any, Literal
 
 import numpy as np
 
-from dimctrl.artifacts import check_single_observation
 from dimctrl.controllers.correction import CorrectionConfig, TwinCorrection
 from dimctrl.controllers.horizon_solvers import HorizonMPC, plan_clamped_lqr, plan_lqr
 from dimctrl.controllers.lqr import ControllerError
@@ -46,6 +45,7 @@ from dimctrl.controllers.physics_id import PhysicalModel, PhysicsConfig, Physics
 from dimctrl.controllers.simulator import BatchSimulator
 from dimctrl.controllers.twin import CONSTANT_SCALE
 from dimctrl.envs.wrappers import actuate
+from dimctrl.observations import check_single_observation
 
 
 @dataclass(frozen=True)

@@ -35,9 +35,9 @@ from typing import Any
 
 import numpy as np
 
-from dimctrl.artifacts import check_single_observation
 from dimctrl.controllers.lqr import ControllerError
 from dimctrl.controllers.twin import Twin, error_scale
+from dimctrl.observations import check_single_observation
 
 
 @dataclass(frozen=True)

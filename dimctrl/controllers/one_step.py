@@ -57,13 +57,13 @@ from typing import Any
 
 import numpy as np
 
-from dimctrl.artifacts import check_single_observation
 from dimctrl.controllers.identification import GainIdentifier, IdentificationConfig
 from dimctrl.controllers.lqr import ControllerError, GainCache, check_weights, dlqr, moved
 from dimctrl.controllers.mpc import IncrementalMPC, MPCConfig
 from dimctrl.controllers.small_linalg import cholesky_upper, solve
 from dimctrl.controllers.supervisor import Supervisor, SupervisorConfig
 from dimctrl.controllers.twin import LocalModel, ModelTwin, SimulatorTwin, Twin, error_scale
+from dimctrl.observations import check_single_observation
 
 MODES = ("lqr", "mpc", "none")
 
