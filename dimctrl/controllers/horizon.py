@@ -182,7 +182,7 @@ class ResidualController:
         self.R = cfg.effort * np.eye(self.m)
         # Friction is identifiable only where something touches (Hopper's foot), not in free swinging.
         quantities = tuple(q for q in cfg.physics.quantities if contacts or q != "geom_friction")
-        params = parameters_of(self.predictor.model, quantities) if cfg.physics.enabled else []
+        params = parameters_of(self.predictor.model, quantities, cfg.physics.grouped) if cfg.physics.enabled else []
         self.physical = PhysicalModel(self.predictor.model, params)
         self.identifier = PhysicsIdentifier(params, cfg.physics)
         self._gears = [i for i, p in enumerate(params) if p.quantity == "actuator_gear"]

@@ -58,6 +58,15 @@ class PhysicsConfig:
     nominal parameters' (a mismatch they cannot explain must not move the predictor)."""
     fd_step: float = 1e-3
     """Forward-difference step in log-scale."""
+    grouped: bool = True
+    """One scale per quantity (all joints' damping together, all bodies' masses together;
+    gears per actuator) instead of one per element. Measured on InvertedDoublePendulum, MPC,
+    six episodes (seeds 0-5) with the identification kept: per element (7 scales) the first
+    transient fixed an estimate at the bounds (damping 20 on one joint and 0.05 on another)
+    that predicted transients 0.1-0.5 typical steps off, and the motor at 0.3x lost 2 of 6
+    episodes after the first; grouped (3 scales) the prediction error fell to 0.02 and only
+    the first episode was lost, on the motor and under 20x damping alike. A mismatch of one
+    body or joint alone (heavier poles, a heavier torso) is then met by the group's scale."""
 
     def __post_init__(self) -> None:
         unknown = set(self.quantities) - set(QUANTITIES)
@@ -82,7 +91,7 @@ class Parameter:
     """Rows of the ``MjModel`` array it scales."""
 
 
-def parameters_of(model: mujoco.MjModel, quantities: tuple[str, ...]) -> list[Parameter]:
+def parameters_of(model: mujoco.MjModel, quantities: tuple[str, ...], grouped: bool = False) -> list[Parameter]:
     """The scales a model has among ``quantities``: elements whose nominal value is not zero
     (a scale of zero changes nothing), and the masses of the bodies the actuators move whose
     doubling changes the joint-space inertia by at least 1% (Reacher's links weigh 36 g beside
@@ -111,6 +120,17 @@ def parameters_of(model: mujoco.MjModel, quantities: tuple[str, ...]) -> list[Pa
         out += [Parameter(f"body_mass[{name(mujoco.mjtObj.mjOBJ_BODY, b)}]", "body_mass", (b,)) for b in bodies]
     if "geom_friction" in quantities and np.any(model.geom_contype | model.geom_conaffinity):
         out.append(Parameter("geom_friction[*]", "geom_friction", tuple(range(model.ngeom))))
+    if grouped:  # one scale per quantity (the gears stay per actuator)
+        merged: dict[str, Parameter] = {}
+        for p in out:
+            if p.quantity == "actuator_gear":
+                merged[p.name] = p
+            elif p.quantity in merged:
+                q = merged[p.quantity]
+                merged[p.quantity] = Parameter(f"{p.quantity}[*]", p.quantity, q.rows + p.rows)
+            else:
+                merged[p.quantity] = Parameter(f"{p.quantity}[*]", p.quantity, p.rows)
+        out = list(merged.values())
     return out
 
 

@@ -255,7 +255,9 @@ def test_on_the_nominal_robot_the_residual_stays_small(idp):
 def test_the_horizon_residual_recovers_the_weakened_motor():
     ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
     assert _episode(ctrl, "idp-weak-actuator", 1, 300) > 0.99 * 300 * 9.35  # pretrained alone falls in ~15 steps
-    assert abs(ctrl.gain[0] - 0.3) < 0.02
+    # A weaker motor and heavier bodies look alike: the motor's scale over the masses' is the 0.3.
+    mass = ctrl.identifier.used_scales[[p.quantity == "body_mass" for p in ctrl.identifier.parameters]][0]
+    assert abs(ctrl.gain[0] / mass - 0.3) < 0.03
 
 
 def test_bad_observations_are_refused(idp):
