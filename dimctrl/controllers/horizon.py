@@ -59,10 +59,20 @@ class ResidualConfig:
     """Steps of the reference and the prediction."""
     effort: float = 0.01
     """Weight of the residual (per actuator, relative to a normalised tracking error of 1)."""
-    linearize: Literal["first", "each"] = "first"
-    """State Jacobian at the first predicted point, held over the horizon, or at every point."""
+    linearize: Literal["first", "each"] | int = "first"
+    """State Jacobian at the first predicted point, held over the horizon, at every point, or
+    at every ``k``-th."""
     fd_step: float = 1e-4
     """Finite-difference step of the state Jacobian (observation units)."""
+    feedforward: bool = False
+    """Predict the real closed loop with the policy's actions divided by the robot's input gain
+    (per actuator, its input matrix projected on the nominal one, from the last step's
+    linearisation), so the residual corrects what is left. Measured on InvertedDoublePendulum
+    (MPC, seeds 0-5, identification kept): with the motor at 2x, where the predicted closed
+    loop without it oscillates away within the horizon, the oracle held 3 of 3 episodes with
+    it and none without (as with ``linearize="each"``; strides of 3 and 5 did not), the
+    identified predictor 3 of 4; with 20x damping, whose input response is not a gain, it
+    lost one more episode (4 of 6 held against 5)."""
     input_matrix: Literal["model", "simulator"] = "simulator"
     """B by forward differences through the identified simulator (default), or the deep
     incremental model's L(theta) times the identified gains. Measured on InvertedDoublePendulum
@@ -91,8 +101,8 @@ class ResidualConfig:
             raise ValueError("config field 'horizon' must be >= 1")
         if self.effort <= 0 or self.fd_step <= 0 or self.time_limit <= 0:
             raise ValueError("config fields 'effort', 'fd_step' and 'time_limit' must be positive")
-        if self.linearize not in ("first", "each"):
-            raise ValueError("config field 'linearize' must be first or each")
+        if self.linearize not in ("first", "each") and not (isinstance(self.linearize, int) and self.linearize >= 1):
+            raise ValueError("config field 'linearize' must be first, each or a stride >= 1")
         if self.slew is not None and not 0 < self.slew <= 2:
             raise ValueError("config field 'slew' must be in (0, 2] (share of the actuator range)")
 
@@ -192,6 +202,7 @@ class ResidualController:
         self.slew = None if cfg.slew is None else cfg.slew * (self.high - self.low)
         self.mpc = HorizonMPC(cfg.horizon, self.m, self.low, self.high, self.slew, cfg.time_limit)
         self.delay = 0
+        self.input_gain = np.ones(self.m)
         self.state = ResidualState()
         self.diagnostics: ResidualDiagnostics | None = None
 
@@ -414,7 +425,8 @@ class ResidualController:
         for j in range(H):
             seen = np.stack([s, s]) if j == 0 else self.nominal.obs_of(np.stack([ref[j], xb[j]]))
             both = self.policy(seen)
-            actions[j] = previous = self._actuate(both[1][None], previous)[0]  # the robot's actuators
+            command = both[1] / self.input_gain if self.config.feedforward else both[1]
+            actions[j] = previous = self._actuate(command[None], previous)[0]  # the robot's actuators
             ref.append(self.nominal.step(ref[j], both[0])[0])
             xb.append(self.predictor.step(xb[j], actions[j])[0] + self.correction(xb[j], actions[j]))
         return ref, xb, actions
@@ -427,12 +439,21 @@ class ResidualController:
         h, hu = self.config.fd_step, self.config.fd_step * (self.high - self.low)
         probes = x[None] + h * np.eye(self.nx)
         seen = self.policy(self.nominal.obs_of(np.concatenate([x[None], probes])))
+        if self.config.feedforward:
+            seen = seen / self.input_gain[None]
         pi, a_probes = seen[0], seen[1:]
         states = np.concatenate([probes, np.repeat(x[None], self.m, 0)])
         nxt = self.predictor.step(states, np.concatenate([a_probes, a[None] + np.diag(hu)]))
         uncorrected = x_next - self.correction(x[None], a[None])[0]
         A = (nxt[: self.nx] + self.correction(probes, a_probes) - x_next[None]).T / h
         B = (nxt[self.nx :] - uncorrected[None]).T / hu[None, :] + self.correction.action_jacobian
+        if self.config.feedforward:  # the robot's input gain: its input matrix against the nominal one
+            pushed = self.nominal.step(
+                np.repeat(x[None], self.m + 1, 0), a[None] + np.vstack([np.zeros(self.m), np.diag(hu)])
+            )
+            B_nominal = (pushed[1:] - pushed[:1]).T / hu[None, :]
+            gain = np.sum(B * B_nominal, 0) / np.maximum(np.sum(B_nominal * B_nominal, 0), 1e-30)
+            self.input_gain = np.clip(gain, 0.1, 10.0)
         return A, B, (a_probes - pi[None]).T / h
 
     def _linearize(
@@ -445,7 +466,8 @@ class ResidualController:
         Bs: list[np.ndarray] = []
         Fs: list[np.ndarray] = []
         for j in range(H):
-            if j == 0 or cfg.linearize == "each":
+            stride = 1 if cfg.linearize == "each" else H if cfg.linearize == "first" else int(cfg.linearize)
+            if j % stride == 0:
                 A, B, F = self._jacobians(xb[j], xb[j + 1], actions[j])
                 if cfg.input_matrix == "model":
                     a_prev = last if j == 0 else actions[j - 1]
