@@ -262,6 +262,7 @@ def run(cfg: FinetuneConfig, progress: Callable[[str], None] | None = None) -> d
         if all(e.distance_return is not None for e in episodes):
             distance = np.array([e.distance_return for e in episodes], float)
             rows[name]["distance_return_mean"] = float(distance.mean())
+            rows[name]["distance_returns"] = distance.tolist()
             rows[name]["distance_mean"] = float(np.mean([-e.distance_return / e.steps for e in episodes]))  # type: ignore[operator]
     # The error over time is shown for the episode some controller kept going longest.
     shown = int(np.argmax([max(rows[n]["steps"][i] for n in rows) for i in range(cfg.episodes)]))
