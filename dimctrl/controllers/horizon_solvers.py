@@ -89,7 +89,7 @@ def plan_lqr(
 
 def plan_clamped_lqr(
     A: list[np.ndarray], B: list[np.ndarray], d: list[np.ndarray], Q: np.ndarray, R: np.ndarray,
-    F: list[np.ndarray], actions: np.ndarray, low: np.ndarray, high: np.ndarray, iterations: int = 10,
+    F: list[np.ndarray], actions: np.ndarray, low: np.ndarray, high: np.ndarray, iterations: int = 5,
     active: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, int]:  # fmt: skip
     r"""The LQ residual sequence with the applied actions kept inside the actuator range.
@@ -102,8 +102,8 @@ def plan_clamped_lqr(
     Mansard and Todorov 2014): the backward Riccati pass holds the actuators whose stage
     optimum (at the last forward pass's deviation) lies outside the box at the violated bound
     and solves for the others; the forward pass clips; the two repeat until the set of held
-    actuators stops changing (at most ``iterations`` times; where the sets cycle, the cheapest
-    plan seen is returned). At convergence this is the
+    actuators stops changing or ``iterations`` passes are done (the sets can cycle, and the
+    passes' costs need not fall monotonically); the cheapest plan seen is returned. At convergence this is the
     box-constrained optimum, the MPC's solution without a slew limit; where no bound binds,
     it is :func:`plan_lqr`.
 
