@@ -89,7 +89,7 @@ def plan_lqr(
 
 def plan_clamped_lqr(
     A: list[np.ndarray], B: list[np.ndarray], d: list[np.ndarray], Q: np.ndarray, R: np.ndarray,
-    F: list[np.ndarray], actions: np.ndarray, low: np.ndarray, high: np.ndarray, iterations: int = 5,
+    F: list[np.ndarray], actions: np.ndarray, low: np.ndarray, high: np.ndarray, iterations: int = 3,
     active: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, int]:  # fmt: skip
     r"""The LQ residual sequence with the applied actions kept inside the actuator range.
@@ -194,28 +194,23 @@ def plan_clamped_lqr(
 
 def _box_stage(H: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Which coordinates of ``argmin 0.5 v'H v + g'v, lo <= v <= hi`` sit on a bound (-1 lower,
-    +1 upper, 0 free), by a small active-set iteration (``H`` positive definite, a few
-    coordinates)."""
+    +1 upper, 0 free), for the few coordinates of one stage (``H`` positive definite): exact
+    for one, by projected coordinate descent (in plain floats: a handful of coordinates) for
+    more."""
     m = len(g)
-    hold = np.zeros(m, dtype=int)
-    for _ in range(2 * m + 2):
-        fixed = hold != 0
-        v = np.where(hold > 0, hi, lo).astype(float)
-        free = ~fixed
-        if free.any():
-            v[free] = solve(H[np.ix_(free, free)], -(g[free] + H[np.ix_(free, fixed)] @ v[fixed]))
-        grad = H @ v + g
-        # Release a held coordinate whose gradient points into the box; hold a free one outside it.
-        release = fixed & (((hold > 0) & (grad > 0)) | ((hold < 0) & (grad < 0)))
-        above, below = free & (v > hi), free & (v < lo)
-        if not (release.any() or above.any() or below.any()):
+    Hl, gl, lol, hil = H.tolist(), g.tolist(), lo.tolist(), hi.tolist()
+    v = [min(max(-gl[i] / Hl[i][i], lol[i]), hil[i]) for i in range(m)]
+    for _ in range(0 if m == 1 else 50):
+        change = 0.0
+        for i in range(m):
+            row = Hl[i]
+            rest = gl[i] + sum(row[k] * v[k] for k in range(m) if k != i)
+            new = min(max(-rest / row[i], lol[i]), hil[i])
+            change = max(change, abs(new - v[i]))
+            v[i] = new
+        if change < 1e-12:
             break
-        if above.any() or below.any():
-            worst = np.argmax(np.where(above, v - hi, 0.0) + np.where(below, lo - v, 0.0))
-            hold[worst] = 1 if above[worst] else -1
-        else:
-            hold[np.argmax(np.abs(np.where(release, grad, 0.0)))] = 0
-    return hold
+    return np.array([1 if v[i] >= hil[i] else -1 if v[i] <= lol[i] else 0 for i in range(m)], dtype=int)
 
 
 def condense(A: list[np.ndarray], B: list[np.ndarray]) -> np.ndarray:
