@@ -161,7 +161,7 @@ def test_the_identification_state_round_trips_and_names_its_parameters():
     b = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
     b.load_identification(json.loads(json.dumps(state, default=lambda v: v.tolist())))
     np.testing.assert_allclose(b.identifier.used_scales, np.exp(0.1))
-    other = ResidualController.from_artifact("dim-sac-InvertedPendulum-v5")
+    other = ResidualController.from_artifact("dim-sac-Hopper-v5")
     with pytest.raises(ControllerError, match="parameters"):
         other.load_identification(state)
 
