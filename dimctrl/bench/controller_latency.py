@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import platform
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -127,15 +127,11 @@ def time_setting(
     ctrl = OneStepController(FrozenPolicy(policy), ModelTwin(model), spec.low, spec.high, setting.config)
     compute, solve, iters, problems = [], [], [], []
     statuses: dict[str, int] = {}
-    obs, _ = env.reset(seed=cfg.seed)
-    ctrl.reset(obs)
-    trace: list[tuple[np.ndarray, bool]] = [(obs, True)]  # observations, and whether reset came first
-    episode = 0
+    trace: list[tuple[np.ndarray, bool]] = []  # observations, and whether reset came first
     sample_every = max(1, cfg.steps // max(cfg.cvxpy_samples, 1))
-    for k in range(cfg.warmup + cfg.steps):
-        start = time.perf_counter()
-        action = ctrl.compute(obs)
-        elapsed = time.perf_counter() - start
+    episode = 0
+    for k, obs, elapsed, began in _closed_loop(ctrl, env, cfg):
+        trace.append((obs, began))
         d = ctrl.diagnostics
         assert d is not None
         if k >= cfg.warmup:
@@ -148,15 +144,9 @@ def time_setting(
             solved = d.solver == "osqp" and not d.fallback
             if solved and mpc is not None and mpc.last_problem is not None and (k - cfg.warmup) % sample_every == 0:
                 problems.append((mpc.last_problem, d.solve_time))
-        obs, _, terminated, truncated, _ = env.step(action)
-        if terminated or truncated:
-            episode += 1
-            obs, _ = env.reset(seed=cfg.seed + episode)
-            ctrl.reset(obs)
-        trace.append((obs, terminated or truncated))
-    env.close()
+        episode += int(began and k > 0)
     fresh = OneStepController(FrozenPolicy(policy), ModelTwin(model), spec.low, spec.high, setting.config)
-    replayed = _replay(fresh, trace[:-1], cfg.warmup)
+    replayed = _replay(fresh, trace, cfg.warmup)
     d = ctrl.diagnostics
     assert d is not None
     row: dict[str, Any] = {
@@ -184,6 +174,29 @@ def time_setting(
     return row
 
 
+def _closed_loop(ctrl: Any, env: Any, cfg: LatencyConfig) -> Iterator[tuple[int, np.ndarray, float, bool]]:
+    """Run ``ctrl`` on ``env`` for ``cfg.warmup + cfg.steps`` timed calls, resetting (seed + n)
+    where an episode ends; yields each call's index, observation, seconds and whether an
+    episode began with it. Closes ``env``."""
+    obs, _ = env.reset(seed=cfg.seed)
+    ctrl.reset(obs)
+    began, episode = True, 0
+    try:
+        for k in range(cfg.warmup + cfg.steps):
+            start = time.perf_counter()
+            action = ctrl.compute(obs)
+            elapsed = time.perf_counter() - start
+            yield k, obs, elapsed, began
+            obs, _, terminated, truncated, _ = env.step(action)
+            began = bool(terminated or truncated)
+            if began:
+                episode += 1
+                obs, _ = env.reset(seed=cfg.seed + episode)
+                ctrl.reset(obs)
+    finally:
+        env.close()
+
+
 def time_horizon(env_id: str, name: str, cfg: LatencyConfig) -> dict[str, Any]:
     """Closed loop of the horizon residual (shipped DIM-SAC policy) on the perturbed task."""
     from dimctrl.controllers.horizon import ResidualController
@@ -191,25 +204,15 @@ def time_horizon(env_id: str, name: str, cfg: LatencyConfig) -> dict[str, Any]:
     solver = name.split()[-1]
     ctrl = ResidualController.from_artifact(f"dim-sac-{env_id}", mode=solver, env_id=env_id)
     env = make_env(env_id, scenario=SCENARIOS.get(env_id), seed=cfg.seed)
-    obs, _ = env.reset(seed=cfg.seed)
-    ctrl.reset(obs)
     compute, parts, fallbacks, episode = [], [], 0, 0
-    for k in range(cfg.warmup + cfg.steps):
-        start = time.perf_counter()
-        action = ctrl.compute(obs)
-        elapsed = time.perf_counter() - start
+    for k, _, elapsed, began in _closed_loop(ctrl, env, cfg):
         d = ctrl.diagnostics
         assert d is not None
         if k >= cfg.warmup:
             compute.append(elapsed)
             parts.append(d.timings_us)
             fallbacks += int(d.fallback)
-        obs, _, terminated, truncated, _ = env.step(action)
-        if terminated or truncated:
-            episode += 1
-            obs, _ = env.reset(seed=cfg.seed + episode)
-            ctrl.reset(obs)
-    env.close()
+        episode += int(began and k > 0)
     split = {key: float(np.median([p[key] for p in parts])) for key in parts[0] if key != "total"}
     return {
         "env": env_id,
