@@ -6,7 +6,8 @@ Each control step, from the measured observation :math:`s_k`:
    :math:`x_k`): scales :math:`\theta` of the physical parameters of a private copy of the
    simulator, the predictor :math:`\hat f_\theta` (gears, i.e. the input gains, damping,
    armature, masses, friction; :class:`~dimctrl.controllers.physics_id.PhysicsIdentifier`);
-   optionally a correction :math:`\Theta [x; a; 1]` of what they leave
+   one scale per quantity by default; optionally a correction :math:`\Theta [x; a; 1]` of
+   what they leave
    (:class:`~dimctrl.controllers.correction.TwinCorrection`, off by default).
 2. **Reference**: the nominal closed loop :math:`r_0 = x_k`, :math:`r_{j+1} = f(r_j, \pi(r_j))`,
    the nominal simulator rolled :math:`H` steps with the pretrained policy in the loop.
@@ -18,12 +19,17 @@ Each control step, from the measured observation :math:`s_k`:
    the simulator, the policy's feedback included; at the first point and held over the
    horizon, or at every point) and the input matrix :math:`B_j = \partial \hat f_\theta / \partial a`
    (forward differences, or the deep incremental model's :math:`L_\theta` times the identified
-   gains with ``input_matrix="model"``); for the MPC's constraints the policy's Jacobian
-   :math:`F_j = \partial \pi / \partial x` analytically.
+   gains with ``input_matrix="model"``), and from the same probes the policy's Jacobian
+   :math:`F_j = \partial \pi / \partial x` (for the constraints on the applied action).
 5. **Solve** for the residual sequence that brings the prediction onto the reference
-   (:mod:`~dimctrl.controllers.horizon_solvers`: time-varying LQR, or OSQP MPC within the
-   actuator range and an optional slew limit, falling back to the LQR solution unless OSQP
-   reports "solved"); apply :math:`a_k = \mathrm{clip}(\pi(s_k) + u_0)`.
+   (:mod:`~dimctrl.controllers.horizon_solvers`: OSQP MPC with the applied actions inside the
+   actuator range and an optional slew limit, falling back to the LQR plan unless OSQP
+   reports "solved"; or the time-varying Riccati recursion with the range handled by
+   clamping); apply :math:`a_k = \mathrm{clip}(\pi(s_k) + u_0)`.
+
+With a known action delay of :math:`d` steps (:meth:`ResidualController.set_action_delay`)
+the measured state is first rolled through the :math:`d` actions sent but not yet applied,
+and everything above acts on that predicted state.
 
 The paper's one-step error model :math:`e_{k+1} = e_k + L\,\Delta a_e` is the special case
 :math:`H = 1`, :math:`A = I` without policy feedback (see
