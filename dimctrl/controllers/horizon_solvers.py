@@ -89,7 +89,7 @@ def plan_lqr(
 
 def plan_clamped_lqr(
     A: list[np.ndarray], B: list[np.ndarray], d: list[np.ndarray], Q: np.ndarray, R: np.ndarray,
-    F: list[np.ndarray], actions: np.ndarray, low: np.ndarray, high: np.ndarray, iterations: int = 3,
+    F: list[np.ndarray], actions: np.ndarray, low: np.ndarray, high: np.ndarray, iterations: int = 10,
     active: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, int]:  # fmt: skip
     r"""The LQ residual sequence with the applied actions kept inside the actuator range.
