@@ -471,8 +471,8 @@ class ResidualController:
         Acl: list[np.ndarray] = []
         Bs: list[np.ndarray] = []
         Fs: list[np.ndarray] = []
+        stride = 1 if cfg.linearize == "each" else H if cfg.linearize == "first" else int(cfg.linearize)
         for j in range(H):
-            stride = 1 if cfg.linearize == "each" else H if cfg.linearize == "first" else int(cfg.linearize)
             if j % stride == 0:
                 A, B, F = self._jacobians(xb[j], xb[j + 1], actions[j])
                 if cfg.input_matrix == "model":
