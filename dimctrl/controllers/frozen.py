@@ -64,6 +64,10 @@ class FrozenMLP:
                 raise TypeError(f"FrozenMLP supports Linear and ReLU/SiLU/Tanh layers, got {layer!r} at {i}")
         if len(self.activations) != len(self.weights) - 1:
             raise TypeError("FrozenMLP needs alternating Linear and activation layers ending in Linear")
+        # Transposed, contiguous copies for the forward pass (``h @ W'`` without a strided view);
+        # ReLU layers are applied in place.
+        self._forward = [np.ascontiguousarray(W.T) for W in self.weights]
+        self._relu = [act is _ACTIVATIONS[nn.ReLU] for act in self.activations]
 
     @property
     def in_features(self) -> int:
@@ -72,9 +76,12 @@ class FrozenMLP:
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """Output for one input ``(in,)`` or a batch ``(B, in)``."""
         h: np.ndarray = np.asarray(x, self.dtype)
-        for W, b, (act, _) in zip(self.weights[:-1], self.biases[:-1], self.activations, strict=True):
-            h = act(h @ W.T + b)
-        return np.asarray(h @ self.weights[-1].T + self.biases[-1], np.float64)
+        layers = zip(self._forward[:-1], self.biases[:-1], self.activations, self._relu, strict=True)
+        for Wt, b, (act, _), relu in layers:
+            h = h @ Wt
+            h += b
+            h = np.maximum(h, 0.0, out=h) if relu else act(h)
+        return np.asarray(h @ self._forward[-1] + self.biases[-1], np.float64)
 
     def with_jacobian(self, x: np.ndarray, columns: slice, rows: slice) -> tuple[np.ndarray, np.ndarray]:
         """Output for one input ``(in,)`` and the Jacobian of ``out[rows]`` w.r.t. ``x[columns]``."""

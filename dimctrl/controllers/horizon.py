@@ -336,7 +336,7 @@ class ResidualController:
         self._identify(measured, s)
         x = measured
         for a in st.pending:  # where the robot will be when this action reaches it
-            x = self.predictor.step(x, a)[0] + self.correction(x, a)
+            x = self.predictor.step_one(x, a) + self.correction(x, a)
         if st.pending:
             s = self.nominal.obs_of(x)[0]
         t_id = time.perf_counter()
@@ -400,7 +400,7 @@ class ResidualController:
             return
         x_last, applied = st.last_state, st.applied
         if self.identifier.p:
-            nominal_next = self.nominal.step(x_last, applied)[0]
+            nominal_next = self.nominal.step_one(x_last, applied)
             self.identifier.observe(self.predictor, self.physical, x_last, applied, x, self.weight, nominal_next)
             used = self.identifier.used_scales
             if np.max(np.abs(used / self._correction_scales - 1.0)) > self.config.correction_reset:
@@ -408,7 +408,7 @@ class ResidualController:
                 self.correction.reset()
                 self._correction_scales = used
         if self.config.correction.enabled:
-            predicted = self.predictor.step(x_last, applied)[0]
+            predicted = self.predictor.step_one(x_last, applied)
             self.correction.update(x_last, applied, x - predicted)
 
     def _rollouts(self, x: np.ndarray, s: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
@@ -425,7 +425,7 @@ class ResidualController:
         ):
             for j in range(H):  # the predictor is the nominal robot: one rollout serves both
                 actions[j] = self.policy((s if j == 0 else self.nominal.obs_of(ref[j])[0])[None])[0]
-                ref.append(self.nominal.step(ref[j], actions[j])[0])
+                ref.append(self.nominal.step_one(ref[j], actions[j]))
             return ref, list(ref), actions
         previous = self.state.last_action
         for j in range(H):
@@ -433,8 +433,8 @@ class ResidualController:
             both = self.policy(seen)
             command = both[1] / self.input_gain if self.config.feedforward else both[1]
             actions[j] = previous = self._actuate(command[None], previous)[0]  # the robot's actuators
-            ref.append(self.nominal.step(ref[j], both[0])[0])
-            xb.append(self.predictor.step(xb[j], actions[j])[0] + self.correction(xb[j], actions[j]))
+            ref.append(self.nominal.step_one(ref[j], both[0]))
+            xb.append(self.predictor.step_one(xb[j], actions[j]) + self.correction(xb[j], actions[j]))
         return ref, xb, actions
 
     def _jacobians(self, x: np.ndarray, x_next: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

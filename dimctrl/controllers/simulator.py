@@ -134,6 +134,9 @@ class BatchSimulator:
         self.nq, self.nv = int(self.model.nq), int(self.model.nv)
         self.state_dim = self.nq + self.nv
         self._data = mujoco.MjData(self.model)
+        # Views of the data's arrays, fetched once: each attribute access builds a new array
+        # object (about a microsecond), and a step sets and reads four of them.
+        self._qpos, self._qvel, self._ctrl = self._data.qpos, self._data.qvel, self._data.ctrl
 
     def state_of(self, obs: np.ndarray) -> np.ndarray:
         """``(B, nx)`` simulator states of ``(B, n)`` observations."""
@@ -159,12 +162,16 @@ class BatchSimulator:
         x = np.atleast_2d(x)
         action = np.atleast_2d(action)
         out = np.empty_like(x)
-        m, d, step, nq, skip = self.model, self._data, mujoco.mj_step, self.nq, self.frame_skip
         for i in range(x.shape[0]):
-            d.qpos[:], d.qvel[:], d.ctrl[:] = x[i, :nq], x[i, nq:], action[i]
-            step(m, d, skip)
-            out[i, :nq], out[i, nq:] = d.qpos, d.qvel
+            out[i] = self.step_one(x[i], action[i])
         return out
+
+    def step_one(self, x: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """The next state ``(nx,)`` of one state ``(nx,)`` under one action ``(m,)``."""
+        nq = self.nq
+        self._qpos[:], self._qvel[:], self._ctrl[:] = x[:nq], x[nq:], action
+        mujoco.mj_step(self.model, self._data, self.frame_skip)
+        return np.concatenate([self._qpos, self._qvel])
 
     def state_jacobian(self, obs: np.ndarray, h: float = 1e-6) -> np.ndarray:
         """``(nx, n)`` derivative of :meth:`state_of` at one observation (central differences)."""
