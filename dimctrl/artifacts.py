@@ -420,3 +420,49 @@ def load_policy(directory: str | os.PathLike[str], env_id: str | None = None) ->
     except RuntimeError as exc:
         raise ArtifactError(f"{directory}: actor weights do not fit the recorded architecture ({exc})") from exc
     return Policy(actor, obs_spec, action_spec, meta)
+
+
+def save_state_twin(directory: str | os.PathLike[str], twin: torch.nn.Module, training: Mapping[str, Any]) -> Path:
+    """Add a learned state twin (``dimctrl fit-twin``) to an existing policy artifact.
+
+    The artifact's other parts and metadata are kept; the metadata gain ``state_twin`` (its
+    spec and the fit's report). Written atomically, as :func:`save_artifact` writes.
+    """
+    directory = artifact_dir(directory)
+    meta = read_metadata(directory)
+    weights = {part: load_weights(directory, part, meta) for part in meta.get("files", {}) if part != "state_twin"}
+    spec = twin.spec()  # type: ignore[operator]
+    if meta.get("env_id") != spec["env_id"]:
+        raise ArtifactError(f"{directory}: artifact is for {meta.get('env_id')}, the twin for {spec['env_id']}")
+    weights["state_twin"] = twin.state_dict()
+    kept = {k: v for k, v in meta.items() if k not in ("files", "metadata_sha256", "format", "format_version")}
+    return save_artifact(directory, weights, {**kept, "state_twin": {**spec, "training": dict(training)}})
+
+
+def load_state_twin(directory: str | os.PathLike[str], env_id: str | None = None) -> Any:
+    """The learned state twin of an artifact (:class:`~dimctrl.models.state_twin.StateTwin`).
+
+    Raises
+    ------
+    ArtifactError
+        If the artifact holds none (fit one with ``dimctrl fit-twin``), is corrupt, or is for
+        another environment.
+    """
+    from dimctrl.models.state_twin import StateTwin
+
+    directory = artifact_dir(directory)
+    meta = read_metadata(directory)
+    spec = meta.get("state_twin")
+    if not isinstance(spec, dict):
+        raise ArtifactError(f"{directory}: artifact holds no state twin (add one with dimctrl fit-twin)")
+    if env_id is not None and spec.get("env_id") != env_id:
+        raise ArtifactError(f"{directory}: state twin was fitted for {spec.get('env_id')}, not for {env_id}")
+    try:
+        twin = StateTwin(
+            str(spec["env_id"]), int(spec["obs_dim"]), int(spec["state_dim"]), int(spec["action_dim"]),
+            int(spec["nq"]), tuple(int(h) for h in spec["hidden"]),
+        )  # fmt: skip
+        twin.load_state_dict(load_weights(directory, "state_twin", meta))
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise ArtifactError(f"{directory}: state twin weights do not fit the recorded twin ({exc})") from exc
+    return twin.eval()

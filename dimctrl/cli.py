@@ -410,6 +410,48 @@ def cmd_fit_model(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_fit_twin(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from dimctrl.artifacts import artifact_dir, load_policy, save_state_twin
+    from dimctrl.config import to_dict
+    from dimctrl.controllers.frozen import FrozenPolicy
+    from dimctrl.models.state_twin import StateTwinConfig, fit_state_twin
+
+    policy = load_policy(args.policy)
+    target = Path(args.out) if args.out else artifact_dir(args.policy)
+    if args.out:  # a copy of the artifact, with the twin added
+        import shutil
+
+        if target.exists():
+            raise DimctrlError(f"--out {target} exists; choose a new folder")
+        shutil.copytree(artifact_dir(args.policy), target)
+    try:
+        cfg = dataclasses.replace(StateTwinConfig(), **{k: v for k, v in _twin_flags(args).items() if v is not None})
+    except ValueError as exc:
+        raise DimctrlError(str(exc)) from exc
+    with Console(stderr=True).status("fit-twin: collecting the simulator's transitions") as status:
+        twin, report = fit_state_twin(
+            policy.env_id, FrozenPolicy(policy), cfg, seed=args.seed,
+            progress=lambda epoch, loss: status.update(f"fit-twin: epoch {epoch}/{cfg.epochs}, loss {loss:.5f}"),
+        )  # fmt: skip
+    training = {**report, "config": to_dict(cfg), "seed": args.seed}
+    save_state_twin(target, twin, training)
+    _write_json(args.json, {"env": policy.env_id, "out": str(target), **training})
+    err = report["rollout_error"]["10"]
+    print(
+        f"state twin for {policy.env_id} fitted in {report['seconds']:.0f} s: held-out one-step error "
+        f"{report['holdout_one_step_mse']:.5f}, Jacobian {report['holdout_jacobian_mse']:.5f}; closed loop after "
+        f"10 steps {err['median']:.3f} typical steps (median; mean {err['mean']:.3f}); saved in {target}"
+    )
+    return 0
+
+
+def _twin_flags(args: argparse.Namespace) -> dict[str, Any]:
+    return {"steps": args.steps, "epochs": args.epochs, "jacobian_weight": args.jacobian_weight,
+            "hidden": None if args.hidden is None else tuple(int(h) for h in args.hidden.split(","))}  # fmt: skip
+
+
 def _results_table(title: str, columns: list[str], rows: list[list[str]], unwrapped: int = 0) -> None:
     """Print a results table; its first ``unwrapped`` columns never wrap."""
     from rich.console import Console
@@ -627,7 +669,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", default=None, help="policy artifact or run folder (default: the shipped IDP one)")
     p.add_argument("--model", default=None, help="take the dynamics model from this artifact instead")
     p.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario name or TOML path; 'nominal' for none")
-    p.add_argument("--controller", default=",".join(CONTROLLERS), help=f"comma-separated: {', '.join(CONTROLLERS)}")
+    p.add_argument(
+        "--controller",
+        default=",".join(CONTROLLERS),
+        help=f"comma-separated: {', '.join(CONTROLLERS)} (also h-lqr-learned, h-mpc-learned)",
+    )
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--max-steps", type=int, default=1000, help="step limit per episode")
     p.add_argument("--seed", type=int, default=0, help="episode i starts from seed + i")
@@ -740,6 +786,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help=".npz file to write")
     p.add_argument("--json", metavar="PATH", help="write a summary as JSON")
     p.set_defaults(func=cmd_collect)
+
+    p = sub.add_parser("fit-twin", help="fit a learned state twin (for the horizon residual) into a policy artifact")
+    p.add_argument("--policy", required=True, help="policy artifact or shipped policy name")
+    p.add_argument("--steps", type=int, help="simulator transitions collected (default: 60000)")
+    p.add_argument("--epochs", type=int, help="training epochs (default: 40)")
+    p.add_argument("--jacobian-weight", type=float, help="Sobolev weight on the simulator's Jacobians (default: 0)")
+    p.add_argument("--hidden", help="hidden widths, comma-separated (default: 256,256,256)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", help="write a copy of the artifact with the twin here (default: add it in place)")
+    p.add_argument("--json", metavar="PATH", help="write the fit's report as JSON")
+    p.set_defaults(func=cmd_fit_twin)
 
     p = sub.add_parser("fit-model", help="fit a dynamics model offline to a data file")
     p.add_argument("--data", required=True, help=".npz file from dimctrl collect")

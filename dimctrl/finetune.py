@@ -23,6 +23,9 @@ Controller settings:
 ``h-mpc``      the same with the OSQP MPC (actuator range as constraints)
 ``h-oracle``   evaluation only: ``h-mpc`` predicting with the perturbed simulator itself (no
                identification), the ceiling of the control structure
+``h-lqr-learned``, ``h-mpc-learned``
+               ``h-lqr`` / ``h-mpc`` with the artifact's learned state twin instead of the
+               simulator (``dimctrl fit-twin``): input gains and the linear correction identified
 =============  ===========================================================================
 """
 
@@ -42,7 +45,9 @@ from dimctrl.envs import make_env
 from dimctrl.resources import shown_path
 
 CONTROLLERS = ("none", "gain", "lqr", "mpc", "lqr-drift", "mfac", "h-lqr", "h-mpc", "h-oracle")
-HORIZON = ("h-lqr", "h-mpc", "h-oracle")
+HORIZON = ("h-lqr", "h-mpc", "h-oracle", "h-lqr-learned", "h-mpc-learned")
+"""The horizon residual's settings (the ``-learned`` ones need a state twin in the artifact, so
+they are not among the defaults of :data:`CONTROLLERS`)."""
 # The embedded default: the shipped DIM-SAC InvertedDoublePendulum policy (return 9357) and its
 # deep incremental model, on the weakened cart motor (where the policy falls on its own).
 DEFAULT_POLICY = "dim-sac-InvertedDoublePendulum-v5"
@@ -75,9 +80,10 @@ class FinetuneConfig:
     identification those steps left, so each is measured after exactly that experience."""
 
     def __post_init__(self) -> None:
-        unknown = [c for c in self.controllers if c not in CONTROLLERS]
+        known = (*CONTROLLERS, *(c for c in HORIZON if c not in CONTROLLERS))
+        unknown = [c for c in self.controllers if c not in known]
         if unknown or not self.controllers:
-            raise ValueError(f"controllers must be among {', '.join(CONTROLLERS)}, got {self.controllers}")
+            raise ValueError(f"controllers must be among {', '.join(known)}, got {self.controllers}")
         if self.episodes < 1 or self.max_steps < 1:
             raise ValueError("episodes and max_steps must be >= 1")
         if self.warmup_steps is not None and self.warmup_steps < 0:
@@ -147,8 +153,14 @@ def horizon_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[]
     """The horizon residual controller for ``h-lqr`` / ``h-mpc``, and its reader."""
     from dimctrl.controllers.horizon import ResidualController
 
-    solver = "mpc" if name == "h-oracle" else name.removeprefix("h-")
-    ctrl = ResidualController.from_artifact(cfg.policy, mode=solver, model_path=cfg.model)
+    solver = "mpc" if name == "h-oracle" else name.removeprefix("h-").removesuffix("-learned")
+    config = None
+    if name.endswith("-learned"):  # the learned twin: its gains and the linear correction identified
+        from dimctrl.controllers.correction import CorrectionConfig
+        from dimctrl.controllers.horizon import ResidualConfig
+
+        config = ResidualConfig(twin="learned", correction=CorrectionConfig(enabled=True))
+    ctrl = ResidualController.from_artifact(cfg.policy, mode=solver, config=config, model_path=cfg.model)
     if name == "h-oracle" and cfg.scenario is not None:
         ctrl.use_oracle(cfg.scenario, seed=cfg.seed)
     if cfg.scenario is not None:  # the robot's actuator limits are known (its datasheet)

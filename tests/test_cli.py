@@ -215,3 +215,19 @@ def test_policies_lists_the_shipped_ones_by_name(tmp_path):
     idp = listed["dim-sac-InvertedDoublePendulum-v5"]
     assert idp["env_id"] == "InvertedDoublePendulum-v5" and idp["model"] and idp["eval_return_mean"] > 9000
     assert not listed["sac-Hopper-v5"]["model"]
+
+
+def test_fit_twin_writes_a_copy_with_the_twin(tmp_path):
+    out, summary = tmp_path / "with-twin", tmp_path / "twin.json"
+    r = dimctrl(
+        "fit-twin", "--policy", "dim-sac-InvertedPendulum-v5", "--steps", "300", "--epochs", "1", "--hidden", "16",
+        "--out", str(out), "--json", str(summary),
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    report = json.loads(summary.read_text())
+    assert report["env"] == "InvertedPendulum-v5" and report["transitions"] == 300 and report["config"]["epochs"] == 1
+    from dimctrl.artifacts import load_state_twin
+
+    assert load_state_twin(out).hidden == (16,)
+    r = dimctrl("fit-twin", "--policy", "dim-sac-InvertedPendulum-v5", "--steps", "300", "--out", str(out))
+    assert r.returncode == 2 and "exists" in r.stderr

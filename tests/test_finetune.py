@@ -177,3 +177,10 @@ def test_evaluate_refuses_a_malformed_budget():
     assert r.returncode == 2 and "--warmup-steps takes comma-separated step counts" in r.stderr
     r = _cli("evaluate", "--warmup-steps", "-5")
     assert r.returncode == 2 and "must be >= 0" in r.stderr
+
+
+def test_the_learned_twin_settings_run_on_the_shipped_twin():
+    cfg = FinetuneConfig("dim-sac-InvertedDoublePendulum-v5", None, controllers=("h-mpc-learned",), episodes=1,
+                         max_steps=20)  # fmt: skip
+    row = run(cfg)["controllers"]["h-mpc-learned"]
+    assert row["steps"] == [20] and np.isfinite(row["return_mean"]) and len(row["identified_gain"]) == 1

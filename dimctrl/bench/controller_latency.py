@@ -51,7 +51,9 @@ SCENARIOS = {
     "Hopper-v5": "hopper-weak-actuators",
     "Reacher-v5": "reacher-weak-actuators",
 }
-HORIZON_SETTINGS = ("horizon lqr", "horizon mpc")
+HORIZON_SETTINGS = ("horizon lqr", "horizon mpc", "horizon lqr learned", "horizon mpc learned")
+"""The horizon residual's settings; the ``learned`` ones (the learned state twin) run where the
+shipped artifact carries one."""
 
 
 @dataclass(frozen=True)
@@ -197,12 +199,20 @@ def _closed_loop(ctrl: Any, env: Any, cfg: LatencyConfig) -> Iterator[tuple[int,
         env.close()
 
 
+def _has_twin(env_id: str) -> bool:
+    from dimctrl.artifacts import read_metadata
+
+    return "state_twin" in read_metadata(shipped_policies()[f"dim-sac-{env_id}"])
+
+
 def time_horizon(env_id: str, name: str, cfg: LatencyConfig) -> dict[str, Any]:
     """Closed loop of the horizon residual (shipped DIM-SAC policy) on the perturbed task."""
-    from dimctrl.controllers.horizon import ResidualController
+    from dimctrl.controllers.correction import CorrectionConfig
+    from dimctrl.controllers.horizon import ResidualConfig, ResidualController
 
-    solver = name.split()[-1]
-    ctrl = ResidualController.from_artifact(f"dim-sac-{env_id}", mode=solver, env_id=env_id)
+    words = name.split()
+    config = ResidualConfig(twin="learned", correction=CorrectionConfig(enabled=True)) if "learned" in words else None
+    ctrl = ResidualController.from_artifact(f"dim-sac-{env_id}", mode=words[1], env_id=env_id, config=config)
     env = make_env(env_id, scenario=SCENARIOS.get(env_id), seed=cfg.seed)
     compute, parts, fallbacks, episode = [], [], 0, 0
     for k, _, elapsed, began in _closed_loop(ctrl, env, cfg):
@@ -217,7 +227,8 @@ def time_horizon(env_id: str, name: str, cfg: LatencyConfig) -> dict[str, Any]:
     return {
         "env": env_id,
         "setting": name,
-        "mode": f"horizon-{solver}",
+        "mode": f"horizon-{words[1]}",
+        "twin": ctrl.config.twin,
         "horizon": ctrl.config.horizon,
         "obs_dim": ctrl.n,
         "action_dim": ctrl.m,
@@ -286,7 +297,7 @@ def run_benchmark(cfg: LatencyConfig, progress: Callable[[str], None] | None = N
                 say(f"{env_id}: {setting.name}")
                 rows.append(time_setting(env_id, policy, model, setting, cfg))
         for name in [h for h in HORIZON_SETTINGS if cfg.only in h]:
-            if f"dim-sac-{env_id}" in shipped_policies():
+            if f"dim-sac-{env_id}" in shipped_policies() and ("learned" not in name or _has_twin(env_id)):
                 say(f"{env_id}: {name}")
                 rows.append(time_horizon(env_id, name, cfg))
     return {

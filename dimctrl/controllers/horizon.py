@@ -46,6 +46,7 @@ import numpy as np
 
 from dimctrl.controllers.correction import CorrectionConfig, TwinCorrection
 from dimctrl.controllers.horizon_solvers import HorizonMPC, plan_clamped_lqr, plan_lqr
+from dimctrl.controllers.learned_simulator import InputGains, LearnedSimulator, gain_parameters
 from dimctrl.controllers.lqr import ControllerError
 from dimctrl.controllers.physics_id import PhysicalModel, PhysicsConfig, PhysicsIdentifier, parameters_of
 from dimctrl.controllers.simulator import BatchSimulator
@@ -92,6 +93,12 @@ class ResidualConfig:
     """LQR: plan with the applied actions inside the actuator range (control-limited DDP's
     clamping, :func:`~dimctrl.controllers.horizon_solvers.plan_clamped_lqr`) instead of
     clipping the unconstrained plan's first residual."""
+    twin: Literal["simulator", "learned"] = "simulator"
+    """What the reference and the prediction are rolled through: the nominal MuJoCo simulator
+    with its physical parameters identified (default), or a learned
+    :class:`~dimctrl.models.state_twin.StateTwin` (for a robot whose simulator is not at hand
+    at run time) with its input gains identified; turn on ``correction`` with it, it is what
+    models a damping or mass change there."""
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
     """The physical parameters of the predictor (gears, damping, armature, masses, friction)."""
     correction: CorrectionConfig = field(default_factory=CorrectionConfig)
@@ -101,6 +108,8 @@ class ResidualConfig:
     (the correction fitted on top of the old parameters would count the change twice)."""
 
     def __post_init__(self) -> None:
+        if self.twin not in ("simulator", "learned"):
+            raise ValueError(f"config field 'twin' must be simulator or learned, got {self.twin!r}")
         if self.mode not in ("lqr", "mpc", "none"):
             raise ValueError(f"config field 'mode' must be lqr, mpc or none, got {self.mode!r}")
         if self.horizon < 1:
@@ -178,18 +187,26 @@ class ResidualController:
         Horizon, solver, identification.
     seed : int
         Seed of the short nominal run that sets the tracking weights.
+    state_twin : StateTwin, optional
+        The learned twin, required with ``config.twin == "learned"``.
     """
 
     def __init__(
         self, policy: Any, model_twin: Any, env_id: str, low: np.ndarray, high: np.ndarray,
-        config: ResidualConfig | None = None, seed: int = 0,
+        config: ResidualConfig | None = None, seed: int = 0, state_twin: Any = None,
     ) -> None:  # fmt: skip
         self.config = cfg = config or ResidualConfig()
         self.policy, self.model_twin, self.env_id = policy, model_twin, env_id
         self.low, self.high = np.asarray(low, float), np.asarray(high, float)
         self.policy_low, self.policy_high = self.low.copy(), self.high.copy()
-        self.nominal = BatchSimulator(env_id)
-        self.predictor = BatchSimulator(env_id)
+        self.nominal: BatchSimulator | LearnedSimulator
+        self.predictor: BatchSimulator | LearnedSimulator
+        if cfg.twin == "learned":
+            if state_twin is None or state_twin.env_id != env_id:
+                raise ControllerError(f"twin='learned' needs a state twin fitted for {env_id} (dimctrl fit-twin)")
+            self.nominal, self.predictor = LearnedSimulator(state_twin), LearnedSimulator(state_twin)
+        else:
+            self.nominal, self.predictor = BatchSimulator(env_id), BatchSimulator(env_id)
         self.n, self.m, self.nx = self.nominal.obs_dim, self.nominal.action_dim, self.nominal.state_dim
         if (policy.obs_dim, policy.action_dim) != (self.n, self.m):
             raise ControllerError(f"the policy's sizes {(policy.obs_dim, policy.action_dim)} are not {env_id}'s")
@@ -198,8 +215,13 @@ class ResidualController:
         self.R = cfg.effort * np.eye(self.m)
         # Friction is identifiable only where something touches (Hopper's foot), not in free swinging.
         quantities = tuple(q for q in cfg.physics.quantities if contacts or q != "geom_friction")
-        params = parameters_of(self.predictor.model, quantities, cfg.physics.grouped) if cfg.physics.enabled else []
-        self.physical = PhysicalModel(self.predictor.model, params)
+        self.physical: PhysicalModel | InputGains
+        if isinstance(self.predictor, LearnedSimulator):  # its one physical structure: the input gains
+            params = gain_parameters(self.m) if cfg.physics.enabled and "actuator_gear" in quantities else []
+            self.physical = InputGains(self.predictor, params)
+        else:
+            params = parameters_of(self.predictor.model, quantities, cfg.physics.grouped) if cfg.physics.enabled else []
+            self.physical = PhysicalModel(self.predictor.model, params)
         self.identifier = PhysicsIdentifier(params, cfg.physics)
         self._gears = [i for i, p in enumerate(params) if p.quantity == "actuator_gear"]
         self.correction = TwinCorrection(self.nx, self.m, self.scale, cfg.correction)
@@ -231,10 +253,13 @@ class ResidualController:
             Everything else.
         model_path : path, optional
             Take the model from this artifact instead.
+
+        With ``config.twin == "learned"`` the artifact must carry a state twin
+        (``dimctrl fit-twin``).
         """
         from dataclasses import replace
 
-        from dimctrl.artifacts import load_model, load_policy
+        from dimctrl.artifacts import load_model, load_policy, load_state_twin
         from dimctrl.controllers.frozen import FrozenPolicy
         from dimctrl.controllers.twin import ModelTwin
 
@@ -244,7 +269,8 @@ class ResidualController:
         if mode is not None:
             cfg = replace(cfg, mode=mode)  # type: ignore[arg-type]
         spec = policy.action_spec
-        return cls(FrozenPolicy(policy), model, policy.env_id, spec.low, spec.high, cfg)
+        state_twin = load_state_twin(path, policy.env_id) if cfg.twin == "learned" else None
+        return cls(FrozenPolicy(policy), model, policy.env_id, spec.low, spec.high, cfg, state_twin=state_twin)
 
     def use_oracle(self, scenario: Any, seed: int = 0) -> None:
         """Evaluation only: predict with the perturbed simulator itself (the scenario's changes
@@ -257,6 +283,8 @@ class ResidualController:
 
         from dimctrl.scenarios import ModelPerturber, get_scenario
 
+        if not isinstance(self.predictor, BatchSimulator):
+            raise ControllerError("the oracle predicts with the perturbed simulator: it needs twin='simulator'")
         spec = get_scenario(scenario)
         perturber = ModelPerturber(self.predictor.model, self.predictor._data, spec, self.env_id)
         perturber.apply(spec.sample(np.random.default_rng(seed)))
@@ -512,7 +540,9 @@ class ResidualController:
         return u[0], status, cfg.mode == "mpc"
 
 
-def state_scale(sim: BatchSimulator, policy: Any, seed: int, steps: int = 1000) -> tuple[np.ndarray, np.ndarray, bool]:
+def state_scale(
+    sim: BatchSimulator | LearnedSimulator, policy: Any, seed: int, steps: int = 1000
+) -> tuple[np.ndarray, np.ndarray, bool]:
     """Typical one-step change of each state coordinate under the policy on the nominal robot,
     its inverse as the tracking weight (0 for coordinates that never change, such as
     Reacher's target, and for Hopper's x position, which the task does not track), and

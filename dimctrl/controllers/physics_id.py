@@ -247,7 +247,7 @@ class PhysicsIdentifier:
         return self.scales if self.trusted else np.ones(self.p)
 
     def observe(
-        self, sim: Any, physical: PhysicalModel, x: np.ndarray, a: np.ndarray, x_next: np.ndarray,
+        self, sim: Any, physical: Any, x: np.ndarray, a: np.ndarray, x_next: np.ndarray,
         weight: np.ndarray, nominal_next: np.ndarray,
     ) -> None:  # fmt: skip
         """Learn from one real transition ``(x, a) -> x_next``.

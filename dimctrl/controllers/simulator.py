@@ -96,7 +96,48 @@ LAYOUTS: dict[str, Callable[[], _Layout]] = {
 """Tasks whose observation determines the simulator state."""
 
 
-class BatchSimulator:
+class ObservationMap:
+    """A task's observations as simulator states ``x = [qpos, qvel]`` and back (the layouts of
+    :data:`LAYOUTS`); shared by the simulator and the learned twin."""
+
+    _layout: _Layout
+    obs_dim: int
+    state_dim: int
+    nq: int
+
+    def state_of(self, obs: np.ndarray) -> np.ndarray:
+        """``(B, nx)`` simulator states of ``(B, n)`` observations."""
+        q, v = self._layout.to_state(np.atleast_2d(obs))
+        return np.concatenate([q, v], 1)
+
+    def unwrap(self, x: np.ndarray, near: np.ndarray) -> np.ndarray:
+        """``x`` ``(nx,)`` with the angles that observations give modulo 2 pi moved to within pi
+        of ``near``'s: a measured state continues the simulator's own (a revolving joint's
+        angle grows past pi in MuJoCo; its observation wraps)."""
+        out = x.copy()
+        for i in self._layout.angles:
+            out[i] = near[i] + (x[i] - near[i] + np.pi) % (2 * np.pi) - np.pi
+        return out
+
+    def obs_of(self, x: np.ndarray) -> np.ndarray:
+        """``(B, n)`` observations of ``(B, nx)`` states."""
+        x = np.atleast_2d(x)
+        return self._layout.to_obs(x[:, : self.nq], x[:, self.nq :])
+
+    def state_jacobian(self, obs: np.ndarray, h: float = 1e-6) -> np.ndarray:
+        """``(nx, n)`` derivative of :meth:`state_of` at one observation (central differences)."""
+        probes = np.concatenate([obs[None] + h * np.eye(self.obs_dim), obs[None] - h * np.eye(self.obs_dim)])
+        x = self.state_of(probes)
+        return ((x[: self.obs_dim] - x[self.obs_dim :]) / (2 * h)).T
+
+    def obs_jacobian(self, x: np.ndarray, h: float = 1e-6) -> np.ndarray:
+        """``(n, nx)`` derivative of :meth:`obs_of` at one state (central differences)."""
+        eye = np.eye(self.state_dim)
+        o = self.obs_of(np.concatenate([x[None] + h * eye, x[None] - h * eye]))
+        return ((o[: self.state_dim] - o[self.state_dim :]) / (2 * h)).T
+
+
+class BatchSimulator(ObservationMap):
     """Steps batches of simulator states through a private copy of the nominal simulator.
 
     States are ``x = [qpos, qvel]`` (``nx = nq + nv``); :meth:`state_of` and :meth:`obs_of`
@@ -138,25 +179,6 @@ class BatchSimulator:
         # object (about a microsecond), and a step sets and reads four of them.
         self._qpos, self._qvel, self._ctrl = self._data.qpos, self._data.qvel, self._data.ctrl
 
-    def state_of(self, obs: np.ndarray) -> np.ndarray:
-        """``(B, nx)`` simulator states of ``(B, n)`` observations."""
-        q, v = self._layout.to_state(np.atleast_2d(obs))
-        return np.concatenate([q, v], 1)
-
-    def unwrap(self, x: np.ndarray, near: np.ndarray) -> np.ndarray:
-        """``x`` ``(nx,)`` with the angles that observations give modulo 2 pi moved to within pi
-        of ``near``'s: a measured state continues the simulator's own (a revolving joint's
-        angle grows past pi in MuJoCo; its observation wraps)."""
-        out = x.copy()
-        for i in self._layout.angles:
-            out[i] = near[i] + (x[i] - near[i] + np.pi) % (2 * np.pi) - np.pi
-        return out
-
-    def obs_of(self, x: np.ndarray) -> np.ndarray:
-        """``(B, n)`` observations of ``(B, nx)`` states."""
-        x = np.atleast_2d(x)
-        return self._layout.to_obs(x[:, : self.nq], x[:, self.nq :])
-
     def step(self, x: np.ndarray, action: np.ndarray) -> np.ndarray:
         """Next states of a batch: ``(B, nx)`` states, ``(B, m)`` actions -> ``(B, nx)``."""
         x = np.atleast_2d(x)
@@ -172,15 +194,3 @@ class BatchSimulator:
         self._qpos[:], self._qvel[:], self._ctrl[:] = x[:nq], x[nq:], action
         mujoco.mj_step(self.model, self._data, self.frame_skip)
         return np.concatenate([self._qpos, self._qvel])
-
-    def state_jacobian(self, obs: np.ndarray, h: float = 1e-6) -> np.ndarray:
-        """``(nx, n)`` derivative of :meth:`state_of` at one observation (central differences)."""
-        probes = np.concatenate([obs[None] + h * np.eye(self.obs_dim), obs[None] - h * np.eye(self.obs_dim)])
-        x = self.state_of(probes)
-        return ((x[: self.obs_dim] - x[self.obs_dim :]) / (2 * h)).T
-
-    def obs_jacobian(self, x: np.ndarray, h: float = 1e-6) -> np.ndarray:
-        """``(n, nx)`` derivative of :meth:`obs_of` at one state (central differences)."""
-        eye = np.eye(self.state_dim)
-        o = self.obs_of(np.concatenate([x[None] + h * eye, x[None] - h * eye]))
-        return ((o[: self.state_dim] - o[self.state_dim :]) / (2 * h)).T

@@ -41,5 +41,9 @@ def test_cli_writes_json_and_plot(tmp_path):
 def test_tasks_without_a_sac_policy_get_the_horizon_settings(tmp_path):
     cfg = LatencyConfig(envs=("InvertedDoublePendulum-v5",), steps=10, warmup=2, only="horizon mpc")
     rows = run_benchmark(cfg)["results"]
-    assert [(r["env"], r["setting"]) for r in rows] == [("InvertedDoublePendulum-v5", "horizon mpc")]
+    # IDP's shipped artifact carries a learned state twin: its setting is timed too.
+    assert [(r["env"], r["setting"], r["twin"]) for r in rows] == [
+        ("InvertedDoublePendulum-v5", "horizon mpc", "simulator"),
+        ("InvertedDoublePendulum-v5", "horizon mpc learned", "learned"),
+    ]
     assert set(rows[0]["split_us"]) == {"identification", "rollouts", "jacobians", "solve"}

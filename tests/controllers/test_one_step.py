@@ -114,7 +114,7 @@ def test_mpc_that_does_not_solve_falls_back_to_saturated_lqr():
 
 def test_soft_state_bounds_in_the_controller():
     plant = make_plant((0.5, 0.5), drift=0.01)
-    soft = MPCConfig(horizon=10, soft_coords=(0,), e_max=0.05)
+    soft = MPCConfig(horizon=10, soft_coords=(0,), e_max=0.05, time_limit=1.0)  # not a timing test: no timeouts
     with pytest.raises(ControllerError, match="soft state bounds"):
         controller(plant, OneStepConfig(mode="mpc", mpc=soft)).reset(START)
     ctrl = controller(plant, OneStepConfig(mode="mpc", error_model="paper", mpc=soft))
