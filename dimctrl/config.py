@@ -192,8 +192,9 @@ class TrainConfig:
     """Train on a perturbed scenario (name or TOML path) instead of the nominal task."""
     init_from: str | None = None
     """Start from the SAC agent (networks, temperature, optimiser) in this run folder's
-    checkpoint, e.g. to fine-tune a pretrained policy on a scenario; the first learning_starts
-    steps then act with that policy instead of uniformly at random."""
+    checkpoint, e.g. to fine-tune a pretrained policy on a scenario; or from a policy artifact
+    (a shipped policy's name): its actor, with fresh critics. The first learning_starts steps
+    then act with that policy instead of uniformly at random."""
     sac: SACConfig = field(default_factory=SACConfig)
     """SAC hyperparameters."""
     dyna: DynaConfig = field(default_factory=DynaConfig)

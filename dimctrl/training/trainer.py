@@ -210,7 +210,24 @@ class Trainer:
     # -- checkpoints -------------------------------------------------------------------
 
     def _init_agent(self, run_dir: str) -> None:
-        """Load the SAC agent of another run (same environment) as the starting point."""
+        """Load the SAC agent of another run (same environment) as the starting point; or, from
+        a policy artifact (a shipped policy's name), its actor, the critics starting fresh."""
+        if not (Path(run_dir) / CHECKPOINT).exists():
+            from dimctrl.artifacts import ArtifactError, load_policy
+
+            try:
+                policy = load_policy(run_dir)
+            except ArtifactError as exc:
+                what = "neither a run folder nor a policy artifact"
+                raise DimctrlError(f"--init-from {run_dir}: {what}: {exc}") from None
+            env_id = self.config.env_id
+            if policy.env_id != env_id:
+                raise DimctrlError(f"--init-from {run_dir}: that policy is for {policy.env_id}, not {env_id}")
+            if tuple(policy.actor.hidden) != tuple(self.config.sac.hidden):
+                mine = self.config.sac.hidden
+                raise DimctrlError(f"--init-from {run_dir}: its actor is {tuple(policy.actor.hidden)}, not {mine}")
+            self.agent.actor.load_state_dict(policy.actor.state_dict())
+            return
         ckpt = load_checkpoint(run_dir)
         other = from_dict(TrainConfig, ckpt["config"])
         if other.env_id != self.config.env_id:

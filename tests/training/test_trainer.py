@@ -1,4 +1,5 @@
 import csv
+import dataclasses
 import json
 import os
 import signal
@@ -158,6 +159,25 @@ def test_init_from_starts_with_the_other_runs_agent_and_checks_the_env(tmp_path)
             tmp_path / "bad",
             show_progress=False,
         )
+
+
+def test_init_from_a_policy_artifact_takes_its_actor_with_fresh_critics(tmp_path):
+    import torch
+
+    from dimctrl.artifacts import load_policy
+    from dimctrl.config import SACConfig
+    from dimctrl.errors import DimctrlError
+
+    shipped = load_policy("dim-sac-InvertedPendulum-v5")
+    sac = SACConfig(hidden=tuple(shipped.actor.hidden), batch_size=32)
+    cfg = dataclasses.replace(_config(steps=10, init_from="dim-sac-InvertedPendulum-v5"), sac=sac)
+    fine = Trainer(cfg, tmp_path / "fine", show_progress=False)
+    for name, value in fine.agent.actor.state_dict().items():
+        assert torch.equal(value, shipped.actor.state_dict()[name]), name
+    with pytest.raises(DimctrlError, match="its actor is"):
+        Trainer(_config(steps=10, init_from="dim-sac-InvertedPendulum-v5"), tmp_path / "bad", show_progress=False)
+    with pytest.raises(DimctrlError, match="neither a run folder nor a policy artifact"):
+        Trainer(_config(steps=10, init_from=str(tmp_path / "nothing")), tmp_path / "bad2", show_progress=False)
 
 
 def _crash_at(trainer, step):
