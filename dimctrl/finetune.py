@@ -164,10 +164,12 @@ def horizon_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[]
     if name == "h-oracle" and cfg.scenario is not None:
         ctrl.use_oracle(cfg.scenario, seed=cfg.seed)
     if cfg.scenario is not None:  # the robot's actuator limits are known (its datasheet)
-        from dimctrl.scenarios import get_scenario
+        from dimctrl.scenarios import Range, get_scenario
 
         spec = get_scenario(cfg.scenario)
         ctrl.set_action_delay(spec.action_delay)  # and its delay
+        noise = spec.observation_noise  # and its sensors' noise (a range: its middle)
+        ctrl.set_sensor_noise(float(noise) if not isinstance(noise, Range) else 0.5 * (noise.low + noise.high))
         if spec.action_range != 1.0 or spec.action_slew is not None:
             centre, half = (ctrl.high + ctrl.low) / 2, (ctrl.high - ctrl.low) / 2
             slew = None if spec.action_slew is None else spec.action_slew * (ctrl.high - ctrl.low)

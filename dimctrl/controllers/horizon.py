@@ -50,6 +50,7 @@ from dimctrl.controllers.learned_simulator import InputGains, LearnedSimulator, 
 from dimctrl.controllers.lqr import ControllerError
 from dimctrl.controllers.physics_id import PhysicalModel, PhysicsConfig, PhysicsIdentifier, parameters_of
 from dimctrl.controllers.simulator import BatchSimulator
+from dimctrl.controllers.state_filter import StateFilter
 from dimctrl.controllers.twin import CONSTANT_SCALE
 from dimctrl.envs.wrappers import actuate
 from dimctrl.observations import check_single_observation
@@ -103,6 +104,11 @@ class ResidualConfig:
     """The physical parameters of the predictor (gears, damping, armature, masses, friction)."""
     correction: CorrectionConfig = field(default_factory=CorrectionConfig)
     """The twin correction linear in [s, a, 1]."""
+    process_std: float = 0.01
+    """The Kalman filter's model error per step, in typical one-step changes; the filter runs
+    once the robot's sensor noise is given (:meth:`ResidualController.set_sensor_noise`).
+    Measured on InvertedDoublePendulum with sensor noise 0.05 (seeds 0-9, the filtered
+    pretrained policy): recovery 0.56 at 0.003, 0.60 at 0.01, 0.32 at 0.03 (0.00 unfiltered)."""
     correction_reset: float = 0.05
     """Restart the correction when an identified scale in use moves by more than this share
     (the correction fitted on top of the old parameters would count the change twice)."""
@@ -114,8 +120,8 @@ class ResidualConfig:
             raise ValueError(f"config field 'mode' must be lqr, mpc or none, got {self.mode!r}")
         if self.horizon < 1:
             raise ValueError("config field 'horizon' must be >= 1")
-        if self.effort <= 0 or self.fd_step <= 0 or self.time_limit <= 0:
-            raise ValueError("config fields 'effort', 'fd_step' and 'time_limit' must be positive")
+        if self.effort <= 0 or self.fd_step <= 0 or self.time_limit <= 0 or self.process_std <= 0:
+            raise ValueError("config fields 'effort', 'fd_step', 'time_limit' and 'process_std' must be positive")
         if self.linearize not in ("first", "each") and not (isinstance(self.linearize, int) and self.linearize >= 1):
             raise ValueError("config field 'linearize' must be first, each or a stride >= 1")
         if self.slew is not None and not 0 < self.slew <= 2:
@@ -134,6 +140,9 @@ class ResidualState:
     """The action the robot applied during the last step (with a delay, one sent earlier)."""
     pending: list[np.ndarray] = field(default_factory=list)
     """Actions sent but not yet applied (as many as the robot's action delay), oldest first."""
+    open_loop_jacobian: np.ndarray | None = None
+    """The predictor's state Jacobian at the last step, without the policy's feedback (the
+    Kalman filter's)."""
     held: np.ndarray | None = None
     """The clamped LQR's held actuators at the last step (its warm start)."""
     expected: np.ndarray | None = None
@@ -230,6 +239,8 @@ class ResidualController:
         self.slew = None if cfg.slew is None else cfg.slew * (self.high - self.low)
         self.mpc = HorizonMPC(cfg.horizon, self.m, self.low, self.high, self.slew, cfg.time_limit)
         self.delay = 0
+        self.filter = StateFilter(self.scale, cfg.process_std)
+        self._sensor_var: np.ndarray | None = None
         self.input_gain = np.ones(self.m)
         self.state = ResidualState()
         self.diagnostics: ResidualDiagnostics | None = None
@@ -322,6 +333,7 @@ class ResidualController:
             self.physical.apply(self._correction_scales)
         self.state = ResidualState(pending=[np.clip(np.zeros(self.m), self.low, self.high)] * self.delay)
         self.mpc.reset()
+        self.filter.reset()
 
     def set_action_delay(self, steps: int) -> None:
         """The robot applies each action ``steps`` control steps after it is sent (known from its
@@ -331,6 +343,16 @@ class ResidualController:
         if steps < 0:
             raise ControllerError(f"the action delay must be >= 0 steps, got {steps}")
         self.delay = int(steps)
+
+    def set_sensor_noise(self, std: float | np.ndarray) -> None:
+        """The robot's sensor noise: the standard deviation of each observation coordinate (one
+        number for all; 0 for none). With noise, every measured state is filtered
+        (:class:`~dimctrl.controllers.state_filter.StateFilter`, the identified predictor as
+        the model) before the identification, the policy and the residual see it."""
+        var = np.broadcast_to(np.asarray(std, float), (self.n,)) ** 2
+        if not np.all(np.isfinite(var)):
+            raise ControllerError(f"the sensor noise must be finite, got {std}")
+        self._sensor_var = var.copy() if np.any(var > 0) else None
 
     def identification_state(self) -> dict[str, Any]:
         """What the controller has learned about the robot (the physical scales' recursive
@@ -361,6 +383,9 @@ class ResidualController:
         measured = self.nominal.state_of(s)[0]
         if st.last_state is not None:
             measured = self.nominal.unwrap(measured, st.last_state)
+        if self._sensor_var is not None:
+            measured = self._filtered(measured, s)
+            s = self.nominal.obs_of(measured)[0]
         self._identify(measured, s)
         x = measured
         for a in st.pending:  # where the robot will be when this action reaches it
@@ -371,6 +396,7 @@ class ResidualController:
         ref, xb, actions = self._rollouts(x, s)
         t_roll = time.perf_counter()
         A, B, F = self._linearize(xb, actions)
+        st.open_loop_jacobian = A[0] - B[0] @ F[0]
         t_jac = time.perf_counter()
         d = [xb[j + 1] - ref[j + 1] for j in range(self.config.horizon)]
         u0, status, fallback = np.zeros(self.m), "non-finite", True  # the pretrained action
@@ -438,6 +464,16 @@ class ResidualController:
         if self.config.correction.enabled:
             predicted = self.predictor.step_one(x_last, applied)
             self.correction.update(x_last, applied, x - predicted)
+
+    def _filtered(self, measured: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """The Kalman filter's state from a noisy measurement (observation ``s``)."""
+        st = self.state
+        J = self.nominal.state_jacobian(s)
+        R = (J * self._sensor_var) @ J.T + 1e-12 * np.eye(self.nx)
+        prior = None
+        if st.last_state is not None and st.applied is not None:
+            prior = self.predictor.step_one(st.last_state, st.applied) + self.correction(st.last_state, st.applied)
+        return self.filter.update(measured, R, prior, st.open_loop_jacobian)
 
     def _rollouts(self, x: np.ndarray, s: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
         """The nominal closed loop (reference) and the predicted real one, H steps from ``x``."""
