@@ -37,6 +37,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from dimctrl.controllers.twin import CONSTANT_SCALE
 from dimctrl.networks import mlp
 
 
@@ -106,11 +107,20 @@ class StateTwin(nn.Module):
                 "action_dim": self.action_dim, "nq": self.nq, "hidden": list(self.hidden)}  # fmt: skip
 
     def set_normalizer(self, x: np.ndarray, a: np.ndarray, x_next: np.ndarray) -> None:
-        """Standardise with the statistics of training transitions."""
+        """Standardise with the statistics of training transitions. A coordinate whose change
+        does not vary (Reacher's target) gets a change scale of 0: the twin predicts its mean
+        change, exactly, and the network's output for it is ignored."""
         d = x_next - x
         for name, values in (("x", x), ("a", a), ("d", d)):
             getattr(self, f"{name}_mean").copy_(torch.as_tensor(values.mean(0)))
             getattr(self, f"{name}_std").copy_(torch.as_tensor(np.maximum(values.std(0), 1e-8)))
+        spread = d.std(0)
+        self.d_std.copy_(torch.as_tensor(np.where(spread <= CONSTANT_SCALE * spread.max(), 0.0, spread)))
+
+    @property
+    def moving(self) -> np.ndarray:
+        """Which state coordinates change (the others are predicted constant)."""
+        return np.asarray(self.d_std.numpy() > 0)
 
     def standardise(self, x: Tensor, a: Tensor) -> Tensor:
         return torch.cat([(x - self.x_mean) / self.x_std, (a - self.a_mean) / self.a_std], -1)
@@ -196,13 +206,21 @@ def fit_state_twin(
     # Targets in standardised coordinates: the change, and its Jacobian in the inputs.
     f32 = torch.float32
     inputs = twin.standardise(torch.as_tensor(data["x"], dtype=f32), torch.as_tensor(data["a"], dtype=f32)).detach()
-    d_std = twin.d_std.numpy()
-    target = torch.as_tensor((data["x_next"] - data["x"] - twin.d_mean.numpy()) / d_std, dtype=f32)
+    moving = twin.moving  # the loss counts only the coordinates that change
+    d_std = np.where(moving, twin.d_std.numpy(), 1.0)
+    change = np.where(moving, (data["x_next"] - data["x"] - twin.d_mean.numpy()) / d_std, 0.0)
+    target = torch.as_tensor(change, dtype=f32)
     in_std = np.concatenate([twin.x_std.numpy(), twin.a_std.numpy()])
     identity = np.concatenate([np.eye(nx), np.zeros((nx, m))], 1)
-    jac = torch.as_tensor((data["jacobian"] - identity[None]) * in_std[None, None] / d_std[None, :, None], dtype=f32)
+    jac_n = (data["jacobian"] - identity[None]) * in_std[None, None] / d_std[None, :, None]
+    jac = torch.as_tensor(np.where(moving[None, :, None], jac_n, 0.0), dtype=f32)
+    mask = torch.as_tensor(moving, dtype=f32)
     net = twin.net
-    net_jacobian = vmap(jacrev(net))
+
+    def masked(z: Tensor) -> Tensor:
+        return net(z) * mask
+
+    net_jacobian = vmap(jacrev(masked))
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.epochs)
     gen = torch.Generator().manual_seed(seed)
@@ -213,7 +231,7 @@ def fit_state_twin(
         total, batches = 0.0, 0
         for b in range(0, len(perm), cfg.batch_size):
             rows = perm[b : b + cfg.batch_size]
-            loss = ((net(inputs[rows]) - target[rows]) ** 2).mean()
+            loss = ((masked(inputs[rows]) - target[rows]) ** 2).mean()
             if cfg.jacobian_weight > 0:
                 loss = loss + cfg.jacobian_weight * ((net_jacobian(inputs[rows]) - jac[rows]) ** 2).mean()
             opt.zero_grad()
@@ -227,7 +245,7 @@ def fit_state_twin(
     twin.eval()
     hold_t = torch.as_tensor(hold)
     with torch.no_grad():
-        one_step = float(((net(inputs[hold_t]) - target[hold_t]) ** 2).mean())
+        one_step = float(((masked(inputs[hold_t]) - target[hold_t]) ** 2).mean())
     jacobian_error = float(((net_jacobian(inputs[hold_t]) - jac[hold_t]) ** 2).mean().detach())
     starts = data["x"][hold[: min(300, len(hold))]]
     report = {
@@ -249,22 +267,23 @@ def rollout_error(
     """How far the twin's closed loop (the policy in the loop) drifts from the simulator's.
 
     From each start state both are rolled forward with the policy acting on each one's own
-    state; the RMS over the coordinates of their difference, in the simulator's typical
-    one-step change per coordinate (its std over the starts' first steps), is reported after
-    each of ``steps`` (median and mean over the starts).
+    state; the RMS over the coordinates that change of their difference, in the simulator's
+    typical one-step change per coordinate (its std over the starts' first steps), is reported
+    after each of ``steps`` (median and mean over the starts).
     """
     from dimctrl.controllers.learned_simulator import LearnedSimulator
     from dimctrl.controllers.simulator import BatchSimulator
 
     sim, learned = BatchSimulator(twin.env_id), LearnedSimulator(twin)
     xs, xl = starts.copy(), starts.copy()
-    typical = np.maximum(np.std(sim.step(xs, policy(sim.obs_of(xs))) - xs, 0), 1e-12)
+    typical = np.std(sim.step(xs, policy(sim.obs_of(xs))) - xs, 0)
+    moving = typical > CONSTANT_SCALE * typical.max()
     out: dict[str, dict[str, float]] = {}
     for k in range(1, max(steps) + 1):
         xs = sim.step(xs, policy(sim.obs_of(xs)))
         xl = learned.step(xl, policy(learned.obs_of(xl)))
         if k in steps:
-            err = np.sqrt(np.mean(((xs - xl) / typical) ** 2, 1))
+            err = np.sqrt(np.mean(((xs - xl)[:, moving] / typical[moving]) ** 2, 1))
             err = np.where(np.isfinite(err), err, np.inf)
             out[str(k)] = {"median": float(np.median(err)), "mean": float(np.mean(err))}
     return out

@@ -122,3 +122,17 @@ def test_the_horizon_residual_identifies_the_input_gain_of_a_learned_plant(fitte
         obs = plant.obs_of(x)[0]
     assert ctrl.identifier.trusted
     assert abs(ctrl.gain[0] - 0.5) < 0.1
+
+
+def test_a_coordinate_that_never_changes_is_predicted_constant():
+    from dimctrl.models.state_twin import StateTwin
+
+    twin = StateTwin("Reacher-v5", 10, 8, 2, 4, (8,))
+    rng = np.random.default_rng(0)
+    x, a = rng.normal(size=(50, 8)), rng.normal(size=(50, 2))
+    x_next = x + 0.1 * rng.normal(size=(50, 8))
+    x_next[:, 2:4] = x[:, 2:4]  # the target does not move
+    twin.set_normalizer(x, a, x_next)
+    assert twin.moving.tolist() == [True, True, False, False, True, True, True, True]
+    stepped = LearnedSimulator(twin).step(x, a)
+    np.testing.assert_array_equal(stepped[:, 2:4], x[:, 2:4])
