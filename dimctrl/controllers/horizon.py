@@ -105,10 +105,17 @@ class ResidualConfig:
     correction: CorrectionConfig = field(default_factory=CorrectionConfig)
     """The twin correction linear in [s, a, 1]."""
     process_std: float = 0.01
-    """The Kalman filter's model error per step, in typical one-step changes; the filter runs
-    once the robot's sensor noise is given (:meth:`ResidualController.set_sensor_noise`).
-    Measured on InvertedDoublePendulum with sensor noise 0.05 (seeds 0-9, the filtered
-    pretrained policy): recovery 0.56 at 0.003, 0.60 at 0.01, 0.32 at 0.03 (0.00 unfiltered)."""
+    """The Kalman filter's least model error per step, in typical one-step changes (above it the
+    error is estimated from the innovations); the filter runs once the robot's sensor noise is
+    given (:meth:`ResidualController.set_sensor_noise`). With the error fixed at this value
+    (no estimate) InvertedDoublePendulum with sensor noise 0.05 recovered 0.56 at 0.003, 0.60
+    at 0.01 and 0.32 at 0.03 (seeds 0-9, the filtered pretrained policy; 0.00 unfiltered), but
+    Hopper with noise 0.2 -0.34 at 0.01, 0.20 at 0.1, 0.99 at 0.3: its predicted steps through
+    a contact are far less exact."""
+    process_forgetting: float = 0.95
+    """Memory of the filter's model-error estimate (covariance matching of its innovations),
+    ``1 / (1 - process_forgetting)`` steps. Measured over seeds 0-19 (filtered pretrained
+    policy): 0.95 gave InvertedDoublePendulum 0.51 and Hopper 0.55, 0.99 0.49 and -0.16."""
     correction_reset: float = 0.05
     """Restart the correction when an identified scale in use moves by more than this share
     (the correction fitted on top of the old parameters would count the change twice)."""
@@ -239,7 +246,7 @@ class ResidualController:
         self.slew = None if cfg.slew is None else cfg.slew * (self.high - self.low)
         self.mpc = HorizonMPC(cfg.horizon, self.m, self.low, self.high, self.slew, cfg.time_limit)
         self.delay = 0
-        self.filter = StateFilter(self.scale, cfg.process_std)
+        self.filter = StateFilter(self.scale, cfg.process_std, cfg.process_forgetting)
         self._sensor_var: np.ndarray | None = None
         self.input_gain = np.ones(self.m)
         self.state = ResidualState()

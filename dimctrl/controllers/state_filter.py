@@ -16,8 +16,14 @@ with :math:`x_k` the measured state, :math:`A` the predictor's open-loop state J
 the last step (the closed-loop one minus the policy's feedback), :math:`R_k = J_k \Sigma
 J_k^T` the sensor noise :math:`\Sigma` (per observation coordinate, from the robot's
 datasheet) mapped to state coordinates through the observation-to-state map's Jacobian, and
-:math:`Q_p = \mathrm{diag}(q\,\sigma_x)^2` the model's error per step, :math:`q` typical
-one-step changes :math:`\sigma_x` (``process_std``).
+:math:`Q_p` the model's error per step. How large that is depends on the robot: the
+identified predictor of InvertedDoublePendulum is nearly exact, while a hopping robot's
+filtered state, stepped through a contact, can be far off. :math:`Q_p` is therefore
+estimated from the innovations :math:`\nu = x_k - \hat x_k^-` (covariance matching: their
+covariance is :math:`A P A^T + Q_p + R`), per coordinate from an exponentially weighted mean
+of :math:`\nu^2` (memory ``1 / (1 - forgetting)`` steps), floored at
+:math:`(q\,\sigma_x)^2` with :math:`q` typical one-step changes :math:`\sigma_x`
+(``process_std``).
 """
 
 from __future__ import annotations
@@ -36,14 +42,19 @@ class StateFilter:
         The predictor's error per step, in typical one-step changes.
     """
 
-    def __init__(self, scale: np.ndarray, process_std: float) -> None:
+    def __init__(self, scale: np.ndarray, process_std: float, forgetting: float = 0.95) -> None:
         if process_std <= 0:
             raise ValueError(f"process_std must be positive, got {process_std}")
-        self.Q = np.diag((process_std * np.asarray(scale, float)) ** 2)
+        if not 0 < forgetting < 1:
+            raise ValueError(f"forgetting must be in (0, 1), got {forgetting}")
+        self.floor = (process_std * np.asarray(scale, float)) ** 2
+        self.forgetting = forgetting
+        self.Q = np.diag(self.floor)
         self.P: np.ndarray | None = None
+        self._excess = np.zeros_like(self.floor)
 
     def reset(self) -> None:
-        """Forget the estimate (the next measurement starts it)."""
+        """Forget the estimate (the next measurement starts it); the learned model error is kept."""
         self.P = None
 
     def update(self, measured: np.ndarray, R: np.ndarray, prior: np.ndarray | None, A: np.ndarray | None) -> np.ndarray:
@@ -53,7 +64,14 @@ class StateFilter:
         if prior is None or A is None or self.P is None or not np.all(np.isfinite(prior)):
             self.P = R.copy()
             return measured
-        P = A @ self.P @ A.T + self.Q
+        spread = A @ self.P @ A.T
+        innovation = measured - prior
+        # Covariance matching: what the innovations show beyond the propagated and sensor noise.
+        excess = innovation**2 - np.diag(spread) - np.diag(R)
+        lam = self.forgetting
+        self._excess = lam * self._excess + (1 - lam) * excess
+        self.Q = np.diag(np.maximum(self._excess, self.floor))
+        P = spread + self.Q
         S = P + R
         try:
             K = np.linalg.solve(S.T, P.T).T
@@ -62,4 +80,4 @@ class StateFilter:
             return measured
         self.P = (np.eye(len(measured)) - K) @ P
         self.P = 0.5 * (self.P + self.P.T)
-        return np.asarray(prior + K @ (measured - prior))
+        return np.asarray(prior + K @ innovation)

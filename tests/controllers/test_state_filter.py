@@ -55,7 +55,7 @@ def test_the_controller_filters_a_noisy_robots_measurements():
     env.close()
     raw_rms, filtered_rms = np.sqrt(np.mean(np.square(raw[10:]), 0)), np.sqrt(np.mean(np.square(filtered[10:]), 0))
     # Positions and angles: most of the noise gone; velocities (the unstable modes'): some.
-    assert np.all(filtered_rms[:3] < 0.3 * raw_rms[:3]), (raw_rms, filtered_rms)
+    assert np.all(filtered_rms[:3] < 0.4 * raw_rms[:3]), (raw_rms, filtered_rms)
     assert np.all(filtered_rms < 0.9 * raw_rms), (raw_rms, filtered_rms)
     ctrl.set_sensor_noise(0.0)  # off again
     assert ctrl._sensor_var is None
