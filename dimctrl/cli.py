@@ -439,10 +439,11 @@ def cmd_fit_twin(args: argparse.Namespace) -> int:
     save_state_twin(target, twin, training)
     _write_json(args.json, {"env": policy.env_id, "out": str(target), **training})
     err = report["rollout_error"]["10"]
+    drift = "diverged" if err["median"] is None else f"{err['median']:.3f} typical steps (median)"
     print(
         f"state twin for {policy.env_id} fitted in {report['seconds']:.0f} s: held-out one-step error "
         f"{report['holdout_one_step_mse']:.5f}, Jacobian {report['holdout_jacobian_mse']:.5f}; closed loop after "
-        f"10 steps {err['median']:.3f} typical steps (median; mean {err['mean']:.3f}); saved in {target}"
+        f"10 steps {drift}, {100 * err['diverged']:.0f}% of the starts diverged; saved in {target}"
     )
     return 0
 

@@ -263,13 +263,15 @@ def fit_state_twin(
 def rollout_error(
     twin: StateTwin, policy: Callable[[np.ndarray], np.ndarray], starts: np.ndarray,
     steps: tuple[int, ...] = (5, 10, 20),
-) -> dict[str, dict[str, float]]:  # fmt: skip
+) -> dict[str, dict[str, float | None]]:  # fmt: skip
     """How far the twin's closed loop (the policy in the loop) drifts from the simulator's.
 
     From each start state both are rolled forward with the policy acting on each one's own
     state; the RMS over the coordinates that change of their difference, in the simulator's
     typical one-step change per coordinate (its std over the starts' first steps), is reported
-    after each of ``steps`` (median and mean over the starts).
+    after each of ``steps``: the median over the starts, the mean over those whose rollout
+    stayed finite, and the share that diverged. Non-finite values (a median over mostly
+    diverged starts) are reported as None.
     """
     from dimctrl.controllers.learned_simulator import LearnedSimulator
     from dimctrl.controllers.simulator import BatchSimulator
@@ -281,9 +283,16 @@ def rollout_error(
     out: dict[str, dict[str, float]] = {}
     for k in range(1, max(steps) + 1):
         xs = sim.step(xs, policy(sim.obs_of(xs)))
-        xl = learned.step(xl, policy(learned.obs_of(xl)))
+        with np.errstate(all="ignore"):  # a diverging rollout overflows
+            xl = learned.step(xl, policy(learned.obs_of(xl)))
+        xl = np.where(np.isfinite(xl), xl, np.nan)
         if k in steps:
-            err = np.sqrt(np.mean(((xs - xl)[:, moving] / typical[moving]) ** 2, 1))
-            err = np.where(np.isfinite(err), err, np.inf)
-            out[str(k)] = {"median": float(np.median(err)), "mean": float(np.mean(err))}
-    return out
+            with np.errstate(over="ignore", invalid="ignore"):
+                err = np.sqrt(np.mean(((xs - xl)[:, moving] / typical[moving]) ** 2, 1))
+            finite = np.isfinite(err)
+            out[str(k)] = {
+                "median": float(np.median(np.where(finite, err, np.inf))),  # a diverged start counts as far off
+                "mean": float(np.mean(err[finite])) if finite.any() else float("inf"),
+                "diverged": float(1.0 - finite.mean()),
+            }
+    return {k: {n: (v if np.isfinite(v) else None) for n, v in row.items()} for k, row in out.items()}

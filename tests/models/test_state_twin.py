@@ -136,3 +136,19 @@ def test_a_coordinate_that_never_changes_is_predicted_constant():
     assert twin.moving.tolist() == [True, True, False, False, True, True, True, True]
     stepped = LearnedSimulator(twin).step(x, a)
     np.testing.assert_array_equal(stepped[:, 2:4], x[:, 2:4])
+
+
+def test_a_diverging_twin_is_reported_not_a_crash(fitted):
+    import json
+
+    from dimctrl.models.state_twin import StateTwin, rollout_error
+
+    policy, good, _ = fitted
+    bad = StateTwin(ENV, good.obs_dim, good.state_dim, good.action_dim, good.nq, (8,))
+    with torch.no_grad():
+        bad.d_std.fill_(1e30)  # every step explodes
+        bad.net[-1].bias.fill_(1e30)
+    starts = np.zeros((5, good.state_dim))
+    report = rollout_error(bad, policy, starts)
+    json.dumps(report, allow_nan=False)  # what the artifact's metadata must hold
+    assert report["20"]["diverged"] == 1.0 and report["20"]["median"] is None
