@@ -116,6 +116,12 @@ class StateTwin(nn.Module):
             getattr(self, f"{name}_std").copy_(torch.as_tensor(np.maximum(values.std(0), 1e-8)))
         spread = d.std(0)
         self.d_std.copy_(torch.as_tensor(np.where(spread <= CONSTANT_SCALE * spread.max(), 0.0, spread)))
+        # An input that never varies in the data (Hopper's x position, which the observation
+        # lacks) is not an input: an infinite scale standardises it to 0 whatever it becomes
+        # in a rollout, where a tiny one made a few centimetres of progress a huge input.
+        spread = x.std(0)
+        unused = spread <= CONSTANT_SCALE * max(float(spread.max()), 1e-12)
+        self.x_std.copy_(torch.as_tensor(np.where(unused, np.inf, np.maximum(spread, 1e-8))))
 
     @property
     def moving(self) -> np.ndarray:
@@ -211,6 +217,7 @@ def fit_state_twin(
     change = np.where(moving, (data["x_next"] - data["x"] - twin.d_mean.numpy()) / d_std, 0.0)
     target = torch.as_tensor(change, dtype=f32)
     in_std = np.concatenate([twin.x_std.numpy(), twin.a_std.numpy()])
+    in_std = np.where(np.isfinite(in_std), in_std, 0.0)  # unused inputs: no sensitivity to learn
     identity = np.concatenate([np.eye(nx), np.zeros((nx, m))], 1)
     jac_n = (data["jacobian"] - identity[None]) * in_std[None, None] / d_std[None, :, None]
     jac = torch.as_tensor(np.where(moving[None, :, None], jac_n, 0.0), dtype=f32)

@@ -132,10 +132,15 @@ def test_a_coordinate_that_never_changes_is_predicted_constant():
     x, a = rng.normal(size=(50, 8)), rng.normal(size=(50, 2))
     x_next = x + 0.1 * rng.normal(size=(50, 8))
     x_next[:, 2:4] = x[:, 2:4]  # the target does not move
+    x[:, 6] = 0.0  # an input that never varies (as Hopper's x position, which its observation lacks)
     twin.set_normalizer(x, a, x_next)
     assert twin.moving.tolist() == [True, True, False, False, True, True, True, True]
-    stepped = LearnedSimulator(twin).step(x, a)
+    sim = LearnedSimulator(twin)
+    stepped = sim.step(x, a)
     np.testing.assert_array_equal(stepped[:, 2:4], x[:, 2:4])
+    moved = x.copy()
+    moved[:, 6] = 3.0  # far outside the data: no effect on the prediction of the others
+    np.testing.assert_allclose(np.delete(sim.step(moved, a) - moved, 6, 1), np.delete(stepped - x, 6, 1))
 
 
 def test_a_diverging_twin_is_reported_not_a_crash(fitted):
