@@ -403,7 +403,8 @@ class ResidualController:
         ref, xb, actions = self._rollouts(x, s)
         t_roll = time.perf_counter()
         A, B, F = self._linearize(xb, actions)
-        st.open_loop_jacobian = A[0] - B[0] @ F[0]
+        if self._sensor_var is not None:  # the filter's model for the next step
+            st.open_loop_jacobian = A[0] - B[0] @ F[0]
         t_jac = time.perf_counter()
         d = [xb[j + 1] - ref[j + 1] for j in range(self.config.horizon)]
         u0, status, fallback = np.zeros(self.m), "non-finite", True  # the pretrained action
