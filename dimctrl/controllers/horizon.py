@@ -29,7 +29,12 @@ Each control step, from the measured observation :math:`s_k`:
 
 With a known action delay of :math:`d` steps (:meth:`ResidualController.set_action_delay`)
 the measured state is first rolled through the :math:`d` actions sent but not yet applied,
-and everything above acts on that predicted state.
+and everything above acts on that predicted state. With the robot's sensor noise given
+(:meth:`ResidualController.set_sensor_noise`) the measured state is first filtered
+(:class:`~dimctrl.controllers.state_filter.StateFilter`, the identified predictor as its
+model). With ``ResidualConfig(twin="learned")`` a learned
+:class:`~dimctrl.models.state_twin.StateTwin` takes the simulator's place
+(:class:`~dimctrl.controllers.learned_simulator.LearnedSimulator`).
 
 The paper's one-step error model :math:`e_{k+1} = e_k + L\,\Delta a_e` is the special case
 :math:`H = 1`, :math:`A = I` without policy feedback (see
