@@ -420,23 +420,31 @@ def cmd_fit_twin(args: argparse.Namespace) -> int:
 
     policy = load_policy(args.policy)
     target = Path(args.out) if args.out else artifact_dir(args.policy)
-    if args.out:  # a copy of the artifact, with the twin added
-        import shutil
-
-        if target.exists():
-            raise DimctrlError(f"--out {target} exists; choose a new folder")
-        shutil.copytree(artifact_dir(args.policy), target)
+    if args.out and target.exists():
+        raise DimctrlError(f"--out {target} exists; choose a new folder")
     try:
         cfg = dataclasses.replace(StateTwinConfig(), **{k: v for k, v in _twin_flags(args).items() if v is not None})
     except ValueError as exc:
-        raise DimctrlError(str(exc)) from exc
+        raise DimctrlError(f"fit-twin: {exc}") from exc
     with Console(stderr=True).status("fit-twin: collecting the simulator's transitions") as status:
         twin, report = fit_state_twin(
             policy.env_id, FrozenPolicy(policy), cfg, seed=args.seed,
             progress=lambda epoch, loss: status.update(f"fit-twin: epoch {epoch}/{cfg.epochs}, loss {loss:.5f}"),
         )  # fmt: skip
     training = {**report, "config": to_dict(cfg), "seed": args.seed}
-    save_state_twin(target, twin, training)
+    if args.out:  # a copy of the artifact with the twin added, complete before it takes its name
+        import shutil
+
+        partial = target.with_name(f".{target.name}.partial")
+        shutil.rmtree(partial, ignore_errors=True)
+        try:
+            shutil.copytree(artifact_dir(args.policy), partial)
+            save_state_twin(partial, twin, training)
+            partial.rename(target)
+        finally:
+            shutil.rmtree(partial, ignore_errors=True)
+    else:
+        save_state_twin(target, twin, training)
     _write_json(args.json, {"env": policy.env_id, "out": str(target), **training})
     err = report["rollout_error"]["10"]
     drift = "diverged" if err["median"] is None else f"{err['median']:.3f} typical steps (median)"

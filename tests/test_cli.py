@@ -231,3 +231,7 @@ def test_fit_twin_writes_a_copy_with_the_twin(tmp_path):
     assert load_state_twin(out).hidden == (16,)
     r = dimctrl("fit-twin", "--policy", "dim-sac-InvertedPendulum-v5", "--steps", "300", "--out", str(out))
     assert r.returncode == 2 and "exists" in r.stderr
+    bad = tmp_path / "bad"
+    r = dimctrl("fit-twin", "--policy", "dim-sac-InvertedPendulum-v5", "--hidden", "16,x", "--out", str(bad))
+    assert r.returncode == 2 and "fit-twin" in r.stderr and not bad.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["twin.json", "with-twin"]  # nothing half-written
