@@ -111,10 +111,11 @@ class FrozenPolicy:
         self.obs_dim = int(policy.obs_dim)
         self._low = np.asarray(policy.action_spec.low, float)
         self._high = np.asarray(policy.action_spec.high, float)
+        self._half = 0.5 * (self._high - self._low)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        mu = self._net(np.asarray(obs, float))[..., : self.action_dim]
-        action = self._low + (np.tanh(mu) + 1.0) * 0.5 * (self._high - self._low)
+        mu = self._net(obs)[..., : self.action_dim]
+        action = self._low + (np.tanh(mu) + 1.0) * self._half
         return np.minimum(np.maximum(action, self._low), self._high)
 
     act = __call__

@@ -414,7 +414,8 @@ class ResidualController:
         d = [xb[j + 1] - ref[j + 1] for j in range(self.config.horizon)]
         u0, status, fallback = np.zeros(self.m), "non-finite", True  # the pretrained action
         try:
-            if all(np.isfinite(M).all() for M in (*A, *B, *F, *d)):
+            distinct = {id(M): M for M in (*A, *B, *F)}.values()  # held matrices repeat over the horizon
+            if np.isfinite(d).all() and all(np.isfinite(M).all() for M in distinct):
                 u0, status, fallback = self._solve(A, B, d, F, actions)
         except np.linalg.LinAlgError:  # a predictor gone stiff
             status = "singular"
@@ -506,7 +507,7 @@ class ResidualController:
             return ref, list(ref), actions
         previous = self.state.last_action
         for j in range(H):
-            seen = np.stack([s, s]) if j == 0 else self.nominal.obs_of(np.stack([ref[j], xb[j]]))
+            seen = np.array([s, s]) if j == 0 else self.nominal.obs_of(np.array([ref[j], xb[j]]))
             both = self.policy(seen)
             command = both[1] / self.input_gain if self.config.feedforward else both[1]
             actions[j] = previous = self._actuate(command[None], previous)[0]  # the robot's actuators

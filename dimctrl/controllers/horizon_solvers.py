@@ -217,6 +217,14 @@ def condense(A: list[np.ndarray], B: list[np.ndarray]) -> np.ndarray:
     """``G`` ``(H n, H m)`` with ``delta x_{l}`` (rows ``(l-1) n .. l n``) ``= G_l U``."""
     H, (n, m) = len(A), B[0].shape
     G = np.zeros((H * n, H * m))
+    if all(a is A[0] for a in A) and all(b is B[0] for b in B):  # held: G is block Toeplitz
+        powers = [B[0]]  # A^k B
+        for _ in range(H - 1):
+            powers.append(A[0] @ powers[-1])
+        blocks = G.reshape(H, n, H, m)
+        for j in range(H):
+            blocks[j:, :, j, :] = np.asarray(powers[: H - j])
+        return G
     for j in range(H):
         M = B[j]
         for ell in range(j + 1, H + 1):  # delta x_ell depends on u_j for ell > j
@@ -291,7 +299,10 @@ class HorizonMPC:
             weights[-n:] += np.diag(P_terminal)
         D = np.concatenate(d)
         WG = weights[:, None] * G
-        hess = 2.0 * (G.T @ WG + np.kron(np.eye(H), R))
+        hess = G.T @ WG
+        for j in range(H):  # + the block diagonal of R
+            hess[j * m : (j + 1) * m, j * m : (j + 1) * m] += R
+        hess *= 2.0
         q = 2.0 * (WG.T @ D)
         # Applied action at step j: actions_j + F_j delta x_j + u_j = actions_j + C_j U.
         C = np.zeros((H * m, H * m))

@@ -260,8 +260,9 @@ class PhysicsIdentifier:
         if self.p:
             h = self.config.fd_step
             stepped = np.empty((self.p + 1, len(x)))
+            up = h * np.eye(self.p)
             for i in range(self.p + 1):  # at the estimate, and one step up per parameter
-                physical.apply(np.exp(self.log_scale + (h * np.eye(self.p)[i - 1] if i else 0.0)))
+                physical.apply(np.exp(self.log_scale + (up[i - 1] if i else 0.0)))
                 stepped[i] = sim.step_one(x, a)
             J = weight[:, None] * (stepped[1:] - stepped[:1]).T / h
             self.update(weight * (x_next - stepped[0]), J, nominal_residual=weight * (x_next - nominal_next))

@@ -50,6 +50,11 @@ class _Layout:
     """qpos coordinates the observation gives as cos/sin (recovered modulo 2 pi)."""
 
 
+def _clip10(v: np.ndarray, out: np.ndarray) -> None:
+    """``out[:] = clip(v, -10, 10)``, the velocity clip of the tasks' observations."""
+    np.minimum(np.maximum(v, -10.0), 10.0, out=out)
+
+
 def _ip() -> _Layout:
     return _Layout(lambda o: (o[:, :2], o[:, 2:4]), lambda q, v: np.concatenate([q, v], 1))
 
@@ -60,8 +65,12 @@ def _idp() -> _Layout:
         return q, o[:, 5:8]
 
     def to_obs(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-        zero = np.zeros((q.shape[0], 1))
-        return np.concatenate([q[:, :1], np.sin(q[:, 1:]), np.cos(q[:, 1:]), np.clip(v, -10, 10), zero], 1)
+        out = np.empty((q.shape[0], 9))  # written in place: this runs in every rollout step
+        out[:, 0], out[:, 8] = q[:, 0], 0.0
+        np.sin(q[:, 1:], out=out[:, 1:3])
+        np.cos(q[:, 1:], out=out[:, 3:5])
+        _clip10(v, out[:, 5:8])
+        return out
 
     return _Layout(to_state, to_obs, angles=(1, 2))
 
@@ -70,7 +79,13 @@ def _hopper() -> _Layout:
     def to_state(o: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return np.concatenate([np.zeros((o.shape[0], 1)), o[:, :5]], 1), o[:, 5:11]
 
-    return _Layout(to_state, lambda q, v: np.concatenate([q[:, 1:], np.clip(v, -10, 10)], 1))
+    def to_obs(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        out = np.empty((q.shape[0], 11))
+        out[:, :5] = q[:, 1:]
+        _clip10(v, out[:, 5:])
+        return out
+
+    return _Layout(to_state, to_obs)
 
 
 def _reacher() -> _Layout:
@@ -137,6 +152,16 @@ class ObservationMap:
         return ((o[: self.state_dim] - o[self.state_dim :]) / (2 * h)).T
 
 
+def can_collide(model: mujoco.MjModel) -> bool:
+    """Whether any two geoms of ``model`` can touch: an explicit contact pair, or two geoms of
+    different bodies that pass MuJoCo's ``contype``/``conaffinity`` filter."""
+    if model.npair > 0:
+        return True
+    contype, conaffinity, body = model.geom_contype, model.geom_conaffinity, model.geom_bodyid
+    passes = (contype[:, None] & conaffinity[None, :]) | (contype[None, :] & conaffinity[:, None])
+    return bool(np.any((passes != 0) & (body[:, None] != body[None, :])))
+
+
 class BatchSimulator(ObservationMap):
     """Steps batches of simulator states through a private copy of the nominal simulator.
 
@@ -174,10 +199,13 @@ class BatchSimulator(ObservationMap):
         env.close()
         self.nq, self.nv = int(self.model.nq), int(self.model.nv)
         self.state_dim = self.nq + self.nv
+        if not can_collide(self.model):
+            # No contact can ever occur, so collision detection is skipped: the same physics,
+            # about 30% less time per step (InvertedDoublePendulum, Reacher, InvertedPendulum).
+            self.model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
         self._data = mujoco.MjData(self.model)
-        # Views of the data's arrays, fetched once: each attribute access builds a new array
-        # object (about a microsecond), and a step sets and reads four of them.
-        self._qpos, self._qvel, self._ctrl = self._data.qpos, self._data.qvel, self._data.ctrl
+        self._ctrl = self._data.ctrl  # a view fetched once: each attribute access builds an array
+        self._spec = int(mujoco.mjtState.mjSTATE_QPOS | mujoco.mjtState.mjSTATE_QVEL)
 
     def step(self, x: np.ndarray, action: np.ndarray) -> np.ndarray:
         """Next states of a batch: ``(B, nx)`` states, ``(B, m)`` actions -> ``(B, nx)``."""
@@ -190,7 +218,9 @@ class BatchSimulator(ObservationMap):
 
     def step_one(self, x: np.ndarray, action: np.ndarray) -> np.ndarray:
         """The next state ``(nx,)`` of one state ``(nx,)`` under one action ``(m,)``."""
-        nq = self.nq
-        self._qpos[:], self._qvel[:], self._ctrl[:] = x[:nq], x[nq:], action
+        mujoco.mj_setState(self.model, self._data, np.ascontiguousarray(x, float), self._spec)
+        self._ctrl[:] = action
         mujoco.mj_step(self.model, self._data, self.frame_skip)
-        return np.concatenate([self._qpos, self._qvel])
+        out = np.empty(self.state_dim)
+        mujoco.mj_getState(self.model, self._data, out, self._spec)  # [qpos, qvel]
+        return out

@@ -16,9 +16,9 @@ def actuate(
 ) -> np.ndarray:
     """What actuators with range ``[low, high]`` and a slew limit per step (None: none) do with
     ``command``, given the command they applied last (None: no limit on the first)."""
-    applied = np.clip(command, low, high)
+    applied = np.minimum(np.maximum(command, low), high)  # np.clip, without its dispatch cost
     if slew is not None and previous is not None:
-        applied = np.clip(applied, previous - slew, previous + slew)
+        applied = np.minimum(np.maximum(applied, previous - slew), previous + slew)
     return np.asarray(applied)
 
 

@@ -49,6 +49,32 @@ def test_gear_scaling_is_the_actuator_strength():
     np.testing.assert_allclose(sim.step(x, np.array([[1.0]])), half)
 
 
+@pytest.mark.parametrize("env_id", TASKS)
+def test_collision_detection_is_skipped_only_where_no_contact_can_occur(env_id):
+    import gymnasium as gym
+    import mujoco
+
+    sim = BatchSimulator(env_id)
+    skipped = bool(sim.model.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_CONTACT))
+    assert skipped == (env_id != "Hopper-v5")  # only Hopper's geoms can touch (its foot, the floor)
+    plain = mujoco.MjModel.from_xml_path(gym.make(env_id).unwrapped.fullpath)
+    data = mujoco.MjData(plain)
+    rng = np.random.default_rng(1)
+    for _ in range(20):  # the same physics, to the bit
+        x = np.concatenate([plain.qpos0 + 0.3 * rng.normal(size=sim.nq), rng.normal(size=sim.nv)])
+        a = rng.uniform(-1, 1, sim.action_dim)
+        data.qpos[:], data.qvel[:], data.ctrl[:] = x[: sim.nq], x[sim.nq :], a
+        mujoco.mj_step(plain, data, sim.frame_skip)
+        np.testing.assert_array_equal(sim.step_one(x, a), np.concatenate([data.qpos, data.qvel]))
+
+
+def test_condensing_held_matrices_is_the_general_condensation():
+    A, B, _, _, _ = _problem(3)
+    held_A, held_B = [A[0]] * len(A), [B[0]] * len(B)  # one object repeated: the fast path
+    copies_A, copies_B = [A[0].copy() for _ in A], [B[0].copy() for _ in B]
+    np.testing.assert_array_equal(condense(held_A, held_B), condense(copies_A, copies_B))
+
+
 def _problem(seed, n=4, m=2, H=6):
     rng = np.random.default_rng(seed)
     A = [np.eye(n) + 0.1 * rng.normal(size=(n, n)) for _ in range(H)]
