@@ -133,9 +133,13 @@ def plan_clamped_lqr(
         Backward/forward passes used.
     """
     H, (n, m) = len(A), B[0].shape
-    A_open = [A[j] - B[j] @ F[j] for j in range(H)]
-    RF = [R @ Fj for Fj in F]
-    FRF = [Fj.T @ RFj for Fj, RFj in zip(F, RF, strict=True)]
+    if all(a is A[0] and b is B[0] and f is F[0] for a, b, f in zip(A, B, F, strict=True)):  # held
+        A_open, RF = [A[0] - B[0] @ F[0]] * H, [R @ F[0]] * H
+        FRF = [F[0].T @ RF[0]] * H
+    else:
+        A_open = [A[j] - B[j] @ F[j] for j in range(H)]
+        RF = [R @ Fj for Fj in F]
+        FRF = [Fj.T @ RFj for Fj, RFj in zip(F, RF, strict=True)]
     lo, hi = low[None] - actions, high[None] - actions
     dx = np.zeros((H + 1, n))
     held = np.zeros((H, m), dtype=int) if active is None else np.asarray(active, int).copy()
@@ -175,7 +179,7 @@ def plan_clamped_lqr(
         new_held = np.zeros((H, m), dtype=int)
         cost = 0.0
         for j in range(H):
-            v = np.clip(K_plan[j] @ dx[j] + k_plan[j], lo[j], hi[j])
+            v = np.minimum(np.maximum(K_plan[j] @ dx[j] + k_plan[j], lo[j]), hi[j])
             u[j] = v - F[j] @ dx[j]
             dx[j + 1] = A_open[j] @ dx[j] + B[j] @ v
             e = dx[j + 1] + d[j]
