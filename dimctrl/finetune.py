@@ -31,7 +31,6 @@ Controller settings:
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -39,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from dimctrl import rollout
 from dimctrl.controllers.identification import IdentificationConfig
 from dimctrl.controllers.one_step import OneStepConfig, OneStepController
 from dimctrl.envs import make_env
@@ -192,33 +192,29 @@ def run_episode(cfg: FinetuneConfig, name: str, index: int, made: Any = None) ->
     seed = cfg.seed + index
     ctrl, read = made if made is not None else make_controller(cfg, name)
     env = make_env(ctrl_env_id(cfg), scenario=cfg.scenario, seed=seed)
+    low, high = env.action_space.low, env.action_space.high  # type: ignore[attr-defined]
+    margin = 1e-3 * (high - low)  # "at the limit": within 0.1% of the range (solver tolerances)
+    errors: list[float] = []
+    counts = {"saturated": 0, "at_limit": 0}
+    gain: Any = None
+
+    def record(step: int, obs: np.ndarray, action: np.ndarray, seconds: float) -> None:
+        nonlocal gain
+        error, clipped, gain = read()
+        errors.append(error)
+        counts["saturated"] += int(clipped)
+        counts["at_limit"] += int(bool(np.any((action <= low + margin) | (action >= high - margin))))
+
     try:
-        obs, _ = env.reset(seed=seed)
-        ctrl.reset(obs)
-        total, latency, errors, saturated, at_limit, steps, gain = 0.0, [], [], 0, 0, 0, None
-        distance: float | None = None
-        low, high = env.action_space.low, env.action_space.high  # type: ignore[attr-defined]
-        margin = 1e-3 * (high - low)  # "at the limit": within 0.1% of the range (solver tolerances)
-        for steps in range(1, cfg.max_steps + 1):  # noqa: B007 (steps is used after the loop)
-            start = time.perf_counter()
-            action = ctrl.compute(obs)
-            latency.append((time.perf_counter() - start) * 1e6)
-            error, clipped, gain = read()
-            errors.append(error)
-            saturated += int(clipped)
-            at_limit += int(bool(np.any((action <= low + margin) | (action >= high - margin))))
-            obs, reward, terminated, truncated, info = env.step(action)
-            total += float(reward)
-            if "reward_dist" in info:
-                distance = (distance or 0.0) + float(info["reward_dist"])
-            if terminated or truncated:
-                break
+        episode = rollout.run_episode(env, ctrl, seed, cfg.max_steps, record)
     finally:
         env.close()
+    steps = episode.steps
     rms = float(np.sqrt(np.mean(np.square(errors[1:])))) if len(errors) > 1 else 0.0
     return Episode(
-        total, steps, rms, saturated / max(steps, 1), at_limit / max(steps, 1), latency, errors, gain, distance
-    )
+        episode.ret, steps, rms, counts["saturated"] / max(steps, 1), counts["at_limit"] / max(steps, 1),
+        episode.latency_us, errors, gain, episode.distance_return,
+    )  # fmt: skip
 
 
 def warm_up(cfg: FinetuneConfig, name: str, made: Any, steps: int) -> dict[str, Any]:

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import platform
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -44,6 +44,7 @@ from dimctrl.models.data import collect
 from dimctrl.models.fit import fit_model
 from dimctrl.models.incremental import IncrementalModel
 from dimctrl.resources import shipped_policies
+from dimctrl.rollout import run_episode
 
 SCENARIOS = {
     "InvertedPendulum-v5": "ip-weak-actuator",
@@ -131,8 +132,10 @@ def time_setting(
     statuses: dict[str, int] = {}
     trace: list[tuple[np.ndarray, bool]] = []  # observations, and whether reset came first
     sample_every = max(1, cfg.steps // max(cfg.cvxpy_samples, 1))
-    episode = 0
-    for k, obs, elapsed, began in _closed_loop(ctrl, env, cfg):
+    episodes = 0
+
+    def record(k: int, obs: np.ndarray, elapsed: float, began: bool) -> None:
+        nonlocal episodes
         trace.append((obs, began))
         d = ctrl.diagnostics
         assert d is not None
@@ -146,7 +149,9 @@ def time_setting(
             solved = d.solver == "osqp" and not d.fallback
             if solved and mpc is not None and mpc.last_problem is not None and (k - cfg.warmup) % sample_every == 0:
                 problems.append((mpc.last_problem, d.solve_time))
-        episode += int(began and k > 0)
+        episodes += int(began)
+
+    _closed_loop(ctrl, env, cfg, record)
     fresh = OneStepController(FrozenPolicy(policy), ModelTwin(model), spec.low, spec.high, setting.config)
     replayed = _replay(fresh, trace, cfg.warmup)
     d = ctrl.diagnostics
@@ -160,7 +165,7 @@ def time_setting(
         "obs_dim": ctrl.n,
         "action_dim": ctrl.m,
         "calls": len(compute),
-        "episodes": episode + 1,
+        "episodes": episodes,
         "compute_us": _stats(compute),
         "compute_replayed_us": _stats(replayed),
         "statuses": statuses,
@@ -176,25 +181,23 @@ def time_setting(
     return row
 
 
-def _closed_loop(ctrl: Any, env: Any, cfg: LatencyConfig) -> Iterator[tuple[int, np.ndarray, float, bool]]:
-    """Run ``ctrl`` on ``env`` for ``cfg.warmup + cfg.steps`` timed calls, resetting (seed + n)
-    where an episode ends; yields each call's index, observation, seconds and whether an
-    episode began with it. Closes ``env``."""
-    obs, _ = env.reset(seed=cfg.seed)
-    ctrl.reset(obs)
-    began, episode = True, 0
+_OnCall = Callable[[int, np.ndarray, float, bool], None]
+
+
+def _closed_loop(ctrl: Any, env: Any, cfg: LatencyConfig, on_call: _OnCall) -> None:
+    """Run ``ctrl`` on ``env`` for ``cfg.warmup + cfg.steps`` timed calls, episode after episode
+    (seeds ``cfg.seed + n``); ``on_call(k, obs, seconds, began)`` after each call, with its index,
+    observation, seconds and whether an episode began with it. Closes ``env``."""
+    calls, episode, done = cfg.warmup + cfg.steps, 0, 0
     try:
-        for k in range(cfg.warmup + cfg.steps):
-            start = time.perf_counter()
-            action = ctrl.compute(obs)
-            elapsed = time.perf_counter() - start
-            yield k, obs, elapsed, began
-            obs, _, terminated, truncated, _ = env.step(action)
-            began = bool(terminated or truncated)
-            if began:
-                episode += 1
-                obs, _ = env.reset(seed=cfg.seed + episode)
-                ctrl.reset(obs)
+        while done < calls:
+            first = done
+
+            def record(step: int, obs: np.ndarray, action: np.ndarray, seconds: float, first: int = first) -> None:
+                on_call(first + step, obs, seconds, step == 0)
+
+            done += run_episode(env, ctrl, cfg.seed + episode, calls - done, record).steps
+            episode += 1
     finally:
         env.close()
 
@@ -214,15 +217,20 @@ def time_horizon(env_id: str, name: str, cfg: LatencyConfig) -> dict[str, Any]:
     config = ResidualConfig(twin="learned", correction=CorrectionConfig(enabled=True)) if "learned" in words else None
     ctrl = ResidualController.from_artifact(f"dim-sac-{env_id}", mode=words[1], env_id=env_id, config=config)
     env = make_env(env_id, scenario=SCENARIOS.get(env_id), seed=cfg.seed)
-    compute, parts, fallbacks, episode = [], [], 0, 0
-    for k, _, elapsed, began in _closed_loop(ctrl, env, cfg):
+    compute: list[float] = []
+    parts: list[dict[str, float]] = []
+    counts = {"fallbacks": 0, "episodes": 0}
+
+    def record(k: int, obs: np.ndarray, elapsed: float, began: bool) -> None:
         d = ctrl.diagnostics
         assert d is not None
         if k >= cfg.warmup:
             compute.append(elapsed)
             parts.append(d.timings_us)
-            fallbacks += int(d.fallback)
-        episode += int(began and k > 0)
+            counts["fallbacks"] += int(d.fallback)
+        counts["episodes"] += int(began)
+
+    _closed_loop(ctrl, env, cfg, record)
     split = {key: float(np.median([p[key] for p in parts])) for key in parts[0] if key != "total"}
     return {
         "env": env_id,
@@ -233,11 +241,11 @@ def time_horizon(env_id: str, name: str, cfg: LatencyConfig) -> dict[str, Any]:
         "obs_dim": ctrl.n,
         "action_dim": ctrl.m,
         "calls": len(compute),
-        "episodes": episode + 1,
+        "episodes": counts["episodes"],
         "compute_us": _stats(compute),
         "split_us": split,
         "solve_us": {"median": split["solve"], "p99": None, "mean": None},
-        "fallbacks": fallbacks,
+        "fallbacks": counts["fallbacks"],
         "identified_scales": len(ctrl.identifier.parameters),
     }
 

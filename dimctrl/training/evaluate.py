@@ -8,6 +8,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from dimctrl.rollout import run_episode
+
 
 def run_episodes(
     act: Callable[[np.ndarray], np.ndarray],
@@ -25,17 +27,9 @@ def run_episodes(
     dict
         ``return_mean``, ``return_std``, ``length_mean``, ``returns`` and ``lengths``.
     """
-    returns, lengths = [], []
-    for i in range(episodes):
-        obs, _ = env.reset(seed=seed + i)
-        total, steps, done = 0.0, 0, False
-        while not done:
-            obs, reward, terminated, truncated, _ = env.step(act(obs))
-            total += float(reward)
-            steps += 1
-            done = terminated or truncated
-        returns.append(total)
-        lengths.append(steps)
+    episodes_run = [run_episode(env, act, seed + i) for i in range(episodes)]
+    returns = [e.ret for e in episodes_run]
+    lengths = [e.steps for e in episodes_run]
     return {
         "return_mean": float(np.mean(returns)),
         "return_std": float(np.std(returns)),
