@@ -9,6 +9,7 @@ import sys
 import numpy as np
 import pytest
 
+from dimctrl.envs import make_env
 from dimctrl.errors import DimctrlError
 from dimctrl.finetune import FinetuneConfig, controller_config, plot, run
 from tests.conftest import IP_POLICY
@@ -164,6 +165,30 @@ def test_the_identification_state_round_trips_and_names_its_parameters():
     other = ResidualController.from_artifact("dim-sac-Hopper-v5")
     with pytest.raises(ControllerError, match="parameters"):
         other.load_identification(state)
+
+
+def test_the_identification_state_carries_the_twin_correction_and_the_trust_windows():
+    from dimctrl.controllers.correction import CorrectionConfig
+    from dimctrl.controllers.horizon import ResidualConfig, ResidualController
+
+    config = ResidualConfig(correction=CorrectionConfig(enabled=True))
+    a = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", config=config)
+    env = make_env("InvertedDoublePendulum-v5", scenario="idp-damped", seed=0)
+    obs, _ = env.reset(seed=0)
+    a.reset(obs)
+    for _ in range(15):
+        obs, *_ = env.step(a.compute(obs))
+    state = json.loads(json.dumps(a.identification_state(), default=lambda v: v.tolist()))
+    assert state["correction"]["updates"] > 0 and len(state["window"]) > 0
+    b = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", config=config)
+    b.load_identification(state)
+    np.testing.assert_allclose(b.correction.theta, a.correction.theta)
+    np.testing.assert_allclose(b.correction.basis, a.correction.basis)
+    assert list(b.identifier._window) == list(a.identifier._window)
+    assert list(b.correction._window) == list(a.correction._window)
+    del state["correction"]  # a state saved without one: the correction starts from its prior
+    b.load_identification(state)
+    assert b.correction.updates == 0 and not np.any(b.correction.theta)
 
 
 def test_reacher_reports_the_distance_to_the_target():

@@ -93,8 +93,13 @@ class TwinCorrection:
         self.resets = 0
         self.reset()
 
-    def reset(self) -> None:
-        """Back to the prior: no correction."""
+    def reset(self, basis: np.ndarray | None = None) -> None:
+        """Back to the prior: no correction.
+
+        ``basis`` records what the prediction it corrects is made with (the horizon residual's
+        identified physical scales): a correction fitted on top of one basis counts a change of
+        it twice, so its owner resets it when the basis moves (kept as given; None: none)."""
+        self.basis = None if basis is None else np.array(basis, float)
         p = self.n + self.m + 1
         self.theta = np.zeros((self.n, p))
         self.P = np.eye(p) * self.config.prior_variance
@@ -147,7 +152,7 @@ class TwinCorrection:
         uncorrected = sum(r for _, r in self._window)
         floor = len(self._window) * self.n * cfg.floor**2
         if len(self._window) == cfg.reset_window and corrected > cfg.reset_ratio * uncorrected + floor:
-            self.reset()
+            self.reset(self.basis)
             self.resets += 1
             return True
         recent = list(self._window)[-cfg.trust_window :]
@@ -159,7 +164,8 @@ class TwinCorrection:
     def state_dict(self) -> dict[str, Any]:
         """The identification state, to keep or save (NumPy arrays and a counter)."""
         return {"theta": self.theta.copy(), "P": self.P.copy(), "resets": self.resets, "updates": self.updates,
-                "trusted": self.trusted}  # fmt: skip
+                "trusted": self.trusted, "basis": None if self.basis is None else self.basis.copy(),
+                "window": [list(pair) for pair in self._window]}  # fmt: skip
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore a :meth:`state_dict`; shapes must match."""
@@ -168,4 +174,7 @@ class TwinCorrection:
             raise ValueError(f"correction state of shapes {theta.shape}, {P.shape}; expected {self.theta.shape}")
         self.theta, self.P, self.resets = theta.copy(), P.copy(), int(state.get("resets", 0))
         self.updates, self.trusted = int(state.get("updates", 0)), bool(state.get("trusted", False))
+        basis = state.get("basis")
+        self.basis = None if basis is None else np.array(basis, float)
         self._window.clear()
+        self._window.extend((float(e), float(r)) for e, r in state.get("window", []))

@@ -159,6 +159,9 @@ class ResidualState:
     """The clamped LQR's held actuators at the last step (its warm start)."""
     expected: np.ndarray | None = None
     """The nominal closed loop's next state planned at the last step (the reference's first)."""
+    input_gain: np.ndarray | None = None
+    """``feedforward``: the robot's input gain per actuator from the last step's linearisation
+    (None before one: 1)."""
     steps: int = 0
 
 
@@ -246,14 +249,13 @@ class ResidualController:
         self.identifier = PhysicsIdentifier(params, cfg.physics)
         self._gears = [i for i, p in enumerate(params) if p.quantity == "actuator_gear"]
         self.correction = TwinCorrection(self.nx, self.m, self.scale, cfg.correction)
+        self.correction.reset(basis=self.identifier.used_scales)  # what it is fitted on top of
         self._oracle = False
-        self._correction_scales = self.identifier.used_scales  # what the correction is fitted on top of
         self.slew = None if cfg.slew is None else cfg.slew * (self.high - self.low)
         self.mpc = HorizonMPC(cfg.horizon, self.m, self.low, self.high, self.slew, cfg.time_limit)
         self.delay = 0
         self.filter = StateFilter(self.scale, cfg.process_std, cfg.process_forgetting)
         self._sensor_var: np.ndarray | None = None
-        self.input_gain = np.ones(self.m)
         self.state = ResidualState()
         self.diagnostics: ResidualDiagnostics | None = None
 
@@ -316,8 +318,7 @@ class ResidualController:
         self.identifier = PhysicsIdentifier([], self.config.physics)
         self._gears = []
         self._oracle = True
-        self.correction.reset()
-        self._correction_scales = self.identifier.used_scales
+        self.correction.reset(basis=self.identifier.used_scales)
 
     def set_actuator_limits(self, low: np.ndarray, high: np.ndarray, slew: np.ndarray | None = None) -> None:
         """The real robot's actuator range and slew per step (its datasheet), if narrower than the
@@ -340,9 +341,8 @@ class ResidualController:
         check_single_observation(obs, self.n, "ResidualController")
         if not keep_identification:
             self.identifier.reset()
-            self.correction.reset()
-            self._correction_scales = self.identifier.used_scales
-            self.physical.apply(self._correction_scales)
+            self.correction.reset(basis=self.identifier.used_scales)
+            self.physical.apply(self.identifier.used_scales)
         self.state = ResidualState(pending=[np.clip(np.zeros(self.m), self.low, self.high)] * self.delay)
         self.mpc.reset()
         self.filter.reset()
@@ -368,8 +368,13 @@ class ResidualController:
 
     def identification_state(self) -> dict[str, Any]:
         """What the controller has learned about the robot (the physical scales' recursive
-        estimate), to keep between sessions; :meth:`load_identification` restores it."""
-        return {"parameters": [p.name for p in self.identifier.parameters], **self.identifier.state_dict()}
+        estimate and the twin correction's), to keep between sessions or episodes;
+        :meth:`load_identification` restores it."""
+        return {
+            "parameters": [p.name for p in self.identifier.parameters],
+            **self.identifier.state_dict(),
+            "correction": self.correction.state_dict(),
+        }
 
     def load_identification(self, state: dict[str, Any]) -> None:
         """Restore an :meth:`identification_state` (of a controller for the same robot model).
@@ -384,7 +389,11 @@ class ResidualController:
             raise ControllerError(
                 f"identification state for parameters {state.get('parameters')}; this one has {names}"
             )
-        self.identifier.load_state_dict({k: v for k, v in state.items() if k != "parameters"})
+        self.identifier.load_state_dict({k: v for k, v in state.items() if k not in ("parameters", "correction")})
+        if state.get("correction") is not None:
+            self.correction.load_state_dict(state["correction"])
+        else:  # a state without one: the correction had learned nothing
+            self.correction.reset(basis=self.identifier.used_scales)
         self.physical.apply(self.identifier.used_scales)
 
     def compute(self, obs: Any) -> np.ndarray:
@@ -448,6 +457,10 @@ class ResidualController:
 
     # -- the parts -------------------------------------------------------------------------
 
+    def _input_gain(self) -> np.ndarray:
+        gain = self.state.input_gain
+        return np.ones(self.m) if gain is None else gain
+
     @property
     def gain(self) -> np.ndarray:
         """The actuator gains the predictor uses (the identified gear scales, or 1)."""
@@ -471,10 +484,10 @@ class ResidualController:
             nominal_next = self.nominal.step_one(x_last, applied)
             self.identifier.observe(self.predictor, self.physical, x_last, applied, x, self.weight, nominal_next)
             used = self.identifier.used_scales
-            if np.max(np.abs(used / self._correction_scales - 1.0)) > self.config.correction_reset:
+            basis = self.correction.basis if self.correction.basis is not None else np.ones_like(used)
+            if np.max(np.abs(used / basis - 1.0)) > self.config.correction_reset:
                 # The correction was fitted on top of other parameters: start it again from the prior.
-                self.correction.reset()
-                self._correction_scales = used
+                self.correction.reset(basis=used)
         if self.config.correction.enabled:
             predicted = self.predictor.step_one(x_last, applied)
             self.correction.update(x_last, applied, x - predicted)
@@ -509,7 +522,7 @@ class ResidualController:
         for j in range(H):
             seen = np.array([s, s]) if j == 0 else self.nominal.obs_of(np.array([ref[j], xb[j]]))
             both = self.policy(seen)
-            command = both[1] / self.input_gain if self.config.feedforward else both[1]
+            command = both[1] / self._input_gain() if self.config.feedforward else both[1]
             actions[j] = previous = self._actuate(command[None], previous)[0]  # the robot's actuators
             ref.append(self.nominal.step_one(ref[j], both[0]))
             xb.append(self.predictor.step_one(xb[j], actions[j]) + self.correction(xb[j], actions[j]))
@@ -524,7 +537,7 @@ class ResidualController:
         probes = x[None] + h * np.eye(self.nx)
         seen = self.policy(self.nominal.obs_of(np.concatenate([x[None], probes])))
         if self.config.feedforward:
-            seen = seen / self.input_gain[None]
+            seen = seen / self._input_gain()[None]
         pi, a_probes = seen[0], seen[1:]
         states = np.concatenate([probes, np.repeat(x[None], self.m, 0)])
         nxt = self.predictor.step(states, np.concatenate([a_probes, a[None] + np.diag(hu)]))
@@ -537,7 +550,7 @@ class ResidualController:
             )
             B_nominal = (pushed[1:] - pushed[:1]).T / hu[None, :]
             gain = np.sum(B * B_nominal, 0) / np.maximum(np.sum(B_nominal * B_nominal, 0), 1e-30)
-            self.input_gain = np.clip(gain, 0.1, 10.0)
+            self.state.input_gain = np.clip(gain, 0.1, 10.0)
         return A, B, (a_probes - pi[None]).T / h
 
     def _linearize(

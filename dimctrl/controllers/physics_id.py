@@ -292,10 +292,11 @@ class PhysicsIdentifier:
     def state_dict(self) -> dict[str, Any]:
         """The identification state, to keep or save."""
         return {"log_scale": self.log_scale.copy(), "info": self._info.copy(), "moment": self._moment.copy(),
-                "energy": self._energy.copy(), "updates": self.updates, "trusted": self.trusted}  # fmt: skip
+                "energy": self._energy.copy(), "updates": self.updates, "trusted": self.trusted,
+                "window": [list(pair) for pair in self._window]}  # fmt: skip
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore a :meth:`state_dict` (the comparison window starts empty)."""
+        """Restore a :meth:`state_dict` (a state without the trust test's window starts it empty)."""
         log_scale = np.asarray(state["log_scale"], float)
         if log_scale.shape != (self.p,):
             raise ValueError(f"identification state for {log_scale.shape} parameters; this robot has {self.p}")
@@ -305,3 +306,4 @@ class PhysicsIdentifier:
         self._energy, self.updates = np.asarray(state["energy"], float).copy(), int(state["updates"])
         self.trusted = bool(state["trusted"])
         self._window.clear()
+        self._window.extend((float(e), float(n)) for e, n in state.get("window", []))

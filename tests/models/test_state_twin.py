@@ -90,8 +90,12 @@ def test_an_artifact_without_a_twin_says_how_to_add_one():
 def test_the_learned_twin_needs_a_twin(fitted):
     policy, twin, _ = fitted
     cfg = ResidualConfig(twin="learned")
-    with pytest.raises(ArtifactError, match="fit-twin"):
-        ResidualController.from_artifact(shipped_policy("dim-sac-InvertedPendulum-v5"), config=cfg)
+    with pytest.raises(ArtifactError, match="fit-twin"):  # the shipped SAC policy carries no twin
+        ResidualController.from_artifact(
+            shipped_policy("sac-InvertedPendulum-v5"),
+            config=cfg,
+            model_path=shipped_policy("dim-sac-InvertedPendulum-v5"),
+        )
     with pytest.raises(ControllerError, match="state twin fitted for"):
         ResidualController(policy, None, ENV, -np.ones(1), np.ones(1), cfg)
     with pytest.raises(ControllerError, match="simulator"):
