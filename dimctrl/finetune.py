@@ -206,7 +206,12 @@ def run_episode(cfg: FinetuneConfig, name: str, index: int, made: Any = None) ->
         counts["at_limit"] += int(bool(np.any((action <= low + margin) | (action >= high - margin))))
 
     try:
-        episode = rollout.run_episode(env, ctrl, seed, cfg.max_steps, record)
+
+        def robot(obs: np.ndarray, info: dict[str, Any]) -> None:
+            if name == "h-oracle" and cfg.scenario is not None:  # the ceiling predicts with this episode's robot
+                ctrl.set_oracle_values(info["scenario"])
+
+        episode = rollout.run_episode(env, ctrl, seed, cfg.max_steps, record, robot)
     finally:
         env.close()
     steps = episode.steps

@@ -38,9 +38,14 @@ OnCall = Callable[[int, np.ndarray, np.ndarray, float], None]
 """``on_call(step, obs, action, seconds)``: after each action is computed, before it is sent."""
 
 
+OnReset = Callable[[np.ndarray, dict[str, Any]], None]
+"""``on_reset(obs, info)``: after the environment's reset, before the controller's."""
+
+
 def run_episode(
-    env: Any, controller: Any, seed: int, max_steps: int | None = None, on_call: OnCall | None = None
-) -> EpisodeResult:
+    env: Any, controller: Any, seed: int, max_steps: int | None = None, on_call: OnCall | None = None,
+    on_reset: OnReset | None = None,
+) -> EpisodeResult:  # fmt: skip
     """Reset ``env`` with ``seed`` (and the controller with the first observation), then act
     until the episode ends or ``max_steps`` actions were sent.
 
@@ -57,10 +62,15 @@ def run_episode(
         At most this many steps (None: the environment's own limit only).
     on_call : callable, optional
         Called after each action is computed (to read the controller's diagnostics).
+    on_reset : callable, optional
+        Called with the first observation and the reset's ``info`` (for evaluation: the
+        scenario values in force this episode, ``info["scenario"]``).
     """
     compute = getattr(controller, "compute", controller)
     reset = getattr(controller, "reset", None)
-    obs, _ = env.reset(seed=seed)
+    obs, info = env.reset(seed=seed)
+    if on_reset is not None:
+        on_reset(obs, info)
     if reset is not None:
         reset(obs)
     total, steps, distance, latency = 0.0, 0, None, []

@@ -209,3 +209,21 @@ def test_the_learned_twin_settings_run_on_the_shipped_twin():
                          max_steps=20)  # fmt: skip
     row = run(cfg)["controllers"]["h-mpc-learned"]
     assert row["steps"] == [20] and np.isfinite(row["return_mean"]) and len(row["identified_gain"]) == 1
+
+
+def test_the_oracle_predicts_with_each_episodes_draw_of_a_randomised_robot():
+    import dimctrl.finetune as finetune
+
+    cfg = FinetuneConfig("dim-sac-InvertedDoublePendulum-v5", "idp-randomized", controllers=("h-oracle",),
+                         episodes=2, max_steps=3)  # fmt: skip
+    made = finetune.horizon_controller(cfg, "h-oracle")
+    gears = []
+    for index in range(2):
+        finetune.run_episode(cfg, "h-oracle", index, made)
+        gears.append(float(made[0].predictor.model.actuator_gear[0, 0]))
+        env = make_env("InvertedDoublePendulum-v5", scenario="idp-randomized", seed=index)
+        _, info = env.reset(seed=index)
+        drawn = env.unwrapped.model.actuator_gear[0, 0]
+        env.close()
+        assert gears[-1] == pytest.approx(drawn) and info["scenario"]
+    assert gears[0] != gears[1]  # two episodes, two robots

@@ -44,6 +44,7 @@ The paper's one-step error model :math:`e_{k+1} = e_k + L\,\Delta a_e` is the sp
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -251,6 +252,7 @@ class ResidualController:
         self.correction = TwinCorrection(self.nx, self.m, self.scale, cfg.correction)
         self.correction.reset(basis=self.identifier.used_scales)  # what it is fitted on top of
         self._oracle = False
+        self._perturber: Any = None  # the oracle's (use_oracle)
         self.slew = None if cfg.slew is None else cfg.slew * (self.high - self.low)
         self.mpc = HorizonMPC(cfg.horizon, self.m, self.low, self.high, self.slew, cfg.time_limit)
         self.delay = 0
@@ -299,7 +301,8 @@ class ResidualController:
 
     def use_oracle(self, scenario: Any, seed: int = 0) -> None:
         """Evaluation only: predict with the perturbed simulator itself (the scenario's changes
-        applied to the predictor's model, its ranges drawn once with ``seed``), no identification.
+        applied to the predictor's model, its ranges drawn once with ``seed``; pass each
+        episode's own draw to :meth:`set_oracle_values`), no identification.
 
         This is the ceiling of the control structure: what the horizon residual reaches with a
         perfect model of the real robot's dynamics (delay and sensor noise are not modelled).
@@ -311,14 +314,22 @@ class ResidualController:
         if not isinstance(self.predictor, BatchSimulator):
             raise ControllerError("the oracle predicts with the perturbed simulator: it needs twin='simulator'")
         spec = get_scenario(scenario)
-        perturber = ModelPerturber(self.predictor.model, self.predictor._data, spec, self.env_id)
-        perturber.apply(spec.sample(np.random.default_rng(seed)))
+        self._perturber = ModelPerturber(self.predictor.model, self.predictor._data, spec, self.env_id)
+        self._perturber.apply(spec.sample(np.random.default_rng(seed)))
         self.config = replace(self.config, correction=replace(self.config.correction, enabled=False))
         self.physical = PhysicalModel(self.predictor.model, [])
         self.identifier = PhysicsIdentifier([], self.config.physics)
         self._gears = []
         self._oracle = True
         self.correction.reset(basis=self.identifier.used_scales)
+
+    def set_oracle_values(self, values: Mapping[str, float]) -> None:
+        """Evaluation only, after :meth:`use_oracle`: the scenario's values in force this episode
+        (a randomised scenario draws new ones at every reset; the environment reports them as
+        ``info["scenario"]``), so the oracle predicts with the robot of this episode."""
+        if self._perturber is None:
+            raise ControllerError("set_oracle_values needs use_oracle first")
+        self._perturber.apply(values)
 
     def set_actuator_limits(self, low: np.ndarray, high: np.ndarray, slew: np.ndarray | None = None) -> None:
         """The real robot's actuator range and slew per step (its datasheet), if narrower than the
