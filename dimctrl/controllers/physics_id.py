@@ -27,6 +27,8 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from dimctrl.controllers.small_linalg import solve
+
 QUANTITIES = ("actuator_gear", "joint_damping", "joint_armature", "body_mass", "geom_friction")
 
 
@@ -286,8 +288,8 @@ class PhysicsIdentifier:
         self.updates += 1
         average = self._energy * (1.0 - lam) if lam < 1.0 else self._energy / self.updates
         reg = cfg.prior_weight * np.diag(np.maximum(average, 1e-12))
-        estimate = np.linalg.solve(self._info + reg, self._moment)
-        self.log_scale = np.clip(estimate, self._log_bounds[0], self._log_bounds[1])
+        estimate = solve(self._info + reg, self._moment)
+        self.log_scale = np.minimum(np.maximum(estimate, self._log_bounds[0]), self._log_bounds[1])
 
     def state_dict(self) -> dict[str, Any]:
         """The identification state, to keep or save."""
