@@ -171,9 +171,7 @@ def horizon_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[]
         noise = spec.observation_noise  # and its sensors' noise (a range: its middle)
         ctrl.set_sensor_noise(float(noise) if not isinstance(noise, Range) else 0.5 * (noise.low + noise.high))
         if spec.action_range != 1.0 or spec.action_slew is not None:
-            centre, half = (ctrl.high + ctrl.low) / 2, (ctrl.high - ctrl.low) / 2
-            slew = None if spec.action_slew is None else spec.action_slew * (ctrl.high - ctrl.low)
-            ctrl.set_actuator_limits(centre - spec.action_range * half, centre + spec.action_range * half, slew)
+            ctrl.set_actuator_limits(*spec.actuator_limits(ctrl.low, ctrl.high))
 
     def read() -> tuple[float, bool, Any]:
         d = ctrl.diagnostics

@@ -157,6 +157,15 @@ class Scenario:
         limits = self.action_range == 1.0 and self.action_slew is None
         return not self.changes and self.action_delay == 0 and no_noise and limits
 
+    def actuator_limits(self, low: np.ndarray, high: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """The robot's actuator range ``(low, high)`` and largest change per step (None: no
+        limit), from the simulator's range ``[low, high]``: ``action_range`` of it around its
+        centre, ``action_slew`` of its width."""
+        low, high = np.asarray(low), np.asarray(high)
+        centre, half = (high + low) / 2, (high - low) / 2
+        slew = None if self.action_slew is None else self.action_slew * (high - low)
+        return centre - self.action_range * half, centre + self.action_range * half, slew
+
     def sample(self, rng: np.random.Generator) -> dict[str, float]:
         """Draw this episode's values: one per change, plus the noise level.
 

@@ -54,9 +54,7 @@ class ScenarioWrapper(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
         if not isinstance(box, gym.spaces.Box):
             raise TypeError(f"scenarios need a Box action space, got {box}")
         self._zero_action = np.zeros(box.shape, dtype=box.dtype)
-        centre, half = (box.high + box.low) / 2, (box.high - box.low) / 2
-        self._low, self._high = centre - scenario.action_range * half, centre + scenario.action_range * half
-        self._slew = None if scenario.action_slew is None else scenario.action_slew * (box.high - box.low)
+        self._low, self._high, self._slew = scenario.actuator_limits(box.low, box.high)
         self._applied: np.ndarray | None = None
         self.scenario = scenario
         self.perturber = ModelPerturber(model, data, scenario, env_id)
