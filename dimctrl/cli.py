@@ -667,7 +667,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_pretrain)
 
-    from dimctrl.finetune import CONTROLLERS, DEFAULT_SCENARIO
+    from dimctrl.finetune import CONTROLLERS, DEFAULT_SCENARIO, HORIZON
 
     p = sub.add_parser(
         "finetune",
@@ -681,7 +681,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--controller",
         default=",".join(CONTROLLERS),
-        help=f"comma-separated: {', '.join(CONTROLLERS)} (also h-lqr-learned, h-mpc-learned)",
+        help=f"comma-separated: {', '.join(CONTROLLERS)} (also {', '.join(h for h in HORIZON if h not in CONTROLLERS)})",  # noqa: E501
     )
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--max-steps", type=int, default=1000, help="step limit per episode")

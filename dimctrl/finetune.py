@@ -26,6 +26,9 @@ Controller settings:
 ``h-lqr-learned``, ``h-mpc-learned``
                ``h-lqr`` / ``h-mpc`` with the artifact's learned state twin instead of the
                simulator (``dimctrl fit-twin``): input gains and the linear correction identified
+``h-lqr-adapted``, ``h-mpc-adapted``
+               the learned twin with its network adapted online instead
+               (:mod:`dimctrl.controllers.adaptation`: gradient steps on the recent real steps)
 =============  ===========================================================================
 """
 
@@ -45,9 +48,9 @@ from dimctrl.envs import make_env
 from dimctrl.resources import shown_path
 
 CONTROLLERS = ("none", "gain", "lqr", "mpc", "lqr-drift", "mfac", "h-lqr", "h-mpc", "h-oracle")
-HORIZON = ("h-lqr", "h-mpc", "h-oracle", "h-lqr-learned", "h-mpc-learned")
-"""The horizon residual's settings (the ``-learned`` ones need a state twin in the artifact, so
-they are not among the defaults of :data:`CONTROLLERS`)."""
+HORIZON = ("h-lqr", "h-mpc", "h-oracle", "h-lqr-learned", "h-mpc-learned", "h-lqr-adapted", "h-mpc-adapted")
+"""The horizon residual's settings (the ``-learned`` and ``-adapted`` ones need a state twin in
+the artifact, so they are not among the defaults of :data:`CONTROLLERS`)."""
 # The embedded default: the shipped DIM-SAC InvertedDoublePendulum policy (return 9357) and its
 # deep incremental model, on the weakened cart motor (where the policy falls on its own).
 DEFAULT_POLICY = "dim-sac-InvertedDoublePendulum-v5"
@@ -153,13 +156,20 @@ def horizon_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[]
     """The horizon residual controller for ``h-lqr`` / ``h-mpc``, and its reader."""
     from dimctrl.controllers.horizon import ResidualController
 
-    solver = "mpc" if name == "h-oracle" else name.removeprefix("h-").removesuffix("-learned")
+    solver = "mpc" if name == "h-oracle" else name.removeprefix("h-").split("-")[0]
     config = None
     if name.endswith("-learned"):  # the learned twin: its gains and the linear correction identified
         from dimctrl.controllers.correction import CorrectionConfig
         from dimctrl.controllers.horizon import ResidualConfig
 
         config = ResidualConfig(twin="learned", correction=CorrectionConfig(enabled=True))
+    if name.endswith("-adapted"):  # the learned twin, its network adapted (no structured identification)
+        from dimctrl.controllers.adaptation import AdaptationConfig
+        from dimctrl.controllers.horizon import ResidualConfig
+        from dimctrl.controllers.physics_id import PhysicsConfig
+
+        config = ResidualConfig(twin="learned", physics=PhysicsConfig(enabled=False),
+                                adaptation=AdaptationConfig(enabled=True))  # fmt: skip
     ctrl = ResidualController.from_artifact(cfg.policy, mode=solver, config=config, model_path=cfg.model)
     if name == "h-oracle" and cfg.scenario is not None:
         ctrl.use_oracle(cfg.scenario, seed=cfg.seed)

@@ -50,6 +50,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from dimctrl.controllers.adaptation import AdaptationConfig, NetworkAdaptation
 from dimctrl.controllers.correction import CorrectionConfig, TwinCorrection
 from dimctrl.controllers.horizon_solvers import HorizonMPC, plan_clamped_lqr, plan_lqr
 from dimctrl.controllers.learned_simulator import InputGains, LearnedSimulator, gain_parameters
@@ -110,6 +111,10 @@ class ResidualConfig:
     """The physical parameters of the predictor (gears, damping, armature, masses, friction)."""
     correction: CorrectionConfig = field(default_factory=CorrectionConfig)
     """The twin correction linear in [s, a, 1]."""
+    adaptation: AdaptationConfig = field(default_factory=AdaptationConfig)
+    """With ``twin="learned"``: gradient steps of the twin's network on the robot's recent
+    transitions (:mod:`~dimctrl.controllers.adaptation`), the alternative to the structured
+    identification (turn ``physics`` off with it)."""
     process_std: float = 0.01
     """The Kalman filter's least model error per step, in typical one-step changes (above it the
     error is estimated from the innovations); the filter runs once the robot's sensor noise is
@@ -129,6 +134,8 @@ class ResidualConfig:
     def __post_init__(self) -> None:
         if self.twin not in ("simulator", "learned"):
             raise ValueError(f"config field 'twin' must be simulator or learned, got {self.twin!r}")
+        if self.adaptation.enabled and self.twin != "learned":
+            raise ValueError("config field 'adaptation' adapts the learned twin's network: it needs twin='learned'")
         if self.mode not in ("lqr", "mpc", "none"):
             raise ValueError(f"config field 'mode' must be lqr, mpc or none, got {self.mode!r}")
         if self.horizon < 1:
@@ -253,6 +260,7 @@ class ResidualController:
         self.correction.reset(basis=self.identifier.used_scales)  # what it is fitted on top of
         self._oracle = False
         self._perturber: Any = None  # the oracle's (use_oracle)
+        self.adaptation = NetworkAdaptation(state_twin, cfg.adaptation, seed) if cfg.adaptation.enabled else None
         self.slew = None if cfg.slew is None else cfg.slew * (self.high - self.low)
         self.mpc = HorizonMPC(cfg.horizon, self.m, self.low, self.high, self.slew, cfg.time_limit)
         self.delay = 0
@@ -354,6 +362,9 @@ class ResidualController:
             self.identifier.reset()
             self.correction.reset(basis=self.identifier.used_scales)
             self.physical.apply(self.identifier.used_scales)
+            if self.adaptation is not None:
+                self.adaptation.reset()
+                self._adapted()
         self.state = ResidualState(pending=[np.clip(np.zeros(self.m), self.low, self.high)] * self.delay)
         self.mpc.reset()
         self.filter.reset()
@@ -385,6 +396,7 @@ class ResidualController:
             "parameters": [p.name for p in self.identifier.parameters],
             **self.identifier.state_dict(),
             "correction": self.correction.state_dict(),
+            "adaptation": None if self.adaptation is None else self.adaptation.state_dict(),
         }
 
     def load_identification(self, state: dict[str, Any]) -> None:
@@ -400,7 +412,14 @@ class ResidualController:
             raise ControllerError(
                 f"identification state for parameters {state.get('parameters')}; this one has {names}"
             )
-        self.identifier.load_state_dict({k: v for k, v in state.items() if k not in ("parameters", "correction")})
+        parts = ("parameters", "correction", "adaptation")
+        self.identifier.load_state_dict({k: v for k, v in state.items() if k not in parts})
+        if self.adaptation is not None:
+            if state.get("adaptation") is not None:
+                self.adaptation.load_state_dict(state["adaptation"])
+            else:
+                self.adaptation.reset()
+            self._adapted()
         if state.get("correction") is not None:
             self.correction.load_state_dict(state["correction"])
         else:  # a state without one: the correction had learned nothing
@@ -468,6 +487,11 @@ class ResidualController:
 
     # -- the parts -------------------------------------------------------------------------
 
+    def _adapted(self) -> None:
+        """The predictor steps with the adaptation's network from now on."""
+        if self.adaptation is not None and isinstance(self.predictor, LearnedSimulator):
+            self.predictor.set_network(self.adaptation.twin.net)
+
     def _input_gain(self) -> np.ndarray:
         gain = self.state.input_gain
         return np.ones(self.m) if gain is None else gain
@@ -502,6 +526,10 @@ class ResidualController:
         if self.config.correction.enabled:
             predicted = self.predictor.step_one(x_last, applied)
             self.correction.update(x_last, applied, x - predicted)
+        if self.adaptation is not None and isinstance(self.predictor, LearnedSimulator):
+            gained = applied * self.predictor.gain  # the network sees the action after the input gains
+            if self.adaptation.observe(x_last, gained, x):
+                self._adapted()
 
     def _filtered(self, measured: np.ndarray, s: np.ndarray) -> np.ndarray:
         """The Kalman filter's state from a noisy measurement (observation ``s``)."""
@@ -524,6 +552,7 @@ class ResidualController:
             and not self._oracle
             and np.all(self.identifier.used_scales == 1.0)
             and not self.correction.trusted
+            and (self.adaptation is None or self.adaptation.rounds == 0)
         ):
             for j in range(H):  # the predictor is the nominal robot: one rollout serves both
                 actions[j] = self.policy((s if j == 0 else self.nominal.obs_of(ref[j])[0])[None])[0]

@@ -37,13 +37,18 @@ class LearnedSimulator(ObservationMap):
         self.obs_dim, self.action_dim = int(twin.obs_dim), int(twin.action_dim)
         self.state_dim, self.nq = int(twin.state_dim), int(twin.nq)
         self.nv = self.state_dim - self.nq
-        self._net = FrozenMLP(twin.net, dtype=np.float64)
+        self.set_network(twin.net)
         buf = {k: v.detach().cpu().double().numpy().copy() for k, v in twin.named_buffers()}
         self._x_mean, self._x_std = buf["x_mean"], buf["x_std"]
         self._a_mean, self._a_std = buf["a_mean"], buf["a_std"]
         self._d_mean, self._d_std = buf["d_mean"], buf["d_std"]
         self.gain = np.ones(self.action_dim)
         """Input gain per actuator (set by :class:`InputGains`)."""
+
+    def set_network(self, net: Any) -> None:
+        """Step with these weights from now on (an adapted copy of the twin's network; the
+        standardisation stays the twin's)."""
+        self._net = FrozenMLP(net, dtype=np.float64)
 
     def step(self, x: np.ndarray, action: np.ndarray) -> np.ndarray:
         """Next states of a batch: ``(B, nx)`` states, ``(B, m)`` actions -> ``(B, nx)``."""
