@@ -52,9 +52,9 @@ SCENARIOS = {
     "Hopper-v5": "hopper-weak-actuators",
     "Reacher-v5": "reacher-weak-actuators",
 }
-HORIZON_SETTINGS = ("horizon lqr", "horizon mpc", "horizon lqr learned", "horizon mpc learned")
-"""The horizon residual's settings; the ``learned`` ones (the learned state twin) run where the
-shipped artifact carries one."""
+HORIZON_SETTINGS = ("horizon lqr", "horizon mpc", "horizon lqr learned", "horizon mpc learned", "horizon mpc adapted")
+"""The horizon residual's settings; the ``learned`` and ``adapted`` ones (the learned state twin,
+identified or with its network adapted) run where the shipped artifact carries one."""
 
 
 @dataclass(frozen=True)
@@ -210,11 +210,16 @@ def _has_twin(env_id: str) -> bool:
 
 def time_horizon(env_id: str, name: str, cfg: LatencyConfig) -> dict[str, Any]:
     """Closed loop of the horizon residual (shipped DIM-SAC policy) on the perturbed task."""
+    from dimctrl.controllers.adaptation import AdaptationConfig
     from dimctrl.controllers.correction import CorrectionConfig
     from dimctrl.controllers.horizon import ResidualConfig, ResidualController
+    from dimctrl.controllers.physics_id import PhysicsConfig
 
     words = name.split()
     config = ResidualConfig(twin="learned", correction=CorrectionConfig(enabled=True)) if "learned" in words else None
+    if "adapted" in words:  # the learned twin's network adapted online instead
+        config = ResidualConfig(twin="learned", physics=PhysicsConfig(enabled=False),
+                                adaptation=AdaptationConfig(enabled=True))  # fmt: skip
     ctrl = ResidualController.from_artifact(f"dim-sac-{env_id}", mode=words[1], env_id=env_id, config=config)
     env = make_env(env_id, scenario=SCENARIOS.get(env_id), seed=cfg.seed)
     compute: list[float] = []
@@ -305,7 +310,8 @@ def run_benchmark(cfg: LatencyConfig, progress: Callable[[str], None] | None = N
                 say(f"{env_id}: {setting.name}")
                 rows.append(time_setting(env_id, policy, model, setting, cfg))
         for name in [h for h in HORIZON_SETTINGS if cfg.only in h]:
-            if f"dim-sac-{env_id}" in shipped_policies() and ("learned" not in name or _has_twin(env_id)):
+            twin = "learned" in name or "adapted" in name
+            if f"dim-sac-{env_id}" in shipped_policies() and (not twin or _has_twin(env_id)):
                 say(f"{env_id}: {name}")
                 rows.append(time_horizon(env_id, name, cfg))
     return {

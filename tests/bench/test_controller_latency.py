@@ -18,7 +18,8 @@ def test_small_run_reports_every_setting_with_sane_numbers(tmp_path):
         if r["mode"].startswith("horizon"):
             parts = r["split_us"]
             assert r["calls"] == 40 and 0 < r["compute_us"]["median"] <= r["compute_us"]["p99"]
-            assert 0 < sum(parts.values()) <= 1.01 * r["compute_us"]["p99"] and r["identified_scales"] > 0
+            assert 0 < sum(parts.values()) <= 1.01 * r["compute_us"]["p99"]
+            assert r["identified_scales"] > 0 or "adapted" in r["setting"]  # that one adapts its network instead
             continue
         c = r["compute_us"]
         assert r["calls"] == 40 and 0 < c["median"] <= c["p99"] and math.isfinite(r["compute_replayed_us"]["median"])
@@ -41,9 +42,10 @@ def test_cli_writes_json_and_plot(tmp_path):
 def test_tasks_without_a_sac_policy_get_the_horizon_settings(tmp_path):
     cfg = LatencyConfig(envs=("InvertedDoublePendulum-v5",), steps=10, warmup=2, only="horizon mpc")
     rows = run_benchmark(cfg)["results"]
-    # IDP's shipped artifact carries a learned state twin: its setting is timed too.
+    # IDP's shipped artifact carries a learned state twin: its settings are timed too.
     assert [(r["env"], r["setting"], r["twin"]) for r in rows] == [
         ("InvertedDoublePendulum-v5", "horizon mpc", "simulator"),
         ("InvertedDoublePendulum-v5", "horizon mpc learned", "learned"),
+        ("InvertedDoublePendulum-v5", "horizon mpc adapted", "learned"),
     ]
     assert set(rows[0]["split_us"]) == {"identification", "rollouts", "jacobians", "solve"}
