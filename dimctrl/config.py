@@ -37,9 +37,18 @@ class SACConfig:
     """Bounds of the actor's log standard deviation."""
     fast_matmul: bool = True
     """Use oneDNN's fp32 kernels where they are fp32-accurate on this machine (dimctrl.fastmath)."""
+    actor_delay: int = 0
+    """Updates in which only the critics learn (the actor and the temperature wait): fine-tuning
+    a pretrained actor with fresh critics (``--init-from`` a policy artifact), an actor
+    improved against an untrained critic first unlearns what it knew. Measured (shipped
+    DIM-SAC actors, 10 episodes): 400 critic-only updates (learning from step 200) did not
+    stop that: Hopper with weakened motors 56 / 316 after 1000 / 5000 real steps (49 / 341
+    without, the pretrained actor 435), InvertedDoublePendulum damped 132 / 204 (25 / 215;
+    285)."""
 
     def __post_init__(self) -> None:
         _require(all(h > 0 for h in self.hidden) and len(self.hidden) > 0, "hidden", "positive widths")
+        _require(self.actor_delay >= 0, "actor_delay", "a non-negative integer")
         for name in ("lr", "init_alpha"):
             _require(getattr(self, name) > 0, name, "a positive number")
         _require(0.0 <= self.gamma <= 1.0, "gamma", "a number in [0, 1]")

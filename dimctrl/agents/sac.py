@@ -195,6 +195,8 @@ class SAC:
             "charts/entropy": -logp.detach().mean(),
             "charts/q": q.detach().mean(),
         }
+        if self.updates < cfg.actor_delay:  # the critics learn first (zero gradients: Adam moves nothing)
+            actor_loss, alpha_loss = actor_loss * 0.0, alpha_loss * 0.0
         return (critic_loss, actor_loss, alpha_loss), metrics
 
     # -- persistence -------------------------------------------------------------------

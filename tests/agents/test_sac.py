@@ -117,3 +117,20 @@ def test_bad_action_box_is_refused():
         SAC(3, np.array([1.0]), np.array([-1.0]), SACConfig(), 0)
     with pytest.raises(ValueError, match="finite 1-d action box"):
         SAC(3, np.array([-np.inf]), np.array([1.0]), SACConfig(), 0)
+
+
+def test_with_an_actor_delay_only_the_critics_learn_at_first():
+    agent = _agent(0, actor_delay=2)
+    batch = _filled_buffer().sample(64, torch.Generator().manual_seed(0))
+    actor = [p.detach().clone() for p in agent.actor.parameters()]
+    critic = [p.detach().clone() for p in agent.critic.parameters()]
+    alpha = float(agent.log_alpha)
+    for _ in range(2):
+        agent.update(batch)
+    assert all(torch.equal(p, q) for p, q in zip(agent.actor.parameters(), actor, strict=True))
+    assert float(agent.log_alpha) == alpha
+    assert not all(torch.equal(p, q) for p, q in zip(agent.critic.parameters(), critic, strict=True))
+    agent.update(batch)  # the third update moves the actor
+    assert not all(torch.equal(p, q) for p, q in zip(agent.actor.parameters(), actor, strict=True))
+    with pytest.raises(ValueError, match="actor_delay"):
+        SACConfig(actor_delay=-1)
