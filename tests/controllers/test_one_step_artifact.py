@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from dimctrl.controllers.lqr import ControllerError
+from dimctrl.controllers.mpc import MPCConfig
 from dimctrl.controllers.one_step import OneStepConfig, OneStepController
 from dimctrl.envs import make_env
 from dimctrl.errors import ArtifactError, ObservationError
@@ -20,8 +21,9 @@ from tests.conftest import IP_POLICY
 def test_controller_balances_the_pendulum_and_identifies_the_gain(ip_artifact, mode, twin, error_model, scenario):
     env = make_env("InvertedPendulum-v5", scenario=scenario, seed=1)
     ctrl = OneStepController.from_artifact(
-        ip_artifact, mode=mode, env_id="InvertedPendulum-v5", twin=twin, config=OneStepConfig(error_model=error_model)
-    )
+        ip_artifact, mode=mode, env_id="InvertedPendulum-v5", twin=twin,
+        config=OneStepConfig(error_model=error_model, mpc=MPCConfig(time_limit=1.0)),  # no timeouts: not a timing test
+    )  # fmt: skip
     obs, _ = env.reset(seed=1)
     ctrl.reset(obs)
     low, high = env.action_space.low, env.action_space.high
