@@ -96,7 +96,13 @@ class ResidualConfig:
     slew: float | None = None
     """MPC: largest change of the applied action per step, as a share of the actuator range."""
     time_limit: float = 0.005
-    """MPC: seconds per OSQP solve."""
+    """MPC: seconds per OSQP solve; past it the LQR plan is used. Where it binds, the result
+    depends on how busy the machine is: about 1% of Hopper's solves need 2-18 ms, and its
+    evaluation cells moved by up to 0.4 between runs of the same code. For reproducible
+    evaluation set it high and bound the work by ``max_iter`` instead."""
+    max_iter: int = 4000
+    """MPC: most OSQP iterations per solve (then the LQR plan), a bound that does not depend on
+    the machine's speed."""
     lqr_limits: bool = True
     """LQR: plan with the applied actions inside the actuator range (control-limited DDP's
     clamping, :func:`~dimctrl.controllers.horizon_solvers.plan_clamped_lqr`) instead of
@@ -138,8 +144,8 @@ class ResidualConfig:
             raise ValueError("config field 'adaptation' adapts the learned twin's network: it needs twin='learned'")
         if self.mode not in ("lqr", "mpc", "none"):
             raise ValueError(f"config field 'mode' must be lqr, mpc or none, got {self.mode!r}")
-        if self.horizon < 1:
-            raise ValueError("config field 'horizon' must be >= 1")
+        if self.horizon < 1 or self.max_iter < 1:
+            raise ValueError("config fields 'horizon' and 'max_iter' must be >= 1")
         if self.effort <= 0 or self.fd_step <= 0 or self.time_limit <= 0 or self.process_std <= 0:
             raise ValueError("config fields 'effort', 'fd_step', 'time_limit' and 'process_std' must be positive")
         if self.linearize not in ("first", "each") and not (isinstance(self.linearize, int) and self.linearize >= 1):
@@ -262,7 +268,9 @@ class ResidualController:
         self._perturber: Any = None  # the oracle's (use_oracle)
         self.adaptation = NetworkAdaptation(state_twin, cfg.adaptation, seed) if cfg.adaptation.enabled else None
         self.slew = None if cfg.slew is None else cfg.slew * (self.high - self.low)
-        self.mpc = HorizonMPC(cfg.horizon, self.m, self.low, self.high, self.slew, cfg.time_limit)
+        self.mpc = HorizonMPC(
+            cfg.horizon, self.m, self.low, self.high, self.slew, cfg.time_limit, max_iter=cfg.max_iter
+        )
         self.delay = 0
         self.filter = StateFilter(self.scale, cfg.process_std, cfg.process_forgetting)
         self._sensor_var: np.ndarray | None = None
@@ -344,7 +352,10 @@ class ResidualController:
         simulator's: the prediction, the MPC's constraints and the output respect them."""
         self.low, self.high = np.asarray(low, float), np.asarray(high, float)
         self.slew = None if slew is None else np.asarray(slew, float)
-        self.mpc = HorizonMPC(self.config.horizon, self.m, self.low, self.high, self.slew, self.config.time_limit)
+        cfg = self.config
+        self.mpc = HorizonMPC(
+            cfg.horizon, self.m, self.low, self.high, self.slew, cfg.time_limit, max_iter=cfg.max_iter
+        )
 
     def _actuate(self, commands: np.ndarray, previous: np.ndarray | None) -> np.ndarray:
         """What the robot's actuators make of a sequence of commands ``(k, m)``: range, then slew."""

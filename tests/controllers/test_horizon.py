@@ -388,6 +388,8 @@ def test_config_is_checked():
         ResidualConfig(horizon=0)
     with pytest.raises(ValueError, match="mode"):
         ResidualConfig(mode="pid")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="max_iter"):
+        ResidualConfig(max_iter=0)
 
 
 def test_a_known_action_delay_is_carried_in_the_predictor(idp):
