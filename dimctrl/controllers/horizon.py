@@ -268,9 +268,7 @@ class ResidualController:
         self._perturber: Any = None  # the oracle's (use_oracle)
         self.adaptation = NetworkAdaptation(state_twin, cfg.adaptation, seed) if cfg.adaptation.enabled else None
         self.slew = None if cfg.slew is None else cfg.slew * (self.high - self.low)
-        self.mpc = HorizonMPC(
-            cfg.horizon, self.m, self.low, self.high, self.slew, cfg.time_limit, max_iter=cfg.max_iter
-        )
+        self.mpc = self._make_mpc()
         self.delay = 0
         self.filter = StateFilter(self.scale, cfg.process_std, cfg.process_forgetting)
         self._sensor_var: np.ndarray | None = None
@@ -352,10 +350,7 @@ class ResidualController:
         simulator's: the prediction, the MPC's constraints and the output respect them."""
         self.low, self.high = np.asarray(low, float), np.asarray(high, float)
         self.slew = None if slew is None else np.asarray(slew, float)
-        cfg = self.config
-        self.mpc = HorizonMPC(
-            cfg.horizon, self.m, self.low, self.high, self.slew, cfg.time_limit, max_iter=cfg.max_iter
-        )
+        self.mpc = self._make_mpc()
 
     def _actuate(self, commands: np.ndarray, previous: np.ndarray | None) -> np.ndarray:
         """What the robot's actuators make of a sequence of commands ``(k, m)``: range, then slew."""
@@ -497,6 +492,11 @@ class ResidualController:
     act = compute
 
     # -- the parts -------------------------------------------------------------------------
+
+    def _make_mpc(self) -> HorizonMPC:
+        """The MPC for the actuator range and slew in force."""
+        cfg = self.config
+        return HorizonMPC(cfg.horizon, self.m, self.low, self.high, self.slew, cfg.time_limit, max_iter=cfg.max_iter)
 
     def _adapted(self) -> None:
         """The predictor steps with the adaptation's network from now on."""
