@@ -422,21 +422,70 @@ def load_policy(directory: str | os.PathLike[str], env_id: str | None = None) ->
     return Policy(actor, obs_spec, action_spec, meta)
 
 
+def _add_part(
+    directory: str | os.PathLike[str], part: str, module: torch.nn.Module, training: Mapping[str, Any]
+) -> Path:
+    """Add (or replace) one fitted part of an existing policy artifact: its weights, and its
+    spec and the fit's report under the metadata key ``part``; the other parts are kept.
+    Written atomically, as :func:`save_artifact` writes."""
+    directory = artifact_dir(directory)
+    meta = read_metadata(directory)
+    weights = {name: load_weights(directory, name, meta) for name in meta.get("files", {}) if name != part}
+    spec = module.spec()  # type: ignore[operator]
+    if meta.get("env_id") != spec["env_id"]:
+        raise ArtifactError(f"{directory}: artifact is for {meta.get('env_id')}, the {part} for {spec['env_id']}")
+    weights[part] = module.state_dict()
+    kept = {k: v for k, v in meta.items() if k not in ("files", "metadata_sha256", "format", "format_version")}
+    return save_artifact(directory, weights, {**kept, part: {**spec, "training": dict(training)}})
+
+
+def _part_spec(directory: Path, part: str, env_id: str | None, command: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The metadata and the spec of an artifact's fitted part, checked to exist and to be for ``env_id``."""
+    meta = read_metadata(directory)
+    spec, words = meta.get(part), part.replace("_", " ")
+    if not isinstance(spec, dict):
+        raise ArtifactError(f"{directory}: artifact holds no {words} (add one with dimctrl {command})")
+    if env_id is not None and spec.get("env_id") != env_id:
+        raise ArtifactError(f"{directory}: {words} was fitted for {spec.get('env_id')}, not for {env_id}")
+    return meta, spec
+
+
 def save_state_twin(directory: str | os.PathLike[str], twin: torch.nn.Module, training: Mapping[str, Any]) -> Path:
     """Add a learned state twin (``dimctrl fit-twin``) to an existing policy artifact.
 
     The artifact's other parts and metadata are kept; the metadata gain ``state_twin`` (its
     spec and the fit's report). Written atomically, as :func:`save_artifact` writes.
     """
+    return _add_part(directory, "state_twin", twin, training)
+
+
+def save_value(directory: str | os.PathLike[str], value: torch.nn.Module, training: Mapping[str, Any]) -> Path:
+    """Add the policy's value function (``dimctrl fit-value``) to an existing policy artifact
+    (kept as :func:`save_state_twin` keeps the rest; metadata key ``value``)."""
+    return _add_part(directory, "value", value, training)
+
+
+def load_value(directory: str | os.PathLike[str], env_id: str | None = None) -> Any:
+    """The policy's value function of an artifact (:class:`~dimctrl.models.value.ValueFunction`).
+
+    Raises
+    ------
+    ArtifactError
+        If the artifact holds none (fit one with ``dimctrl fit-value``), is corrupt, or is for
+        another environment.
+    """
+    from dimctrl.models.value import ValueFunction
+
     directory = artifact_dir(directory)
-    meta = read_metadata(directory)
-    weights = {part: load_weights(directory, part, meta) for part in meta.get("files", {}) if part != "state_twin"}
-    spec = twin.spec()  # type: ignore[operator]
-    if meta.get("env_id") != spec["env_id"]:
-        raise ArtifactError(f"{directory}: artifact is for {meta.get('env_id')}, the twin for {spec['env_id']}")
-    weights["state_twin"] = twin.state_dict()
-    kept = {k: v for k, v in meta.items() if k not in ("files", "metadata_sha256", "format", "format_version")}
-    return save_artifact(directory, weights, {**kept, "state_twin": {**spec, "training": dict(training)}})
+    meta, spec = _part_spec(directory, "value", env_id, "fit-value")
+    try:
+        value = ValueFunction(
+            str(spec["env_id"]), int(spec["obs_dim"]), tuple(int(h) for h in spec["hidden"]), float(spec["gamma"])
+        )
+        value.load_state_dict(load_weights(directory, "value", meta))
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise ArtifactError(f"{directory}: value weights do not fit the recorded value function ({exc})") from exc
+    return value.eval()
 
 
 def load_state_twin(directory: str | os.PathLike[str], env_id: str | None = None) -> Any:
@@ -451,12 +500,7 @@ def load_state_twin(directory: str | os.PathLike[str], env_id: str | None = None
     from dimctrl.models.state_twin import StateTwin
 
     directory = artifact_dir(directory)
-    meta = read_metadata(directory)
-    spec = meta.get("state_twin")
-    if not isinstance(spec, dict):
-        raise ArtifactError(f"{directory}: artifact holds no state twin (add one with dimctrl fit-twin)")
-    if env_id is not None and spec.get("env_id") != env_id:
-        raise ArtifactError(f"{directory}: state twin was fitted for {spec.get('env_id')}, not for {env_id}")
+    meta, spec = _part_spec(directory, "state_twin", env_id, "fit-twin")
     try:
         twin = StateTwin(
             str(spec["env_id"]), int(spec["obs_dim"]), int(spec["state_dim"]), int(spec["action_dim"]),

@@ -20,7 +20,7 @@ import dataclasses
 import sys
 import types
 import typing
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -200,6 +200,7 @@ def _finetune_config(args: argparse.Namespace, controllers: str, **extra: Any) -
             seed=args.seed,
             model=args.model,
             twin=args.twin,
+            solve_iterations=args.solve_iterations,
             **extra,
         )
     except ValueError as exc:
@@ -413,38 +414,19 @@ def cmd_fit_model(args: argparse.Namespace) -> int:
 def cmd_fit_twin(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from dimctrl.artifacts import artifact_dir, load_policy, save_state_twin
+    from dimctrl.artifacts import save_state_twin
     from dimctrl.config import to_dict
     from dimctrl.controllers.frozen import FrozenPolicy
     from dimctrl.models.state_twin import StateTwinConfig, fit_state_twin
 
-    policy = load_policy(args.policy)
-    target = Path(args.out) if args.out else artifact_dir(args.policy)
-    if args.out and target.exists():
-        raise DimctrlError(f"--out {target} exists; choose a new folder")
-    try:
-        cfg = dataclasses.replace(StateTwinConfig(), **{k: v for k, v in _twin_flags(args).items() if v is not None})
-    except ValueError as exc:
-        raise DimctrlError(f"fit-twin: {exc}") from exc
+    policy, target, cfg = _part_setup(args, "fit-twin", StateTwinConfig(), _twin_flags(args))
     with Console(stderr=True).status("fit-twin: collecting the simulator's transitions") as status:
         twin, report = fit_state_twin(
             policy.env_id, FrozenPolicy(policy), cfg, seed=args.seed,
             progress=lambda epoch, loss: status.update(f"fit-twin: epoch {epoch}/{cfg.epochs}, loss {loss:.5f}"),
         )  # fmt: skip
     training = {**report, "config": to_dict(cfg), "seed": args.seed}
-    if args.out:  # a copy of the artifact with the twin added, complete before it takes its name
-        import shutil
-
-        partial = target.with_name(f".{target.name}.partial")
-        shutil.rmtree(partial, ignore_errors=True)
-        try:
-            shutil.copytree(artifact_dir(args.policy), partial)
-            save_state_twin(partial, twin, training)
-            partial.rename(target)
-        finally:
-            shutil.rmtree(partial, ignore_errors=True)
-    else:
-        save_state_twin(target, twin, training)
+    _save_part(args, target, lambda where: save_state_twin(where, twin, training))
     _write_json(args.json, {"env": policy.env_id, "out": str(target), **training})
     err = report["rollout_error"]["10"]
     drift = "diverged" if err["median"] is None else f"{err['median']:.3f} typical steps (median)"
@@ -456,9 +438,74 @@ def cmd_fit_twin(args: argparse.Namespace) -> int:
     return 0
 
 
+def _part_setup(args: argparse.Namespace, command: str, defaults: Any, flags: dict[str, Any]) -> tuple[Any, Path, Any]:
+    """The policy, where its fitted part goes (in place, or a new ``--out`` folder) and the
+    fit's configuration (``defaults`` with the flags given), checked before any work."""
+    from dimctrl.artifacts import artifact_dir, load_policy
+
+    policy = load_policy(args.policy)
+    target = Path(args.out) if args.out else artifact_dir(args.policy)
+    if args.out and target.exists():
+        raise DimctrlError(f"--out {target} exists; choose a new folder")
+    try:
+        cfg = dataclasses.replace(defaults, **{k: v for k, v in flags.items() if v is not None})
+    except ValueError as exc:
+        raise DimctrlError(f"{command}: {exc}") from exc
+    return policy, target, cfg
+
+
+def _save_part(args: argparse.Namespace, target: Path, save: Callable[[Path], Any]) -> None:
+    """Add a fitted part to the artifact in place, or with ``--out`` to a copy that is complete
+    before it takes its name."""
+    from dimctrl.artifacts import artifact_dir
+
+    if not args.out:
+        save(target)
+        return
+    import shutil
+
+    partial = target.with_name(f".{target.name}.partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    try:
+        shutil.copytree(artifact_dir(args.policy), partial)
+        save(partial)
+        partial.rename(target)
+    finally:
+        shutil.rmtree(partial, ignore_errors=True)
+
+
+def cmd_fit_value(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from dimctrl.artifacts import save_value
+    from dimctrl.config import to_dict
+    from dimctrl.controllers.frozen import FrozenPolicy
+    from dimctrl.models.value import ValueConfig, fit_value
+
+    flags = {"steps": args.steps, "iterations": args.iterations, "gamma": args.gamma}
+    policy, target, cfg = _part_setup(args, "fit-value", ValueConfig(), flags)
+    with Console(stderr=True).status("fit-value: collecting the policy's returns") as status:
+        value, report = fit_value(
+            policy.env_id, FrozenPolicy(policy), cfg, seed=args.seed,
+            progress=lambda it, loss: status.update(f"fit-value: step {it}/{cfg.iterations}, loss {loss:.4f}"),
+        )  # fmt: skip
+    training = {**report, "config": to_dict(cfg), "seed": args.seed}
+    _save_part(args, target, lambda where: save_value(where, value, training))
+    _write_json(args.json, {"env": policy.env_id, "out": str(target), **training})
+    print(
+        f"value of the {policy.env_id} policy fitted in {report['seconds']:.0f} s on {report['states']} states "
+        f"({report['episodes']} episodes): held-out R^2 {report['holdout_r2']:.3f}, returns "
+        f"{report['return_min']:.0f}..{report['return_max']:.0f}; saved in {target}"
+    )
+    return 0
+
+
 def _twin_flags(args: argparse.Namespace) -> dict[str, Any]:
-    return {"steps": args.steps, "epochs": args.epochs, "jacobian_weight": args.jacobian_weight,
-            "hidden": None if args.hidden is None else tuple(int(h) for h in args.hidden.split(","))}  # fmt: skip
+    try:
+        hidden = None if args.hidden is None else tuple(int(h) for h in args.hidden.split(","))
+    except ValueError as exc:
+        raise DimctrlError(f"fit-twin: --hidden takes comma-separated widths, got {args.hidden!r}") from exc
+    return {"steps": args.steps, "epochs": args.epochs, "jacobian_weight": args.jacobian_weight, "hidden": hidden}
 
 
 def _results_table(title: str, columns: list[str], rows: list[list[str]], unwrapped: int = 0) -> None:
@@ -688,6 +735,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="episode i starts from seed + i")
     p.add_argument("--twin", default="model", choices=["model", "simulator"], help="what gives the reference")
     p.add_argument("--horizon", type=int, default=10, help="MPC horizon")
+    p.add_argument(
+        "--solve-iterations",
+        type=int,
+        default=None,
+        metavar="N",
+        help="horizon MPC: no time limit per OSQP solve, at most N iterations instead, so results repeat "
+        "on any machine (default: the 5 ms real-time limit)",
+    )
     p.add_argument("--plot", metavar="PNG", help="write the plot here (default: beside --json, or finetune.png)")
     p.add_argument("--json", metavar="PATH", help="write the result as JSON")
     p.set_defaults(func=cmd_finetune, plot_default="finetune.png")
@@ -704,6 +759,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="episode i starts from seed + i")
     p.add_argument("--twin", default="model", choices=["model", "simulator"], help="what gives the reference")
     p.add_argument("--plot", metavar="PNG", help="write the heatmap here (default: beside --json, or evaluate.png)")
+    p.add_argument(
+        "--solve-iterations",
+        type=int,
+        default=None,
+        metavar="N",
+        help="horizon MPC: no time limit per OSQP solve, at most N iterations instead, so results repeat "
+        "on any machine (default: the 5 ms real-time limit)",
+    )
     p.add_argument("--markdown", metavar="PATH", help="write the markdown table here")
     p.add_argument(
         "--baseline",
@@ -806,6 +869,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="write a copy of the artifact with the twin here (default: add it in place)")
     p.add_argument("--json", metavar="PATH", help="write the fit's report as JSON")
     p.set_defaults(func=cmd_fit_twin)
+
+    p = sub.add_parser(
+        "fit-value", help="fit the policy's value on the nominal robot (the horizon residual's terminal objective)"
+    )
+    p.add_argument("--policy", required=True, help="policy artifact or shipped policy name")
+    p.add_argument("--steps", type=int, help="simulator steps collected (default: 150000)")
+    p.add_argument("--iterations", type=int, help="regression steps (default: 20000)")
+    p.add_argument("--gamma", type=float, help="discount (default: 0.99)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", help="write a copy of the artifact with the value here (default: add it in place)")
+    p.add_argument("--json", metavar="PATH", help="write the fit's report as JSON")
+    p.set_defaults(func=cmd_fit_value)
 
     p = sub.add_parser("fit-model", help="fit a dynamics model offline to a data file")
     p.add_argument("--data", required=True, help=".npz file from dimctrl collect")

@@ -142,6 +142,7 @@ def run(cfg: EvaluateConfig, progress: Callable[[str], None] | None = None) -> d
         "model": shown_path(cfg.base.model),
         "episodes": cfg.base.episodes,
         "seed": cfg.base.seed,
+        "solve_iterations": cfg.base.solve_iterations,
         "controllers": [
             *controllers,
             *(f"{c}@{n}" for n in cfg.warmups for c in controllers if c in HORIZON),

@@ -29,6 +29,9 @@ Controller settings:
 ``h-lqr-adapted``, ``h-mpc-adapted``
                the learned twin with its network adapted online instead
                (:mod:`dimctrl.controllers.adaptation`: gradient steps on the recent real steps)
+``h-lqr-value``, ``h-mpc-value``, ``h-oracle-value``
+               ``h-lqr`` / ``h-mpc`` / ``h-oracle`` with the policy's value at the horizon's
+               end in the objective (``ResidualConfig.terminal_value``; ``dimctrl fit-value``)
 =============  ===========================================================================
 """
 
@@ -48,9 +51,15 @@ from dimctrl.envs import make_env
 from dimctrl.resources import shown_path
 
 CONTROLLERS = ("none", "gain", "lqr", "mpc", "lqr-drift", "mfac", "h-lqr", "h-mpc", "h-oracle")
-HORIZON = ("h-lqr", "h-mpc", "h-oracle", "h-lqr-learned", "h-mpc-learned", "h-lqr-adapted", "h-mpc-adapted")
+HORIZON = (
+    "h-lqr", "h-mpc", "h-oracle", "h-lqr-learned", "h-mpc-learned", "h-lqr-adapted", "h-mpc-adapted",
+    "h-lqr-value", "h-mpc-value", "h-oracle-value",
+)  # fmt: skip
 """The horizon residual's settings (the ``-learned`` and ``-adapted`` ones need a state twin in
-the artifact, so they are not among the defaults of :data:`CONTROLLERS`)."""
+the artifact, the ``-value`` ones the policy's value, so they are not among the defaults of
+:data:`CONTROLLERS`)."""
+VALUE_WEIGHT = 1.0
+"""``ResidualConfig.terminal_value`` of the ``-value`` settings."""
 # The embedded default: the shipped DIM-SAC InvertedDoublePendulum policy (return 9357) and its
 # deep incremental model, on the weakened cart motor (where the policy falls on its own).
 DEFAULT_POLICY = "dim-sac-InvertedDoublePendulum-v5"
@@ -81,6 +90,11 @@ class FinetuneConfig:
     the next (a robot running many). A number: they first run this many real steps on the
     robot (their own episodes, seeds from 10000 on) and every measured episode starts from the
     identification those steps left, so each is measured after exactly that experience."""
+    solve_iterations: int | None = None
+    """None: the horizon MPC stops each OSQP solve at its time limit (5 ms; the real-time
+    default, whose results depend on how busy the machine is). A number: no time limit, at most
+    this many OSQP iterations per solve, so a run repeats exactly on any machine (1000 is about
+    what fits in 5 ms on a quiet 2-core machine)."""
 
     def __post_init__(self) -> None:
         known = (*CONTROLLERS, *(c for c in HORIZON if c not in CONTROLLERS))
@@ -91,6 +105,8 @@ class FinetuneConfig:
             raise ValueError("episodes and max_steps must be >= 1")
         if self.warmup_steps is not None and self.warmup_steps < 0:
             raise ValueError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
+        if self.solve_iterations is not None and self.solve_iterations < 1:
+            raise ValueError(f"solve_iterations must be >= 1, got {self.solve_iterations}")
         if not 0 <= self.seed < 2**32 - self.episodes:
             raise ValueError(f"seed must be a non-negative integer (seeds {self.seed}.. are used), got {self.seed}")
 
@@ -156,7 +172,8 @@ def horizon_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[]
     """The horizon residual controller for ``h-lqr`` / ``h-mpc``, and its reader."""
     from dimctrl.controllers.horizon import ResidualController
 
-    solver = "mpc" if name == "h-oracle" else name.removeprefix("h-").split("-")[0]
+    oracle = name.startswith("h-oracle")
+    solver = "mpc" if oracle else name.removeprefix("h-").split("-")[0]
     config = None
     if name.endswith("-learned"):  # the learned twin: its gains and the linear correction identified
         from dimctrl.controllers.correction import CorrectionConfig
@@ -170,8 +187,16 @@ def horizon_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[]
 
         config = ResidualConfig(twin="learned", physics=PhysicsConfig(enabled=False),
                                 adaptation=AdaptationConfig(enabled=True))  # fmt: skip
+    if name.endswith("-value"):  # the policy's value at the horizon's end in the objective
+        from dimctrl.controllers.horizon import ResidualConfig
+
+        config = ResidualConfig(terminal_value=VALUE_WEIGHT)
+    if cfg.solve_iterations is not None:  # the MPC's work bounded by iterations, not by the clock
+        from dimctrl.controllers.horizon import ResidualConfig
+
+        config = replace(config or ResidualConfig(), time_limit=3600.0, max_iter=cfg.solve_iterations)
     ctrl = ResidualController.from_artifact(cfg.policy, mode=solver, config=config, model_path=cfg.model)
-    if name == "h-oracle" and cfg.scenario is not None:
+    if oracle and cfg.scenario is not None:
         ctrl.use_oracle(cfg.scenario, seed=cfg.seed)
     if cfg.scenario is not None:  # the robot's actuator limits are known (its datasheet)
         from dimctrl.scenarios import Range, get_scenario
@@ -216,7 +241,7 @@ def run_episode(cfg: FinetuneConfig, name: str, index: int, made: Any = None) ->
     try:
 
         def robot(obs: np.ndarray, info: dict[str, Any]) -> None:
-            if name == "h-oracle" and cfg.scenario is not None:  # the ceiling predicts with this episode's robot
+            if name.startswith("h-oracle") and cfg.scenario is not None:  # the ceiling: this episode's robot
                 ctrl.set_oracle_values(info["scenario"])
 
         episode = rollout.run_episode(env, ctrl, seed, cfg.max_steps, record, robot)
@@ -300,6 +325,7 @@ def run(cfg: FinetuneConfig, progress: Callable[[str], None] | None = None) -> d
         "episodes": cfg.episodes,
         "seed": cfg.seed,
         "warmup_steps": cfg.warmup_steps,
+        "solve_iterations": cfg.solve_iterations,
         "trace_episode": shown,
         "controllers": rows,
     }

@@ -235,3 +235,24 @@ def test_fit_twin_writes_a_copy_with_the_twin(tmp_path):
     r = dimctrl("fit-twin", "--policy", "dim-sac-InvertedPendulum-v5", "--hidden", "16,x", "--out", str(bad))
     assert r.returncode == 2 and "fit-twin" in r.stderr and not bad.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["twin.json", "with-twin"]  # nothing half-written
+
+
+def test_fit_value_writes_a_copy_with_the_value(tmp_path):
+    out, summary = tmp_path / "with-value", tmp_path / "value.json"
+    r = dimctrl(
+        "fit-value", "--policy", "dim-sac-InvertedPendulum-v5", "--steps", "1200", "--iterations", "20",
+        "--out", str(out), "--json", str(summary),
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    report = json.loads(summary.read_text())
+    assert report["env"] == "InvertedPendulum-v5" and report["config"]["iterations"] == 20 and report["states"] > 0
+    from dimctrl.artifacts import load_state_twin, load_value
+
+    assert load_value(out).env_id == "InvertedPendulum-v5"
+    assert load_state_twin(out).env_id == "InvertedPendulum-v5"  # the artifact's other parts are kept
+    r = dimctrl("fit-value", "--policy", "dim-sac-InvertedPendulum-v5", "--out", str(out))
+    assert r.returncode == 2 and "exists" in r.stderr
+    bad = tmp_path / "bad"
+    r = dimctrl("fit-value", "--policy", "dim-sac-InvertedPendulum-v5", "--gamma", "1.5", "--out", str(bad))
+    assert r.returncode == 2 and "fit-value" in r.stderr and not bad.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["value.json", "with-value"]  # nothing half-written

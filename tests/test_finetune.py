@@ -38,6 +38,21 @@ def test_every_controller_runs_and_is_recorded(ip_artifact, tmp_path):
 def test_bad_settings_are_refused():
     with pytest.raises(ValueError, match="controllers"):
         FinetuneConfig(controllers=("pid",))
+    with pytest.raises(ValueError, match="solve_iterations"):
+        FinetuneConfig(solve_iterations=0)
+
+
+def test_an_iteration_bound_replaces_the_mpcs_time_limit():
+    import dimctrl.finetune as finetune
+
+    cfg = FinetuneConfig("dim-sac-InvertedDoublePendulum-v5", "idp-damped", controllers=("h-mpc",), episodes=1,
+                         max_steps=5, solve_iterations=7)  # fmt: skip
+    ctrl, _ = finetune.horizon_controller(cfg, "h-mpc")
+    assert ctrl.mpc.max_iter == 7 and ctrl.mpc.time_limit >= 3600
+    result = run(cfg)
+    assert result["solve_iterations"] == 7 and result["controllers"]["h-mpc"]["steps"] == [5]
+    default, _ = finetune.horizon_controller(FinetuneConfig(controllers=("h-mpc",)), "h-mpc")
+    assert default.mpc.time_limit == 0.005
 
 
 def _cli(*args):

@@ -52,7 +52,10 @@ SCENARIOS = {
     "Hopper-v5": "hopper-weak-actuators",
     "Reacher-v5": "reacher-weak-actuators",
 }
-HORIZON_SETTINGS = ("horizon lqr", "horizon mpc", "horizon lqr learned", "horizon mpc learned", "horizon mpc adapted")
+HORIZON_SETTINGS = (
+    "horizon lqr", "horizon mpc", "horizon lqr learned", "horizon mpc learned", "horizon mpc adapted",
+    "horizon mpc value",
+)  # fmt: skip
 """The horizon residual's settings; the ``learned`` and ``adapted`` ones (the learned state twin,
 identified or with its network adapted) run where the shipped artifact carries one."""
 
@@ -202,10 +205,10 @@ def _closed_loop(ctrl: Any, env: Any, cfg: LatencyConfig, on_call: _OnCall) -> N
         env.close()
 
 
-def _has_twin(env_id: str) -> bool:
+def _has_part(env_id: str, part: str) -> bool:
     from dimctrl.artifacts import read_metadata
 
-    return "state_twin" in read_metadata(shipped_policies()[f"dim-sac-{env_id}"])
+    return part in read_metadata(shipped_policies()[f"dim-sac-{env_id}"])
 
 
 def time_horizon(env_id: str, name: str, cfg: LatencyConfig) -> dict[str, Any]:
@@ -220,6 +223,10 @@ def time_horizon(env_id: str, name: str, cfg: LatencyConfig) -> dict[str, Any]:
     if "adapted" in words:  # the learned twin's network adapted online instead
         config = ResidualConfig(twin="learned", physics=PhysicsConfig(enabled=False),
                                 adaptation=AdaptationConfig(enabled=True))  # fmt: skip
+    if "value" in words:  # the policy's value at the horizon's end in the objective
+        from dimctrl.finetune import VALUE_WEIGHT
+
+        config = ResidualConfig(terminal_value=VALUE_WEIGHT)
     ctrl = ResidualController.from_artifact(f"dim-sac-{env_id}", mode=words[1], env_id=env_id, config=config)
     env = make_env(env_id, scenario=SCENARIOS.get(env_id), seed=cfg.seed)
     compute: list[float] = []
@@ -310,8 +317,8 @@ def run_benchmark(cfg: LatencyConfig, progress: Callable[[str], None] | None = N
                 say(f"{env_id}: {setting.name}")
                 rows.append(time_setting(env_id, policy, model, setting, cfg))
         for name in [h for h in HORIZON_SETTINGS if cfg.only in h]:
-            twin = "learned" in name or "adapted" in name
-            if f"dim-sac-{env_id}" in shipped_policies() and (not twin or _has_twin(env_id)):
+            part = "state_twin" if "learned" in name or "adapted" in name else "value" if "value" in name else None
+            if f"dim-sac-{env_id}" in shipped_policies() and (part is None or _has_part(env_id, part)):
                 say(f"{env_id}: {name}")
                 rows.append(time_horizon(env_id, name, cfg))
     return {

@@ -52,6 +52,7 @@ import numpy as np
 
 from dimctrl.controllers.adaptation import AdaptationConfig, NetworkAdaptation
 from dimctrl.controllers.correction import CorrectionConfig, TwinCorrection
+from dimctrl.controllers.frozen import FrozenMLP
 from dimctrl.controllers.horizon_solvers import HorizonMPC, plan_clamped_lqr, plan_lqr
 from dimctrl.controllers.learned_simulator import InputGains, LearnedSimulator, gain_parameters
 from dimctrl.controllers.lqr import ControllerError
@@ -136,6 +137,11 @@ class ResidualConfig:
     correction_reset: float = 0.05
     """Restart the correction when an identified scale in use moves by more than this share
     (the correction fitted on top of the old parameters would count the change twice)."""
+    terminal_value: float = 0.0
+    """A task-aware objective beside the tracking: this weight times the pretrained policy's
+    value (:class:`~dimctrl.models.value.ValueFunction`, its return on the nominal robot;
+    ``dimctrl fit-value``) at the predicted last state is subtracted from the cost, to first
+    order (its gradient as a linear term). 0: tracking alone."""
 
     def __post_init__(self) -> None:
         if self.twin not in ("simulator", "learned"):
@@ -146,6 +152,8 @@ class ResidualConfig:
             raise ValueError(f"config field 'mode' must be lqr, mpc or none, got {self.mode!r}")
         if self.horizon < 1 or self.max_iter < 1:
             raise ValueError("config fields 'horizon' and 'max_iter' must be >= 1")
+        if not (np.isfinite(self.terminal_value) and self.terminal_value >= 0):
+            raise ValueError(f"config field 'terminal_value' must be >= 0, got {self.terminal_value}")
         if self.effort <= 0 or self.fd_step <= 0 or self.time_limit <= 0 or self.process_std <= 0:
             raise ValueError("config fields 'effort', 'fd_step', 'time_limit' and 'process_std' must be positive")
         if self.linearize not in ("first", "each") and not (isinstance(self.linearize, int) and self.linearize >= 1):
@@ -227,11 +235,13 @@ class ResidualController:
         Seed of the short nominal run that sets the tracking weights.
     state_twin : StateTwin, optional
         The learned twin, required with ``config.twin == "learned"``.
+    value : ValueFunction, optional
+        The policy's value on the nominal robot, required with ``config.terminal_value > 0``.
     """
 
     def __init__(
         self, policy: Any, model_twin: Any, env_id: str, low: np.ndarray, high: np.ndarray,
-        config: ResidualConfig | None = None, seed: int = 0, state_twin: Any = None,
+        config: ResidualConfig | None = None, seed: int = 0, state_twin: Any = None, value: Any = None,
     ) -> None:  # fmt: skip
         self.config = cfg = config or ResidualConfig()
         self.policy, self.model_twin, self.env_id = policy, model_twin, env_id
@@ -246,6 +256,11 @@ class ResidualController:
         else:
             self.nominal, self.predictor = BatchSimulator(env_id), BatchSimulator(env_id)
         self.n, self.m, self.nx = self.nominal.obs_dim, self.nominal.action_dim, self.nominal.state_dim
+        self.value: FrozenMLP | None = None
+        if cfg.terminal_value > 0:
+            if value is None or value.env_id != env_id:
+                raise ControllerError(f"terminal_value needs the policy's value for {env_id} (dimctrl fit-value)")
+            self.value = FrozenMLP(value.folded(), np.float64)
         if (policy.obs_dim, policy.action_dim) != (self.n, self.m):
             raise ControllerError(f"the policy's sizes {(policy.obs_dim, policy.action_dim)} are not {env_id}'s")
         self.scale, self.weight, contacts = state_scale(self.nominal, policy, seed)
@@ -296,11 +311,12 @@ class ResidualController:
             Take the model from this artifact instead.
 
         With ``config.twin == "learned"`` the artifact must carry a state twin
-        (``dimctrl fit-twin``).
+        (``dimctrl fit-twin``), with ``config.terminal_value > 0`` the policy's value
+        (``dimctrl fit-value``).
         """
         from dataclasses import replace
 
-        from dimctrl.artifacts import load_model, load_policy, load_state_twin
+        from dimctrl.artifacts import load_model, load_policy, load_state_twin, load_value
         from dimctrl.controllers.frozen import FrozenPolicy
         from dimctrl.controllers.twin import ModelTwin
 
@@ -311,7 +327,10 @@ class ResidualController:
             cfg = replace(cfg, mode=mode)  # type: ignore[arg-type]
         spec = policy.action_spec
         state_twin = load_state_twin(path, policy.env_id) if cfg.twin == "learned" else None
-        return cls(FrozenPolicy(policy), model, policy.env_id, spec.low, spec.high, cfg, state_twin=state_twin)
+        value = load_value(path, policy.env_id) if cfg.terminal_value > 0 else None
+        return cls(
+            FrozenPolicy(policy), model, policy.env_id, spec.low, spec.high, cfg, state_twin=state_twin, value=value
+        )
 
     def use_oracle(self, scenario: Any, seed: int = 0) -> None:
         """Evaluation only: predict with the perturbed simulator itself (the scenario's changes
@@ -456,12 +475,14 @@ class ResidualController:
         if self._sensor_var is not None:  # the filter's model for the next step
             st.open_loop_jacobian = A[0] - B[0] @ F[0]
         t_jac = time.perf_counter()
+        g = self._terminal_gradient(xb[-1])
         d = [xb[j + 1] - ref[j + 1] for j in range(self.config.horizon)]
         u0, status, fallback = np.zeros(self.m), "non-finite", True  # the pretrained action
         try:
             distinct = {id(M): M for M in (*A, *B, *F)}.values()  # held matrices repeat over the horizon
-            if np.isfinite(d).all() and all(np.isfinite(M).all() for M in distinct):
-                u0, status, fallback = self._solve(A, B, d, F, actions)
+            finite = g is None or np.isfinite(g).all()
+            if finite and np.isfinite(d).all() and all(np.isfinite(M).all() for M in distinct):
+                u0, status, fallback = self._solve(A, B, d, F, actions, g)
         except np.linalg.LinAlgError:  # a predictor gone stiff
             status = "singular"
         t_solve = time.perf_counter()
@@ -630,16 +651,24 @@ class ResidualController:
                 Fs.append(Fs[-1])
         return Acl, Bs, Fs
 
+    def _terminal_gradient(self, x_last: np.ndarray) -> np.ndarray | None:
+        """``-terminal_value * dV/dx`` at the predicted last state (None without a value)."""
+        if self.value is None:
+            return None
+        _, dv = self.value.with_jacobian(self.nominal.obs_of(x_last)[0], slice(0, self.n), slice(0, 1))
+        return -self.config.terminal_value * (dv @ self.nominal.obs_jacobian(x_last))[0]
+
     def _solve(
-        self, A: list[np.ndarray], B: list[np.ndarray], d: list[np.ndarray], F: list[np.ndarray], actions: np.ndarray
-    ) -> tuple[np.ndarray, str, bool]:
+        self, A: list[np.ndarray], B: list[np.ndarray], d: list[np.ndarray], F: list[np.ndarray], actions: np.ndarray,
+        g: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, str, bool]:  # fmt: skip
         cfg = self.config
         if cfg.mode == "none":
             return np.zeros(self.m), "off", False
         status = "lqr"
         if cfg.mode == "mpc":
             previous = self.state.last_action if self.state.last_action is not None else actions[0]
-            result = self.mpc.solve(A, B, d, self.Q, self.R, F, actions, previous)
+            result = self.mpc.solve(A, B, d, self.Q, self.R, F, actions, previous, terminal_gradient=g)
             if result.solved:
                 return result.u[0], result.status, False
             status = result.status  # fall back to the LQR plan
@@ -647,10 +676,12 @@ class ResidualController:
             guess = self.state.held
             if guess is not None:  # last step's held actuators, a step on
                 guess = np.concatenate([guess[1:], guess[-1:]])
-            u, held, _ = plan_clamped_lqr(A, B, d, self.Q, self.R, F, actions, self.low, self.high, active=guess)
+            u, held, _ = plan_clamped_lqr(
+                A, B, d, self.Q, self.R, F, actions, self.low, self.high, active=guess, terminal_gradient=g
+            )
             self.state.held = held
         else:
-            u = plan_lqr(A, B, d, self.Q, self.R)
+            u = plan_lqr(A, B, d, self.Q, self.R, terminal_gradient=g)
         return u[0], status, cfg.mode == "mpc"
 
 

@@ -15,7 +15,9 @@ reference, the residual minimises
 
     J = \sum_{l=1}^{H} (\delta x_l + d_l)^T Q_l (\delta x_l + d_l) + \sum_{j=0}^{H-1} u_j^T R\,u_j,
 
-:math:`Q_l = Q` for :math:`l < H` and :math:`Q_H = Q + P_T` (an optional terminal weight).
+:math:`Q_l = Q` for :math:`l < H` and :math:`Q_H = Q + P_T` (an optional terminal weight),
+plus an optional linear terminal term :math:`g^T \delta x_H` (a terminal value's negative
+gradient, :class:`~dimctrl.models.value.ValueFunction`).
 
 * :func:`plan_lqr`: the finite-horizon LQ tracking solution by the backward Riccati
   recursion :math:`S_j = R + B_j^T P_{j+1} B_j`, :math:`K_j = S_j^{-1} B_j^T P_{j+1} A_j`,
@@ -47,7 +49,7 @@ _SOLVED = ("solved",)
 
 def plan_lqr(
     A: list[np.ndarray], B: list[np.ndarray], d: list[np.ndarray], Q: np.ndarray, R: np.ndarray,
-    P_terminal: np.ndarray | None = None,
+    P_terminal: np.ndarray | None = None, terminal_gradient: np.ndarray | None = None,
 ) -> np.ndarray:  # fmt: skip
     """The LQ-optimal residual sequence ``(H, m)`` for the problem in the module docstring.
 
@@ -61,10 +63,13 @@ def plan_lqr(
         State ``(n, n)`` and residual ``(m, m)`` weights.
     P_terminal : ndarray, optional
         Extra weight on the last deviation.
+    terminal_gradient : ndarray, optional
+        ``(n,)`` a linear term ``g' delta x_H`` added to the cost (a terminal value's negative
+        gradient at the predicted last state).
     """
     H = len(A)
     P = Q + (P_terminal if P_terminal is not None else 0.0)
-    p = P @ d[H - 1]
+    p = P @ d[H - 1] + (0.0 if terminal_gradient is None else 0.5 * terminal_gradient)
     plan: list[tuple[np.ndarray, np.ndarray]] = []
     for j in range(H - 1, -1, -1):
         Aj, Bj = A[j], B[j]
@@ -90,7 +95,7 @@ def plan_lqr(
 def plan_clamped_lqr(
     A: list[np.ndarray], B: list[np.ndarray], d: list[np.ndarray], Q: np.ndarray, R: np.ndarray,
     F: list[np.ndarray], actions: np.ndarray, low: np.ndarray, high: np.ndarray, iterations: int = 10,
-    active: np.ndarray | None = None,
+    active: np.ndarray | None = None, terminal_gradient: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, int]:  # fmt: skip
     r"""The LQ residual sequence with the applied actions kept inside the actuator range.
 
@@ -122,6 +127,8 @@ def plan_clamped_lqr(
     active : ndarray, optional
         ``(H, m)`` a guess of the held actuators for the first pass (-1 at the lower bound,
         +1 at the upper, 0 free), e.g. the last call's, shifted by a step.
+    terminal_gradient : ndarray, optional
+        As in :func:`plan_lqr`.
 
     Returns
     -------
@@ -151,7 +158,7 @@ def plan_clamped_lqr(
         passes += 1
         # Backward: the Riccati recursion with the held actuators at their bounds. With the free
         # actuators optimal, the value update reduces to P = Qxx + Qvx' K, p = Qx + Qvx' k.
-        P, p = Q, Q @ d[H - 1]
+        P, p = Q, Q @ d[H - 1] + (0.0 if terminal_gradient is None else 0.5 * terminal_gradient)
         for j in range(H - 1, -1, -1):
             Aj, Bj = A_open[j], B[j]
             PA, PB = P @ Aj, P @ Bj
@@ -188,6 +195,8 @@ def plan_clamped_lqr(
             best = K @ dx[j] + k
             if np.any(best < lo[j]) or np.any(best > hi[j]):
                 new_held[j] = _box_stage(Qvv, Qvx @ dx[j] + Qv, lo[j], hi[j])
+        if terminal_gradient is not None:
+            cost += float(terminal_gradient @ dx[H])
         if cost < best_cost:
             best_cost, best_u, best_held = cost, u.copy(), held.copy()
         if np.array_equal(new_held, held):
@@ -282,6 +291,7 @@ class HorizonMPC:
     def solve(
         self, A: list[np.ndarray], B: list[np.ndarray], d: list[np.ndarray], Q: np.ndarray, R: np.ndarray,
         F: list[np.ndarray], actions: np.ndarray, previous: np.ndarray, P_terminal: np.ndarray | None = None,
+        terminal_gradient: np.ndarray | None = None,
     ) -> HorizonMPCResult:  # fmt: skip
         """Solve for one linearisation.
 
@@ -295,6 +305,9 @@ class HorizonMPC:
             ``(H, m)`` the policy's actions along it (without residual).
         previous : ndarray
             ``(m,)`` the action applied last (for the slew limit).
+        terminal_gradient : ndarray, optional
+            ``(n,)`` a linear term ``g' delta x_H`` added to the cost (a terminal value's
+            negative gradient at the predicted last state).
         """
         H, m, n = self.H, self.m, A[0].shape[0]
         G = condense(A, B)
@@ -308,6 +321,8 @@ class HorizonMPC:
             hess[j * m : (j + 1) * m, j * m : (j + 1) * m] += R
         hess *= 2.0
         q = 2.0 * (WG.T @ D)
+        if terminal_gradient is not None:
+            q += G[-n:].T @ terminal_gradient
         # Applied action at step j: actions_j + F_j delta x_j + u_j = actions_j + C_j U.
         C = np.zeros((H * m, H * m))
         C[:m, :m] = np.eye(m)

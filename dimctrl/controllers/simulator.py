@@ -95,9 +95,14 @@ def _reacher() -> _Layout:
         return q, np.concatenate([o[:, 6:8], np.zeros((o.shape[0], 2))], 1)
 
     def to_obs(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-        elbow = q[:, 0] + q[:, 1]
-        tip = np.stack([0.1 * np.cos(q[:, 0]) + 0.11 * np.cos(elbow), 0.1 * np.sin(q[:, 0]) + 0.11 * np.sin(elbow)], 1)
-        return np.concatenate([np.cos(q[:, :2]), np.sin(q[:, :2]), q[:, 2:], v[:, :2], tip - q[:, 2:4]], 1)
+        out = np.empty((q.shape[0], 10))  # written in place: this runs in every rollout step
+        np.cos(q[:, :2], out=out[:, 0:2])
+        np.sin(q[:, :2], out=out[:, 2:4])
+        out[:, 4:6], out[:, 6:8] = q[:, 2:4], v[:, :2]
+        elbow = q[:, 0] + q[:, 1]  # the fingertip minus the target
+        out[:, 8] = 0.1 * out[:, 0] + 0.11 * np.cos(elbow) - q[:, 2]
+        out[:, 9] = 0.1 * out[:, 2] + 0.11 * np.sin(elbow) - q[:, 3]
+        return out
 
     return _Layout(to_state, to_obs, angles=(0, 1))
 

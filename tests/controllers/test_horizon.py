@@ -155,6 +155,27 @@ def test_finite_horizon_lqr_equals_unconstrained_mpc():
     np.testing.assert_allclose(result.u, plan_lqr(A, B, d, Q, R), atol=2e-3)
 
 
+def test_a_terminal_gradient_is_the_same_linear_term_in_every_solver():
+    A, B, d, Q, R = _problem(4)
+    H, m, n = len(A), B[0].shape[1], A[0].shape[0]
+    g = 5.0 * np.random.default_rng(4).normal(size=n)
+    G = condense(A, B)
+    w = np.tile(np.diag(Q), H)
+    # The least-squares optimum of the tracking cost plus g' delta x_H.
+    rhs = -G.T @ (w * np.concatenate(d)) - 0.5 * G[-n:].T @ g
+    U = np.linalg.solve(G.T @ (w[:, None] * G) + np.kron(np.eye(H), R), rhs).reshape(H, m)
+    np.testing.assert_allclose(plan_lqr(A, B, d, Q, R, terminal_gradient=g), U, atol=1e-9)
+    assert not np.allclose(U, plan_lqr(A, B, d, Q, R), atol=1e-3)  # the term does move the plan
+    F, actions = _feedback(4)
+    wide = 1e6 * np.ones(m)
+    clamped, _, _ = plan_clamped_lqr(A, B, d, Q, R, F, actions, -wide, wide, terminal_gradient=g)
+    np.testing.assert_allclose(clamped, U, atol=1e-8)
+    mpc = HorizonMPC(H, m, -1e3 * np.ones(m), 1e3 * np.ones(m), eps=1e-9, max_iter=100000, time_limit=10.0)
+    result = mpc.solve(A, B, d, Q, R, [np.zeros((m, n))] * H, np.zeros((H, m)), np.zeros(m), terminal_gradient=g)
+    assert result.solved
+    np.testing.assert_allclose(result.u, U, atol=1e-5)
+
+
 def test_mpc_keeps_the_applied_actions_in_range_and_slew():
     A, B, d, Q, R = _problem(2)
     H, m, n = len(A), B[0].shape[1], A[0].shape[0]
