@@ -177,8 +177,6 @@ class ResidualState:
     open_loop_jacobian: np.ndarray | None = None
     """The predictor's state Jacobian at the last step, without the policy's feedback (the
     Kalman filter's)."""
-    held: np.ndarray | None = None
-    """The clamped LQR's held actuators at the last step (its warm start)."""
     expected: np.ndarray | None = None
     """The nominal closed loop's next state planned at the last step (the reference's first)."""
     input_gain: np.ndarray | None = None
@@ -673,13 +671,10 @@ class ResidualController:
                 return result.u[0], result.status, False
             status = result.status  # fall back to the LQR plan
         if cfg.lqr_limits:
-            guess = self.state.held
-            if guess is not None:  # last step's held actuators, a step on
-                guess = np.concatenate([guess[1:], guess[-1:]])
-            u, held, _ = plan_clamped_lqr(
-                A, B, d, self.Q, self.R, F, actions, self.low, self.high, active=guess, terminal_gradient=g
-            )
-            self.state.held = held
+            # Started from no actuator held: warm-started from the last step's held set (shifted)
+            # the passes cycled on 12% of Hopper's solves and returned plans costing up to 1000x
+            # the box-constrained optimum (the cold start: none 10% above it, and fewer passes).
+            u, _, _ = plan_clamped_lqr(A, B, d, self.Q, self.R, F, actions, self.low, self.high, terminal_gradient=g)
         else:
             u = plan_lqr(A, B, d, self.Q, self.R, terminal_gradient=g)
         return u[0], status, cfg.mode == "mpc"

@@ -126,7 +126,8 @@ def plan_clamped_lqr(
         Most backward/forward passes.
     active : ndarray, optional
         ``(H, m)`` a guess of the held actuators for the first pass (-1 at the lower bound,
-        +1 at the upper, 0 free), e.g. the last call's, shifted by a step.
+        +1 at the upper, 0 free). None (no actuator held) is what the controller uses: the last
+        call's set, shifted by a step, made the passes cycle on Hopper.
     terminal_gradient : ndarray, optional
         As in :func:`plan_lqr`.
 
