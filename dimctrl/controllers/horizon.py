@@ -472,8 +472,8 @@ class ResidualController:
         A, B, F = self._linearize(xb, actions)
         if self._sensor_var is not None:  # the filter's model for the next step
             st.open_loop_jacobian = A[0] - B[0] @ F[0]
+        g = self._terminal_gradient(xb[-1])  # the value's gradient, if the objective has one
         t_jac = time.perf_counter()
-        g = self._terminal_gradient(xb[-1])
         d = [xb[j + 1] - ref[j + 1] for j in range(self.config.horizon)]
         u0, status, fallback = np.zeros(self.m), "non-finite", True  # the pretrained action
         try:
