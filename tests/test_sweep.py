@@ -1,0 +1,95 @@
+"""The sweep runner: local and Ray backends, resuming, failures."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+from dimctrl.errors import DimctrlError
+from dimctrl.sweep import Cell, run_sweep
+
+
+def square(x: int, log: str | None = None) -> dict:
+    """A cell's work; appends to ``log`` each time it runs (to count runs)."""
+    if log is not None:
+        with open(log, "a") as f:
+            f.write(f"{x}\n")
+    return {"x": x, "square": x * x}
+
+
+def fails(x: int) -> None:
+    raise RuntimeError(f"cell {x} diverged to NaN")
+
+
+def dies(x: int) -> None:
+    os._exit(3)  # the worker process ends without an exception
+
+
+def _cells(n: int, log: Path | None = None) -> list[Cell]:
+    kwargs = {} if log is None else {"log": str(log)}
+    return [Cell(f"task/seed={i}", "tests.test_sweep:square", {"x": i, **kwargs}) for i in range(n)]
+
+
+def test_cells_run_and_are_recorded_one_file_each(tmp_path):
+    seen = []
+    results = run_sweep(_cells(3), tmp_path / "s", progress=lambda r, k, n: seen.append((r.key, k, n)))
+    assert [r.result["square"] for r in results.values()] == [0, 1, 4]
+    assert seen == [("task/seed=0", 1, 3), ("task/seed=1", 2, 3), ("task/seed=2", 3, 3)]
+    record = json.loads((tmp_path / "s" / "task" / "seed=2.json").read_text())
+    assert record["status"] == "done" and record["result"] == {"x": 2, "square": 4} and record["kwargs"] == {"x": 2}
+
+
+def test_an_interrupted_sweep_resumes_without_recomputing_finished_cells(tmp_path):
+    log = tmp_path / "runs.log"
+    folder = tmp_path / "s"
+    run_sweep(_cells(2, log), folder)  # as if the sweep had stopped after two of four cells
+    results = run_sweep(_cells(4, log), folder)
+    assert log.read_text().split() == ["0", "1", "2", "3"]  # each cell ran once
+    assert all(r.ok for r in results.values()) and results["task/seed=3"].result["square"] == 9
+    other = [Cell("task/seed=0", "tests.test_sweep:square", {"x": 7})]
+    with pytest.raises(DimctrlError, match="other work"):
+        run_sweep(other, folder)
+
+
+def test_a_failing_cell_is_reported_and_the_others_finish(tmp_path):
+    cells = [*_cells(2), Cell("task/bad", "tests.test_sweep:fails", {"x": 5})]
+    results = run_sweep(cells, tmp_path / "s")
+    assert results["task/bad"].status == "failed" and "diverged to NaN" in results["task/bad"].error
+    assert results["task/seed=1"].ok
+    again = run_sweep(cells, tmp_path / "s")  # a failed cell is tried again; the finished are not
+    assert again["task/bad"].status == "failed" and again["task/seed=0"].ok
+
+
+def test_worker_processes_give_the_same_results_and_survive_a_dying_cell(tmp_path):
+    cells = [*_cells(4), Cell("task/crash", "tests.test_sweep:dies", {"x": 0})]
+    pooled = run_sweep(cells, tmp_path / "pool", workers=2)
+    here = run_sweep(_cells(4), tmp_path / "here")
+    assert all(pooled[k].result == here[k].result for k in here)
+    assert pooled["task/crash"].status == "failed" and "died" in pooled["task/crash"].error
+
+
+def test_bad_sweeps_are_refused():
+    with pytest.raises(ValueError, match="key"):
+        Cell("../escape", "tests.test_sweep:square")
+    with pytest.raises(ValueError, match="fn"):
+        Cell("a", "square")
+    with pytest.raises(ValueError, match="JSON"):
+        Cell("a", "tests.test_sweep:square", {"x": object()})
+    with pytest.raises(DimctrlError, match="unique"):
+        run_sweep([*_cells(1), *_cells(1)], "unused")
+    with pytest.raises(DimctrlError, match="backend"):
+        run_sweep(_cells(1), "unused", backend="slurm")
+
+
+def test_the_ray_backend_returns_what_the_local_one_does(tmp_path):
+    ray = pytest.importorskip("ray")
+    cells = [*_cells(3), Cell("task/bad", "tests.test_sweep:fails", {"x": 1})]
+    try:
+        remote = run_sweep(cells, tmp_path / "ray", backend="ray")
+    finally:
+        ray.shutdown()
+    local = run_sweep(cells, tmp_path / "local")
+    assert {k: (r.status, r.result) for k, r in remote.items()} == {k: (r.status, r.result) for k, r in local.items()}
