@@ -168,29 +168,33 @@ def make_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[], t
     return ctrl, read
 
 
+def horizon_config(variant: list[str]) -> Any:
+    """The ``ResidualConfig`` behind a horizon setting's variant words (``["learned"]`` for
+    ``h-mpc-learned``; none: the defaults, returned as None); shared with the latency bench."""
+    from dimctrl.controllers.horizon import ResidualConfig
+
+    if "learned" in variant:  # the learned twin: its gains and the linear correction identified
+        from dimctrl.controllers.correction import CorrectionConfig
+
+        return ResidualConfig(twin="learned", correction=CorrectionConfig(enabled=True))
+    if "adapted" in variant:  # the learned twin, its network adapted (no structured identification)
+        from dimctrl.controllers.adaptation import AdaptationConfig
+        from dimctrl.controllers.physics_id import PhysicsConfig
+
+        return ResidualConfig(twin="learned", physics=PhysicsConfig(enabled=False),
+                              adaptation=AdaptationConfig(enabled=True))  # fmt: skip
+    if "value" in variant:  # the policy's value at the horizon's end in the objective
+        return ResidualConfig(terminal_value=VALUE_WEIGHT)
+    return None
+
+
 def horizon_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[], tuple[float, bool, Any]]]:
     """The horizon residual controller for ``h-lqr`` / ``h-mpc``, and its reader."""
     from dimctrl.controllers.horizon import ResidualController
 
     oracle = name.startswith("h-oracle")
     solver = "mpc" if oracle else name.removeprefix("h-").split("-")[0]
-    config = None
-    if name.endswith("-learned"):  # the learned twin: its gains and the linear correction identified
-        from dimctrl.controllers.correction import CorrectionConfig
-        from dimctrl.controllers.horizon import ResidualConfig
-
-        config = ResidualConfig(twin="learned", correction=CorrectionConfig(enabled=True))
-    if name.endswith("-adapted"):  # the learned twin, its network adapted (no structured identification)
-        from dimctrl.controllers.adaptation import AdaptationConfig
-        from dimctrl.controllers.horizon import ResidualConfig
-        from dimctrl.controllers.physics_id import PhysicsConfig
-
-        config = ResidualConfig(twin="learned", physics=PhysicsConfig(enabled=False),
-                                adaptation=AdaptationConfig(enabled=True))  # fmt: skip
-    if name.endswith("-value"):  # the policy's value at the horizon's end in the objective
-        from dimctrl.controllers.horizon import ResidualConfig
-
-        config = ResidualConfig(terminal_value=VALUE_WEIGHT)
+    config = horizon_config(name.removeprefix("h-").split("-")[1:])
     if cfg.solve_iterations is not None:  # the MPC's work bounded by iterations, not by the clock
         from dimctrl.controllers.horizon import ResidualConfig
 

@@ -213,20 +213,11 @@ def _has_part(env_id: str, part: str) -> bool:
 
 def time_horizon(env_id: str, name: str, cfg: LatencyConfig) -> dict[str, Any]:
     """Closed loop of the horizon residual (shipped DIM-SAC policy) on the perturbed task."""
-    from dimctrl.controllers.adaptation import AdaptationConfig
-    from dimctrl.controllers.correction import CorrectionConfig
-    from dimctrl.controllers.horizon import ResidualConfig, ResidualController
-    from dimctrl.controllers.physics_id import PhysicsConfig
+    from dimctrl.controllers.horizon import ResidualController
+    from dimctrl.finetune import horizon_config
 
-    words = name.split()
-    config = ResidualConfig(twin="learned", correction=CorrectionConfig(enabled=True)) if "learned" in words else None
-    if "adapted" in words:  # the learned twin's network adapted online instead
-        config = ResidualConfig(twin="learned", physics=PhysicsConfig(enabled=False),
-                                adaptation=AdaptationConfig(enabled=True))  # fmt: skip
-    if "value" in words:  # the policy's value at the horizon's end in the objective
-        from dimctrl.finetune import VALUE_WEIGHT
-
-        config = ResidualConfig(terminal_value=VALUE_WEIGHT)
+    words = name.split()  # "horizon mpc learned": the mode, then the variant as dimctrl finetune names it
+    config = horizon_config(words[2:])
     ctrl = ResidualController.from_artifact(f"dim-sac-{env_id}", mode=words[1], env_id=env_id, config=config)
     env = make_env(env_id, scenario=SCENARIOS.get(env_id), seed=cfg.seed)
     compute: list[float] = []
