@@ -16,16 +16,19 @@ an interrupted training run exits with 130 after writing its checkpoint.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import os
+import statistics
 import sys
 import types
 import typing
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 from dimctrl import atomic
-from dimctrl.config import DynaConfig, FitConfig, ModelConfig, SACConfig, TrainConfig, field_docs
+from dimctrl.config import DynaConfig, FitConfig, MBPOConfig, ModelConfig, SACConfig, TrainConfig, field_docs
 from dimctrl.errors import DimctrlError
 
 # -- dataclass fields as flags ---------------------------------------------------------------
@@ -128,7 +131,34 @@ def _build(base: Any, args: argparse.Namespace, **nested: Any) -> Any:
 def _train_config(args: argparse.Namespace) -> TrainConfig:
     dyna = DynaConfig()
     model, fit = _build(dyna.model, args), _build(dyna.fit, args)
-    return _build(TrainConfig(), args, sac=_build(SACConfig(), args), dyna=_build(dyna, args, model=model, fit=fit))
+    config = _build(TrainConfig(), args, sac=_build(SACConfig(), args), dyna=_build(dyna, args, model=model, fit=fit))
+    if config.algo in ("mbpo", "mnm"):
+        config = _mbpo_defaults(config, args)
+    return config
+
+
+def _mbpo_defaults(config: TrainConfig, args: argparse.Namespace) -> TrainConfig:
+    """MBPO's published per-task settings (epoch, rollout schedule, updates per step, entropy
+    target, exploration steps) where the user gave no flag; the model-based flags
+    (``--epoch-length``, ``--real-ratio``, ...) set MBPO's fields of the same name."""
+    from dimctrl.bench.learning_curves import PRESETS
+
+    given = lambda name: getattr(args, name, None) is not None  # noqa: E731
+    task = PRESETS["paper"].get(config.env_id)
+    mbpo = config.mbpo
+    if task is not None:
+        mbpo = dataclasses.replace(mbpo, epoch_length=task.epoch_length, rollout_schedule=task.rollout_schedule)
+    flags = {f.name for f in dataclasses.fields(MBPOConfig)}
+    mbpo = dataclasses.replace(mbpo, **{k: getattr(args, f"DynaConfig.{k}") for k in flags if given(f"DynaConfig.{k}")})
+    changes: dict[str, Any] = {"mbpo": mbpo}
+    if task is not None:
+        if not given("TrainConfig.updates_per_step"):
+            changes["updates_per_step"] = task.utd
+        if not given("TrainConfig.learning_starts"):
+            changes["learning_starts"] = task.learning_starts
+        if not given("SACConfig.target_entropy"):
+            changes["sac"] = dataclasses.replace(config.sac, target_entropy=task.target_entropy)
+    return dataclasses.replace(config, **changes)
 
 
 # -- commands ----------------------------------------------------------------------------------
@@ -246,9 +276,9 @@ def cmd_finetune(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from rich.console import Console
-
     from dimctrl import atomic, evaluate
+    from dimctrl.finetune import ctrl_env_id
+    from dimctrl.sweep import load_finished
 
     base = _finetune_config(args, args.controllers)
     baselines = []
@@ -264,8 +294,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if any(w < 0 for w in warmups):
         raise DimctrlError(f"--warmup-steps must be >= 0, got {args.warmup_steps!r}")
     cfg = evaluate.EvaluateConfig(base=base, scenarios=args.scenarios, baselines=tuple(baselines), warmups=warmups)
-    with Console(stderr=True).status("evaluate") as status:
-        result = evaluate.run(cfg, progress=lambda m: status.update(f"evaluate: {m}"))
+    sweep = evaluate.cells(cfg)
+    folder = Path(args.out) / "cells" if args.out else None
+    already = len(load_finished(folder, sweep)) if folder is not None and folder.exists() else 0
+    workers = args.workers or 1
+    with _sweep_progress(len(sweep), already, f"evaluate {ctrl_env_id(base)}: cells") as progress:
+        result = evaluate.run(cfg, folder, args.backend, workers, args.address, progress=progress)
     _write_json(args.json, result)  # results first: nothing after this can lose them
     table = evaluate.markdown(result)
     if args.markdown:
@@ -579,34 +613,55 @@ def _bench_model_accuracy(args: argparse.Namespace) -> int:
     return 0
 
 
-def _bench_learning_curves(args: argparse.Namespace) -> int:
+@contextlib.contextmanager
+def _sweep_progress(total: int, done: int, label: str) -> Iterator[Callable[[Any, int, int], None]]:
+    """A rich progress bar over a sweep's cells; yields the sweep's ``progress`` callback.
+    Finished cells found in the folder count as done from the start."""
     from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+    console = Console(stderr=True)
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+               TextColumn("{task.fields[last]}"))  # fmt: skip
+    with Progress(*columns, console=console) as bar:
+        task = bar.add_task(label, total=total, completed=done, last=f"{done} found finished" if done else "")
+
+        def update(res: Any, count: int, total: int) -> None:
+            note = f"{res.key} {'done' if res.ok else 'FAILED'} ({res.seconds / 60:.1f} min)"
+            bar.update(task, completed=count, last=note)
+            if not res.ok:
+                console.print(f"[red]{res.key} failed[/red]: {(res.error or '').splitlines()[0]}")
+
+        yield update
+
+
+def _bench_learning_curves(args: argparse.Namespace) -> int:
     from dimctrl.bench import learning_curves as bench
+    from dimctrl.sweep import load_finished
 
-    algos = tuple(a for a in args.algos.split(",") if a)
+    algos = _parse_names(args.algos)
     try:
-        steps = bench.parse_steps(args.steps, args.steps_for, algos)
-        cfg = bench.CurvesConfig(
-            env_id=args.env,
-            algos=algos,
-            seeds=tuple(range(args.seeds)),
-            steps=steps,
-            utd=args.utd,
-            eval_every=args.eval_every,
-            learning_starts=args.learning_starts,
-            threshold=args.threshold,
-        )
+        cfg = bench.curves_config(
+            args.env, args.preset, algos, tuple(range(args.seeds)), steps=args.steps, utd=args.utd,
+            eval_every=args.eval_every, learning_starts=args.learning_starts,
+        )  # fmt: skip
+        cfg = dataclasses.replace(cfg, steps=bench.parse_steps(args.steps_for, algos), threshold=args.threshold)
         for algo in algos:
             bench.run_config(cfg, algo, 0)
     except ValueError as exc:
         raise DimctrlError(str(exc)) from exc
-    with Console(stderr=True).status("learning curves") as status:
-        result = bench.run_benchmark(
-            cfg, Path(args.out), args.workers, progress=lambda m: status.update(f"learning curves: {m}")
-        )
+    out = Path(args.out)
+    sweep = bench.cells(cfg, out)
+    already = len(load_finished(out / "cells", sweep))
+    workers = args.workers or os.cpu_count() or 1
+    label = f"{cfg.env_id} ({cfg.preset}): runs"
+    with _sweep_progress(len(sweep), already, label) as progress:
+        result = bench.run_benchmark(cfg, out, args.backend, workers, args.address, progress=progress)
     _write_json(args.json, result)
     bench.plot(result, Path(_plot_path(args)))
+    table = bench.markdown(result)
+    if args.markdown:
+        atomic.write_text(args.markdown, table)
     rows = []
     for algo, r in result["algos"].items():
         reached = ", ".join("-" if x is None else f"{x:,}" for x in r["steps_to_threshold"])
@@ -616,16 +671,32 @@ def _bench_learning_curves(args: argparse.Namespace) -> int:
                 str(r["updates_per_step"]),
                 reached,
                 f"{r['median_steps_to_threshold']:,.0f}",
-                ", ".join(f"{x:.0f}" for x in r["return_at_budget"]),
-                f"{r['ms_per_env_step']:.1f}",
+                f"{r['return_at_budget_mean']:.0f} ± {r['return_at_budget_std']:.0f}",
+                f"{statistics.median(r['wall_s']) / 60:.1f}",
+                f"{r['updates_per_s']:.0f}",
             ]
         )
     _results_table(
         f"{result['env']}: env steps to return {result['threshold']:g}",
-        ["algo", "updates/step", "steps per seed", "median", "return at budget", "ms / env step"],
+        ["algo", "updates/step", "steps per seed", "median", "return at budget", "min / run", "updates/s"],
         rows,
     )
+    if result["failed"]:
+        print(f"{len(result['failed'])} run(s) failed: {', '.join(result['failed'])}; run again to retry them",
+              file=sys.stderr)  # fmt: skip
+        return 1
     return 0
+
+
+def _add_sweep_flags(
+    parser: argparse.ArgumentParser, out: str | None, what: str, default_workers: str = "CPU cores"
+) -> None:
+    parser.add_argument("--backend", default="local", choices=["local", "ray"], help="where cells run")
+    parser.add_argument("--address", default=None, help="ray: the cluster to join (default: start one here)")
+    parser.add_argument(
+        "--workers", type=int, default=None, help=f"local: parallel processes (default: {default_workers})"
+    )
+    parser.add_argument("--out", default=out, help=f"folder for {what}; run again with it to resume")
 
 
 def _bench_controller_latency(args: argparse.Namespace) -> int:
@@ -783,6 +854,7 @@ def build_parser() -> argparse.ArgumentParser:
         "every measured episode starting from what those steps identified (columns NAME@N)",
     )
     p.add_argument("--json", metavar="PATH", help="write the result as JSON")
+    _add_sweep_flags(p, None, "each finished cell's record (default: none kept)", default_workers="1")
     p.set_defaults(func=cmd_evaluate, plot_default="evaluate.png")
 
     p = sub.add_parser("scenarios", help="list or show perturbation scenarios")
@@ -832,18 +904,19 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--plot", metavar="PNG", help="write a bar chart (default: beside --json)")
     q.add_argument("--json", metavar="PATH", help="write the result as JSON")
     q.set_defaults(plot_default="model_accuracy.png")
-    q = bsub.add_parser("learning-curves", help="learning curves of algorithms side by side (seeds in parallel)")
+    q = bsub.add_parser("learning-curves", help="the paper's comparison: learning curves side by side (a sweep)")
     q.add_argument("--env", default="InvertedPendulum-v5")
-    q.add_argument("--algos", default="sac,sac-utd,dim-sac", help="comma-separated: sac, sac-utd, dim-sac")
+    q.add_argument("--preset", default="quick", choices=["quick", "paper"], help="budgets and update ratios")
+    q.add_argument("--algos", default="sac,sac-utd,mbpo,mnm,dim-sac", help="comma-separated, from the default")
     q.add_argument("--seeds", type=int, default=3, help="seeds 0..K-1 (default: 3)")
-    q.add_argument("--steps", type=int, default=20_000, help="env steps per run")
+    q.add_argument("--steps", type=int, default=None, help="env steps per model-based / sac-utd run (preset's)")
     q.add_argument("--steps-for", action="append", default=[], metavar="ALGO=N", help="per-algorithm step budget")
-    q.add_argument("--utd", type=int, default=10, help="updates per env step of sac-utd and dim-sac")
+    q.add_argument("--utd", type=int, default=None, help="updates per env step of sac-utd and model-based (preset's)")
     q.add_argument("--threshold", type=float, default=None, help="return counted as solved (default: per env)")
-    q.add_argument("--eval-every", type=int, default=500)
-    q.add_argument("--learning-starts", type=int, default=500, help="random steps before learning")
-    q.add_argument("--workers", type=int, default=None, help="parallel runs (default: CPU cores)")
-    q.add_argument("--out", default="runs/learning-curves", help="folder for the runs")
+    q.add_argument("--eval-every", type=int, default=None, help="evaluation period (preset's)")
+    q.add_argument("--learning-starts", type=int, default=None, help="random steps before learning (preset's)")
+    _add_sweep_flags(q, "runs/learning-curves", "the runs and each finished run's record")
+    q.add_argument("--markdown", metavar="PATH", help="write the table as markdown")
     q.add_argument("--plot", metavar="PNG", help="write the curves (default: beside --json)")
     q.add_argument("--json", metavar="PATH", help="write the result as JSON")
     q.set_defaults(plot_default="{out}/learning_curves.png")

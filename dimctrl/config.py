@@ -159,14 +159,91 @@ class DynaConfig:
     """Share of real transitions in each SAC batch."""
     prior: str = "none"
     """Prior for L: none, or simulator (the nominal simulator's input matrix)."""
+    rollout_schedule: tuple[int, int, int, int] = (1, 1, 1, 1)
+    """Model rollout length: (first epoch, last epoch, length before, length after), linear
+    in between (MBPO's schedule); DIM-SAC's paper form imagines one step."""
 
     def __post_init__(self) -> None:
-        if self.epoch_length <= 0 or self.rollouts_per_step <= 0 or self.model_retain_epochs <= 0:
-            raise ValueError("epoch_length, rollouts_per_step and model_retain_epochs must be positive")
-        if not 0.0 <= self.real_ratio <= 1.0:
-            raise ValueError("config field 'real_ratio' must be in [0, 1]")
+        _check_model_based(self)
         if self.prior not in ("none", "simulator"):
             raise ValueError(f"config field 'prior' must be none or simulator, got {self.prior!r}")
+
+
+def _check_model_based(cfg: Any) -> None:
+    if cfg.epoch_length <= 0 or cfg.rollouts_per_step <= 0 or cfg.model_retain_epochs <= 0:
+        raise ValueError("epoch_length, rollouts_per_step and model_retain_epochs must be positive")
+    if not 0.0 <= cfg.real_ratio <= 1.0:
+        raise ValueError("config field 'real_ratio' must be in [0, 1]")
+    first, last, before, after = cfg.rollout_schedule
+    if not (0 <= first <= last and before >= 1 and after >= 1):
+        raise ValueError(
+            "config field 'rollout_schedule' must be (first epoch, last epoch, length before, length after) "
+            f"with 0 <= first <= last and lengths >= 1, got {cfg.rollout_schedule}"
+        )
+
+
+def rollout_length(schedule: tuple[int, int, int, int], epoch: int) -> int:
+    """The model rollout length at a training epoch (MBPO's linear schedule)."""
+    first, last, before, after = schedule
+    if epoch <= first or last == first:
+        return before if epoch <= first else after
+    frac = min(1.0, (epoch - first) / (last - first))
+    return int(before + frac * (after - before))  # truncated, as in MBPO
+
+
+@dataclass(frozen=True)
+class MBPOConfig:
+    """Model-based settings of MBPO (Janner et al. 2019); defaults are its InvertedPendulum
+    configuration (per-task values: :data:`dimctrl.bench.learning_curves.PRESETS`, which
+    ``dimctrl pretrain --algo mbpo`` applies)."""
+
+    ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)
+    """The probabilistic ensemble (7 members, 5 elites, 4x200 swish)."""
+    fit: FitConfig = field(default_factory=lambda: FitConfig(patience=5, max_epochs=100))
+    """Each refit (warm-started; stops after 5 epochs without held-out improvement)."""
+    epoch_length: int = 250
+    """Environment steps between model refits."""
+    rollouts_per_step: int = 400
+    """Model rollouts started per environment step (MBPO's 100k per 250-step epoch)."""
+    rollout_schedule: tuple[int, int, int, int] = (20, 100, 1, 1)
+    """Rollout length: (first epoch, last epoch, length before, length after), linear between."""
+    model_retain_epochs: int = 1
+    """Epochs of rollouts the model buffer keeps."""
+    real_ratio: float = 0.05
+    """Share of real transitions in each SAC batch."""
+
+    def __post_init__(self) -> None:
+        _check_model_based(self)
+
+
+@dataclass(frozen=True)
+class MnMConfig:
+    """The additions of MnM (Eysenbach et al. 2022) to MBPO's settings (see dimctrl.training.mnm)."""
+
+    classifier_hidden: tuple[int, ...] = (256, 256)
+    """Hidden widths of each of the two real-vs-model classifiers."""
+    classifier_lr: float = 3e-4
+    """Adam learning rate of the classifiers."""
+    classifier_batch: int = 256
+    """Real and model rows each per classifier update."""
+    input_noise: float = 0.1
+    """Gaussian noise (in standardised units) added to the classifiers' inputs while they
+    learn, which keeps the log-ratio smooth (DARC's regulariser)."""
+    reward_weight: float = 1.0
+    """Weight of the log-ratio added to the reward of model transitions."""
+    ratio_clip: float = 10.0
+    """The log-ratio is clipped to [-ratio_clip, ratio_clip]."""
+    model_steps: int = 50
+    """Gradient steps on the model's share of the bound after each maximum-likelihood refit."""
+    model_weight: float = 0.1
+    """Weight of the bound (log-ratio and value) against the likelihood in those steps."""
+
+    def __post_init__(self) -> None:
+        _require(all(h > 0 for h in self.classifier_hidden), "classifier_hidden", "positive widths")
+        for name in ("classifier_lr", "classifier_batch", "ratio_clip"):
+            _require(getattr(self, name) > 0, name, "a positive number")
+        for name in ("input_noise", "reward_weight", "model_steps", "model_weight"):
+            _require(getattr(self, name) >= 0, name, "a non-negative number")
 
 
 @dataclass(frozen=True)
@@ -208,6 +285,10 @@ class TrainConfig:
     """SAC hyperparameters."""
     dyna: DynaConfig = field(default_factory=DynaConfig)
     """Model-based settings (algo dim-sac only)."""
+    mbpo: MBPOConfig = field(default_factory=MBPOConfig)
+    """Model-based settings of algos mbpo and mnm."""
+    mnm: MnMConfig = field(default_factory=MnMConfig)
+    """MnM's classifier and bound (algo mnm only)."""
 
     def __post_init__(self) -> None:
         _require(self.steps > 0, "steps", "a positive integer")
@@ -223,7 +304,7 @@ class TrainConfig:
         _require(self.algo in ALGOS, "algo", f"one of {', '.join(ALGOS)}")
 
 
-ALGOS = ("sac", "dim-sac")
+ALGOS = ("sac", "dim-sac", "mbpo", "mnm")
 """Training algorithms `dimctrl pretrain` knows."""
 
 
@@ -254,8 +335,8 @@ def from_dict(cls: type, data: dict[str, Any]) -> Any:
         default = getattr(cls(), name) if _has_default(fields[name]) else None
         if dataclasses.is_dataclass(default) and isinstance(value, dict):
             value = from_dict(type(default), value)
-        elif isinstance(default, tuple) and isinstance(value, list):
-            value = tuple(value)
+        elif isinstance(value, list) and (isinstance(default, tuple) or "tuple" in str(fields[name].type)):
+            value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
         kwargs[name] = value
     return cls(**kwargs)
 

@@ -16,7 +16,10 @@ nothing to recover.
 
 from __future__ import annotations
 
+import contextlib
 import fnmatch
+import re
+import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -24,10 +27,12 @@ from typing import Any
 
 import numpy as np
 
+from dimctrl.config import to_dict
 from dimctrl.errors import DimctrlError
 from dimctrl.finetune import HORIZON, FinetuneConfig, ctrl_env_id
 from dimctrl.finetune import run as run_finetune
 from dimctrl.resources import shown_path
+from dimctrl.sweep import Cell, CellResult, run_sweep
 
 
 @dataclass(frozen=True)
@@ -87,9 +92,85 @@ def recovery(ret: float, pretrained: float, nominal: float, min_loss: float) -> 
     return (ret - pretrained) / loss
 
 
-def run(cfg: EvaluateConfig, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """The whole matrix; returns the JSON-ready result."""
-    say = progress or (lambda _msg: None)
+@dataclass(frozen=True)
+class _Column:
+    """One controller column of one row: what a cell runs."""
+
+    row: str | None
+    """The scenario's name; None for the nominal robot."""
+    column: str
+    config: FinetuneConfig
+
+
+def _columns(cfg: EvaluateConfig, env_id: str, scenarios: dict[str, str]) -> list[_Column]:
+    """Every (row, column) of the matrix and the finetune run behind it."""
+    controllers = tuple(dict.fromkeys(("none", *cfg.base.controllers)))
+    # Every controller on the nominal robot too: what it costs where there is nothing to fix.
+    out = [_Column(None, c, replace(cfg.base, scenario=None, controllers=(c,))) for c in controllers]
+    horizon = tuple(c for c in controllers if c in HORIZON)
+    for name, spec in scenarios.items():
+        out += [_Column(name, c, replace(cfg.base, scenario=spec, controllers=(c,))) for c in controllers]
+        for steps in cfg.warmups if horizon else ():
+            out += [
+                _Column(name, f"{c}@{steps}", replace(cfg.base, scenario=spec, controllers=(c,), warmup_steps=steps))
+                for c in horizon
+            ]
+        for column, path in cfg.baselines:
+            model = cfg.base.model or cfg.base.policy  # the main policy's model tracks the baseline too
+            policy = path.format(scenario=name)
+            alone = replace(cfg.base, policy=policy, model=model, scenario=spec, controllers=("none",))
+            out.append(_Column(name, column, alone))
+    return out
+
+
+def run_cell(config: dict[str, Any]) -> dict[str, Any]:
+    """A sweep cell: one controller setting on one robot, all episodes (a horizon controller
+    keeps its identification from one episode to the next, so episodes are not split)."""
+    from dimctrl.config import from_dict
+
+    cfg = from_dict(FinetuneConfig, config)
+    cell = run_finetune(cfg)["controllers"][cfg.controllers[0]]
+    cell.pop("error_trace", None)
+    return dict(cell)
+
+
+def _key(column: _Column) -> str:
+    """``nominal/COLUMN`` or ``scenario=NAME/COLUMN``, other characters than ``A-Za-z0-9._=+-`` as ``_``."""
+    safe = lambda text: re.sub(r"[^A-Za-z0-9._=+-]", "_", text)  # noqa: E731
+    row = "nominal" if column.row is None else f"scenario={safe(column.row)}"
+    return f"{row}/{safe(column.column)}"
+
+
+def _cell(column: _Column) -> Cell:
+    return Cell(_key(column), "dimctrl.evaluate:run_cell", {"config": to_dict(column.config)})
+
+
+def cells(cfg: EvaluateConfig) -> list[Cell]:
+    """The matrix as independent sweep cells, one per (robot, controller setting)."""
+    env_id = ctrl_env_id(cfg.base)
+    return [_cell(c) for c in _columns(cfg, env_id, matching_scenarios(env_id, cfg.scenarios))]
+
+
+def run(
+    cfg: EvaluateConfig,
+    folder: str | Path | None = None,
+    backend: str = "local",
+    workers: int = 1,
+    address: str | None = None,
+    progress: Callable[[CellResult, int, int], None] | None = None,
+) -> dict[str, Any]:
+    """The whole matrix; returns the JSON-ready result.
+
+    The cells (one controller setting on one robot) run through :func:`dimctrl.sweep.run_sweep`:
+    in this process by default, in ``workers`` processes or on Ray on request, each cell's
+    record written to ``folder`` as it finishes (so a run again with the same folder computes
+    only what is missing; None: a temporary folder, nothing kept).
+
+    Raises
+    ------
+    DimctrlError
+        On a bad scenario or baseline, or if a cell fails (after the others have finished).
+    """
     env_id = ctrl_env_id(cfg.base)
     scenarios = matching_scenarios(env_id, cfg.scenarios)
     for column, path in cfg.baselines:
@@ -98,44 +179,39 @@ def run(cfg: EvaluateConfig, progress: Callable[[str], None] | None = None) -> d
         for name in scenarios:  # a "{scenario}" in the path: one policy per scenario (by name)
             if ctrl_env_id(replace(cfg.base, policy=path.format(scenario=name))) != env_id:
                 raise DimctrlError(f"baseline {column!r} ({path.format(scenario=name)}) is not a policy for {env_id}")
-    controllers = tuple(dict.fromkeys(("none", *cfg.base.controllers)))
-    say("nominal")
-    # Every controller on the nominal robot too: what it costs where there is nothing to fix.
-    on_nominal = run_finetune(replace(cfg.base, scenario=None, controllers=controllers))["controllers"]
+    columns = _columns(cfg, env_id, scenarios)
+    sweep = [_cell(c) for c in columns]
+    with contextlib.ExitStack() as stack:
+        where = folder if folder is not None else stack.enter_context(tempfile.TemporaryDirectory())
+        done = run_sweep(sweep, where, backend=backend, workers=workers, address=address, progress=progress)
+    failed = {k: r.error for k, r in done.items() if not r.ok}
+    if failed:
+        first = next(iter(failed))
+        detail = (failed[first] or "").splitlines()[0]
+        kept = f"; the finished cells are kept in {folder}, run again to retry" if folder is not None else ""
+        raise DimctrlError(f"{len(failed)} evaluation cell(s) failed, first {first}: {detail}{kept}")
+    table: dict[str | None, dict[str, Any]] = {}
+    for col, cell in zip(columns, sweep, strict=True):
+        table.setdefault(col.row, {})[col.column] = dict(done[cell.key].result)
+    on_nominal = table.pop(None)
     for cell in on_nominal.values():
-        cell.pop("error_trace", None)
         cell["recovery"] = None
         if "distance_return_mean" in cell:
             cell["recovery_distance"] = None
     nominal = on_nominal["none"]
+    controllers = tuple(dict.fromkeys(("none", *cfg.base.controllers)))
     rows: dict[str, Any] = {}
-    for name, spec in scenarios.items():
-
-        def tell(message: str, scenario: str = name) -> None:
-            say(f"{scenario}: {message}")
-
-        result = run_finetune(replace(cfg.base, scenario=spec, controllers=controllers), progress=tell)
-        cells = result["controllers"]
-        horizon = tuple(c for c in controllers if c in HORIZON)
-        for steps in cfg.warmups if horizon else ():
-            warmed = replace(cfg.base, scenario=spec, controllers=horizon, warmup_steps=steps)
-            for c, cell in run_finetune(warmed, progress=tell)["controllers"].items():
-                cells[f"{c}@{steps}"] = cell
-        for column, path in cfg.baselines:
-            model = cfg.base.model or cfg.base.policy  # the main policy's model tracks the baseline too
-            policy = path.format(scenario=name)
-            alone = replace(cfg.base, policy=policy, model=model, scenario=spec, controllers=("none",))
-            cells[column] = run_finetune(alone, progress=tell)["controllers"]["none"]
-        pretrained = cells["none"]["return_mean"]
-        for cell in cells.values():
-            cell.pop("error_trace", None)
+    for name in scenarios:
+        row = table[name]
+        pretrained = row["none"]["return_mean"]
+        for cell in row.values():
             cell["recovery"] = recovery(cell["return_mean"], pretrained, nominal["return_mean"], cfg.min_loss)
             if "distance_return_mean" in cell and "distance_return_mean" in nominal:
                 cell["recovery_distance"] = recovery(
-                    cell["distance_return_mean"], cells["none"]["distance_return_mean"],
+                    cell["distance_return_mean"], row["none"]["distance_return_mean"],
                     nominal["distance_return_mean"], cfg.min_loss,
                 )  # fmt: skip
-        rows[name] = cells
+        rows[name] = row
     return {
         "env_id": env_id,
         "policy": shown_path(cfg.base.policy),

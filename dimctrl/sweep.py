@@ -126,7 +126,8 @@ def load_finished(folder: Path, cells: Sequence[Cell]) -> dict[str, CellResult]:
             record = json.loads(path.read_text())
         except (OSError, json.JSONDecodeError) as exc:  # a write is atomic: this is someone else's file
             raise DimctrlError(f"{path}: not a sweep cell's record ({exc}); remove it or use another folder") from exc
-        if record.get("fn") != cell.fn or record.get("kwargs") != cell.kwargs:
+        # Compared as JSON holds them (a tuple comes back as a list).
+        if record.get("fn") != cell.fn or record.get("kwargs") != json.loads(json.dumps(cell.kwargs)):
             raise DimctrlError(f"{path}: recorded for other work than cell {cell.key!r}; choose another folder")
         if record.get("status") == "done":
             finished[cell.key] = CellResult(cell.key, "done", result=record.get("result"), seconds=record["seconds"])

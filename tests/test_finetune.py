@@ -242,3 +242,56 @@ def test_the_oracle_predicts_with_each_episodes_draw_of_a_randomised_robot():
         env.close()
         assert gears[-1] == pytest.approx(drawn) and info["scenario"]
     assert gears[0] != gears[1]  # two episodes, two robots
+
+
+def test_evaluate_cells_give_the_same_matrix_in_workers_and_resume_from_their_records(ip_artifact, tmp_path):
+    from dimctrl.evaluate import EvaluateConfig, cells
+    from dimctrl.evaluate import run as evaluate
+
+    base = FinetuneConfig(policy=str(ip_artifact), controllers=("gain", "h-mpc"), episodes=2, max_steps=30,
+                          solve_iterations=200)  # fmt: skip
+    cfg = EvaluateConfig(base=base, scenarios="ip-weak*", warmups=(20,))
+    keys = [c.key for c in cells(cfg)]
+    assert keys == ["nominal/none", "nominal/gain", "nominal/h-mpc", "scenario=ip-weak-actuator/none",
+                    "scenario=ip-weak-actuator/gain", "scenario=ip-weak-actuator/h-mpc",
+                    "scenario=ip-weak-actuator/h-mpc_20"]  # fmt: skip
+
+    def measured(result):  # all but the solve times, which no two runs share
+        rows = {"nominal": result["nominal"], **result["scenarios"]}
+        return {r: {c: {k: v for k, v in cell.items() if not k.startswith("latency")} for c, cell in row.items()}
+                for r, row in rows.items()}  # fmt: skip
+
+    here = evaluate(cfg)
+    spread = evaluate(cfg, tmp_path / "cells", workers=2)
+    assert measured(spread) == measured(here)
+    assert measured(here)["ip-weak-actuator"]["h-mpc"]["tracking_rms"] > 0
+    assert here["controllers"] == ["none", "gain", "h-mpc", "h-mpc@20"]
+    stamps = {p: p.stat().st_mtime_ns for p in (tmp_path / "cells").rglob("*.json")}
+    assert len(stamps) == len(keys)
+    assert evaluate(cfg, tmp_path / "cells") == spread  # read back, nothing recomputed
+    assert stamps == {p: p.stat().st_mtime_ns for p in (tmp_path / "cells").rglob("*.json")}
+
+
+def test_an_evaluation_cell_that_fails_is_named_and_the_others_are_kept(ip_artifact, tmp_path, monkeypatch):
+    import dimctrl.evaluate as evaluate_module
+    from dimctrl.evaluate import EvaluateConfig
+
+    real_run = evaluate_module.run_finetune
+
+    def flaky(cfg, progress=None):
+        if cfg.scenario == "ip-weak-actuator" and cfg.controllers == ("gain",):
+            raise RuntimeError("solver exploded")
+        return real_run(cfg, progress)
+
+    monkeypatch.setattr(evaluate_module, "run_finetune", flaky)
+    base = FinetuneConfig(policy=str(ip_artifact), controllers=("gain",), episodes=1, max_steps=10)
+    cfg = EvaluateConfig(base=base, scenarios="ip-weak*")
+    with pytest.raises(DimctrlError, match=r"1 evaluation cell\(s\) failed, first scenario=ip-weak-actuator/gain: "
+                                           r"RuntimeError: solver exploded"):  # fmt: skip
+        evaluate_module.run(cfg, tmp_path)
+    records = {str(p.relative_to(tmp_path)): json.loads(p.read_text())["status"] for p in tmp_path.rglob("*.json")}
+    assert records == {"nominal/none.json": "done", "nominal/gain.json": "done",
+                       "scenario=ip-weak-actuator/none.json": "done",
+                       "scenario=ip-weak-actuator/gain.json": "failed"}  # fmt: skip
+    monkeypatch.setattr(evaluate_module, "run_finetune", real_run)
+    assert evaluate_module.run(cfg, tmp_path)["scenarios"]["ip-weak-actuator"]["gain"]["return_mean"] > 0

@@ -83,6 +83,13 @@ class ProbabilisticEnsemble(nn.Module):
             delta = mu + std * torch.randn(mu.shape, generator=generator, device=mu.device)
         return s + delta * self.d_std
 
+    def rsample(self, s: Tensor, a: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """Next states ``(E, B, n)``, one reparameterised sample per member (gradients reach
+        the weights): ``s + (mean + std * eps) * d_std``."""
+        mean, logvar = self._gaussian(s, a)
+        eps = torch.randn(mean.shape, generator=generator, device=mean.device)
+        return s + (mean + (0.5 * logvar).exp() * eps) * self.d_std
+
     def loss(self, s: Tensor, a_prev: Tensor, a: Tensor, s_next: Tensor) -> Tensor:
         """Gaussian negative log-likelihood, inputs ``(E, B, .)`` (one batch per member)."""
         mean, logvar = self._gaussian(s, a)

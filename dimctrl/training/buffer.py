@@ -117,11 +117,16 @@ class ReplayBuffer:
         """Every stored transition, as column views (oldest first only until the ring wraps)."""
         return self.view(self.storage[: self.size])
 
-    def sample(self, batch_size: int, generator: torch.Generator) -> Batch:
-        """Draw ``batch_size`` transitions uniformly with replacement."""
+    def sample(self, batch_size: int, generator: torch.Generator, newest: int | None = None) -> Batch:
+        """Draw ``batch_size`` transitions uniformly with replacement (from the ``newest``
+        ones only, if given: a buffer whose retention shrinks without losing rows)."""
         if self.size == 0:
             raise RuntimeError("cannot sample from an empty replay buffer")
-        idx = torch.randint(0, self.size, (batch_size,), generator=generator, device=self.device)
+        if newest is None or newest >= self.size:
+            idx = torch.randint(0, self.size, (batch_size,), generator=generator, device=self.device)
+        else:
+            back = torch.randint(1, max(1, newest) + 1, (batch_size,), generator=generator, device=self.device)
+            idx = (self.pos - back) % self.capacity
         return self.view(self.storage[idx])
 
     def view(self, rows: Tensor) -> Batch:

@@ -1,12 +1,28 @@
-"""DIM-SAC: SAC trained Dyna-style on real and imagined one-step transitions (paper, Alg. 1).
+"""Dyna-style training on real and imagined transitions: DIM-SAC (paper, Alg. 1) and MBPO.
 
-Every ``epoch_length`` environment steps the deep incremental model is refitted on the real
-replay buffer (warm start, early stopping). After each real step, ``rollouts_per_step``
-one-step model rollouts start from states drawn uniformly from the real buffer: the
-current policy picks ``a_t``, the model predicts ``s_{t+1}`` from ``(s_t, a_{t-1}, a_t)``
-with the state's recorded ``a_{t-1}`` (the one-step-lookback datum), and the task's reward
-and termination functions score it. The trainer then takes its SAC updates on batches that
-mix ``real_ratio`` real with model transitions.
+Every ``epoch_length`` environment steps the dynamics model is refitted on the real replay
+buffer (warm start, early stopping). After each real step, ``rollouts_per_step`` model
+rollouts start from states drawn uniformly from the real buffer: the current policy picks
+``a_t``, the model predicts ``s_{t+1}``, and the task's reward and termination functions
+score it; a rollout goes on for the scheduled number of steps or until it terminates. The
+trainer then takes its SAC updates on batches that mix ``real_ratio`` real with model
+transitions.
+
+=========== ===================================== ============================================
+algorithm   model                                 rollouts
+=========== ===================================== ============================================
+dim-sac     deep incremental model, from          one step (the paper's), the prediction
+            ``(s_t, a_{t-1}, a_t)``                itself; the state's recorded ``a_{t-1}``
+mbpo        probabilistic ensemble (7 members,    1 to k steps on MBPO's linear schedule, each
+            5 elites) from ``(s_t, a_t)``          step a sample of a random elite (Janner et al.)
+=========== ===================================== ============================================
+
+MBPO generates its 100k rollouts at once after each refit; here the same number is spread
+over the epoch's steps (400 per step), so each comes from the current policy. The model
+buffer keeps ``model_retain_epochs`` epochs of rollouts at the current length (sampling
+reads the newest ones when the length grows and shrinks). Imagined steps whose prediction
+or reward is not finite are dropped, their rollouts end there, and they are counted
+(``model/discarded``).
 
 :class:`Dyna` is composed into :class:`~dimctrl.training.trainer.Trainer`; it holds the
 model, its optimiser, the model buffer and its own generator, and checkpoints them.
@@ -21,9 +37,10 @@ import numpy as np
 import torch
 
 from dimctrl.agents.sac import SAC
-from dimctrl.config import DynaConfig
+from dimctrl.config import DynaConfig, MBPOConfig, rollout_length
 from dimctrl.errors import DimctrlError
 from dimctrl.models.data import TransitionData
+from dimctrl.models.ensemble import ProbabilisticEnsemble
 from dimctrl.models.fit import FitReport, fit_model
 from dimctrl.models.incremental import IncrementalModel
 from dimctrl.models.prior import simulator_prior
@@ -32,7 +49,7 @@ from dimctrl.training.buffer import Batch, ReplayBuffer
 
 
 class Dyna:
-    """The model-based half of DIM-SAC for one run.
+    """The model-based half of DIM-SAC or MBPO for one run.
 
     Parameters
     ----------
@@ -40,37 +57,57 @@ class Dyna:
         The task (its reward and termination functions score imagined steps).
     obs_dim, action_dim : int
         Sizes.
-    config : DynaConfig
-        Model-based settings.
+    config : DynaConfig or MBPOConfig
+        Model-based settings: a :class:`~dimctrl.config.DynaConfig` gives DIM-SAC's deep
+        incremental model, an :class:`~dimctrl.config.MBPOConfig` MBPO's ensemble.
     seed : int
         Seeds the model's initialisation, its fits and the rollout sampling.
     device : torch.device
         Where model and buffers live.
     """
 
-    metric_keys = ("model/holdout_error", "model/fit_epochs", "model/fit_s", "model/buffer")
+    metric_keys = (
+        "model/holdout_error",
+        "model/fit_epochs",
+        "model/fit_s",
+        "model/buffer",
+        "model/rollout_length",
+        "model/discarded",
+    )
     """Keys of :meth:`metrics`."""
 
     def __init__(
-        self, env_id: str, obs_dim: int, action_dim: int, config: DynaConfig, seed: int, device: torch.device
+        self,
+        env_id: str,
+        obs_dim: int,
+        action_dim: int,
+        config: DynaConfig | MBPOConfig,
+        seed: int,
+        device: torch.device,
     ) -> None:
         task = task_functions(env_id)
         if task is None:
             raise DimctrlError(
-                f"dim-sac needs the reward and termination functions of {env_id}, which dimctrl does not "
-                f"know; tasks with known functions: {', '.join(known_tasks())}"
+                f"model-based training needs the reward and termination functions of {env_id}, which dimctrl "
+                f"does not know; tasks with known functions: {', '.join(known_tasks())}"
             )
         self.task: TaskFunctions = task
         self.config, self.seed, self.device = config, seed, device
-        prior = simulator_prior(env_id, seed=seed) if config.prior == "simulator" else None
+        self.model: IncrementalModel | ProbabilisticEnsemble
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed + 7)
-            self.model = IncrementalModel(obs_dim, action_dim, config.model, prior=prior).to(device)
+            if isinstance(config, MBPOConfig):
+                self.model = ProbabilisticEnsemble(obs_dim, action_dim, config.ensemble).to(device)
+            else:
+                prior = simulator_prior(env_id, seed=seed) if config.prior == "simulator" else None
+                self.model = IncrementalModel(obs_dim, action_dim, config.model, prior=prior).to(device)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.fit.lr)
-        capacity = config.rollouts_per_step * config.epoch_length * config.model_retain_epochs
+        longest = max(config.rollout_schedule[2:])
+        capacity = config.rollouts_per_step * config.epoch_length * longest * config.model_retain_epochs
         self.buffer = ReplayBuffer(obs_dim, action_dim, capacity, device)
         self.generator = torch.Generator(device=device).manual_seed(seed + 3)
         self.fits = 0
+        self.discarded = 0
         self.last_fit: FitReport | None = None
 
     @property
@@ -78,8 +115,19 @@ class Dyna:
         """Whether the model has been fitted at least once."""
         return self.fits > 0
 
-    def refit(self, real: ReplayBuffer) -> FitReport:
-        """Refit the model on every real transition (warm start)."""
+    @property
+    def rollout_length(self) -> int:
+        """The current rollout length (the schedule's value at the number of epochs so far)."""
+        return rollout_length(self.config.rollout_schedule, max(0, self.fits - 1))
+
+    @property
+    def retained(self) -> int:
+        """Model transitions the buffer keeps at the current rollout length."""
+        cfg = self.config
+        return cfg.rollouts_per_step * cfg.epoch_length * self.rollout_length * cfg.model_retain_epochs
+
+    def refit(self, real: ReplayBuffer, agent: SAC | None = None) -> FitReport:
+        """Refit the model on every real transition (warm start); ``agent`` is not used."""
         b = real.rows()
         to_np = lambda t: t.detach().cpu().numpy()  # noqa: E731
         n = len(real)
@@ -102,32 +150,51 @@ class Dyna:
 
     @torch.no_grad()
     def rollout(self, real: ReplayBuffer, agent: SAC) -> None:
-        """Imagine one step from ``rollouts_per_step`` real states and store the results."""
+        """Imagine rollouts from ``rollouts_per_step`` real states and store their steps."""
         start = real.sample(self.config.rollouts_per_step, self.generator)
-        action = agent.sample_actions(start.obs)
-        nxt = self.model.predict(start.obs, start.prev_action, action)
-        reward = self.task.reward(start.obs, action, nxt)
-        done = self.task.terminated(nxt)
-        keep = torch.isfinite(nxt).all(-1) & torch.isfinite(reward)
-        self.buffer.add_batch(
-            Batch(
-                obs=start.obs[keep],
-                action=action[keep],
-                reward=reward[keep],
-                next_obs=nxt[keep],
-                terminated=done[keep],
-                prev_action=start.prev_action[keep],
+        obs, prev_action = start.obs, start.prev_action
+        for _ in range(self.rollout_length):
+            action = agent.sample_actions(obs)
+            if isinstance(self.model, ProbabilisticEnsemble):  # a sample of a random elite
+                nxt = self.model.predict(obs, prev_action, action, generator=self.generator)
+            else:
+                nxt = self.model.predict(obs, prev_action, action)
+            reward = self.task.reward(obs, action, nxt)
+            done = self.task.terminated(nxt)
+            finite = torch.isfinite(nxt).all(-1) & torch.isfinite(reward)
+            self.discarded += int((~finite).sum())
+            self.buffer.add_batch(
+                Batch(
+                    obs=obs[finite],
+                    action=action[finite],
+                    reward=reward[finite],
+                    next_obs=nxt[finite],
+                    terminated=done[finite],
+                    prev_action=prev_action[finite],
+                )
             )
+            going = finite & ~done
+            if not bool(going.any()):
+                break
+            obs, prev_action = nxt[going], action[going]
+
+    def sample_parts(
+        self, real: ReplayBuffer, batch_size: int, generator: torch.Generator
+    ) -> tuple[Batch | None, Batch | None]:
+        """The real and the model rows of a SAC batch (``real_ratio`` real; all real while
+        the model buffer is empty); a part with no rows is None."""
+        if len(self.buffer) == 0:
+            return real.sample(batch_size, generator), None
+        n_real = round(self.config.real_ratio * batch_size)
+        real_part = real.sample(n_real, generator) if n_real else None
+        model_part = (
+            self.buffer.sample(batch_size - n_real, generator, newest=self.retained) if batch_size - n_real else None
         )
+        return real_part, model_part
 
     def sample(self, real: ReplayBuffer, batch_size: int, generator: torch.Generator) -> Batch:
         """A SAC batch of ``real_ratio`` real and the rest model transitions."""
-        if len(self.buffer) == 0:
-            return real.sample(batch_size, generator)
-        n_real = round(self.config.real_ratio * batch_size)
-        parts = [real.sample(n_real, generator)] if n_real else []
-        if batch_size - n_real:
-            parts.append(self.buffer.sample(batch_size - n_real, generator))
+        parts = [p for p in self.sample_parts(real, batch_size, generator) if p is not None]
         if len(parts) == 1:
             return parts[0]
         return Batch(*(torch.cat([getattr(p, f) for p in parts]) for f in Batch.__dataclass_fields__))
@@ -140,7 +207,9 @@ class Dyna:
             "model/holdout_error": self.last_fit.holdout_error,
             "model/fit_epochs": float(self.last_fit.epochs),
             "model/fit_s": self.last_fit.wall_s,
-            "model/buffer": float(len(self.buffer)),
+            "model/buffer": float(min(len(self.buffer), self.retained)),
+            "model/rollout_length": float(self.rollout_length),
+            "model/discarded": float(self.discarded),
         }
 
     def state_dict(self) -> dict[str, Any]:
@@ -151,6 +220,7 @@ class Dyna:
                 "buffer": self.buffer.state_dict(),
                 "generator": self.generator.get_state(),
                 "fits": self.fits,
+                "discarded": self.discarded,
             }
         )
 
@@ -160,3 +230,4 @@ class Dyna:
         self.buffer.load_state_dict(state["buffer"])
         self.generator.set_state(state["generator"])
         self.fits = int(state["fits"])
+        self.discarded = int(state.get("discarded", 0))

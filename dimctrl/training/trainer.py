@@ -42,7 +42,7 @@ import torch
 from dimctrl import atomic
 from dimctrl.agents.sac import SAC
 from dimctrl.artifacts import save_policy
-from dimctrl.config import TrainConfig, from_dict, to_dict
+from dimctrl.config import DynaConfig, MBPOConfig, TrainConfig, from_dict, to_dict
 from dimctrl.envs import make_env
 from dimctrl.errors import ArtifactError, DimctrlError
 from dimctrl.plotting import plot_learning_curve
@@ -50,6 +50,7 @@ from dimctrl.training.buffer import ReplayBuffer
 from dimctrl.training.dyna import Dyna
 from dimctrl.training.evaluate import run_episodes
 from dimctrl.training.logger import RunLogger
+from dimctrl.training.mnm import MnM
 
 CHECKPOINT = "checkpoint.pt"
 CHECKPOINT_FORMAT = "dimctrl-checkpoint"
@@ -173,11 +174,7 @@ class Trainer:
         self.agent = SAC(self.obs_dim, act_space.low, act_space.high, config.sac, config.seed, self.device)
         self.buffer = ReplayBuffer(self.obs_dim, self.action_dim, min(config.buffer_size, config.steps), self.device)
         self.sampler = torch.Generator(device=self.device).manual_seed(config.seed + 2)
-        self.dyna = (
-            Dyna(config.env_id, self.obs_dim, self.action_dim, config.dyna, config.seed, self.device)
-            if config.algo == "dim-sac"
-            else None
-        )
+        self.dyna = model_based(config, self.obs_dim, self.action_dim, self.device)
         self.progress = Progress()
         if _checkpoint is not None:
             self._restore(_checkpoint)
@@ -324,7 +321,7 @@ class Trainer:
     def _train(self) -> dict[str, Any]:
         cfg, prog = self.config, self.progress
         resume_step = prog.step if prog.step > 0 else (0 if self._restart else None)
-        keys = list(SAC.metric_keys) + (list(Dyna.metric_keys) if self.dyna is not None else [])
+        keys = list(SAC.metric_keys) + (list(self.dyna.metric_keys) if self.dyna is not None else [])
         logger = RunLogger(self.run_dir, keys, resume_step=resume_step)
         self._write_status("running")
         start_wall = time.perf_counter() - prog.wall_s
@@ -385,8 +382,8 @@ class Trainer:
         """The updates after one environment step: SAC on real data, or DIM-SAC's Algorithm 1."""
         cfg, dyna = self.config, self.dyna
         if dyna is not None:
-            if not dyna.ready or steps_learning % cfg.dyna.epoch_length == 0:
-                dyna.refit(self.buffer)
+            if not dyna.ready or steps_learning % dyna_config(cfg).epoch_length == 0:
+                dyna.refit(self.buffer, self.agent)
             dyna.rollout(self.buffer, self.agent)
         metrics: dict[str, torch.Tensor] = {}
         for _ in range(cfg.updates_per_step):
@@ -438,6 +435,21 @@ class Trainer:
         atomic.write_json(self.run_dir / "summary.json", summary)
         self._write_status("finished")
         return summary
+
+
+def dyna_config(config: TrainConfig) -> DynaConfig | MBPOConfig:
+    """The model-based settings an algorithm reads (``dyna`` for dim-sac, ``mbpo`` for mbpo and mnm)."""
+    return config.dyna if config.algo == "dim-sac" else config.mbpo
+
+
+def model_based(config: TrainConfig, obs_dim: int, action_dim: int, device: torch.device) -> Dyna | MnM | None:
+    """The model-based half of an algorithm: None for sac, a :class:`Dyna` for dim-sac and mbpo,
+    :class:`MnM` for mnm."""
+    if config.algo == "sac":
+        return None
+    if config.algo == "mnm":
+        return MnM(config.env_id, obs_dim, action_dim, config.mbpo, config.mnm, config.sac.gamma, config.seed, device)
+    return Dyna(config.env_id, obs_dim, action_dim, dyna_config(config), config.seed, device)
 
 
 def _holds_run(run_dir: Path) -> bool:

@@ -1,8 +1,18 @@
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
 
-from dimctrl.bench.learning_curves import CurvesConfig, first_reaching, parse_steps, run_config
+from dimctrl.bench.learning_curves import (
+    budget,
+    curves_config,
+    first_reaching,
+    markdown,
+    parse_steps,
+    run_benchmark,
+    run_config,
+)
 from dimctrl.models.scoring import score
 
 from ..models.conftest import linear_system_data
@@ -21,15 +31,43 @@ def test_score_is_zero_for_the_true_model_and_one_for_no_change():
 def test_first_reaching_and_step_budgets():
     curve = [[500, 10.0], [1000, 960.0], [1500, 900.0]]
     assert first_reaching(curve, 950) == 1000 and first_reaching(curve, 1000) is None
-    assert parse_steps(100, ["dim-sac=50"], ("sac", "dim-sac")) == {"sac": 100, "dim-sac": 50}
+    assert parse_steps(["dim-sac=50"], ("sac", "dim-sac")) == {"dim-sac": 50}
     with pytest.raises(ValueError, match="ALGO=N"):
-        parse_steps(100, ["ppo=5"], ("sac",))
+        parse_steps(["ppo=5"], ("sac",))
 
 
-def test_run_configs_match_update_ratios():
-    cfg = CurvesConfig(utd=7)
+def test_run_configs_match_update_ratios_and_mbpos_task_settings():
+    cfg = curves_config("Hopper-v5", "quick", utd=7)
     assert run_config(cfg, "sac", 0).updates_per_step == 1
-    utd, dim = run_config(cfg, "sac-utd", 1), run_config(cfg, "dim-sac", 1)
-    assert utd.updates_per_step == dim.updates_per_step == 7 and utd.algo == "sac" and dim.algo == "dim-sac"
+    runs = {a: run_config(cfg, a, 1) for a in ("sac-utd", "mbpo", "mnm", "dim-sac")}
+    assert {r.updates_per_step for r in runs.values()} == {7}
+    assert [r.algo for r in runs.values()] == ["sac", "mbpo", "mnm", "dim-sac"]
+    mbpo = runs["mbpo"]
+    assert mbpo.mbpo.epoch_length == 1000 and mbpo.mbpo.rollout_schedule == (20, 100, 1, 15)
+    assert mbpo.sac.target_entropy == -1.0 and runs["sac-utd"].sac.target_entropy is None
+    assert all(r.learning_starts == 5000 for r in runs.values())
+    assert budget(cfg, "sac") == 60_000 and budget(cfg, "dim-sac") == 15_000
     with pytest.raises(ValueError, match="unknown algorithm"):
         run_config(cfg, "ppo", 0)
+    with pytest.raises(ValueError, match="unknown preset"):
+        curves_config("Hopper-v5", "huge")
+    with pytest.raises(ValueError, match="no settings for"):
+        curves_config("Reacher-v5")
+
+
+def test_learning_curves_end_to_end_resume_and_report(tmp_path):
+    cfg = curves_config("InvertedPendulum-v5", algos=("sac", "mbpo"), seeds=(0,), steps=250, sac_steps=250,
+                        utd=1, eval_every=125, learning_starts=150)  # fmt: skip
+    cfg = dataclasses.replace(cfg, eval_episodes=1)
+    cfg = dataclasses.replace(cfg, settings=dataclasses.replace(cfg.settings, epoch_length=50))
+    result = run_benchmark(cfg, tmp_path, workers=1)
+    assert set(result["algos"]) == {"sac", "mbpo"} and result["failed"] == {}
+    row = result["algos"]["mbpo"]
+    assert row["budget"] == 250 and [s for s, _ in row["curves"]["0"]] == [125, 250] and row["updates_per_s"] > 0
+    table = markdown(result)
+    assert "| mbpo | 1 | 250 |" in table and "steps to threshold" in table
+    # A second run with the same folder recomputes nothing: the records are read back.
+    stamps = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "cells").iterdir()}
+    again = run_benchmark(cfg, tmp_path, workers=1)
+    assert again["algos"]["mbpo"]["curves"] == row["curves"]
+    assert stamps == {p.name: p.stat().st_mtime_ns for p in (tmp_path / "cells").iterdir()}
