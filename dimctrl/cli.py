@@ -745,7 +745,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
     from dimctrl.bench.sac_throughput import ThroughputConfig, run_benchmark
 
-    cfg = ThroughputConfig(rounds=args.rounds, updates_per_round=args.updates_per_round, include_sb3=not args.no_sb3)
+    cfg = ThroughputConfig(
+        rounds=args.rounds, updates_per_round=args.updates_per_round, include_sb3=not args.no_sb3, include_sbx=args.sbx
+    )
     console = Console(stderr=True)
     with console.status("timing SAC updates") as status:
         result = run_benchmark(cfg, progress=lambda msg: status.update(f"timing SAC updates: {msg}"))
@@ -753,13 +755,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
     table = Table(title="SAC gradient updates (Hopper-v5 sizes, batch 256, 2x256 MLPs)")
     for col in ("implementation", "ms / update (median)", "updates / s"):
         table.add_column(col)
-    for name in ("dimctrl", "sb3"):
+    for name in ("dimctrl", "sb3", "sbx"):
         if name in result:
             r = result[name]
             table.add_row(name, f"{r['ms_per_update_median']:.2f}", f"{r['updates_per_s']:.0f}")
     Console().print(table)
-    if "ratio_vs_sb3" in result:
-        Console().print(f"ratio_vs_sb3 = {result['ratio_vs_sb3']:.2f}")
+    for peer in ("sb3", "sbx"):
+        if f"ratio_vs_{peer}" in result:
+            Console().print(f"ratio_vs_{peer} = {result[f'ratio_vs_{peer}']:.2f}")
     return 0
 
 
@@ -878,10 +881,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="benchmarks")
     bsub = p.add_subparsers(dest="benchmark", required=True)
     p.set_defaults(func=cmd_bench)
-    q = bsub.add_parser("sac-throughput", help="SAC gradient updates per second, ours vs Stable-Baselines3")
+    q = bsub.add_parser("sac-throughput", help="SAC gradient updates per second, ours vs Stable-Baselines3 (and SBX)")
     q.add_argument("--rounds", type=int, default=15, help="alternating timing rounds (default: 15)")
     q.add_argument("--updates-per-round", type=int, default=40, help="updates timed per round (default: 40)")
-    q.add_argument("--no-sb3", action="store_true", help="time dimctrl's SAC only")
+    q.add_argument("--no-sb3", action="store_true", help="leave Stable-Baselines3 out")
+    q.add_argument("--sbx", action="store_true", help="time Stable-Baselines-Jax's SAC too (the sbx extra)")
     q.add_argument("--json", metavar="PATH", help="write the result as JSON")
     q = bsub.add_parser(
         "controller-latency", help="OneStepController / ResidualController compute() time, LQR and MPC, vs cvxpy"

@@ -93,8 +93,8 @@ def execute(cell: Cell) -> CellResult:
     try:
         module, name = cell.fn.split(":", 1)
         fn = getattr(importlib.import_module(module), name)
-        result = fn(**cell.kwargs)
-        json.dumps(result, allow_nan=True)  # it must be recordable
+        # It must be recordable, and it is returned as it will be read back (tuples as lists).
+        result = json.loads(json.dumps(fn(**cell.kwargs), allow_nan=True))
         return CellResult(cell.key, "done", result=result, seconds=time.perf_counter() - start)
     except Exception as exc:  # a cell's failure is data, not the sweep's end
         error = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}"

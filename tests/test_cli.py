@@ -256,3 +256,18 @@ def test_fit_value_writes_a_copy_with_the_value(tmp_path):
     r = dimctrl("fit-value", "--policy", "dim-sac-InvertedPendulum-v5", "--gamma", "1.5", "--out", str(bad))
     assert r.returncode == 2 and "fit-value" in r.stderr and not bad.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["value.json", "with-value"]  # nothing half-written
+
+
+def test_pretrain_mbpo_takes_mbpos_task_settings_unless_a_flag_says_otherwise():
+    from dimctrl.cli import _train_config, build_parser
+
+    parse = lambda *a: _train_config(build_parser().parse_args(["pretrain", *a]))  # noqa: E731
+    hopper = parse("--env", "Hopper-v5", "--algo", "mbpo")
+    assert hopper.mbpo.epoch_length == 1000 and hopper.mbpo.rollout_schedule == (20, 100, 1, 15)
+    assert hopper.updates_per_step == 20 and hopper.learning_starts == 5000 and hopper.sac.target_entropy == -1.0
+    mine = parse("--env", "Hopper-v5", "--algo", "mnm", "--updates-per-step", "3", "--epoch-length", "500",
+                 "--target-entropy", "-2")  # fmt: skip
+    assert mine.updates_per_step == 3 and mine.mbpo.epoch_length == 500 and mine.sac.target_entropy == -2.0
+    assert mine.mbpo.rollout_schedule == (20, 100, 1, 15)
+    sac = parse("--env", "Hopper-v5", "--algo", "sac")
+    assert sac.updates_per_step == 1 and sac.sac.target_entropy is None

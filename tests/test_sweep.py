@@ -93,3 +93,17 @@ def test_the_ray_backend_returns_what_the_local_one_does(tmp_path):
         ray.shutdown()
     local = run_sweep(cells, tmp_path / "local")
     assert {k: (r.status, r.result) for k, r in remote.items()} == {k: (r.status, r.result) for k, r in local.items()}
+
+
+def echo(shape: list[int]) -> dict:
+    return {"shape": shape}
+
+
+def test_a_cell_whose_kwargs_hold_tuples_is_recognised_as_finished(tmp_path):
+    # JSON gives a tuple back as a list; the record must still count as this cell's.
+    cells = [Cell("c", "tests.test_sweep:echo", {"shape": (2, 3)})]
+    first = run_sweep(cells, tmp_path)
+    stamp = (tmp_path / "c.json").stat().st_mtime_ns
+    again = run_sweep(cells, tmp_path)
+    assert again["c"].result == first["c"].result == {"shape": [2, 3]}
+    assert (tmp_path / "c.json").stat().st_mtime_ns == stamp

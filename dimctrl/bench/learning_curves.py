@@ -197,7 +197,8 @@ def first_reaching(curve: list[list[float]], threshold: float) -> int | None:
 def cells(cfg: CurvesConfig, out_dir: Path) -> list[Cell]:
     """The sweep: one cell per (algorithm, seed), the longest first so workers finish together."""
     jobs = {(a, s): run_config(cfg, a, s) for a in cfg.algos for s in cfg.seeds}
-    order = sorted(jobs, key=lambda k: -jobs[k].steps * jobs[k].updates_per_step)
+    cost = {"mnm": 1.9, "mbpo": 1.6, "dim-sac": 1.1}  # per update, against SAC's (measured on InvertedPendulum)
+    order = sorted(jobs, key=lambda k: -jobs[k].steps * jobs[k].updates_per_step * cost.get(k[0], 1.0))
     return [
         Cell(
             f"{a}-seed{s}",

@@ -1,10 +1,13 @@
-"""Benchmark: gradient updates per second of dimctrl's SAC against Stable-Baselines3's.
+"""Benchmark: gradient updates per second of dimctrl's SAC against Stable-Baselines3's and
+Stable-Baselines-Jax's (SBX, XLA-compiled updates; optional).
 
-Both agents get the same sizes (Hopper-v5 shapes: 11-d observations, 3-d actions; two
+All agents get the same sizes (Hopper-v5 shapes: 11-d observations, 3-d actions; two
 hidden layers of 256; batch 256; twin critics; automatic entropy tuning), a replay buffer
-filled with the same random transitions, and the same number of threads. Timing rounds
-alternate between the two in one process, so machine noise hits both alike; the report
-gives medians over rounds and the ratio of the medians.
+filled with the same random transitions, and the machine's threads. Timing rounds
+alternate between them in one process, so machine noise hits all alike; the report gives
+medians over rounds and the ratios of the medians (``ratio_vs_sb3``, ``ratio_vs_sbx``: the
+peer's time per update over ours, above 1 when ours is faster). SBX compiles its loop of
+``updates_per_round`` updates once, in the untimed warm-up.
 
     dimctrl bench sac-throughput --json sac_throughput.json
 """
@@ -45,6 +48,8 @@ class ThroughputConfig:
     """Random transitions put into each replay buffer."""
     include_sb3: bool = True
     """Time Stable-Baselines3's SAC too (needs the `bench` extra)."""
+    include_sbx: bool = False
+    """Time SBX's SAC too (needs the `sbx` extra: sbx-rl and JAX)."""
     seed: int = 0
     """Seed of the random transitions and both agents."""
 
@@ -89,8 +94,18 @@ def _sb3(cfg: ThroughputConfig, data: dict[str, np.ndarray]) -> Callable[[int], 
 
     env = gym.make("Hopper-v5")
     model = SB3SAC("MlpPolicy", env, batch_size=cfg.batch_size, learning_starts=0, device="cpu", seed=cfg.seed)
-    for i in range(cfg.buffer_fill):
-        model.replay_buffer.add(  # type: ignore[union-attr]
+    _fill_sb3_buffer(model, data, cfg.buffer_fill)
+    model._setup_learn(total_timesteps=1)
+
+    def run(n: int) -> None:
+        model.train(gradient_steps=n, batch_size=cfg.batch_size)
+
+    return run
+
+
+def _fill_sb3_buffer(model: Any, data: dict[str, np.ndarray], n: int) -> None:
+    for i in range(n):
+        model.replay_buffer.add(
             data["obs"][i][None],
             data["next_obs"][i][None],
             data["action"][i][None],
@@ -98,10 +113,27 @@ def _sb3(cfg: ThroughputConfig, data: dict[str, np.ndarray]) -> Callable[[int], 
             data["terminated"][i : i + 1],
             [{}],
         )
+
+
+def _sbx(cfg: ThroughputConfig, data: dict[str, np.ndarray]) -> Callable[[int], None]:
+    try:
+        import gymnasium as gym
+        from sbx import SAC as SBXSAC
+    except ImportError as exc:  # pragma: no cover - depends on the optional extra
+        hint = "install the sbx extra (pip install -e '.[sbx]') or drop --sbx"
+        raise RuntimeError(f"SBX is not installed; {hint}") from exc
+
+    env = gym.make("Hopper-v5")
+    model = SBXSAC("MlpPolicy", env, batch_size=cfg.batch_size, learning_starts=0, seed=cfg.seed)
+    _fill_sb3_buffer(model, data, cfg.buffer_fill)
     model._setup_learn(total_timesteps=1)
 
     def run(n: int) -> None:
         model.train(gradient_steps=n, batch_size=cfg.batch_size)
+        # JAX dispatches asynchronously: wait for the last update before the clock stops.
+        import jax
+
+        jax.block_until_ready(model.policy.qf_state.params)
 
     return run
 
@@ -112,11 +144,17 @@ def run_benchmark(cfg: ThroughputConfig, progress: Callable[[str], None] | None 
     runners: dict[str, Callable[[int], None]] = {"dimctrl": _ours(cfg, data)}
     if cfg.include_sb3:
         runners["sb3"] = _sb3(cfg, data)
-    for run in runners.values():
-        run(cfg.warmup)
+    if cfg.include_sbx:
+        runners["sbx"] = _sbx(cfg, data)
+    for name, run in runners.items():
+        if name == "sbx":  # compiles a loop of exactly updates_per_round updates, so warm up with that
+            for _ in range(max(1, cfg.warmup // cfg.updates_per_round)):
+                run(cfg.updates_per_round)
+        else:
+            run(cfg.warmup)
     times: dict[str, list[float]] = {name: [] for name in runners}
     for r in range(cfg.rounds):
-        order = list(runners) if r % 2 == 0 else list(reversed(runners))
+        order = list(runners)[r % len(runners) :] + list(runners)[: r % len(runners)]  # rotate who goes first
         for name in order:
             start = time.perf_counter()
             runners[name](cfg.updates_per_round)
@@ -142,8 +180,10 @@ def run_benchmark(cfg: ThroughputConfig, progress: Callable[[str], None] | None 
             "updates_per_s": 1.0 / med,
             "rounds_ms": [t * 1e3 for t in ts],
         }
-    if "sb3" in times:
-        result["ratio_vs_sb3"] = result["sb3"]["ms_per_update_median"] / result["dimctrl"]["ms_per_update_median"]
-        paired = [s / o for s, o in zip(times["sb3"], times["dimctrl"], strict=True)]
-        result["ratio_vs_sb3_paired_median"] = statistics.median(paired)
+    for peer in ("sb3", "sbx"):
+        if peer in times:
+            ours = result["dimctrl"]["ms_per_update_median"]
+            result[f"ratio_vs_{peer}"] = result[peer]["ms_per_update_median"] / ours
+            paired = [s / o for s, o in zip(times[peer], times["dimctrl"], strict=True)]
+            result[f"ratio_vs_{peer}_paired_median"] = statistics.median(paired)
     return result
