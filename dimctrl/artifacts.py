@@ -38,7 +38,7 @@ import dimctrl
 from dimctrl import atomic
 from dimctrl.agents.actor import TanhGaussianActor
 from dimctrl.errors import ArtifactError
-from dimctrl.observations import check_observation
+from dimctrl.observations import ObservationError, check_observation
 from dimctrl.resources import resolve_artifact_path, shipped_policies
 
 FORMAT = "dimctrl-policy"
@@ -248,15 +248,25 @@ class Policy:
     """A pretrained policy loaded from an artifact: ``act(obs) -> action``.
 
     The action is deterministic (the mode of the squashed Gaussian), in environment
-    units, and always inside the action box. Use :func:`load_policy` to create one.
+    units, and always inside the action box. Use :func:`load_policy` to create one. An
+    incremental policy (``increment_limit`` not None) also needs the action applied one
+    step earlier: ``act(obs, prev_action)``.
     """
 
-    def __init__(self, actor: TanhGaussianActor, obs_spec: BoxSpec, action_spec: BoxSpec, metadata: dict[str, Any]):
+    def __init__(
+        self,
+        actor: TanhGaussianActor,
+        obs_spec: BoxSpec,
+        action_spec: BoxSpec,
+        metadata: dict[str, Any],
+        increment_limit: float | None = None,
+    ):
         self.actor = actor.eval()
         self.observation_spec = obs_spec
         self.action_spec = action_spec
         self.metadata = metadata
         self.env_id: str = metadata["env_id"]
+        self.increment_limit = increment_limit
         self._low = action_spec.low.astype(np.float32)
         self._high = action_spec.high.astype(np.float32)
 
@@ -269,11 +279,22 @@ class Policy:
         return int(self.action_spec.shape[0])
 
     @torch.inference_mode()
-    def act(self, obs: Any) -> np.ndarray:
-        """Deterministic action for one observation ``(obs_dim,)`` or a batch ``(B, obs_dim)``."""
-        x = check_observation(obs, self.obs_dim, f"policy for {self.env_id}")
-        squashed = self.actor.deterministic(torch.from_numpy(x)).numpy()
-        action = self._low + (squashed + 1.0) * 0.5 * (self._high - self._low)
+    def act(self, obs: Any, prev_action: Any = None) -> np.ndarray:
+        """Deterministic action for one observation ``(obs_dim,)`` or a batch ``(B, obs_dim)``
+        (and, for an incremental policy, the previous actions ``(action_dim,)`` / ``(B, action_dim)``)."""
+        who = f"policy for {self.env_id}"
+        x = check_observation(obs, self.obs_dim, who)
+        if self.increment_limit is not None:
+            if prev_action is None:
+                raise ObservationError(f"{who} is incremental: call act(obs, prev_action) with the last action applied")
+            prev = check_observation(prev_action, self.action_dim, f"{who} (previous action)")
+            if prev.shape[:-1] != x.shape[:-1]:
+                raise ObservationError(f"{who}: {x.shape} observations but {prev.shape} previous actions")
+            u = self.actor.deterministic(torch.from_numpy(np.concatenate([x, prev], -1))).numpy()
+            action = prev + self.increment_limit * (self._high - self._low) * u
+        else:
+            squashed = self.actor.deterministic(torch.from_numpy(x)).numpy()
+            action = self._low + (squashed + 1.0) * 0.5 * (self._high - self._low)
         return np.clip(action, self._low, self._high)
 
     __call__ = act
@@ -289,8 +310,13 @@ def save_policy(
     config: Mapping[str, Any],
     training: Mapping[str, Any],
     model: torch.nn.Module | None = None,
+    increment_limit: float | None = None,
 ) -> Path:
-    """Save a trained actor (and optionally its dynamics model) as one artifact."""
+    """Save a trained actor (and optionally its dynamics model) as one artifact.
+
+    ``increment_limit`` marks an incremental policy (:mod:`dimctrl.envs.incremental`): its
+    actor sees the robot's observation and previous action and outputs an increment; the
+    observation and action recorded are the robot's."""
     metadata = {
         "kind": "policy",
         "env_id": env_id,
@@ -305,6 +331,8 @@ def save_policy(
         "config": dict(config),
         "training": dict(training),
     }
+    if increment_limit is not None:
+        metadata["increments"] = {"limit": float(increment_limit)}
     weights: dict[str, Mapping[str, torch.Tensor]] = {"actor": actor.state_dict()}
     if model is not None:
         metadata["model"] = model_spec(model)
@@ -413,13 +441,26 @@ def load_policy(directory: str | os.PathLike[str], env_id: str | None = None) ->
     low, high = action_spec.low, action_spec.high
     if len(action_spec.shape) != 1 or not (np.isfinite(low).all() and np.isfinite(high).all() and (low < high).all()):
         raise ArtifactError(f"{directory / METADATA}: action bounds must be finite with low < high, got {low} / {high}")
-    actor = TanhGaussianActor(obs_spec.shape[0], action_spec.shape[0], hidden, bounds)  # type: ignore[arg-type]
+    limit = _increment_limit(directory, meta)
+    inputs = obs_spec.shape[0] + (action_spec.shape[0] if limit is not None else 0)
+    actor = TanhGaussianActor(inputs, action_spec.shape[0], hidden, bounds)  # type: ignore[arg-type]
     state = load_weights(directory, "actor", meta)
     try:
         actor.load_state_dict(state)
     except RuntimeError as exc:
         raise ArtifactError(f"{directory}: actor weights do not fit the recorded architecture ({exc})") from exc
-    return Policy(actor, obs_spec, action_spec, meta)
+    return Policy(actor, obs_spec, action_spec, meta, increment_limit=limit)
+
+
+def _increment_limit(directory: Path, meta: dict[str, Any]) -> float | None:
+    """An incremental policy's limit per step (None for an absolute policy)."""
+    spec = meta.get("increments")
+    if spec is None:
+        return None
+    limit = spec.get("limit") if isinstance(spec, dict) else None
+    if not isinstance(limit, int | float) or not 0.0 < float(limit) <= 1.0:
+        raise ArtifactError(f"{directory / METADATA}: 'increments' must hold a limit in (0, 1], got {spec!r}")
+    return float(limit)
 
 
 def _add_part(

@@ -48,6 +48,8 @@ _TRAIN_FLAGS = {
     "log_every": "log-every",
     "device": "device",
     "scenario": "scenario",
+    "policy": "policy",
+    "increment_limit": "increment-limit",
 }
 
 
@@ -911,7 +913,11 @@ def build_parser() -> argparse.ArgumentParser:
     q = bsub.add_parser("learning-curves", help="the paper's comparison: learning curves side by side (a sweep)")
     q.add_argument("--env", default="InvertedPendulum-v5")
     q.add_argument("--preset", default="quick", choices=["quick", "paper"], help="budgets and update ratios")
-    q.add_argument("--algos", default="sac,sac-utd,mbpo,mnm,dim-sac", help="comma-separated, from the default")
+    q.add_argument(
+        "--algos",
+        default="sac,sac-utd,mbpo,mnm,dim-sac",
+        help="comma-separated, from the default and dim-sac-inc, sac-utd-inc (incremental policies)",
+    )
     q.add_argument("--seeds", type=int, default=3, help="seeds 0..K-1 (default: 3)")
     q.add_argument("--steps", type=int, default=None, help="env steps per model-based / sac-utd run (preset's)")
     q.add_argument("--steps-for", action="append", default=[], metavar="ALGO=N", help="per-algorithm step budget")

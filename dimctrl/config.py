@@ -281,6 +281,12 @@ class TrainConfig:
     checkpoint, e.g. to fine-tune a pretrained policy on a scenario; or from a policy artifact
     (a shipped policy's name): its actor, with fresh critics. The first learning_starts steps
     then act with that policy instead of uniformly at random."""
+    policy: str = "absolute"
+    """absolute (the policy maps s_t to a_t) or incremental (the paper's da_d: it sees
+    (s_t, a_{t-1}) and moves each actuator by at most increment_limit of its range per step;
+    see dimctrl.envs.incremental)."""
+    increment_limit: float = 0.2
+    """Incremental policies: the largest change of an actuator per step, share of its range."""
     sac: SACConfig = field(default_factory=SACConfig)
     """SAC hyperparameters."""
     dyna: DynaConfig = field(default_factory=DynaConfig)
@@ -302,10 +308,14 @@ class TrainConfig:
         _require(self.log_every >= 1, "log_every", "an integer >= 1")
         _require(self.device in ("auto", "cpu", "cuda"), "device", "one of auto, cpu, cuda")
         _require(self.algo in ALGOS, "algo", f"one of {', '.join(ALGOS)}")
+        _require(self.policy in POLICIES, "policy", f"one of {', '.join(POLICIES)}")
+        _require(0.0 < self.increment_limit <= 1.0, "increment_limit", "a number in (0, 1]")
 
 
 ALGOS = ("sac", "dim-sac", "mbpo", "mnm")
 """Training algorithms `dimctrl pretrain` knows."""
+POLICIES = ("absolute", "incremental")
+"""Policy forms (TrainConfig.policy)."""
 
 
 def _require(ok: bool, name: str, expected: str) -> None:

@@ -18,6 +18,10 @@ sac-utd     SAC with the model-based methods' updates per env step: without it a
 mbpo        MBPO (Janner et al. 2019): ensemble, k-step rollouts, its per-task settings
 mnm         MnM (Eysenbach et al. 2022) on MBPO's settings (dimctrl.training.mnm)
 dim-sac     the paper's DIM-SAC: deep incremental model, one-step rollouts
+dim-sac-inc DIM-SAC with the paper's incremental policy: it sees ``(s, a_{t-1})`` and
+            moves each actuator by at most 0.2 of its range per step
+sac-utd-inc sac-utd with the incremental policy (tells the policy form's effect from
+            the model's)
 =========== =======================================================================
 
 Presets (:data:`PRESETS`): ``paper`` uses MBPO's published budgets and update ratios (a
@@ -44,7 +48,9 @@ THRESHOLDS = {"InvertedPendulum-v5": 950.0, "InvertedDoublePendulum-v5": 9100.0,
 """Returns counted as solved (those used by MBPO and the paper's comparisons)."""
 
 ALGOS = ("sac", "sac-utd", "mbpo", "mnm", "dim-sac")
-MODEL_BASED = ("mbpo", "mnm", "dim-sac")
+"""The paper's comparison (the default)."""
+VARIANTS = ("dim-sac-inc", "sac-utd-inc")
+"""With the paper's incremental policy (dimctrl.envs.incremental) instead of an absolute one."""
 
 
 @dataclass(frozen=True)
@@ -135,9 +141,10 @@ def curves_config(
         raise ValueError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
     if env_id not in PRESETS[preset]:
         raise ValueError(f"preset {preset!r} has no settings for {env_id}; it has {', '.join(PRESETS[preset])}")
-    unknown = [a for a in algos if a not in ALGOS]
+    known = (*ALGOS, *VARIANTS)
+    unknown = [a for a in algos if a not in known]
     if unknown or not algos:
-        raise ValueError(f"unknown algorithm(s) {', '.join(unknown) or '(none given)'}; choose from {', '.join(ALGOS)}")
+        raise ValueError(f"unknown algorithm(s) {', '.join(unknown) or '(none given)'}; choose from {', '.join(known)}")
     settings = replace(PRESETS[preset][env_id], **{k: v for k, v in changes.items() if v is not None})
     return CurvesConfig(env_id=env_id, preset=preset, algos=algos, seeds=seeds, settings=settings)
 
@@ -150,9 +157,11 @@ def budget(cfg: CurvesConfig, algo: str) -> int:
 
 def run_config(cfg: CurvesConfig, algo: str, seed: int) -> TrainConfig:
     """The TrainConfig of one run."""
-    if algo not in ALGOS:
-        raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join(ALGOS)}")
+    if algo not in (*ALGOS, *VARIANTS):
+        raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join((*ALGOS, *VARIANTS))}")
     s = cfg.settings
+    incremental = algo.endswith("-inc")
+    algo = algo.removesuffix("-inc")
     mbpo = MBPOConfig(epoch_length=s.epoch_length, rollout_schedule=s.rollout_schedule)
     sac = SACConfig(target_entropy=s.target_entropy) if algo in ("mbpo", "mnm") else SACConfig()
     return TrainConfig(
@@ -165,6 +174,7 @@ def run_config(cfg: CurvesConfig, algo: str, seed: int) -> TrainConfig:
         eval_every=s.eval_every,
         eval_episodes=cfg.eval_episodes,
         checkpoint_every=0,
+        policy="incremental" if incremental else "absolute",
         sac=sac,
         dyna=DynaConfig(epoch_length=s.epoch_length),
         mbpo=mbpo,
@@ -198,7 +208,8 @@ def cells(cfg: CurvesConfig, out_dir: Path) -> list[Cell]:
     """The sweep: one cell per (algorithm, seed), the longest first so workers finish together."""
     jobs = {(a, s): run_config(cfg, a, s) for a in cfg.algos for s in cfg.seeds}
     cost = {"mnm": 1.9, "mbpo": 1.6, "dim-sac": 1.1}  # per update, against SAC's (measured on InvertedPendulum)
-    order = sorted(jobs, key=lambda k: -jobs[k].steps * jobs[k].updates_per_step * cost.get(k[0], 1.0))
+    weight = lambda k: jobs[k].steps * jobs[k].updates_per_step * cost.get(k[0].removesuffix("-inc"), 1.0)  # noqa: E731
+    order = sorted(jobs, key=lambda k: -weight(k))
     return [
         Cell(
             f"{a}-seed{s}",

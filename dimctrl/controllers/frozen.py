@@ -106,6 +106,13 @@ class FrozenPolicy:
     """
 
     def __init__(self, policy: Any) -> None:
+        if getattr(policy, "increment_limit", None) is not None:
+            from dimctrl.controllers.lqr import ControllerError
+
+            raise ControllerError(
+                f"the policy for {policy.env_id} is incremental (it needs the previous action); the controllers "
+                "take absolute policies only so far"
+            )
         self._net = FrozenMLP(policy.actor.net)
         self.action_dim = int(policy.action_dim)
         self.obs_dim = int(policy.obs_dim)

@@ -35,9 +35,11 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from dimctrl.agents.sac import SAC
 from dimctrl.config import DynaConfig, MBPOConfig, rollout_length
+from dimctrl.envs.incremental import IncrementalMap
 from dimctrl.errors import DimctrlError
 from dimctrl.models.data import TransitionData
 from dimctrl.models.ensemble import ProbabilisticEnsemble
@@ -64,6 +66,10 @@ class Dyna:
         Seeds the model's initialisation, its fits and the rollout sampling.
     device : torch.device
         Where model and buffers live.
+    increments : IncrementalMap, optional
+        The agent has an incremental policy (:mod:`dimctrl.envs.incremental`): its
+        transitions are ``((s, a_prev), u, (s', a))``; the model is fitted on and imagines
+        the robot's ``(s, a_prev, a, s')``, and model transitions are stored in the agent's view.
     """
 
     metric_keys = (
@@ -84,6 +90,7 @@ class Dyna:
         config: DynaConfig | MBPOConfig,
         seed: int,
         device: torch.device,
+        increments: IncrementalMap | None = None,
     ) -> None:
         task = task_functions(env_id)
         if task is None:
@@ -102,9 +109,11 @@ class Dyna:
                 prior = simulator_prior(env_id, seed=seed) if config.prior == "simulator" else None
                 self.model = IncrementalModel(obs_dim, action_dim, config.model, prior=prior).to(device)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.fit.lr)
+        self.increments = increments
         longest = max(config.rollout_schedule[2:])
         capacity = config.rollouts_per_step * config.epoch_length * longest * config.model_retain_epochs
-        self.buffer = ReplayBuffer(obs_dim, action_dim, capacity, device)
+        view = obs_dim + (action_dim if increments is not None else 0)  # what the agent observes
+        self.buffer = ReplayBuffer(view, action_dim, capacity, device)
         self.generator = torch.Generator(device=device).manual_seed(seed + 3)
         self.fits = 0
         self.discarded = 0
@@ -131,11 +140,14 @@ class Dyna:
         b = real.rows()
         to_np = lambda t: t.detach().cpu().numpy()  # noqa: E731
         n = len(real)
+        s, a_prev, a, s_next = (
+            (b.obs, b.prev_action, b.action, b.next_obs) if self.increments is None else self.increments.robot(b)
+        )
         data = TransitionData(
-            obs=to_np(b.obs),
-            action=to_np(b.action),
-            prev_action=to_np(b.prev_action),
-            next_obs=to_np(b.next_obs),
+            obs=to_np(s),
+            action=to_np(a),
+            prev_action=to_np(a_prev),
+            next_obs=to_np(s_next),
             reward=to_np(b.reward),
             terminated=to_np(b.terminated) > 0.5,
             episode=np.zeros(n, np.int64),
@@ -155,12 +167,7 @@ class Dyna:
         obs, prev_action = start.obs, start.prev_action
         for _ in range(self.rollout_length):
             action = agent.sample_actions(obs)
-            if isinstance(self.model, ProbabilisticEnsemble):  # a sample of a random elite
-                nxt = self.model.predict(obs, prev_action, action, generator=self.generator)
-            else:
-                nxt = self.model.predict(obs, prev_action, action)
-            reward = self.task.reward(obs, action, nxt)
-            done = self.task.terminated(nxt)
+            nxt, reward, done = self._imagine(obs, prev_action, action)
             finite = torch.isfinite(nxt).all(-1) & torch.isfinite(reward)
             self.discarded += int((~finite).sum())
             self.buffer.add_batch(
@@ -177,6 +184,20 @@ class Dyna:
             if not bool(going.any()):
                 break
             obs, prev_action = nxt[going], action[going]
+
+    def _imagine(self, obs: Tensor, prev_action: Tensor, action: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """One imagined step in the agent's view: next observations, rewards, terminations."""
+        inc = self.increments
+        if inc is None:
+            s, a_prev, a = obs, prev_action, action
+        else:  # the robot's state, previous and applied action
+            s, a_prev, a = obs[:, : inc.obs_dim], obs[:, inc.obs_dim :], inc.applied(obs, action)
+        if isinstance(self.model, ProbabilisticEnsemble):  # a sample of a random elite
+            s_next = self.model.predict(s, a_prev, a, generator=self.generator)
+        else:
+            s_next = self.model.predict(s, a_prev, a)
+        reward, done = self.task.reward(s, a, s_next), self.task.terminated(s_next)
+        return (s_next if inc is None else torch.cat([s_next, a], -1)), reward, done
 
     def sample_parts(
         self, real: ReplayBuffer, batch_size: int, generator: torch.Generator

@@ -44,6 +44,7 @@ from dimctrl.agents.sac import SAC
 from dimctrl.artifacts import save_policy
 from dimctrl.config import DynaConfig, MBPOConfig, TrainConfig, from_dict, to_dict
 from dimctrl.envs import make_env
+from dimctrl.envs.incremental import IncrementalActions, IncrementalMap
 from dimctrl.errors import ArtifactError, DimctrlError
 from dimctrl.plotting import plot_learning_curve
 from dimctrl.training.buffer import ReplayBuffer
@@ -170,11 +171,24 @@ class Trainer:
         obs_space, act_space = self.env.observation_space, self.env.action_space
         if not (isinstance(obs_space, gym.spaces.Box) and isinstance(act_space, gym.spaces.Box)):
             raise DimctrlError(f"{config.env_id}: dimctrl needs Box observation and action spaces")
+        self.robot_spaces = (obs_space, act_space)  # what the artifact records
+        robot_obs_dim = int(np.prod(obs_space.shape))
+        self.increments: IncrementalMap | None = None
+        if config.policy == "incremental":
+            if config.algo == "mnm":
+                raise DimctrlError("--policy incremental is not implemented for mnm; use sac, dim-sac or mbpo")
+            self.env = IncrementalActions(self.env, config.increment_limit)
+            self.eval_env = IncrementalActions(self.eval_env, config.increment_limit)
+            as_tensor = lambda b: torch.as_tensor(b, dtype=torch.float32, device=self.device)  # noqa: E731
+            limit = config.increment_limit
+            self.increments = IncrementalMap(robot_obs_dim, as_tensor(act_space.low), as_tensor(act_space.high), limit)
+            obs_space, act_space = self.env.observation_space, self.env.action_space
+            assert isinstance(obs_space, gym.spaces.Box) and isinstance(act_space, gym.spaces.Box)
         self.obs_dim, self.action_dim = int(np.prod(obs_space.shape)), int(np.prod(act_space.shape))
         self.agent = SAC(self.obs_dim, act_space.low, act_space.high, config.sac, config.seed, self.device)
         self.buffer = ReplayBuffer(self.obs_dim, self.action_dim, min(config.buffer_size, config.steps), self.device)
         self.sampler = torch.Generator(device=self.device).manual_seed(config.seed + 2)
-        self.dyna = model_based(config, self.obs_dim, self.action_dim, self.device)
+        self.dyna = model_based(config, robot_obs_dim, self.action_dim, self.device, self.increments)
         self.progress = Progress()
         if _checkpoint is not None:
             self._restore(_checkpoint)
@@ -218,6 +232,9 @@ class Trainer:
                 what = "neither a run folder nor a policy artifact"
                 raise DimctrlError(f"--init-from {run_dir}: {what}: {exc}") from None
             env_id = self.config.env_id
+            form = "incremental" if policy.increment_limit is not None else "absolute"
+            if form != self.config.policy:
+                raise self._form_mismatch(run_dir, form)
             if policy.env_id != env_id:
                 raise DimctrlError(f"--init-from {run_dir}: that policy is for {policy.env_id}, not {env_id}")
             if tuple(policy.actor.hidden) != tuple(self.config.sac.hidden):
@@ -229,10 +246,17 @@ class Trainer:
         other = from_dict(TrainConfig, ckpt["config"])
         if other.env_id != self.config.env_id:
             raise DimctrlError(f"--init-from {run_dir}: that run trained {other.env_id}, not {self.config.env_id}")
+        if other.policy != self.config.policy:
+            raise self._form_mismatch(run_dir, other.policy)
         if other.sac.hidden != self.config.sac.hidden:
             mine = self.config.sac.hidden
             raise DimctrlError(f"--init-from {run_dir}: its networks are {other.sac.hidden}, not {mine}")
         self.agent.load_state_dict(ckpt["agent"])
+
+    def _form_mismatch(self, run_dir: str, form: str) -> DimctrlError:
+        article = "an" if form[0] in "aeiou" else "a"
+        trains = f"this run trains --policy {self.config.policy}"
+        return DimctrlError(f"--init-from {run_dir}: {article} {form} policy, but {trains}")
 
     def _restore(self, ckpt: dict[str, Any]) -> None:
         self.agent.load_state_dict(ckpt["agent"])
@@ -422,12 +446,12 @@ class Trainer:
             self.run_dir / "policy",
             self.agent.actor,
             cfg.env_id,
-            self.env.observation_space,
-            self.env.action_space,
+            *self.robot_spaces,
             cfg.algo,
             to_dict(cfg),
             {k: summary[k] for k in ("steps", "eval_return_mean", "eval_return_std", "learning_curve", "wall_s")},
             model=None if self.dyna is None else self.dyna.model,
+            increment_limit=cfg.increment_limit if cfg.policy == "incremental" else None,
         )
         plot_learning_curve(
             prog.curve, self.run_dir / "learning_curve.png", f"{cfg.algo} on {cfg.env_id}, seed {cfg.seed}"
@@ -442,14 +466,20 @@ def dyna_config(config: TrainConfig) -> DynaConfig | MBPOConfig:
     return config.dyna if config.algo == "dim-sac" else config.mbpo
 
 
-def model_based(config: TrainConfig, obs_dim: int, action_dim: int, device: torch.device) -> Dyna | MnM | None:
+def model_based(
+    config: TrainConfig,
+    obs_dim: int,
+    action_dim: int,
+    device: torch.device,
+    increments: IncrementalMap | None = None,
+) -> Dyna | MnM | None:
     """The model-based half of an algorithm: None for sac, a :class:`Dyna` for dim-sac and mbpo,
-    :class:`MnM` for mnm."""
+    :class:`MnM` for mnm. ``obs_dim`` is the robot's observation width (the model's)."""
     if config.algo == "sac":
         return None
     if config.algo == "mnm":
         return MnM(config.env_id, obs_dim, action_dim, config.mbpo, config.mnm, config.sac.gamma, config.seed, device)
-    return Dyna(config.env_id, obs_dim, action_dim, dyna_config(config), config.seed, device)
+    return Dyna(config.env_id, obs_dim, action_dim, dyna_config(config), config.seed, device, increments)
 
 
 def _holds_run(run_dir: Path) -> bool:

@@ -22,3 +22,17 @@ def test_benchmark_reports_both_implementations_and_the_ratio(tmp_path):
     )
     assert result["shapes"] == {"obs_dim": 11, "action_dim": 3, "hidden": [256, 256], "batch_size": 256}
     assert "ratio_vs_sb3" in r.stdout
+
+
+def test_sbx_joins_as_a_third_peer_when_installed():
+    pytest.importorskip("sbx")
+    from dimctrl.bench.sac_throughput import ThroughputConfig, run_benchmark
+
+    cfg = ThroughputConfig(rounds=3, updates_per_round=2, warmup=2, buffer_fill=500, include_sb3=False,
+                           include_sbx=True)  # fmt: skip
+    result = run_benchmark(cfg)
+    assert len(result["sbx"]["rounds_ms"]) == 3 and result["sbx"]["ms_per_update_median"] > 0
+    assert result["ratio_vs_sbx"] == pytest.approx(
+        result["sbx"]["ms_per_update_median"] / result["dimctrl"]["ms_per_update_median"]
+    )
+    assert "ratio_vs_sb3" not in result
