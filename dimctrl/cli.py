@@ -747,20 +747,27 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
     from dimctrl.bench.sac_throughput import ThroughputConfig, run_benchmark
 
+    try:
+        batched = tuple(int(e) for e in args.seeds.split(",") if e.strip() and int(e) > 1)
+    except ValueError as exc:
+        raise DimctrlError(f"--seeds takes comma-separated seed counts such as 1,3, got {args.seeds!r}") from exc
     cfg = ThroughputConfig(
-        rounds=args.rounds, updates_per_round=args.updates_per_round, include_sb3=not args.no_sb3, include_sbx=args.sbx
-    )
+        rounds=args.rounds, updates_per_round=args.updates_per_round, include_sb3=not args.no_sb3,
+        include_sbx=args.sbx, batched_seeds=batched,
+    )  # fmt: skip
     console = Console(stderr=True)
     with console.status("timing SAC updates") as status:
         result = run_benchmark(cfg, progress=lambda msg: status.update(f"timing SAC updates: {msg}"))
     _write_json(args.json, result)
     table = Table(title="SAC gradient updates (Hopper-v5 sizes, batch 256, 2x256 MLPs)")
-    for col in ("implementation", "ms / update (median)", "updates / s"):
+    for col in ("implementation", "ms / update (median)", "updates / s", "updates / s per seed"):
         table.add_column(col)
-    for name in ("dimctrl", "sb3", "sbx"):
+    names = ["dimctrl", *(f"dimctrl-x{e}" for e in cfg.batched_seeds), "sb3", "sbx"]
+    for name in names:
         if name in result:
             r = result[name]
-            table.add_row(name, f"{r['ms_per_update_median']:.2f}", f"{r['updates_per_s']:.0f}")
+            per_seed = r.get("updates_per_s_per_seed", r["updates_per_s"])
+            table.add_row(name, f"{r['ms_per_update_median']:.2f}", f"{r['updates_per_s']:.0f}", f"{per_seed:.0f}")
     Console().print(table)
     for peer in ("sb3", "sbx"):
         if f"ratio_vs_{peer}" in result:
@@ -888,6 +895,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--updates-per-round", type=int, default=40, help="updates timed per round (default: 40)")
     q.add_argument("--no-sb3", action="store_true", help="leave Stable-Baselines3 out")
     q.add_argument("--sbx", action="store_true", help="time Stable-Baselines-Jax's SAC too (the sbx extra)")
+    q.add_argument("--seeds", default="1", metavar="N,N", help="also E seeds as one batched agent, e.g. 1,3")
     q.add_argument("--json", metavar="PATH", help="write the result as JSON")
     q = bsub.add_parser(
         "controller-latency", help="OneStepController / ResidualController compute() time, LQR and MPC, vs cvxpy"

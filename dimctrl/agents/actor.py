@@ -7,7 +7,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from dimctrl.networks import mlp
+from dimctrl.networks import EnsembleMLP, mlp
 
 _LOG_2 = math.log(2.0)
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
@@ -24,6 +24,10 @@ class TanhGaussianActor(nn.Module):
         Hidden layer widths of the shared trunk.
     log_std_bounds : tuple of float
         ``log sigma`` is squashed smoothly into this interval.
+    members : int
+        0: one actor on ``(B, obs_dim)``. E > 0: E independent actors evaluated as one
+        batched network (:class:`~dimctrl.networks.EnsembleMLP`) on ``(E, B, obs_dim)``, as
+        for several seeds trained in one process.
 
     Notes
     -----
@@ -34,20 +38,30 @@ class TanhGaussianActor(nn.Module):
     """
 
     def __init__(
-        self, obs_dim: int, action_dim: int, hidden: tuple[int, ...], log_std_bounds: tuple[float, float]
+        self,
+        obs_dim: int,
+        action_dim: int,
+        hidden: tuple[int, ...],
+        log_std_bounds: tuple[float, float],
+        members: int = 0,
     ) -> None:
         super().__init__()
         self.obs_dim = obs_dim
         self.action_dim = action_dim
         self.hidden = tuple(hidden)
         self.log_std_bounds = (float(log_std_bounds[0]), float(log_std_bounds[1]))
-        self.net = mlp(obs_dim, 2 * action_dim, hidden)
+        self.members = members
+        width = 2 * action_dim
+        self.net: nn.Module = (
+            mlp(obs_dim, width, hidden) if members == 0 else EnsembleMLP(members, obs_dim, width, hidden)
+        )
         lo, hi = log_std_bounds
         self._log_std_mid = 0.5 * (hi + lo)
         self._log_std_half = 0.5 * (hi - lo)
 
     def forward(self, obs: Tensor) -> tuple[Tensor, Tensor]:
-        """Return the pre-squash mean and log standard deviation, each ``(B, action_dim)``."""
+        """Return the pre-squash mean and log standard deviation, each ``(B, action_dim)``
+        (``(E, B, action_dim)`` for E members)."""
         mu, raw = self.net(obs).chunk(2, dim=-1)
         return mu, self._log_std_mid + self._log_std_half * torch.tanh(raw)
 

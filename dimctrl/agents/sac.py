@@ -51,6 +51,13 @@ class SAC:
         Seeds the network initialisation and the agent's own sampling generator.
     device : torch.device or str
         Where the networks live.
+    seeds : int
+        1: one agent. E > 1: E independent agents (seeds) trained in one process as one
+        batched network: every layer of the actor, the 2E critics and the E temperatures
+        carry a leading seed dimension, batches are ``(E, B, .)`` (one per seed) and observations
+        ``(E, n)`` or ``(E, B, n)``. The seeds share nothing but the kernels that compute them,
+        so the small matrix products of E updates become one larger product each. Seed ``i``
+        is not bit-identical to a one-seed agent of seed ``seed + i``.
     """
 
     metric_keys = ("losses/critic", "losses/actor", "losses/alpha", "charts/alpha", "charts/entropy", "charts/q")
@@ -64,8 +71,11 @@ class SAC:
         config: SACConfig,
         seed: int,
         device: torch.device | str = "cpu",
+        seeds: int = 1,
     ) -> None:
-        self.config = config
+        if seeds < 1:
+            raise ValueError(f"seeds must be >= 1, got {seeds}")
+        self.config, self.seeds = config, seeds
         self.device = torch.device(device)
         low = np.asarray(action_low, dtype=np.float32)
         high = np.asarray(action_high, dtype=np.float32)
@@ -80,12 +90,16 @@ class SAC:
         # nn.Module constructors draw from torch's global RNG: seed it for this block only.
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            self.actor = TanhGaussianActor(obs_dim, self.action_dim, config.hidden, config.log_std_bounds)
-            self.critic = EnsembleMLP(2, obs_dim + self.action_dim, 1, config.hidden)
+            members = 0 if seeds == 1 else seeds
+            self.actor = TanhGaussianActor(obs_dim, self.action_dim, config.hidden, config.log_std_bounds, members)
+            # Members [critic 1 of every seed, critic 2 of every seed].
+            self.critic = EnsembleMLP(2 * seeds, obs_dim + self.action_dim, 1, config.hidden)
         self.actor.to(self.device)
         self.critic.to(self.device)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        self.log_alpha = torch.tensor(np.log(config.init_alpha), dtype=torch.float32, device=self.device)
+        # One temperature per seed, shaped to broadcast against (E, B) (a scalar for one seed).
+        shape = () if seeds == 1 else (seeds, 1)
+        self.log_alpha = torch.full(shape, float(np.log(config.init_alpha)), dtype=torch.float32, device=self.device)
         self.log_alpha.requires_grad_(True)
 
         fused = self.device.type in ("cpu", "cuda")
@@ -110,31 +124,35 @@ class SAC:
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         """Action in environment units for one observation (or a batch of them)."""
         x = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
-        single = x.dim() == 1
-        x = x.unsqueeze(0) if single else x
+        single = x.dim() == (1 if self.seeds == 1 else 2)
+        x = x.unsqueeze(-2) if single else x
         # No fast_fp32_matmul here: for one observation the products are tiny, and MKL's
         # small-matrix path beats oneDNN's fixed cost per call.
         if deterministic:
             a = self.actor.deterministic(x)
         else:
-            noise = torch.randn(x.shape[0], self.action_dim, generator=self.generator, device=self.device)
+            noise = torch.randn(*x.shape[:-1], self.action_dim, generator=self.generator, device=self.device)
             a = self.actor.sample(x, noise)[0]
         out = self.unnormalize_action(a).cpu().numpy()
-        return out[0] if single else out
+        return out[..., 0, :] if single else out
 
     @torch.no_grad()
     def sample_actions(self, obs: Tensor) -> Tensor:
         """Stochastic policy actions in environment units for a batch of observation tensors."""
-        noise = torch.randn(obs.shape[0], self.action_dim, generator=self.generator, device=self.device)
+        noise = torch.randn(*obs.shape[:-1], self.action_dim, generator=self.generator, device=self.device)
         with fast_fp32_matmul(self.config.fast_matmul):
             return self.unnormalize_action(self.actor.sample(obs, noise)[0])
 
     # -- learning ----------------------------------------------------------------------
 
     def q_values(self, obs: Tensor, action_norm: Tensor, target: bool = False, detach: bool = False) -> Tensor:
-        """Twin Q-values ``(2, B)`` of normalised actions."""
+        """Twin Q-values ``(2, B)`` of normalised actions (``(2, E, B)`` for E seeds)."""
         net = self.critic_target if target else self.critic
-        return net(torch.cat([obs, action_norm], -1), detach_params=detach).squeeze(-1)
+        x = torch.cat([obs, action_norm], -1)
+        if self.seeds == 1:
+            return net(x, detach_params=detach).squeeze(-1)
+        q = net(x.repeat(2, 1, 1), detach_params=detach).squeeze(-1)  # (2E, B): each seed's batch, twice
+        return q.reshape(2, self.seeds, -1)
 
     def update(self, batch: Batch) -> dict[str, Tensor]:
         """One gradient step on critics, actor and temperature; returns metric tensors."""
@@ -179,19 +197,20 @@ class SAC:
             q_next = self.q_values(batch.next_obs, next_action, target=True).min(0).values
             target = batch.reward + cfg.gamma * (1.0 - batch.terminated) * (q_next - alpha * next_logp)
 
+        # Means over the batch, sums over critics and seeds: each seed's losses are its own.
         q = self.q_values(batch.obs, self.normalize_action(batch.action))
-        critic_loss = 0.5 * (q - target).square().mean(1).sum()
+        critic_loss = 0.5 * (q - target).square().mean(-1).sum()
 
         new_action, logp = self.actor.sample(batch.obs, noise[1])
         q_pi = self.q_values(batch.obs, new_action, detach=True).min(0).values
-        actor_loss = (alpha * logp - q_pi).mean()
-        alpha_loss = -self.log_alpha * (logp.detach().mean() + self.target_entropy)
+        actor_loss = (alpha * logp - q_pi).mean(-1).sum()
+        alpha_loss = -(self.log_alpha * (logp.detach().mean(-1, keepdim=self.seeds > 1) + self.target_entropy)).sum()
 
         metrics = {
             "losses/critic": critic_loss.detach(),
             "losses/actor": actor_loss.detach(),
             "losses/alpha": alpha_loss.detach(),
-            "charts/alpha": alpha,
+            "charts/alpha": alpha.mean(),
             "charts/entropy": -logp.detach().mean(),
             "charts/q": q.detach().mean(),
         }

@@ -27,7 +27,7 @@ import torch
 import dimctrl
 from dimctrl.agents.sac import SAC
 from dimctrl.config import SACConfig
-from dimctrl.training.buffer import ReplayBuffer
+from dimctrl.training.buffer import Batch, ReplayBuffer
 
 OBS_DIM, ACTION_DIM = 11, 3  # Hopper-v5
 
@@ -50,6 +50,9 @@ class ThroughputConfig:
     """Time Stable-Baselines3's SAC too (needs the `bench` extra)."""
     include_sbx: bool = False
     """Time SBX's SAC too (needs the `sbx` extra: sbx-rl and JAX)."""
+    batched_seeds: tuple[int, ...] = ()
+    """Also time E seeds trained in one process as one batched agent (``SAC(seeds=E)``), for
+    each E here; reported per seed (``dimctrl-xE``: a batched update is E seeds' updates)."""
     seed: int = 0
     """Seed of the random transitions and both agents."""
 
@@ -65,8 +68,9 @@ def _random_transitions(n: int, seed: int) -> dict[str, np.ndarray]:
     }
 
 
-def _ours(cfg: ThroughputConfig, data: dict[str, np.ndarray]) -> Callable[[int], None]:
-    agent = SAC(OBS_DIM, -np.ones(ACTION_DIM), np.ones(ACTION_DIM), SACConfig(batch_size=cfg.batch_size), cfg.seed)
+def _ours(cfg: ThroughputConfig, data: dict[str, np.ndarray], seeds: int = 1) -> Callable[[int], None]:
+    box = (-np.ones(ACTION_DIM), np.ones(ACTION_DIM))
+    agent = SAC(OBS_DIM, *box, SACConfig(batch_size=cfg.batch_size), cfg.seed, seeds=seeds)
     buffer = ReplayBuffer(OBS_DIM, ACTION_DIM, cfg.buffer_fill)
     zero = np.zeros(ACTION_DIM, dtype=np.float32)
     for i in range(cfg.buffer_fill):
@@ -77,7 +81,11 @@ def _ours(cfg: ThroughputConfig, data: dict[str, np.ndarray]) -> Callable[[int],
 
     def run(n: int) -> None:
         for _ in range(n):
-            agent.update(buffer.sample(cfg.batch_size, generator))
+            batch = buffer.sample(seeds * cfg.batch_size, generator)
+            if seeds > 1:  # one batch per seed, (E, B, .)
+                fields = Batch.__dataclass_fields__
+                batch = Batch(*(getattr(batch, f).reshape(seeds, cfg.batch_size, -1).squeeze(-1) for f in fields))
+            agent.update(batch)
 
     return run
 
@@ -142,6 +150,10 @@ def run_benchmark(cfg: ThroughputConfig, progress: Callable[[str], None] | None 
     """Time both implementations in alternating rounds and return the summary dict."""
     data = _random_transitions(cfg.buffer_fill, cfg.seed)
     runners: dict[str, Callable[[int], None]] = {"dimctrl": _ours(cfg, data)}
+    seeds_of = {"dimctrl": 1}
+    for e in cfg.batched_seeds:
+        if e > 1:
+            runners[f"dimctrl-x{e}"], seeds_of[f"dimctrl-x{e}"] = _ours(cfg, data, seeds=e), e
     if cfg.include_sb3:
         runners["sb3"] = _sb3(cfg, data)
     if cfg.include_sbx:
@@ -173,13 +185,18 @@ def run_benchmark(cfg: ThroughputConfig, progress: Callable[[str], None] | None 
         },
     }
     for name, ts in times.items():
-        med = statistics.median(ts)
+        med, seeds = statistics.median(ts), seeds_of.get(name, 1)
         result[name] = {
             "ms_per_update_median": med * 1e3,
             "ms_per_update_min": min(ts) * 1e3,
             "updates_per_s": 1.0 / med,
             "rounds_ms": [t * 1e3 for t in ts],
         }
+        if name != "dimctrl" and name in seeds_of:
+            per_seed = {"seeds": seeds, "updates_per_s_per_seed": seeds / med, "ms_per_seed_update": med * 1e3 / seeds}
+            result[name] |= per_seed
+            if "sb3" in times:
+                result[name]["ratio_vs_sb3_per_seed"] = statistics.median(times["sb3"]) / (med / seeds)
     for peer in ("sb3", "sbx"):
         if peer in times:
             ours = result["dimctrl"]["ms_per_update_median"]

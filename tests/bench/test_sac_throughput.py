@@ -36,3 +36,14 @@ def test_sbx_joins_as_a_third_peer_when_installed():
         result["sbx"]["ms_per_update_median"] / result["dimctrl"]["ms_per_update_median"]
     )
     assert "ratio_vs_sb3" not in result
+
+
+def test_batched_seeds_are_timed_and_reported_per_seed():
+    from dimctrl.bench.sac_throughput import ThroughputConfig, run_benchmark
+
+    cfg = ThroughputConfig(rounds=2, updates_per_round=2, warmup=1, buffer_fill=800, include_sb3=False,
+                           batched_seeds=(3,))  # fmt: skip
+    result = run_benchmark(cfg)
+    row = result["dimctrl-x3"]
+    assert row["seeds"] == 3 and len(row["rounds_ms"]) == 2
+    assert row["updates_per_s_per_seed"] == pytest.approx(3 * row["updates_per_s"])
