@@ -53,11 +53,18 @@ class Cell:
         can hold.
     kwargs : dict
         Its keyword arguments (JSON-serialisable).
+    same : str, optional
+        ``"package.module:function"`` telling whether a recorded cell's kwargs describe the same
+        work as these: ``function(recorded, kwargs) -> bool``. By default they must be equal
+        (as JSON holds them); a sweep whose kwargs hold a config can instead compare the
+        configs rebuilt with today's defaults, so that a setting added since a record was
+        written counts as having had its default.
     """
 
     key: str
     fn: str
     kwargs: dict[str, Any] = field(default_factory=dict)
+    same: str | None = None
 
     def __post_init__(self) -> None:
         parts = self.key.split("/")
@@ -126,12 +133,19 @@ def load_finished(folder: Path, cells: Sequence[Cell]) -> dict[str, CellResult]:
             record = json.loads(path.read_text())
         except (OSError, json.JSONDecodeError) as exc:  # a write is atomic: this is someone else's file
             raise DimctrlError(f"{path}: not a sweep cell's record ({exc}); remove it or use another folder") from exc
-        # Compared as JSON holds them (a tuple comes back as a list).
-        if record.get("fn") != cell.fn or record.get("kwargs") != json.loads(json.dumps(cell.kwargs)):
+        if record.get("fn") != cell.fn or not _same_work(cell, record.get("kwargs")):
             raise DimctrlError(f"{path}: recorded for other work than cell {cell.key!r}; choose another folder")
         if record.get("status") == "done":
             finished[cell.key] = CellResult(cell.key, "done", result=record.get("result"), seconds=record["seconds"])
     return finished
+
+
+def _same_work(cell: Cell, recorded: Any) -> bool:
+    current = json.loads(json.dumps(cell.kwargs))  # as JSON holds it (a tuple comes back as a list)
+    if cell.same is None or not isinstance(recorded, dict):
+        return bool(recorded == current)
+    module, name = cell.same.split(":", 1)
+    return bool(getattr(importlib.import_module(module), name)(recorded, current))
 
 
 def run_sweep(

@@ -107,3 +107,19 @@ def test_a_cell_whose_kwargs_hold_tuples_is_recognised_as_finished(tmp_path):
     again = run_sweep(cells, tmp_path)
     assert again["c"].result == first["c"].result == {"shape": [2, 3]}
     assert (tmp_path / "c.json").stat().st_mtime_ns == stamp
+
+
+def same_x(recorded: dict, kwargs: dict) -> bool:
+    return recorded.get("x") == kwargs.get("x")  # "log" is not part of the work
+
+
+def test_a_cell_can_say_which_recorded_work_is_its_own(tmp_path):
+    log = tmp_path / "log.txt"
+    first = [Cell("c", "tests.test_sweep:square", {"x": 3}, same="tests.test_sweep:same_x")]
+    run_sweep(first, tmp_path / "s")
+    # Today's cell has a new argument; by its own rule the recorded cell is the same work.
+    today = [Cell("c", "tests.test_sweep:square", {"x": 3, "log": str(log)}, same="tests.test_sweep:same_x")]
+    assert run_sweep(today, tmp_path / "s")["c"].result == {"x": 3, "square": 9} and not log.exists()
+    other = [Cell("c", "tests.test_sweep:square", {"x": 4}, same="tests.test_sweep:same_x")]
+    with pytest.raises(DimctrlError, match="recorded for other work"):
+        run_sweep(other, tmp_path / "s")

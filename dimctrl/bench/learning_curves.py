@@ -199,6 +199,16 @@ def train_cell(config: dict[str, Any], run_dir: str) -> dict[str, Any]:
     return {k: summary[k] for k in keys}
 
 
+def same_run(recorded: dict[str, Any], kwargs: dict[str, Any]) -> bool:
+    """Whether a recorded cell is this run: the same folder and the same TrainConfig once both
+    are rebuilt with today's defaults (a setting added since counts as its default)."""
+    try:
+        same_config = from_dict(TrainConfig, recorded["config"]) == from_dict(TrainConfig, kwargs["config"])
+    except (KeyError, TypeError, ValueError):
+        return False
+    return bool(same_config and recorded.get("run_dir") == kwargs.get("run_dir"))
+
+
 def first_reaching(curve: list[list[float]], threshold: float) -> int | None:
     """Env steps of the first evaluation at or above ``threshold`` (None if never)."""
     return next((int(s) for s, r in curve if r >= threshold), None)
@@ -215,6 +225,7 @@ def cells(cfg: CurvesConfig, out_dir: Path) -> list[Cell]:
             f"{a}-seed{s}",
             "dimctrl.bench.learning_curves:train_cell",
             {"config": to_dict(jobs[(a, s)]), "run_dir": str(out_dir / "runs" / f"{a}-seed{s}")},
+            same="dimctrl.bench.learning_curves:same_run",
         )
         for a, s in order
     ]

@@ -71,3 +71,18 @@ def test_learning_curves_end_to_end_resume_and_report(tmp_path):
     again = run_benchmark(cfg, tmp_path, workers=1)
     assert again["algos"]["mbpo"]["curves"] == row["curves"]
     assert stamps == {p.name: p.stat().st_mtime_ns for p in (tmp_path / "cells").iterdir()}
+
+
+def test_a_recorded_run_from_before_a_setting_existed_is_still_that_run():
+    from dimctrl.bench.learning_curves import same_run
+    from dimctrl.config import to_dict
+
+    cfg = curves_config("InvertedPendulum-v5")
+    current = {"config": to_dict(run_config(cfg, "dim-sac", 0)), "run_dir": "runs/x"}
+    older = {"config": {k: v for k, v in current["config"].items() if k not in ("policy", "increment_limit")},
+             "run_dir": "runs/x"}  # fmt: skip
+    assert same_run(older, current)
+    incremental = {"config": to_dict(run_config(cfg, "dim-sac-inc", 0)), "run_dir": "runs/x"}
+    assert not same_run(older, incremental)  # the record is the absolute-policy run
+    assert not same_run({**older, "run_dir": "runs/y"}, current)
+    assert not same_run({"config": {"no_such_field": 1}}, current)
