@@ -124,11 +124,11 @@ def test_with_an_actor_delay_only_the_critics_learn_at_first():
     batch = _filled_buffer().sample(64, torch.Generator().manual_seed(0))
     actor = [p.detach().clone() for p in agent.actor.parameters()]
     critic = [p.detach().clone() for p in agent.critic.parameters()]
-    alpha = float(agent.log_alpha)
+    alpha = float(agent.log_alpha.detach())
     for _ in range(2):
         agent.update(batch)
     assert all(torch.equal(p, q) for p, q in zip(agent.actor.parameters(), actor, strict=True))
-    assert float(agent.log_alpha) == alpha
+    assert float(agent.log_alpha.detach()) == alpha
     assert not all(torch.equal(p, q) for p, q in zip(agent.critic.parameters(), critic, strict=True))
     agent.update(batch)  # the third update moves the actor
     assert not all(torch.equal(p, q) for p, q in zip(agent.actor.parameters(), actor, strict=True))

@@ -24,18 +24,21 @@ def test_benchmark_reports_both_implementations_and_the_ratio(tmp_path):
     assert "ratio_vs_sb3" in r.stdout
 
 
-def test_sbx_joins_as_a_third_peer_when_installed():
-    pytest.importorskip("sbx")
-    from dimctrl.bench.sac_throughput import ThroughputConfig, run_benchmark
-
-    cfg = ThroughputConfig(rounds=3, updates_per_round=2, warmup=2, buffer_fill=500, include_sb3=False,
-                           include_sbx=True)  # fmt: skip
-    result = run_benchmark(cfg)
+def test_sbx_joins_as_a_third_peer_when_installed(tmp_path):
+    pytest.importorskip("sbx")  # JAX then runs in a subprocess: forking a process that holds it can deadlock
+    out = tmp_path / "bench.json"
+    r = subprocess.run(
+        [sys.executable, "-m", "dimctrl.cli", "bench", "sac-throughput", "--rounds", "3", "--updates-per-round", "2",
+         "--no-sb3", "--sbx", "--json", str(out)],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    result = json.loads(out.read_text())
     assert len(result["sbx"]["rounds_ms"]) == 3 and result["sbx"]["ms_per_update_median"] > 0
     assert result["ratio_vs_sbx"] == pytest.approx(
         result["sbx"]["ms_per_update_median"] / result["dimctrl"]["ms_per_update_median"]
     )
-    assert "ratio_vs_sb3" not in result
+    assert "ratio_vs_sb3" not in result and "ratio_vs_sbx" in r.stdout
 
 
 def test_batched_seeds_are_timed_and_reported_per_seed():

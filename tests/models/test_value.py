@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -102,10 +103,12 @@ def test_the_terminal_value_enters_the_residual(fitted):
     low, high = -np.ones(1), np.ones(1)
     with pytest.raises(ControllerError, match="fit-value"):
         ResidualController(policy, model, ENV, low, high, ResidualConfig(terminal_value=1.0))
-    plain = _actions(ResidualController(policy, model, ENV, low, high, ResidualConfig()))
+    # An iteration bound instead of the 5 ms time limit, so that load cannot change the solves.
+    bounded = ResidualConfig(time_limit=10.0, max_iter=1000)
+    plain = _actions(ResidualController(policy, model, ENV, low, high, bounded))
     flat = type(value)(ENV, 9, (32, 32), 0.99)  # a value without a gradient: the tracking alone
     torch.nn.init.zeros_(flat.net[-1].weight)
-    cfg = ResidualConfig(terminal_value=1.0)
+    cfg = replace(bounded, terminal_value=1.0)
     np.testing.assert_allclose(_actions(ResidualController(policy, model, ENV, low, high, cfg, value=flat)), plain)
     valued = _actions(ResidualController(policy, model, ENV, low, high, cfg, value=value))
     assert np.all(np.isfinite(valued)) and np.all(np.abs(valued) <= 1.0)
