@@ -203,14 +203,16 @@ class SAC:
 
         new_action, logp = self.actor.sample(batch.obs, noise[1])
         q_pi = self.q_values(batch.obs, new_action, detach=True).min(0).values
-        actor_loss = (alpha * logp - q_pi).mean(-1).sum()
-        alpha_loss = -(self.log_alpha * (logp.detach().mean(-1, keepdim=self.seeds > 1) + self.target_entropy)).sum()
+        over_seeds = (lambda x: x) if self.seeds == 1 else (lambda x: x.sum())  # one seed: no extra op
+        actor_loss = over_seeds((alpha * logp - q_pi).mean(-1))
+        entropy_gap = logp.detach().mean(-1, keepdim=self.seeds > 1) + self.target_entropy
+        alpha_loss = over_seeds(-self.log_alpha * entropy_gap)
 
         metrics = {
             "losses/critic": critic_loss.detach(),
             "losses/actor": actor_loss.detach(),
             "losses/alpha": alpha_loss.detach(),
-            "charts/alpha": alpha.mean(),
+            "charts/alpha": alpha if self.seeds == 1 else alpha.mean(),
             "charts/entropy": -logp.detach().mean(),
             "charts/q": q.detach().mean(),
         }
