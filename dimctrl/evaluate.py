@@ -142,7 +142,19 @@ def _key(column: _Column) -> str:
 
 
 def _cell(column: _Column) -> Cell:
-    return Cell(_key(column), "dimctrl.evaluate:run_cell", {"config": to_dict(column.config)})
+    config = {"config": to_dict(column.config)}
+    return Cell(_key(column), "dimctrl.evaluate:run_cell", config, same="dimctrl.evaluate:same_cell")
+
+
+def same_cell(recorded: dict[str, Any], kwargs: dict[str, Any]) -> bool:
+    """Whether a recorded cell is this one: the same FinetuneConfig once both are rebuilt with
+    today's defaults (a setting added since counts as its default)."""
+    from dimctrl.config import from_dict
+
+    try:
+        return bool(from_dict(FinetuneConfig, recorded["config"]) == from_dict(FinetuneConfig, kwargs["config"]))
+    except (KeyError, TypeError, ValueError):
+        return False
 
 
 def cells(cfg: EvaluateConfig) -> list[Cell]:

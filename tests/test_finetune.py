@@ -295,3 +295,14 @@ def test_an_evaluation_cell_that_fails_is_named_and_the_others_are_kept(ip_artif
                        "scenario=ip-weak-actuator/gain.json": "failed"}  # fmt: skip
     monkeypatch.setattr(evaluate_module, "run_finetune", real_run)
     assert evaluate_module.run(cfg, tmp_path)["scenarios"]["ip-weak-actuator"]["gain"]["return_mean"] > 0
+
+
+def test_a_recorded_evaluation_cell_from_before_a_setting_existed_is_still_that_cell():
+    from dimctrl.config import to_dict
+    from dimctrl.evaluate import same_cell
+
+    today = {"config": to_dict(FinetuneConfig(controllers=("gain",)))}
+    older = {"config": {k: v for k, v in today["config"].items() if k != "solve_iterations"}}
+    assert same_cell(older, today)
+    bounded = {"config": to_dict(FinetuneConfig(controllers=("gain",), solve_iterations=200))}
+    assert not same_cell(older, bounded) and not same_cell({"config": {"nope": 1}}, today)
