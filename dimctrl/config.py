@@ -351,6 +351,16 @@ def from_dict(cls: type, data: dict[str, Any]) -> Any:
     return cls(**kwargs)
 
 
+def same_config(cls: type, recorded: Any, current: Any) -> bool:
+    """Whether two :func:`to_dict` outputs describe the same ``cls`` config once both are rebuilt
+    with today's defaults (a field added since ``recorded`` was written counts as its default);
+    False for anything that does not rebuild."""
+    try:
+        return bool(from_dict(cls, recorded) == from_dict(cls, current))
+    except (KeyError, TypeError, ValueError, AttributeError):
+        return False
+
+
 def _has_default(f: dataclasses.Field[Any]) -> bool:
     return f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
 

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from dimctrl.config import to_dict
+from dimctrl.config import same_config, to_dict
 from dimctrl.errors import DimctrlError
 from dimctrl.finetune import HORIZON, FinetuneConfig, ctrl_env_id
 from dimctrl.finetune import run as run_finetune
@@ -149,12 +149,7 @@ def _cell(column: _Column) -> Cell:
 def same_cell(recorded: dict[str, Any], kwargs: dict[str, Any]) -> bool:
     """Whether a recorded cell is this one: the same FinetuneConfig once both are rebuilt with
     today's defaults (a setting added since counts as its default)."""
-    from dimctrl.config import from_dict
-
-    try:
-        return bool(from_dict(FinetuneConfig, recorded["config"]) == from_dict(FinetuneConfig, kwargs["config"]))
-    except (KeyError, TypeError, ValueError):
-        return False
+    return same_config(FinetuneConfig, recorded.get("config"), kwargs.get("config"))
 
 
 def cells(cfg: EvaluateConfig) -> list[Cell]:

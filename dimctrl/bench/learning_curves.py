@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from dimctrl.config import DynaConfig, MBPOConfig, SACConfig, TrainConfig, from_dict, to_dict
+from dimctrl.config import DynaConfig, MBPOConfig, SACConfig, TrainConfig, from_dict, same_config, to_dict
 from dimctrl.sweep import Cell, CellResult, run_sweep
 
 THRESHOLDS = {"InvertedPendulum-v5": 950.0, "InvertedDoublePendulum-v5": 9100.0, "Hopper-v5": 3800.0}
@@ -202,11 +202,8 @@ def train_cell(config: dict[str, Any], run_dir: str) -> dict[str, Any]:
 def same_run(recorded: dict[str, Any], kwargs: dict[str, Any]) -> bool:
     """Whether a recorded cell is this run: the same folder and the same TrainConfig once both
     are rebuilt with today's defaults (a setting added since counts as its default)."""
-    try:
-        same_config = from_dict(TrainConfig, recorded["config"]) == from_dict(TrainConfig, kwargs["config"])
-    except (KeyError, TypeError, ValueError):
-        return False
-    return bool(same_config and recorded.get("run_dir") == kwargs.get("run_dir"))
+    same = same_config(TrainConfig, recorded.get("config"), kwargs.get("config"))
+    return same and recorded.get("run_dir") == kwargs.get("run_dir")
 
 
 def first_reaching(curve: list[list[float]], threshold: float) -> int | None:

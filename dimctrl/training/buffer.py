@@ -26,6 +26,11 @@ class Batch:
     terminated: Tensor
     prev_action: Tensor
 
+    @staticmethod
+    def cat(parts: list[Batch]) -> Batch:
+        """The batches' rows one after another."""
+        return Batch(*(torch.cat([getattr(p, f) for p in parts]) for f in Batch.__dataclass_fields__))
+
 
 class ReplayBuffer:
     """A ring buffer of transitions stored as one ``(capacity, width)`` tensor.

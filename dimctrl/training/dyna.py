@@ -218,7 +218,7 @@ class Dyna:
         parts = [p for p in self.sample_parts(real, batch_size, generator) if p is not None]
         if len(parts) == 1:
             return parts[0]
-        return Batch(*(torch.cat([getattr(p, f) for p in parts]) for f in Batch.__dataclass_fields__))
+        return Batch.cat(parts)
 
     def metrics(self) -> dict[str, float]:
         """Model metrics for the trainer's log."""

@@ -109,7 +109,7 @@ class RatioClassifier(torch.nn.Module):
             ``loss`` (binary cross-entropy, both classifiers) and ``accuracy`` (of the
             ``(s, a, s')`` classifier on this batch, before the step).
         """
-        both = Batch(*(torch.cat([getattr(real, f), getattr(fake, f)]) for f in Batch.__dataclass_fields__))
+        both = Batch.cat([real, fake])
         label = torch.cat([torch.ones(real.obs.shape[0]), torch.zeros(fake.obs.shape[0])]).to(both.obs)
         shape = (both.obs.shape[0], self.mean.shape[0])
         noise = self.config.input_noise * torch.randn(shape, generator=generator, device=both.obs.device)
@@ -248,7 +248,7 @@ class MnM:
         )
         if real_part is None:
             return corrected
-        return Batch(*(torch.cat([getattr(real_part, f), getattr(corrected, f)]) for f in Batch.__dataclass_fields__))
+        return Batch.cat([real_part, corrected])
 
     def metrics(self) -> dict[str, float]:
         out = self.dyna.metrics()
