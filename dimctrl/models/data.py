@@ -20,6 +20,11 @@ from dimctrl.errors import ArtifactError
 
 _FLOAT = ("obs", "action", "prev_action", "next_obs", "reward")
 
+RARE_SHARE = 0.01
+"""A state coordinate that varies (or changes) in fewer than this share of the rows is
+switched off by :meth:`TransitionData.scales`."""
+_SAME = 1e-9  # relative difference below which two values count as equal
+
 
 @dataclass(frozen=True)
 class TransitionData:
@@ -103,16 +108,38 @@ class TransitionData:
         held = np.isin(self.episode, episodes[: min(cut, len(episodes) - 1)])
         return self.subset(~held), self.subset(held)
 
-    def scales(self, with_prev_action: bool, floor: float = 1e-6) -> dict[str, np.ndarray]:
-        """Normaliser statistics: means and standard deviations (floored) of states, actions
-        (optionally pooled with the previous actions) and one-step state changes."""
+    def scales(
+        self, with_prev_action: bool, floor: float = 1e-6, min_share: float = RARE_SHARE
+    ) -> dict[str, np.ndarray]:
+        """Normaliser statistics: means and standard deviations of states, actions
+        (optionally pooled with the previous actions) and one-step state changes.
+
+        Two kinds of coordinate get a scale that switches them off instead of a standard
+        deviation, since a tiny one would turn a value the data barely holds into a huge
+        standardised number:
+
+        * a state coordinate that differs from its median in fewer than ``min_share`` of
+          the rows (a constraint force that is non-zero in 0.03% of the steps) is no input:
+          ``s_std`` is infinite, so it standardises to 0 whatever its value;
+        * a state coordinate that changes in fewer than ``min_share`` of the steps (the
+          same force, Reacher's target) is held constant: ``d_std`` is 0, so a model predicts
+          no change there and its losses and held-out errors leave that coordinate out.
+
+        Without this one held-out row of such a coordinate could outweigh every other error
+        by ten orders of magnitude and pick the elites by itself. Other standard deviations
+        are floored at ``floor``.
+        """
         actions = np.concatenate([self.action, self.prev_action]) if with_prev_action else self.action
+        change = self.next_obs - self.obs
+        median = np.median(self.obs, 0)
+        varies = np.mean(np.abs(self.obs - median) > _SAME * (1.0 + np.abs(median)), 0) >= min_share
+        moves = np.mean(np.abs(change) > _SAME * (1.0 + np.abs(self.obs)), 0) >= min_share
         return {
             "s_mean": self.obs.mean(0),
-            "s_std": np.maximum(self.obs.std(0), floor),
+            "s_std": np.where(varies, np.maximum(self.obs.std(0), floor), np.inf),
             "a_mean": actions.mean(0),
             "a_std": np.maximum(actions.std(0), floor),
-            "d_std": np.maximum((self.next_obs - self.obs).std(0), floor),
+            "d_std": np.where(moves, np.maximum(change.std(0), floor), 0.0),
         }
 
     def save(self, path: str | os.PathLike[str], **meta: Any) -> None:

@@ -20,6 +20,7 @@ from torch.nn import functional as F
 
 from dimctrl.config import EnsembleConfig
 from dimctrl.models.data import TransitionData
+from dimctrl.models.incremental import standardised_change
 from dimctrl.models.jacobian import linearize as jacobians
 from dimctrl.networks import EnsembleMLP
 
@@ -93,14 +94,16 @@ class ProbabilisticEnsemble(nn.Module):
     def loss(self, s: Tensor, a_prev: Tensor, a: Tensor, s_next: Tensor) -> Tensor:
         """Gaussian negative log-likelihood, inputs ``(E, B, .)`` (one batch per member)."""
         mean, logvar = self._gaussian(s, a)
-        target = (s_next - s) / self.d_std
-        nll = ((mean - target).square() * torch.exp(-logvar) + logvar).mean((1, 2)).sum()
+        target = standardised_change(s_next - s, self.d_std)
+        moving = (self.d_std > 0).to(mean.dtype)  # held-constant coordinates add nothing
+        nll = (((mean - target).square() * torch.exp(-logvar) + logvar) * moving).mean((1, 2)).sum()
         return nll + 0.01 * (self.max_logvar.sum() - self.min_logvar.sum())
 
     def errors(self, s: Tensor, a_prev: Tensor, a: Tensor, s_next: Tensor) -> Tensor:
         """Per-member mean squared error of the standardised state change ``(E,)``."""
         mean, _ = self._gaussian(s, a)
-        return (mean - ((s_next - s) / self.d_std)).square().mean((1, 2))
+        moving = (self.d_std > 0).to(mean.dtype)
+        return ((mean - standardised_change(s_next - s, self.d_std)).square() * moving).mean((1, 2))
 
     def select_elites(self, errors: Tensor) -> None:
         """Keep the ``elites`` members with the lowest held-out error."""

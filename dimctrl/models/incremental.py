@@ -21,7 +21,9 @@ remark on initial values) makes the network learn ``L - L0``, starting at ``L = 
 
 Normalisation lives inside the model: inputs are standardised, the network's ``L`` maps
 standardised ``da`` to standardised ``ds``, and the loss is the squared error of the state
-change in units of its standard deviation (1.0 = "predict no change").
+change in units of its standard deviation (1.0 = "predict no change"). A coordinate the
+data holds constant (``d_std = 0``, see :meth:`TransitionData.scales
+<dimctrl.models.data.TransitionData.scales>`) is predicted constant and left out of the loss.
 """
 
 from __future__ import annotations
@@ -34,6 +36,12 @@ from dimctrl.config import ModelConfig
 from dimctrl.models.data import TransitionData
 from dimctrl.models.jacobian import linearize as jacobians
 from dimctrl.networks import mlp
+
+
+def standardised_change(change: Tensor, d_std: Tensor) -> Tensor:
+    """``change / d_std`` per coordinate, 0 where ``d_std`` is 0 (a coordinate held constant)."""
+    moving = d_std > 0
+    return change * torch.where(moving, 1.0 / torch.where(moving, d_std, 1.0), 0.0)
 
 
 class IncrementalModel(nn.Module):
@@ -89,7 +97,7 @@ class IncrementalModel(nn.Module):
     # -- normalisation -----------------------------------------------------------------------
 
     def set_normalizer(self, data: TransitionData) -> None:
-        """Set input and output scales from data (standard deviations floored at 1e-6)."""
+        """Set input and output scales from data (:meth:`TransitionData.scales`)."""
         for name, value in data.scales(with_prev_action=True).items():
             getattr(self, name).copy_(torch.as_tensor(value, dtype=torch.float32))
 
@@ -137,7 +145,7 @@ class IncrementalModel(nn.Module):
 
     def loss(self, s: Tensor, a_prev: Tensor, a: Tensor, s_next: Tensor) -> Tensor:
         """Mean squared error of the predicted state change, per dimension in units of its std."""
-        return ((self.predict(s, a_prev, a) - s_next) / self.d_std).square().mean()
+        return standardised_change(self.predict(s, a_prev, a) - s_next, self.d_std).square().mean()
 
     def errors(self, s: Tensor, a_prev: Tensor, a: Tensor, s_next: Tensor) -> Tensor:
         """The same error as :meth:`loss`, as a scalar for early stopping."""

@@ -28,3 +28,17 @@ def linear_system_data(n=4, m=2, episodes=40, steps=100, seed=0, drift=True):
 @pytest.fixture(scope="session")
 def linear_data():
     return linear_system_data()
+
+
+def with_rare_coordinate(data, every=400, value=0.25):
+    """``data`` plus a state coordinate that is 0 but for a spike in one step of every
+    ``every`` (0.25% of the rows, as InvertedDoublePendulum's constraint force)."""
+    n = len(data)
+    spike = np.zeros(n, np.float32)
+    spike[every // 2 :: every] = value
+    after = np.roll(spike, 1)  # the spike is the next state of one row and the state of the next
+    after[data.t == 0] = 0.0
+    fields = {f: getattr(data, f) for f in data.__dataclass_fields__}
+    fields["next_obs"] = np.concatenate([data.next_obs, spike[:, None]], 1)
+    fields["obs"] = np.concatenate([data.obs, after[:, None]], 1)
+    return TransitionData(**fields)

@@ -4,6 +4,7 @@ import pytest
 from dimctrl.envs import make_env
 from dimctrl.errors import ArtifactError
 from dimctrl.models.data import TransitionData, collect, smooth_random_actor
+from tests.models.conftest import with_rare_coordinate
 
 
 @pytest.fixture(scope="module")
@@ -53,3 +54,13 @@ def test_nan_and_shape_mismatch_are_refused(data):
         TransitionData(**{**data.__dict__, "obs": bad})
     with pytest.raises(ValueError, match="length"):
         TransitionData(**{**data.__dict__, "reward": data.reward[:-1]})
+
+
+def test_rare_and_constant_coordinates_are_switched_off(linear_data):
+    data = with_rare_coordinate(linear_data[0])
+    scales = data.scales(with_prev_action=True)
+    assert np.all(np.isfinite(scales["s_std"][:4])) and scales["s_std"][4] == np.inf
+    assert np.all(scales["d_std"][:4] > 0.01) and scales["d_std"][4] == 0.0
+    # The same spike in 2% of the rows is data, not an accident.
+    common = with_rare_coordinate(linear_data[0], every=50).scales(with_prev_action=True)
+    assert 0 < common["s_std"][4] < np.inf and common["d_std"][4] > 0

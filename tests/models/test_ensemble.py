@@ -4,6 +4,7 @@ import torch
 from dimctrl.config import EnsembleConfig, FitConfig
 from dimctrl.models.ensemble import ProbabilisticEnsemble
 from dimctrl.models.fit import fit_model
+from tests.models.conftest import with_rare_coordinate
 
 
 def test_ensemble_fits_a_linear_system_and_picks_elites(linear_data):
@@ -28,3 +29,17 @@ def test_members_see_their_own_batches():
     a = torch.randn(3, 16, 1)
     assert model.loss(s, a, a, s + 0.1).dim() == 0
     assert model.errors(s, a, a, s + 0.1).shape == (3,)
+
+
+def test_a_rare_coordinate_neither_dominates_the_held_out_error_nor_moves(linear_data):
+    # A coordinate non-zero in 0.25% of the rows (InvertedDoublePendulum's constraint force)
+    # once made the held-out error 1e10 and picked the elites by one row.
+    data = with_rare_coordinate(linear_data[0])
+    torch.manual_seed(0)
+    model = ProbabilisticEnsemble(5, 2, EnsembleConfig(members=4, elites=2, hidden=(32, 32)))
+    report = fit_model(model, data, FitConfig(max_epochs=40), seed=0)
+    assert report.holdout_error < 0.01
+    s, ap, a = (torch.as_tensor(x[:200]) for x in (data.obs, data.prev_action, data.action))
+    gen = torch.Generator().manual_seed(0)
+    for prediction in (model.predict(s, ap, a), model.predict(s, ap, a, generator=gen), model.rsample(s, a)):
+        assert torch.equal(prediction[..., 4], s[:, 4].expand_as(prediction[..., 4]))

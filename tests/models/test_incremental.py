@@ -5,6 +5,7 @@ import torch
 from dimctrl.config import FitConfig, ModelConfig
 from dimctrl.models.fit import fit_model
 from dimctrl.models.incremental import IncrementalModel
+from tests.models.conftest import with_rare_coordinate
 
 FAST = FitConfig(max_epochs=60, patience=8)
 CONFIGS = [
@@ -134,3 +135,18 @@ def test_bad_configs_are_refused(kwargs, message):
 def test_prior_shape_is_checked():
     with pytest.raises(ValueError, match=r"prior L0 must have shape \(4, 2\)"):
         IncrementalModel(4, 2, ModelConfig("affine"), prior=np.zeros((2, 4)))
+
+
+@pytest.mark.parametrize("config", CONFIGS, ids=lambda c: c.label)
+def test_a_rare_coordinate_is_held_constant_and_left_out_of_the_fit(config, linear_data):
+    torch.manual_seed(0)
+    plain = fit_model(IncrementalModel(4, 2, config), linear_data[0], FAST, seed=0).holdout_error
+    data = with_rare_coordinate(linear_data[0])
+    torch.manual_seed(0)
+    model = IncrementalModel(5, 2, config)
+    report = fit_model(model, data, FAST, seed=0)
+    assert report.holdout_error < 1.5 * plain  # the spikes do not count (once 1e10 times more)
+    s, ap, a = (torch.as_tensor(x[:200]) for x in (data.obs, data.prev_action, data.action))
+    assert torch.equal(model.predict(s, ap, a)[:, 4], s[:, 4])
+    A, B = model.linearize(data.obs[0], data.prev_action[0])
+    assert np.all(B[4] == 0) and np.all(A[4] == np.eye(5)[4]) and np.all(A[:, 4] == np.eye(5)[:, 4])  # an ignored input
