@@ -33,7 +33,6 @@ per step on InvertedDoublePendulum and Hopper instead of MBPO's 20).
 
 from __future__ import annotations
 
-import os
 import statistics
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -182,24 +181,21 @@ def run_config(cfg: CurvesConfig, algo: str, seed: int) -> TrainConfig:
     )
 
 
-def train_cell(config: dict[str, Any], run_dir: str, threads: int = 1) -> dict[str, Any]:
-    """A sweep cell: one training run with ``threads`` CPU threads (cells share the machine).
-    A run folder left by an interrupted benchmark is resumed (from step 0: benchmark runs
-    keep no periodic checkpoints)."""
+def train_cell(config: dict[str, Any], run_dir: str) -> dict[str, Any]:
+    """A sweep cell: one training run with one CPU thread (cells share the machine; on 2 cores
+    a second thread made a sac-utd run 6% slower, not faster). A run
+    folder left by an interrupted benchmark is resumed (from step 0: benchmark runs keep
+    no periodic checkpoints)."""
     import torch
 
+    torch.set_num_threads(1)
     from dimctrl.training.trainer import Trainer, _holds_run
 
-    before = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        if _holds_run(Path(run_dir)):
-            trainer = Trainer.resume(run_dir, show_progress=False)
-        else:
-            trainer = Trainer(from_dict(TrainConfig, config), run_dir, show_progress=False)
-        summary = trainer.run()
-    finally:
-        torch.set_num_threads(before)
+    if _holds_run(Path(run_dir)):
+        trainer = Trainer.resume(run_dir, show_progress=False)
+    else:
+        trainer = Trainer(from_dict(TrainConfig, config), run_dir, show_progress=False)
+    summary = trainer.run()
     keys = ("learning_curve", "wall_s", "steps", "eval_return_mean", "seed", "updates")
     return {k: summary[k] for k in keys}
 
@@ -216,9 +212,8 @@ def first_reaching(curve: list[list[float]], threshold: float) -> int | None:
     return next((int(s) for s, r in curve if r >= threshold), None)
 
 
-def cells(cfg: CurvesConfig, out_dir: Path, threads: int = 1) -> list[Cell]:
-    """The sweep: one cell per (algorithm, seed), the longest first so workers finish
-    together, each training with ``threads`` CPU threads."""
+def cells(cfg: CurvesConfig, out_dir: Path) -> list[Cell]:
+    """The sweep: one cell per (algorithm, seed), the longest first so workers finish together."""
     jobs = {(a, s): run_config(cfg, a, s) for a in cfg.algos for s in cfg.seeds}
     cost = {"mnm": 1.9, "mbpo": 1.6, "dim-sac": 1.1}  # per update, against SAC's (measured on InvertedPendulum)
     weight = lambda k: jobs[k].steps * jobs[k].updates_per_step * cost.get(k[0].removesuffix("-inc"), 1.0)  # noqa: E731
@@ -227,7 +222,7 @@ def cells(cfg: CurvesConfig, out_dir: Path, threads: int = 1) -> list[Cell]:
         Cell(
             f"{a}-seed{s}",
             "dimctrl.bench.learning_curves:train_cell",
-            {"config": to_dict(jobs[(a, s)]), "run_dir": str(out_dir / "runs" / f"{a}-seed{s}"), "threads": threads},
+            {"config": to_dict(jobs[(a, s)]), "run_dir": str(out_dir / "runs" / f"{a}-seed{s}")},
             same="dimctrl.bench.learning_curves:same_run",
         )
         for a, s in order
@@ -253,9 +248,7 @@ def run_benchmark(
     threshold = cfg.threshold if cfg.threshold is not None else THRESHOLDS.get(cfg.env_id)
     if threshold is None:
         raise ValueError(f"no default threshold for {cfg.env_id}; pass one")
-    # Local cells share this machine's cores; a Ray cluster gives each task one CPU.
-    threads = max(1, (os.cpu_count() or 1) // workers) if backend == "local" else 1
-    sweep = cells(cfg, out_dir, threads)
+    sweep = cells(cfg, out_dir)
     done = run_sweep(sweep, out_dir / "cells", backend=backend, workers=workers, address=address, progress=progress)
     result: dict[str, Any] = {
         "benchmark": "learning-curves",
