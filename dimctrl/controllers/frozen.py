@@ -102,33 +102,53 @@ class FrozenPolicy:
     """The deterministic action of a :class:`~dimctrl.artifacts.Policy`, in NumPy.
 
     ``act(obs) = low + (tanh(mu(obs)) + 1) / 2 * (high - low)``, clipped to the box; the
-    same as ``Policy.act`` up to float32 rounding.
+    same as ``Policy.act`` up to float32 rounding. An incremental policy
+    (:mod:`dimctrl.envs.incremental`) also takes the action applied a step earlier:
+    ``act(obs, prev) = clip(prev + limit * (high - low) * tanh(mu(obs, prev)))``; a controller
+    keeps ``prev`` (:attr:`rest` before an episode's first action, as in training).
     """
 
     def __init__(self, policy: Any) -> None:
-        if getattr(policy, "increment_limit", None) is not None:
-            from dimctrl.controllers.lqr import ControllerError
-
-            raise ControllerError(
-                f"the policy for {policy.env_id} is incremental (it needs the previous action); the controllers "
-                "take absolute policies only so far"
-            )
         self._net = FrozenMLP(policy.actor.net)
         self.action_dim = int(policy.action_dim)
         self.obs_dim = int(policy.obs_dim)
+        self.increment_limit: float | None = getattr(policy, "increment_limit", None)
         self._low = np.asarray(policy.action_spec.low, float)
         self._high = np.asarray(policy.action_spec.high, float)
         self._half = 0.5 * (self._high - self._low)
+        self._step = None if self.increment_limit is None else self.increment_limit * (self._high - self._low)
 
-    def __call__(self, obs: np.ndarray) -> np.ndarray:
-        mu = self._net(obs)[..., : self.action_dim]
-        action = self._low + (np.tanh(mu) + 1.0) * self._half
+    @property
+    def incremental(self) -> bool:
+        """Whether the policy outputs increments on the previous action."""
+        return self._step is not None
+
+    @property
+    def rest(self) -> np.ndarray:
+        """The previous action an episode starts from: 0, clipped into the action box."""
+        return np.clip(np.zeros(self.action_dim), self._low, self._high)
+
+    def __call__(self, obs: np.ndarray, prev: np.ndarray | None = None) -> np.ndarray:
+        if self._step is None:
+            mu = self._net(obs)[..., : self.action_dim]
+            action = self._low + (np.tanh(mu) + 1.0) * self._half
+        else:
+            if prev is None:
+                from dimctrl.controllers.lqr import ControllerError
+
+                raise ControllerError("this policy is incremental: call it with the previous action too")
+            obs, prev = np.asarray(obs, float), np.asarray(prev, float)
+            mu = self._net(np.concatenate([obs, np.broadcast_to(prev, (*obs.shape[:-1], self.action_dim))], -1))
+            action = prev + self._step * np.tanh(mu[..., : self.action_dim])
         return np.minimum(np.maximum(action, self._low), self._high)
 
     act = __call__
 
     def with_jacobian(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The action for one observation ``(n,)`` and its Jacobian ``d action / d obs`` ``(m, n)``."""
+        """The action for one observation ``(n,)`` and its Jacobian ``d action / d obs`` ``(m, n)``
+        (absolute policies)."""
+        if self.incremental:
+            raise TypeError("with_jacobian is for absolute policies")
         m = self.action_dim
         out, dmu = self._net.with_jacobian(np.asarray(obs, float), slice(0, self.obs_dim), slice(0, m))
         t = np.tanh(out[:m])

@@ -36,6 +36,15 @@ model). With ``ResidualConfig(twin="learned")`` a learned
 :class:`~dimctrl.models.state_twin.StateTwin` takes the simulator's place
 (:class:`~dimctrl.controllers.learned_simulator.LearnedSimulator`).
 
+An **incremental policy** (:mod:`dimctrl.envs.incremental`, :math:`p_j = \mathrm{clip}(p_{j-1} +
+\Delta(x_j, p_{j-1}))`) is fed its own previous output :math:`p_{j-1}`, so that it runs as on the
+nominal robot and the residual is added on top, as for an absolute policy. (Fed the applied
+action instead, the policy carries the residual into the reference: on InvertedDoublePendulum
+with the motor at 0.3 the reference then started from three times the nominal torque and the
+oracle lost the pendulum within 15 steps.) The closed loop's state is :math:`z = (x, p)`: its
+Jacobian carries the policy's feedback on both parts, its input matrix is :math:`[B; 0]`, and
+the tracking weight is 0 on :math:`p`.
+
 The paper's one-step error model :math:`e_{k+1} = e_k + L\,\Delta a_e` is the special case
 :math:`H = 1`, :math:`A = I` without policy feedback (see
 :class:`~dimctrl.controllers.one_step.OneStepController`, ``error_model="paper"``).
@@ -182,6 +191,8 @@ class ResidualState:
     input_gain: np.ndarray | None = None
     """``feedforward``: the robot's input gain per actuator from the last step's linearisation
     (None before one: 1)."""
+    policy_output: np.ndarray | None = None
+    """An incremental policy's last output, its previous action at this step (None: its rest)."""
     steps: int = 0
 
 
@@ -261,8 +272,12 @@ class ResidualController:
             self.value = FrozenMLP(value.folded(), np.float64)
         if (policy.obs_dim, policy.action_dim) != (self.n, self.m):
             raise ControllerError(f"the policy's sizes {(policy.obs_dim, policy.action_dim)} are not {env_id}'s")
+        self.incremental = bool(getattr(policy, "incremental", False))
+        if self.incremental and self.value is not None:
+            raise ControllerError("terminal_value needs an absolute policy (the value takes no previous action)")
         self.scale, self.weight, contacts = state_scale(self.nominal, policy, seed)
-        self.Q = np.diag(self.weight**2)
+        # The closed loop's state: x, and for an incremental policy the previous action (not tracked).
+        self.Q = np.diag(np.concatenate([self.weight**2, np.zeros(self.m if self.incremental else 0)]))
         self.R = cfg.effort * np.eye(self.m)
         # Friction is identifiable only where something touches (Hopper's foot), not in free swinging.
         quantities = tuple(q for q in cfg.physics.quantities if contacts or q != "geom_friction")
@@ -467,14 +482,17 @@ class ResidualController:
         if st.pending:
             s = self.nominal.obs_of(x)[0]
         t_id = time.perf_counter()
-        ref, xb, actions = self._rollouts(x, s)
+        ref, xb, actions, outputs, ref_outputs = self._rollouts(x, s)
         t_roll = time.perf_counter()
-        A, B, F = self._linearize(xb, actions)
+        A, B, F = self._linearize(xb, actions, outputs)
         if self._sensor_var is not None:  # the filter's model for the next step
-            st.open_loop_jacobian = A[0] - B[0] @ F[0]
+            st.open_loop_jacobian = (A[0] - B[0] @ F[0])[: self.nx, : self.nx]
         g = self._terminal_gradient(xb[-1])  # the value's gradient, if the objective has one
         t_jac = time.perf_counter()
         d = [xb[j + 1] - ref[j + 1] for j in range(self.config.horizon)]
+        if self.incremental:  # and the deviation of the policy's own previous action
+            d = [np.concatenate([dj, outputs[j] - ref_outputs[j]]) for j, dj in enumerate(d)]
+            st.policy_output = outputs[0]
         u0, status, fallback = np.zeros(self.m), "non-finite", True  # the pretrained action
         try:
             distinct = {id(M): M for M in (*A, *B, *F)}.values()  # held matrices repeat over the horizon
@@ -571,11 +589,26 @@ class ResidualController:
             prior = self.predictor.step_one(st.last_state, st.applied) + self.correction(st.last_state, st.applied)
         return self.filter.update(measured, R, prior, st.open_loop_jacobian)
 
-    def _rollouts(self, x: np.ndarray, s: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
-        """The nominal closed loop (reference) and the predicted real one, H steps from ``x``."""
+    def _previous(self) -> np.ndarray:
+        """An incremental policy's previous action: its own last output (its rest before the first)."""
+        last = self.state.policy_output
+        return last if last is not None else np.clip(np.zeros(self.m), self.policy_low, self.policy_high)
+
+    def _policy(self, obs: np.ndarray, prev: np.ndarray) -> np.ndarray:
+        """The pretrained actions for observations ``(B, n)`` (previous actions ``(B, m)``, used
+        by an incremental policy only)."""
+        return np.asarray(self.policy(obs, prev) if self.incremental else self.policy(obs))
+
+    def _rollouts(
+        self, x: np.ndarray, s: np.ndarray
+    ) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+        """The nominal closed loop (reference) and the predicted real one, H steps from ``x``:
+        their states, the predicted applied actions, and the policy's outputs along the
+        prediction and along the reference."""
         H = self.config.horizon
         ref, xb = [x], [x]
         actions = np.empty((H, self.m))
+        prev = self._previous()
         limited = self.slew is not None or np.any(self.low > self.policy_low) or np.any(self.high < self.policy_high)
         if (
             not limited
@@ -585,35 +618,49 @@ class ResidualController:
             and (self.adaptation is None or self.adaptation.rounds == 0)
         ):
             for j in range(H):  # the predictor is the nominal robot: one rollout serves both
-                actions[j] = self.policy((s if j == 0 else self.nominal.obs_of(ref[j])[0])[None])[0]
+                seen = (s if j == 0 else self.nominal.obs_of(ref[j])[0])[None]
+                actions[j] = prev = self._policy(seen, prev[None])[0]
                 ref.append(self.nominal.step_one(ref[j], actions[j]))
-            return ref, list(ref), actions
+            return ref, list(ref), actions, actions, actions
         previous = self.state.last_action
+        outputs = np.empty((2, H, self.m))  # the policy's, along the reference and the prediction
+        prevs = np.array([prev, prev])
         for j in range(H):
             seen = np.array([s, s]) if j == 0 else self.nominal.obs_of(np.array([ref[j], xb[j]]))
-            both = self.policy(seen)
+            both = prevs = outputs[:, j] = self._policy(seen, prevs)
             command = both[1] / self._input_gain() if self.config.feedforward else both[1]
             actions[j] = previous = self._actuate(command[None], previous)[0]  # the robot's actuators
             ref.append(self.nominal.step_one(ref[j], both[0]))
             xb.append(self.predictor.step_one(xb[j], actions[j]) + self.correction(xb[j], actions[j]))
-        return ref, xb, actions
+        return ref, xb, actions, outputs[1], outputs[0]
 
-    def _jacobians(self, x: np.ndarray, x_next: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _jacobians(
+        self, x: np.ndarray, x_next: np.ndarray, a: np.ndarray, prev: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """At ``(x, a)``, by forward differences in one batch: the closed-loop Jacobian
         ``d/dx [f(x, pi(obs(x))) + c(x, pi(obs(x)))]`` (policy feedback included), the input
         matrix ``d f / d a`` and the policy's Jacobian ``F = d pi(obs(x)) / d x`` (from the same
-        probes); ``x_next`` is the unperturbed prediction."""
+        probes); ``x_next`` is the unperturbed prediction. For an incremental policy (``prev``
+        its previous output) ``A`` and ``F`` are of the state ``(x, prev)``: ``A`` also holds
+        ``d/dprev`` and the rows of the policy's next output, ``F`` is ``(m, nx + m)``; ``B``
+        is the state's rows only."""
         h, hu = self.config.fd_step, self.config.fd_step * (self.high - self.low)
-        probes = x[None] + h * np.eye(self.nx)
-        seen = self.policy(self.nominal.obs_of(np.concatenate([x[None], probes])))
+        nx, m = self.nx, self.m
+        probes = x[None] + h * np.eye(nx)
+        obs = self.nominal.obs_of(np.concatenate([x[None], probes]))
+        prevs = np.repeat(prev[None], nx + 1, 0)
+        if self.incremental:  # and the previous action's probes, at x
+            obs = np.concatenate([obs, np.repeat(obs[:1], m, 0)])
+            prevs = np.concatenate([prevs, prev[None] + np.diag(hu)])
+        seen = self._policy(obs, prevs)
         if self.config.feedforward:
             seen = seen / self._input_gain()[None]
-        pi, a_probes = seen[0], seen[1:]
-        states = np.concatenate([probes, np.repeat(x[None], self.m, 0)])
-        nxt = self.predictor.step(states, np.concatenate([a_probes, a[None] + np.diag(hu)]))
+        pi, a_probes, p_probes = seen[0], seen[1 : nx + 1], seen[nx + 1 :]
+        states = np.concatenate([probes, np.repeat(x[None], m + len(p_probes), 0)])
+        nxt = self.predictor.step(states, np.concatenate([a_probes, a[None] + np.diag(hu), p_probes]))
         uncorrected = x_next - self.correction(x[None], a[None])[0]
-        A = (nxt[: self.nx] + self.correction(probes, a_probes) - x_next[None]).T / h
-        B = (nxt[self.nx :] - uncorrected[None]).T / hu[None, :] + self.correction.action_jacobian
+        A = (nxt[:nx] + self.correction(probes, a_probes) - x_next[None]).T / h
+        B = (nxt[nx : nx + m] - uncorrected[None]).T / hu[None, :] + self.correction.action_jacobian
         if self.config.feedforward:  # the robot's input gain: its input matrix against the nominal one
             pushed = self.nominal.step(
                 np.repeat(x[None], self.m + 1, 0), a[None] + np.vstack([np.zeros(self.m), np.diag(hu)])
@@ -621,12 +668,21 @@ class ResidualController:
             B_nominal = (pushed[1:] - pushed[:1]).T / hu[None, :]
             gain = np.sum(B * B_nominal, 0) / np.maximum(np.sum(B_nominal * B_nominal, 0), 1e-30)
             self.state.input_gain = np.clip(gain, 0.1, 10.0)
-        return A, B, (a_probes - pi[None]).T / h
+        F = (a_probes - pi[None]).T / h
+        if not self.incremental:
+            return A, B, F
+        at_x = np.repeat(x[None], m, 0)
+        A_prev = (nxt[nx + m :] + self.correction(at_x, p_probes) - x_next[None]).T / hu[None, :]
+        F = np.hstack([F, (p_probes - pi[None]).T / hu[None, :]])
+        # The policy's next output is its action before the feedforward's division.
+        output = F * self._input_gain()[:, None] if self.config.feedforward else F
+        return np.block([[A, A_prev], [output]]), B, F
 
     def _linearize(
-        self, xb: list[np.ndarray], actions: np.ndarray
+        self, xb: list[np.ndarray], actions: np.ndarray, outputs: np.ndarray
     ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
-        """Closed-loop Jacobians, input matrices and policy Jacobians along the prediction."""
+        """Closed-loop Jacobians, input matrices and policy Jacobians along the prediction
+        (``outputs``: an incremental policy's along it)."""
         cfg, H = self.config, self.config.horizon
         last = self.state.last_action if self.state.last_action is not None else actions[0]
         Acl: list[np.ndarray] = []
@@ -635,11 +691,14 @@ class ResidualController:
         stride = 1 if cfg.linearize == "each" else H if cfg.linearize == "first" else int(cfg.linearize)
         for j in range(H):
             if j % stride == 0:
-                A, B, F = self._jacobians(xb[j], xb[j + 1], actions[j])
+                a_prev = last if j == 0 else actions[j - 1]
+                own = self._previous() if j == 0 else outputs[j - 1]
+                A, B, F = self._jacobians(xb[j], xb[j + 1], actions[j], own)
                 if cfg.input_matrix == "model":
-                    a_prev = last if j == 0 else actions[j - 1]
                     obs = self.nominal.obs_of(xb[j])[0]
                     B = self._input_matrix(obs, a_prev) * self.gain[None, :] + self.correction.action_jacobian
+                if self.incremental:  # the residual does not reach the policy's own previous action
+                    B = np.vstack([B, np.zeros((self.m, self.m))])
                 Acl.append(A)
                 Bs.append(B)
                 Fs.append(F)
@@ -696,14 +755,20 @@ def state_scale(
     obs, _ = env.reset(seed=seed)
     rng = np.random.default_rng(seed)
     changes, contacts = [], False
+    incremental = bool(getattr(policy, "incremental", False))
+    prev = np.asarray(policy.rest) if incremental else None
     for _ in range(steps):
         x = sim.state_of(obs)[0]
-        a = np.clip(policy(obs[None])[0] + 0.05 * rng.normal(size=sim.action_dim), -1e9, 1e9)
+        pi = policy(obs[None], prev[None]) if prev is not None else policy(obs[None])
+        a = np.clip(pi[0] + 0.05 * rng.normal(size=sim.action_dim), -1e9, 1e9)
         obs, _, terminated, truncated, _ = env.step(a.astype(np.float32))
         changes.append(sim.state_of(obs)[0] - x)
         contacts = contacts or int(env.unwrapped.data.ncon) > 0  # type: ignore[attr-defined]
+        if prev is not None:
+            prev = np.clip(a, env.action_space.low, env.action_space.high)  # type: ignore[attr-defined]
         if terminated or truncated:
             obs, _ = env.reset()
+            prev = np.asarray(policy.rest) if incremental else None
     env.close()
     raw = np.std(np.array(changes), 0)
     constant = raw <= CONSTANT_SCALE * raw.max()

@@ -109,7 +109,8 @@ class MFACController:
             raise ControllerError("call reset(obs) before compute(obs)")
         cfg = self.config
         s = self._check(obs)
-        a_d = np.clip(np.asarray(self.policy(s), float).reshape(-1), self.low, self.high)
+        seen = (s, self._a_prev) if getattr(self.policy, "incremental", False) else (s,)  # an incremental policy
+        a_d = np.clip(np.asarray(self.policy(*seen), float).reshape(-1), self.low, self.high)
         e = np.zeros(self.n) if self._s_ref is None else (s - self._s_ref) * self._inv_scale
         if self._e_prev is not None and self._drho is not None:  # NLMS on the last increments
             de, dr = e - self._e_prev, self._drho

@@ -428,7 +428,8 @@ class OneStepController:
         start = time.perf_counter()
         s = self._check(obs)
         cfg, n, m = self.config, self.n, self.m
-        a_d = _clip(np.asarray(self.policy(s), float).reshape(-1), self.low, self.high)
+        seen = (s, self._a_prev) if getattr(self.policy, "incremental", False) else (s,)  # an incremental policy
+        a_d = _clip(np.asarray(self.policy(*seen), float).reshape(-1), self.low, self.high)
         if a_d.shape != (m,) or not np.isfinite(a_d).all():
             raise ControllerError(f"the policy returned {a_d!r}; expected {m} finite numbers")
         loc = self.linearizer.local(s, self._a_prev, with_A=self._needs_A)

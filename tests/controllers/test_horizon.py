@@ -424,3 +424,68 @@ def test_a_known_action_delay_is_carried_in_the_predictor(idp):
     assert len(ctrl.state.pending) == 1  # the action sent but not yet applied
     with pytest.raises(ControllerError, match="delay"):
         ctrl.set_action_delay(-1)
+
+
+class _Slewed:
+    """The shipped IDP policy as an incremental one: each step moves the action toward the
+    absolute policy's by at most ``limit`` of the range (a policy of ``(obs, prev)``)."""
+
+    incremental = True
+
+    def __init__(self, frozen, limit=0.1):
+        self.frozen, self.obs_dim, self.action_dim = frozen, frozen.obs_dim, frozen.action_dim
+        self.step = limit * (frozen._high - frozen._low)
+        self.rest = np.zeros(self.action_dim)
+
+    def __call__(self, obs, prev):
+        u = np.tanh((self.frozen(obs) - prev) / self.step)  # smooth, as a tanh policy is
+        return np.clip(prev + self.step * u, -1.0, 1.0)
+
+    def reset(self, obs):
+        self.prev = self.rest
+
+    def compute(self, obs):
+        self.prev = self(obs[None], self.prev[None])[0]
+        return self.prev
+
+
+def _incremental(idp, **config):
+    return ResidualController(_Slewed(idp.policy), None, "InvertedDoublePendulum-v5", -np.ones(1), np.ones(1),
+                              ResidualConfig(**config))  # fmt: skip
+
+
+def test_an_incremental_policys_closed_loop_follows_the_nominal_one_with_a_perfect_predictor(idp):
+    # As above, with the previous action in the closed loop's state: the weakened motor's
+    # trajectory stays on the nominal one, which the slewed policy alone leaves and falls.
+    nominal = _trajectory(_Slewed(idp.policy), None, 3, 60)
+    oracle = _incremental(idp, mode="mpc", max_iter=20000, time_limit=10.0)
+    oracle.use_oracle("idp-weak-actuator")
+    tracked = _trajectory(oracle, "idp-weak-actuator", 3, 60)
+    alone = _trajectory(_Slewed(idp.policy), "idp-weak-actuator", 3, 60)
+    k = min(len(alone), len(nominal))
+    assert len(tracked) == len(nominal) == 61
+    scale = np.abs(nominal).max(0)[:8] + 1e-3
+    tracking = np.abs((tracked - nominal)[:, :8] / scale).max()
+    assert tracking < 0.1 * np.abs((alone[:k] - nominal[:k])[:, :8] / scale).max()
+
+
+def test_an_incremental_policys_jacobians_are_those_of_the_closed_loop_in_x_and_its_own_output(idp):
+    ctrl = _incremental(idp, mode="lqr")
+    obs, _ = make_env("InvertedDoublePendulum-v5", seed=0).reset(seed=0)
+    x, prev = ctrl.nominal.state_of(obs)[0], np.array([0.3])
+    a = ctrl.policy(obs[None], prev[None])[0]
+    A, B, F = ctrl._jacobians(x, ctrl.predictor.step_one(x, a), a, prev)
+    nx = ctrl.nx
+
+    def closed_loop(z, u=0.0):  # (x, the policy's previous output) -> the same a step later
+        output = ctrl.policy(ctrl.nominal.obs_of(z[None, :nx]), z[None, nx:])[0]
+        return np.concatenate([ctrl.predictor.step_one(z[:nx], output + u), output])
+
+    z, h = np.concatenate([x, prev]), 1e-5  # the policy computes in float32: smaller steps are noise
+    numeric = np.array([(closed_loop(z + h * e) - closed_loop(z - h * e)) / (2 * h) for e in np.eye(nx + 1)]).T
+    assert A.shape == (nx + 1, nx + 1) and B.shape == (nx, 1) and F.shape == (1, nx + 1)
+    np.testing.assert_allclose(A, numeric, atol=1e-3 * np.abs(numeric).max())
+    pushed = (closed_loop(z, h) - closed_loop(z, -h)) / (2 * h)
+    np.testing.assert_allclose(B[:, 0], pushed[:nx], atol=1e-3 * np.abs(B).max())
+    assert pushed[nx] == 0.0  # the residual does not reach the policy's own output
+    np.testing.assert_allclose(F[0], numeric[nx], atol=1e-2 * np.abs(F).max())

@@ -39,12 +39,20 @@ def _config(algo, steps=300):
     )  # fmt: skip
 
 
-def test_an_incremental_dim_sac_run_fits_the_robots_model_and_saves_an_incremental_policy(tmp_path):
-    trainer = Trainer(_config("dim-sac"), tmp_path / "run", show_progress=False)
+@pytest.fixture(scope="module")
+def dim_sac_run(tmp_path_factory):
+    """A tiny incremental DIM-SAC run on InvertedPendulum: the trainer and its folder."""
+    folder = tmp_path_factory.mktemp("incremental") / "run"
+    trainer = Trainer(_config("dim-sac"), folder, show_progress=False)
     trainer.run()
+    return trainer, folder
+
+
+def test_an_incremental_dim_sac_run_fits_the_robots_model_and_saves_an_incremental_policy(dim_sac_run):
+    trainer, folder = dim_sac_run
     dyna, inc = trainer.dyna, trainer.increments
     assert dyna is not None and inc is not None and trainer.agent.obs_dim == 5
-    model = load_model(tmp_path / "run")
+    model = load_model(folder)
     assert (model.obs_dim, model.action_dim) == (4, 1)  # the robot's state, not the agent's view
     # Imagined transitions are in the agent's view; their action part is the applied action.
     b = dyna.buffer.rows()
@@ -54,7 +62,7 @@ def test_an_incremental_dim_sac_run_fits_the_robots_model_and_saves_an_increment
     newest = dyna.buffer.view(last)
     s, a_prev, a = newest.obs[:, :4], newest.obs[:, 4:], newest.next_obs[:, 4:]
     torch.testing.assert_close(newest.next_obs[:, :4], dyna.model.predict(s, a_prev, a))
-    policy = load_policy(tmp_path / "run")
+    policy = load_policy(folder)
     assert policy.increment_limit == pytest.approx(0.2) and (policy.obs_dim, policy.action_dim) == (4, 1)
     prev = np.array([2.9])
     action = policy.act(np.zeros(4), prev)
@@ -66,13 +74,49 @@ def test_an_incremental_dim_sac_run_fits_the_robots_model_and_saves_an_increment
         policy.act(np.zeros(4), np.zeros(2))
 
 
-def test_controllers_and_mnm_refuse_incremental_policies_with_a_clear_error(tmp_path):
-    from dimctrl.controllers.frozen import FrozenPolicy
-    from dimctrl.controllers.lqr import ControllerError
+def _episode(controller, policy, steps=25):
+    """Actions of ``controller`` on InvertedPendulum and what the policy alone would do there,
+    given the action applied a step earlier (rest before the first)."""
+    env = make_env("InvertedPendulum-v5", seed=3)
+    obs, _ = env.reset(seed=3)
+    controller.reset(obs)
+    prev, out = np.zeros(1), []
+    for _ in range(steps):
+        action = controller.compute(obs)
+        out.append((action, policy.act(obs, prev)))
+        obs, _, terminated, _, _ = env.step(action.astype(np.float32))
+        prev = action
+        if terminated:
+            break
+    return np.array(out)
 
+
+def test_the_controllers_run_an_incremental_policy_on_the_previous_applied_action(dim_sac_run):
+    from dimctrl.controllers.frozen import FrozenPolicy
+    from dimctrl.controllers.horizon import ResidualController
+    from dimctrl.controllers.lqr import ControllerError
+    from dimctrl.controllers.one_step import OneStepConfig, OneStepController
+    from dimctrl.finetune import controller_config
+
+    _, folder = dim_sac_run
+    policy = load_policy(folder)
+    frozen = FrozenPolicy(policy)
+    assert frozen.incremental and frozen.rest.tolist() == [0.0]
+    obs, prev = np.random.default_rng(0).normal(size=(2, 5, 4)), np.linspace(-3, 3, 5)[:, None]
+    np.testing.assert_allclose(frozen(obs[0], prev), policy.act(obs[0], prev), atol=1e-5)
+    with pytest.raises(ControllerError, match="previous action"):
+        frozen(obs[0])
+    # Without a residual the controllers act as the policy does, fed the applied action.
+    plain = controller_config("none", OneStepConfig())  # finetune's "none": no residual, no identification
+    pairs = _episode(OneStepController.from_artifact(folder, config=plain), policy)
+    np.testing.assert_allclose(pairs[:, 0], pairs[:, 1], atol=1e-5)
+    # On the nominal robot the horizon residual's prediction is its reference: no residual.
+    pairs = _episode(ResidualController.from_artifact(folder, mode="lqr"), policy)
+    np.testing.assert_allclose(pairs[:, 0], pairs[:, 1], atol=1e-5)
+
+
+def test_mnm_and_a_mismatched_init_refuse_incremental_policies_with_a_clear_error(tmp_path):
     Trainer(_config("sac", steps=150), tmp_path / "run", show_progress=False).run()
-    with pytest.raises(ControllerError, match="is incremental"):
-        FrozenPolicy(load_policy(tmp_path / "run"))
     with pytest.raises(DimctrlError, match="not implemented for mnm"):
         Trainer(_config("mnm"), tmp_path / "other", show_progress=False)
     absolute = TrainConfig(env_id="InvertedPendulum-v5", steps=120, init_from=str(tmp_path / "run"),
