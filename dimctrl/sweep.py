@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import importlib
 import json
+import os
 import re
+import threading
 import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
@@ -202,21 +204,39 @@ def run_sweep(
     return {k: results[k] for k in keys}
 
 
+def _exit_with(parent: int, every: float = 1.0) -> None:
+    """A worker's initialiser: end this process once ``parent`` is gone. A sweep killed from
+    outside (``kill``, a closed session) otherwise leaves its workers training on, writing into
+    the run folders a restarted sweep uses."""
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(every)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="sweep-parent-watch").start()
+
+
 def _run_pool(todo: list[Cell], workers: int, finish: Callable[[Cell, CellResult], None]) -> None:
-    """Spawned worker processes (a fresh interpreter each: no state shared with this one). A
-    worker that dies takes the pool down with every cell in it; those cells then run again one
-    at a time, each in a process of its own, so only the one that kills its process fails."""
-    context = get_context("spawn")
+    """Spawned worker processes (a fresh interpreter each: no state shared with this one) that
+    end with this process. A worker that dies takes the pool down with every cell in it; those
+    cells then run again one at a time, each in a process of its own, so only the one that
+    kills its process fails."""
+    context, parent = get_context("spawn"), os.getpid()
+
+    def pool(size: int) -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(size, mp_context=context, initializer=_exit_with, initargs=(parent,))
+
     suspects: list[Cell] = []
-    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-        running: dict[Future[CellResult], Cell] = {pool.submit(execute, c): c for c in todo}
+    with pool(workers) as workers_pool:
+        running: dict[Future[CellResult], Cell] = {workers_pool.submit(execute, c): c for c in todo}
         for future in as_completed(running):
             try:
                 finish(running[future], future.result())
             except BrokenProcessPool:
                 suspects.append(running[future])
     for cell in suspects:
-        with ProcessPoolExecutor(max_workers=1, mp_context=context) as alone:
+        with pool(1) as alone:
             try:
                 res = alone.submit(execute, cell).result()
             except BrokenProcessPool:

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -123,3 +126,39 @@ def test_a_cell_can_say_which_recorded_work_is_its_own(tmp_path):
     other = [Cell("c", "tests.test_sweep:square", {"x": 4}, same="tests.test_sweep:same_x")]
     with pytest.raises(DimctrlError, match="recorded for other work"):
         run_sweep(other, tmp_path / "s")
+
+
+def lingers(pid_file: str) -> None:
+    Path(pid_file).write_text(str(os.getpid()))
+    time.sleep(120)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def test_workers_end_when_the_sweep_process_is_killed(tmp_path):
+    # A sweep killed from outside once left its workers training on, into the folders a
+    # restarted sweep then used.
+    pids = [tmp_path / f"pid{i}" for i in range(2)]
+    cells = [Cell(f"c{i}", "tests.test_sweep:lingers", {"pid_file": str(p)}) for i, p in enumerate(pids)]
+    script = (
+        "import sys; from dimctrl.sweep import Cell, run_sweep; "
+        f"run_sweep({cells!r}, {str(tmp_path / 'cells')!r}, workers=2)"
+    )
+    sweep = subprocess.Popen([sys.executable, "-c", script], cwd=Path(__file__).parents[1])
+    deadline = time.monotonic() + 60
+    while not all(p.exists() and p.read_text() for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    workers = [int(p.read_text()) for p in pids]
+    assert all(_alive(w) for w in workers)
+    sweep.kill()
+    sweep.wait()
+    deadline = time.monotonic() + 10
+    while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not any(_alive(w) for w in workers)
