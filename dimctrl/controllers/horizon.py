@@ -594,7 +594,7 @@ class ResidualController:
         last = self.state.policy_output
         return last if last is not None else np.clip(np.zeros(self.m), self.policy_low, self.policy_high)
 
-    def _policy(self, obs: np.ndarray, prev: np.ndarray) -> np.ndarray:
+    def _policy(self, obs: np.ndarray, prev: np.ndarray | None) -> np.ndarray:
         """The pretrained actions for observations ``(B, n)`` (previous actions ``(B, m)``, used
         by an incremental policy only)."""
         return np.asarray(self.policy(obs, prev) if self.incremental else self.policy(obs))
@@ -648,10 +648,10 @@ class ResidualController:
         nx, m = self.nx, self.m
         probes = x[None] + h * np.eye(nx)
         obs = self.nominal.obs_of(np.concatenate([x[None], probes]))
-        prevs = np.repeat(prev[None], nx + 1, 0)
+        prevs = None
         if self.incremental:  # and the previous action's probes, at x
             obs = np.concatenate([obs, np.repeat(obs[:1], m, 0)])
-            prevs = np.concatenate([prevs, prev[None] + np.diag(hu)])
+            prevs = np.concatenate([np.repeat(prev[None], nx + 1, 0), prev[None] + np.diag(hu)])
         seen = self._policy(obs, prevs)
         if self.config.feedforward:
             seen = seen / self._input_gain()[None]
@@ -765,7 +765,7 @@ def state_scale(
         changes.append(sim.state_of(obs)[0] - x)
         contacts = contacts or int(env.unwrapped.data.ncon) > 0  # type: ignore[attr-defined]
         if prev is not None:
-            prev = np.clip(a, env.action_space.low, env.action_space.high)  # type: ignore[attr-defined]
+            prev = pi[0]  # the policy's own output, as the controller feeds it
         if terminated or truncated:
             obs, _ = env.reset()
             prev = np.asarray(policy.rest) if incremental else None
