@@ -592,7 +592,7 @@ class ResidualController:
     def _previous(self) -> np.ndarray:
         """An incremental policy's previous action: its own last output (its rest before the first)."""
         last = self.state.policy_output
-        return last if last is not None else np.clip(np.zeros(self.m), self.policy_low, self.policy_high)
+        return last if last is not None else np.asarray(self.policy.rest, float)
 
     def _policy(self, obs: np.ndarray, prev: np.ndarray | None) -> np.ndarray:
         """The pretrained actions for observations ``(B, n)`` (previous actions ``(B, m)``, used
@@ -608,7 +608,7 @@ class ResidualController:
         H = self.config.horizon
         ref, xb = [x], [x]
         actions = np.empty((H, self.m))
-        prev = self._previous()
+        prev = self._previous() if self.incremental else np.zeros(self.m)  # unused by an absolute policy
         limited = self.slew is not None or np.any(self.low > self.policy_low) or np.any(self.high < self.policy_high)
         if (
             not limited
@@ -692,7 +692,7 @@ class ResidualController:
         for j in range(H):
             if j % stride == 0:
                 a_prev = last if j == 0 else actions[j - 1]
-                own = self._previous() if j == 0 else outputs[j - 1]
+                own = (self._previous() if j == 0 else outputs[j - 1]) if self.incremental else a_prev
                 A, B, F = self._jacobians(xb[j], xb[j + 1], actions[j], own)
                 if cfg.input_matrix == "model":
                     obs = self.nominal.obs_of(xb[j])[0]
