@@ -32,6 +32,7 @@ from dimctrl.errors import DimctrlError
 from dimctrl.finetune import HORIZON, FinetuneConfig, ctrl_env_id
 from dimctrl.finetune import run as run_finetune
 from dimctrl.resources import shown_path
+from dimctrl.stats import format_ci
 from dimctrl.sweep import Cell, CellResult, run_sweep
 
 
@@ -262,9 +263,18 @@ def _table(caption: str, headers: list[str], rows: list[list[str]]) -> list[str]
     ]
 
 
+def _per_episode(cell: dict[str, Any], key: str) -> list[float] | None:
+    """The per-episode values behind a cell's mean ``key``, where the cell records them."""
+    if key == "return_mean":
+        return cell.get("returns")
+    if key == "distance_mean" and "distance_returns" in cell:
+        return [-d / n for d, n in zip(cell["distance_returns"], cell["steps"], strict=True)]
+    return None
+
+
 def markdown(result: dict[str, Any]) -> str:
-    """The matrix as markdown tables: mean return (recovery ratio) per cell, the distance to the
-    target where the task reports it, then tracking error.
+    """The matrix as markdown tables: mean return with its 95% confidence interval (recovery
+    ratio) per cell, the distance to the target where the task reports it, then tracking error.
 
     Each row starts with what the scenario costs the pretrained policy alone (share of the
     nominal return lost; tracking error as a multiple of the nominal robot's). The first row
@@ -274,6 +284,10 @@ def markdown(result: dict[str, Any]) -> str:
     on_nominal = result.get("nominal", {})
     scenarios = result["scenarios"]
 
+    def shown(cell: dict[str, Any], key: str, fmt: str) -> str:
+        values = _per_episode(cell, key)
+        return format(cell[key], fmt) if values is None else format_ci(values, fmt)
+
     def nominal_row(first: list[str], key: str, fmt: str) -> list[list[str]]:
         if not on_nominal:
             return []
@@ -281,17 +295,18 @@ def markdown(result: dict[str, Any]) -> str:
             [
                 "nominal robot",
                 *first,
-                *(format(on_nominal[c][key], fmt) if c in on_nominal else "-" for c in controllers),
+                *(shown(on_nominal[c], key, fmt) if c in on_nominal else "-" for c in controllers),
             ]
         ]
 
     def with_ratio(cell: dict[str, Any], key: str, ratio: str, fmt: str, c: str) -> str:
         r = cell.get(ratio)
-        return format(cell[key], fmt) + ("" if c == "none" or r is None else f" ({r:+.2f})")
+        return shown(cell, key, fmt) + ("" if c == "none" or r is None else f" ({r:+.2f})")
 
     lines = _table(
         f"{result['env_id']}, nominal return {result['nominal_return']:.1f} ± {result['nominal_return_std']:.1f} "
-        f"(pretrained, {result['episodes']} episodes); cells: mean return (recovery ratio); "
+        f"(pretrained, {result['episodes']} episodes); cells: mean return ± 95% confidence half-width "
+        "over the episodes (recovery ratio); "
         "loss: share of the nominal return the scenario costs the pretrained policy",
         ["scenario", "loss", *controllers],
         nominal_row(["-"], "return_mean", ".1f")
@@ -304,8 +319,9 @@ def markdown(result: dict[str, Any]) -> str:
     if any("distance_mean" in cell for cells in scenarios.values() for cell in cells.values()):
         lines.append("")
         lines += _table(
-            "Distance to the target (mean per step, m; recovery by distance), the task's purpose: the "
-            "return also charges the squared command, which a weaker arm must spend more of:",
+            "Distance to the target (mean per step, m, ± 95% confidence half-width; recovery by distance), "
+            "the task's purpose: the return also charges the squared command, which a weaker arm must "
+            "spend more of:",
             ["scenario", *controllers],
             nominal_row([], "distance_mean", ".4f")
             + [

@@ -97,6 +97,8 @@ def test_evaluate_matrix_recovery_markdown_and_heatmap(ip_artifact, tmp_path):
     tracked = [result["nominal"][c]["tracking_rms"] for c in ("none", "lqr")]
     assert f"| nominal robot | 1.0 | {tracked[0]:.3f} | {tracked[1]:.3f} | - |" in table
     assert heatmap(result, tmp_path / "h.png").stat().st_size > 0
+    result["scenarios"]["ip-weak-actuator"]["lqr"]["returns"] = [10.0, 20.0]  # t(0.975, 1) = 12.706
+    assert "| ip-weak-actuator | 0% | 15.0 | 15.0 ± 63.5 | 15.0 |" in markdown(result)
 
 
 def test_evaluate_unknown_glob_lists_the_scenarios(ip_artifact):
