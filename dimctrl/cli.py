@@ -53,7 +53,13 @@ _TRAIN_FLAGS = {
 }
 
 
-_MODEL_FLAGS = {"form": "model-form", "inputs": "model-inputs", "hidden": "model-hidden", "diagonal": "model-diagonal"}
+_MODEL_FLAGS = {
+    "form": "model-form",
+    "inputs": "model-inputs",
+    "hidden": "model-hidden",
+    "diagonal": "model-diagonal",
+    "loss": "model-loss",
+}
 _FIT_FLAGS = {
     "lr": "model-lr",
     "batch_size": "model-batch-size",
@@ -66,6 +72,7 @@ _DYNA_FLAGS = {
     "model_retain_epochs": "model-retain-epochs",
     "real_ratio": "real-ratio",
     "prior": "prior",
+    "oracle": "oracle",
 }
 
 
@@ -924,7 +931,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument(
         "--algos",
         default="sac,sac-utd,mbpo,mnm,dim-sac",
-        help="comma-separated, from the default and dim-sac-inc, sac-utd-inc (incremental policies)",
+        help="comma-separated, from the default and dim-sac-inc, sac-utd-inc (incremental policies), "
+        "dim-sac-nll (the model fitted by its likelihood), dim-sac-oracle (imagining with the simulator)",
     )
     q.add_argument("--seeds", type=int, default=3, help="seeds 0..K-1 (default: 3)")
     q.add_argument("--steps", type=int, default=None, help="env steps per model-based / sac-utd run (preset's)")
@@ -976,7 +984,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("fit-model", help="fit a dynamics model offline to a data file")
     p.add_argument("--data", required=True, help=".npz file from dimctrl collect")
     p.add_argument("--env", help="environment (default: as recorded in the data file)")
-    _add_fields(p, ModelConfig, {"form": "form", "inputs": "inputs", "hidden": "hidden", "diagonal": "diagonal"})
+    _add_fields(p, ModelConfig, {f.name: f.name for f in dataclasses.fields(ModelConfig)})
     _add_fields(p, FitConfig, {f.name: f.name.replace("_", "-") for f in dataclasses.fields(FitConfig)})
     p.add_argument("--prior", choices=("none", "simulator"), default="none", help="prior for L")
     p.add_argument("--ensemble", action="store_true", help="fit MBPO's probabilistic ensemble instead")

@@ -61,6 +61,8 @@ FORMS: tuple[str, ...] = ("paper", "affine", "delta")
 """Forms of the deep incremental model (see dimctrl.models.incremental)."""
 INPUTS: tuple[str, ...] = ("s", "a_prev", "a")
 """Possible inputs of the model's networks."""
+LOSSES: tuple[str, ...] = ("mse", "nll")
+"""Training losses of the deep incremental model (see dimctrl.models.incremental)."""
 
 
 @dataclass(frozen=True)
@@ -75,8 +77,14 @@ class ModelConfig:
     """Hidden layer widths."""
     diagonal: bool = False
     """Diagonal L (square L only: as many state coordinates as actions)."""
+    loss: str = "mse"
+    """mse (squared error of the standardised state change) or nll (the same prediction
+    plus a learned log-variance per coordinate, fitted by the Gaussian negative
+    log-likelihood as MBPO's ensemble members are)."""
 
     def __post_init__(self) -> None:
+        if self.loss not in LOSSES:
+            raise ValueError(f"config field 'loss' must be one of {', '.join(LOSSES)}, got {self.loss!r}")
         if self.form not in FORMS:
             raise ValueError(f"config field 'form' must be one of {', '.join(FORMS)}, got {self.form!r}")
         if not self.inputs or any(i not in INPUTS for i in self.inputs) or len(set(self.inputs)) != len(self.inputs):
@@ -91,9 +99,10 @@ class ModelConfig:
     @property
     def label(self) -> str:
         """A short name such as ``paper[s,a_prev,a]`` or ``affine``."""
+        suffix = ("-diag" if self.diagonal else "") + ("-nll" if self.loss == "nll" else "")
         if self.form == "paper" and self.inputs != ("s", "a_prev"):
-            return f"paper[{','.join(self.inputs)}]"
-        return self.form + ("-diag" if self.diagonal else "")
+            return f"paper[{','.join(self.inputs)}]{suffix}"
+        return self.form + suffix
 
 
 @dataclass(frozen=True)
@@ -162,6 +171,10 @@ class DynaConfig:
     rollout_schedule: tuple[int, int, int, int] = (1, 1, 1, 1)
     """Model rollout length: (first epoch, last epoch, length before, length after), linear
     in between (MBPO's schedule); DIM-SAC's paper form imagines one step."""
+    oracle: bool = False
+    """Imagine with the nominal simulator instead of the learned model: DIM-SAC's scheme with
+    perfect predictions, the ceiling a better model could reach (a diagnosis, not a method;
+    the model is still fitted and saved)."""
 
     def __post_init__(self) -> None:
         _check_model_based(self)

@@ -22,6 +22,10 @@ dim-sac-inc DIM-SAC with the paper's incremental policy: it sees ``(s, a_{t-1})`
             moves each actuator by at most 0.2 of its range per step
 sac-utd-inc sac-utd with the incremental policy (tells the policy form's effect from
             the model's)
+dim-sac-nll DIM-SAC whose incremental model is fitted by the Gaussian negative
+            log-likelihood (``ModelConfig.loss="nll"``) instead of the squared error
+dim-sac-    DIM-SAC imagining with the nominal simulator (``DynaConfig.oracle``): its
+oracle      scheme with perfect predictions, what no model can improve on
 =========== =======================================================================
 
 Presets (:data:`PRESETS`): ``paper`` uses MBPO's published budgets and update ratios (a
@@ -41,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from dimctrl.config import DynaConfig, MBPOConfig, SACConfig, TrainConfig, from_dict, same_config, to_dict
+from dimctrl.config import DynaConfig, MBPOConfig, ModelConfig, SACConfig, TrainConfig, from_dict, same_config, to_dict
 from dimctrl.sweep import Cell, CellResult, run_sweep
 
 THRESHOLDS = {"InvertedPendulum-v5": 950.0, "InvertedDoublePendulum-v5": 9100.0, "Hopper-v5": 3800.0}
@@ -49,8 +53,10 @@ THRESHOLDS = {"InvertedPendulum-v5": 950.0, "InvertedDoublePendulum-v5": 9100.0,
 
 ALGOS = ("sac", "sac-utd", "mbpo", "mnm", "dim-sac")
 """The paper's comparison (the default)."""
-VARIANTS = ("dim-sac-inc", "sac-utd-inc")
-"""With the paper's incremental policy (dimctrl.envs.incremental) instead of an absolute one."""
+VARIANTS = ("dim-sac-inc", "sac-utd-inc", "dim-sac-nll", "dim-sac-oracle")
+"""``-inc``: with the paper's incremental policy (dimctrl.envs.incremental) instead of an
+absolute one; ``-nll``: DIM-SAC's model fitted by its Gaussian likelihood; ``-oracle``:
+DIM-SAC imagining with the simulator itself."""
 
 
 @dataclass(frozen=True)
@@ -160,8 +166,8 @@ def run_config(cfg: CurvesConfig, algo: str, seed: int) -> TrainConfig:
     if algo not in (*ALGOS, *VARIANTS):
         raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join((*ALGOS, *VARIANTS))}")
     s = cfg.settings
-    incremental = algo.endswith("-inc")
-    algo = algo.removesuffix("-inc")
+    incremental, nll, oracle = algo.endswith("-inc"), algo.endswith("-nll"), algo.endswith("-oracle")
+    algo = base_algo(algo)
     mbpo = MBPOConfig(epoch_length=s.epoch_length, rollout_schedule=s.rollout_schedule)
     sac = SACConfig(target_entropy=s.target_entropy) if algo in ("mbpo", "mnm") else SACConfig()
     return TrainConfig(
@@ -176,9 +182,16 @@ def run_config(cfg: CurvesConfig, algo: str, seed: int) -> TrainConfig:
         checkpoint_every=0,
         policy="incremental" if incremental else "absolute",
         sac=sac,
-        dyna=DynaConfig(epoch_length=s.epoch_length),
+        dyna=DynaConfig(epoch_length=s.epoch_length, model=ModelConfig(loss="nll" if nll else "mse"), oracle=oracle),
         mbpo=mbpo,
     )
+
+
+def base_algo(algo: str) -> str:
+    """The algorithm a variant modifies (``dim-sac-inc`` -> ``dim-sac``)."""
+    for suffix in ("-inc", "-nll", "-oracle"):
+        algo = algo.removesuffix(suffix)
+    return algo
 
 
 def train_cell(config: dict[str, Any], run_dir: str) -> dict[str, Any]:
@@ -216,7 +229,7 @@ def cells(cfg: CurvesConfig, out_dir: Path) -> list[Cell]:
     """The sweep: one cell per (algorithm, seed), the longest first so workers finish together."""
     jobs = {(a, s): run_config(cfg, a, s) for a in cfg.algos for s in cfg.seeds}
     cost = {"mnm": 1.9, "mbpo": 1.6, "dim-sac": 1.1}  # per update, against SAC's (measured on InvertedPendulum)
-    weight = lambda k: jobs[k].steps * jobs[k].updates_per_step * cost.get(k[0].removesuffix("-inc"), 1.0)  # noqa: E731
+    weight = lambda k: jobs[k].steps * jobs[k].updates_per_step * cost.get(base_algo(k[0]), 1.0)  # noqa: E731
     order = sorted(jobs, key=lambda k: -weight(k))
     return [
         Cell(

@@ -24,12 +24,21 @@ standardised ``da`` to standardised ``ds``, and the loss is the squared error of
 change in units of its standard deviation (1.0 = "predict no change"). A coordinate the
 data holds constant (``d_std = 0``, see :meth:`TransitionData.scales
 <dimctrl.models.data.TransitionData.scales>`) is predicted constant and left out of the loss.
+
+With ``loss="nll"`` the network also outputs a log-variance ``v`` per coordinate of the
+standardised change ``z`` (from the same inputs, soft-bounded between learned limits as in
+MBPO's ensemble) and is fitted by the Gaussian negative log-likelihood
+``mean((z_hat - z)^2 exp(-v) + v)``. The prediction is still the mean, of the same form, so
+``L`` and the Jacobians keep their meaning. The variance only reweights the fit: rows whose
+change is hard to predict (an episode's fall) weigh less, so the steps a balancing policy
+makes are predicted more closely. The held-out error for early stopping stays the squared error.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dimctrl.config import ModelConfig
@@ -80,8 +89,12 @@ class IncrementalModel(nn.Module):
         inputs = ("s", "a") if config.form == "delta" else config.inputs
         self.inputs = inputs
         self._l_size = n if config.diagonal else n * m
-        out = {"paper": self._l_size, "affine": self._l_size + n, "delta": n}[config.form]
+        self._mean_size = {"paper": self._l_size, "affine": self._l_size + n, "delta": n}[config.form]
+        out = self._mean_size + (n if config.loss == "nll" else 0)
         self.net = mlp(sum(widths[i] for i in inputs), out, config.hidden, activation=nn.SiLU)
+        if config.loss == "nll":
+            self.max_logvar = nn.Parameter(torch.full((n,), 0.5))
+            self.min_logvar = nn.Parameter(torch.full((n,), -10.0))
         l0 = np.zeros((n, m), np.float32) if prior is None else np.asarray(prior, np.float32)
         if l0.shape != (n, m):
             raise ValueError(f"prior L0 must have shape ({n}, {m}), got {l0.shape}")
@@ -129,27 +142,58 @@ class IncrementalModel(nn.Module):
         """
         if self.config.form == "delta":
             return None, None
-        out = self.net(self._features(s, a_prev, a))
+        return self._parts(self.net(self._features(s, a_prev, a)))
+
+    def _parts(self, out: Tensor) -> tuple[Tensor | None, Tensor]:
         gain = self._gain(out[..., : self._l_size])
-        drift = out[..., self._l_size :] * self.d_std if self.config.form == "affine" else None
+        drift = out[..., self._l_size : self._mean_size] * self.d_std if self.config.form == "affine" else None
         return drift, gain
 
-    def predict(self, s: Tensor, a_prev: Tensor, a: Tensor) -> Tensor:
-        """Next states ``(B, n)`` for states ``(B, n)``, previous and current actions ``(B, m)``."""
+    def _mean(self, out: Tensor, s: Tensor, a_prev: Tensor, a: Tensor) -> Tensor:
         if self.config.form == "delta":
-            return s + self.net(self._features(s, a_prev, a)) * self.d_std
-        drift, gain = self.parts(s, a_prev, a)
-        assert gain is not None
+            return s + out[..., : self._mean_size] * self.d_std
+        drift, gain = self._parts(out)
         nxt = s + (gain @ (a - a_prev).unsqueeze(-1)).squeeze(-1)
         return nxt + drift if drift is not None else nxt
 
+    def predict(self, s: Tensor, a_prev: Tensor, a: Tensor) -> Tensor:
+        """Next states ``(B, n)`` for states ``(B, n)``, previous and current actions ``(B, m)``."""
+        return self._mean(self.net(self._features(s, a_prev, a)), s, a_prev, a)
+
     def loss(self, s: Tensor, a_prev: Tensor, a: Tensor, s_next: Tensor) -> Tensor:
-        """Mean squared error of the predicted state change, per dimension in units of its std."""
-        return standardised_change(self.predict(s, a_prev, a) - s_next, self.d_std).square().mean()
+        """The training loss: the mean squared error of the predicted state change, per
+        coordinate in units of its std, or (``loss="nll"``) its Gaussian negative
+        log-likelihood under the learned variance."""
+        out = self.net(self._features(s, a_prev, a))
+        z = standardised_change(self._mean(out, s, a_prev, a) - s_next, self.d_std)
+        if self.config.loss == "mse":
+            return z.square().mean()
+        logvar = self._logvar(out)
+        moving = (self.d_std > 0).to(z.dtype)  # held-constant coordinates add nothing
+        nll = ((z.square() * torch.exp(-logvar) + logvar) * moving).mean()
+        return nll + 0.01 * (self.max_logvar.sum() - self.min_logvar.sum())
+
+    def _logvar(self, out: Tensor) -> Tensor:
+        logvar = out[..., self._mean_size :]
+        logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)
+        return self.min_logvar + F.softplus(logvar - self.min_logvar)
+
+    def variance(self, s: Tensor, a_prev: Tensor, a: Tensor) -> Tensor:
+        """The learned variance ``(B, n)`` of the next state (physical units; 0 on held-constant
+        coordinates), for a model fitted with ``loss="nll"``.
+
+        Raises
+        ------
+        ValueError
+            If the model was fitted by the squared error: it has no variance.
+        """
+        if self.config.loss != "nll":
+            raise ValueError(f"a model with loss {self.config.loss!r} predicts no variance; fit one with loss='nll'")
+        return self._logvar(self.net(self._features(s, a_prev, a))).exp() * self.d_std.square()
 
     def errors(self, s: Tensor, a_prev: Tensor, a: Tensor, s_next: Tensor) -> Tensor:
-        """The same error as :meth:`loss`, as a scalar for early stopping."""
-        return self.loss(s, a_prev, a, s_next)
+        """Mean squared error of the standardised state change, a scalar for early stopping."""
+        return standardised_change(self.predict(s, a_prev, a) - s_next, self.d_std).square().mean()
 
     # -- for controllers -----------------------------------------------------------------------
 

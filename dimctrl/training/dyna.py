@@ -50,6 +50,24 @@ from dimctrl.models.tasks import TaskFunctions, known_tasks, task_functions
 from dimctrl.training.buffer import Batch, ReplayBuffer
 
 
+class SimulatorPredictor:
+    """Next observations from the nominal simulator (:class:`DynaConfig.oracle
+    <dimctrl.config.DynaConfig>`): each observation is mapped to the simulator state it
+    determines, stepped with its action and mapped back."""
+
+    def __init__(self, env_id: str) -> None:
+        from dimctrl.controllers.simulator import BatchSimulator
+
+        self.simulator = BatchSimulator(env_id)
+
+    def predict(self, s: Tensor, a: Tensor) -> Tensor:
+        """``(B, n)`` next observations of ``(B, n)`` observations under ``(B, m)`` actions."""
+        sim = self.simulator
+        x = sim.state_of(s.detach().cpu().double().numpy())
+        nxt = sim.obs_of(sim.step(x, a.detach().cpu().double().numpy()))
+        return torch.as_tensor(nxt, dtype=s.dtype, device=s.device)
+
+
 class Dyna:
     """The model-based half of DIM-SAC or MBPO for one run.
 
@@ -109,6 +127,7 @@ class Dyna:
                 prior = simulator_prior(env_id, seed=seed) if config.prior == "simulator" else None
                 self.model = IncrementalModel(obs_dim, action_dim, config.model, prior=prior).to(device)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.fit.lr)
+        self.oracle = SimulatorPredictor(env_id) if getattr(config, "oracle", False) else None
         self.increments = increments
         longest = max(config.rollout_schedule[2:])
         capacity = config.rollouts_per_step * config.epoch_length * longest * config.model_retain_epochs
@@ -192,7 +211,9 @@ class Dyna:
             s, a_prev, a = obs, prev_action, action
         else:  # the robot's state, previous and applied action
             s, a_prev, a = obs[:, : inc.obs_dim], obs[:, inc.obs_dim :], inc.applied(obs, action)
-        if isinstance(self.model, ProbabilisticEnsemble):  # a sample of a random elite
+        if self.oracle is not None:
+            s_next = self.oracle.predict(s, a)
+        elif isinstance(self.model, ProbabilisticEnsemble):  # a sample of a random elite
             s_next = self.model.predict(s, a_prev, a, generator=self.generator)
         else:
             s_next = self.model.predict(s, a_prev, a)

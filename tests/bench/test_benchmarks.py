@@ -86,3 +86,22 @@ def test_a_recorded_run_from_before_a_setting_existed_is_still_that_run():
     assert not same_run(older, incremental)  # the record is the absolute-policy run
     assert not same_run({**older, "run_dir": "runs/y"}, current)
     assert not same_run({"config": {"no_such_field": 1}}, current)
+    dyna = current["config"]["dyna"]
+    before_losses = dict(current["config"])
+    before_losses["dyna"] = {k: v for k, v in dyna.items() if k != "oracle"}
+    before_losses["dyna"]["model"] = {k: v for k, v in dyna["model"].items() if k != "loss"}
+    assert same_run({"config": before_losses, "run_dir": "runs/x"}, current)
+
+
+def test_model_variants_of_dim_sac():
+    from dimctrl.bench.learning_curves import base_algo
+
+    cfg = curves_config("InvertedDoublePendulum-v5")
+    plain, nll, oracle = (run_config(cfg, a, 0) for a in ("dim-sac", "dim-sac-nll", "dim-sac-oracle"))
+    assert plain.dyna.model.loss == "mse" and not plain.dyna.oracle
+    assert nll.dyna.model.loss == "nll" and not nll.dyna.oracle
+    assert oracle.dyna.oracle and oracle.dyna.model.loss == "mse"
+    assert {nll.algo, oracle.algo} == {"dim-sac"} and nll.steps == plain.steps
+    assert [base_algo(a) for a in ("dim-sac-inc", "dim-sac-nll", "sac-utd-inc", "mnm")] == [
+        "dim-sac", "dim-sac", "sac-utd", "mnm",
+    ]  # fmt: skip

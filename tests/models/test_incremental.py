@@ -12,6 +12,7 @@ CONFIGS = [
     ModelConfig("paper", hidden=(32, 32)),
     ModelConfig("paper", inputs=("s", "a_prev", "a"), hidden=(32, 32)),
     ModelConfig("affine", hidden=(32, 32)),
+    ModelConfig("affine", hidden=(32, 32), loss="nll"),
     ModelConfig("delta", hidden=(32, 32)),
 ]
 
@@ -125,6 +126,7 @@ def test_diagonal_gain_on_a_square_system():
         ({"form": "magic"}, "'form' must be one of"),
         ({"inputs": ("s", "velocity")}, "'inputs' must be distinct names"),
         ({"form": "affine", "inputs": ("s", "a_prev", "a")}, "no longer be linear in da"),
+        ({"loss": "l2"}, "'loss' must be one of"),
     ],
 )
 def test_bad_configs_are_refused(kwargs, message):
@@ -150,3 +152,28 @@ def test_a_rare_coordinate_is_held_constant_and_left_out_of_the_fit(config, line
     assert torch.equal(model.predict(s, ap, a)[:, 4], s[:, 4])
     A, B = model.linearize(data.obs[0], data.prev_action[0])
     assert np.all(B[4] == 0) and np.all(A[4] == np.eye(5)[4]) and np.all(A[:, 4] == np.eye(5)[:, 4])  # an ignored input
+
+
+def test_the_likelihood_fit_learns_where_the_state_change_is_noisy(linear_data):
+    """Rows with s_0 > 0.5 get a random kick (a fall, a contact): the likelihood fit gives
+    them a larger variance than the calm rows and still predicts the calm rows' mean."""
+    from dataclasses import replace
+
+    data, *_ = linear_data
+    rng = np.random.default_rng(0)
+    wild = data.obs[:, 0] > 0.5
+    kick = wild[:, None] * rng.normal(0.0, 1.0, data.next_obs.shape)
+    train = replace(data, next_obs=(data.next_obs + kick).astype(np.float32)).subset(np.arange(len(data) - 1000))
+    torch.manual_seed(0)
+    model = IncrementalModel(4, 2, ModelConfig("affine", hidden=(64, 64), loss="nll"))
+    fit_model(model, train, FAST, seed=0)
+    s, ap, a, s2 = (torch.as_tensor(x[-1000:]) for x in (data.obs, data.prev_action, data.action, data.next_obs))
+    calm = torch.as_tensor(~wild[-1000:])
+    with torch.no_grad():
+        var, error = model.variance(s, ap, a), (model.predict(s, ap, a) - s2).abs()
+    assert var[~calm].mean() > 4 * var[calm].mean()  # the kicks have variance 1
+    assert 0.5 < float(var[~calm].mean()) < 2.0
+    change = (s2 - s).abs()[calm].mean()
+    assert error[calm].mean() < 0.3 * change  # predicting no change scores 1.0
+    with pytest.raises(ValueError, match="predicts no variance"):
+        IncrementalModel(4, 2, ModelConfig("affine")).variance(s, ap, a)

@@ -81,6 +81,36 @@ def test_imagined_transitions_follow_the_model_and_the_task_functions():
     assert mixed.obs.shape == (20, 4)
 
 
+def test_the_oracle_imagines_what_the_simulator_does():
+    from dataclasses import replace
+
+    import gymnasium as gym
+
+    from dimctrl.agents.sac import SAC
+
+    env = gym.make("InvertedPendulum-v5")
+    real = ReplayBuffer(4, 1, 200)
+    obs, _ = env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    while len(real) < 200:
+        action = rng.uniform(-3, 3, 1)
+        nxt, reward, terminated, truncated, _ = env.step(action)
+        real.add(obs, action, reward, nxt, terminated, np.zeros(1))
+        obs = env.reset()[0] if terminated or truncated else nxt
+    dyna = Dyna("InvertedPendulum-v5", 4, 1, replace(TINY_DYNA, oracle=True), seed=0, device=torch.device("cpu"))
+    dyna.refit(real)  # the model is still fitted (and saved), but not imagined with
+    agent = SAC(4, -3 * np.ones(1), 3 * np.ones(1), SACConfig(hidden=(16,)), 0)
+    dyna.rollout(real, agent)
+    b = dyna.buffer.rows()
+    for i in range(4):  # each imagined step is the environment's step from that state
+        env.reset(seed=0)
+        s = b.obs[i].double().numpy()
+        env.unwrapped.set_state(s[:2], s[2:])
+        expected = env.step(b.action[i].numpy())[0]
+        np.testing.assert_allclose(b.next_obs[i].numpy(), expected, atol=1e-5)
+    assert not torch.allclose(dyna.model.predict(b.obs, b.prev_action, b.action), b.next_obs, atol=1e-3)
+
+
 def test_unknown_task_is_refused():
     with pytest.raises(DimctrlError, match="needs the reward and termination functions"):
         Dyna("dmc:cartpole-balance", 5, 1, TINY_DYNA, seed=0, device=torch.device("cpu"))
