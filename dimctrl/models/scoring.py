@@ -28,13 +28,18 @@ def score(
 ) -> dict[str, float]:
     """One-step and ``horizon``-step normalised errors of ``predict`` on ``test``.
 
-    Both are normalised by statistics of the training rows, the same for every model.
+    Both are normalised by statistics of the training rows, the same for every model. A
+    coordinate the training rows hold constant in all but a few steps (``d_std = 0`` in
+    :meth:`TransitionData.scales <dimctrl.models.data.TransitionData.scales>`, such as
+    InvertedDoublePendulum's constraint force) is left out: its floored spread would turn one
+    held-out spike into an error that outweighs every other coordinate.
     """
     t = lambda x: torch.as_tensor(x, dtype=torch.float32)  # noqa: E731
+    moving = train.scales(with_prev_action=False)["d_std"] > 0
     d1 = np.maximum((train.next_obs - train.obs).std(0), 1e-6)
     with torch.no_grad():
         pred = predict(t(test.obs), t(test.prev_action), t(test.action)).numpy()
-    one = float(np.mean(np.square((pred - test.next_obs) / d1)))
+    one = float(np.mean(np.square((pred - test.next_obs) / d1)[:, moving]))
 
     tw, sw = _windows(train, horizon), _windows(test, horizon)
     dk = np.maximum((train.next_obs[tw + horizon - 1] - train.obs[tw]).std(0), 1e-6)
@@ -43,5 +48,5 @@ def score(
         for k in range(horizon):
             s = predict(s, t(test.prev_action[sw + k]), t(test.action[sw + k]))
             s = torch.nan_to_num(s, nan=1e6, posinf=1e6, neginf=-1e6).clamp(-1e6, 1e6)
-    err_k = np.square((s.numpy() - test.next_obs[sw + horizon - 1]) / dk)
+    err_k = np.square((s.numpy() - test.next_obs[sw + horizon - 1]) / dk)[:, moving]
     return {"one_step": one, "k_step": float(np.mean(err_k)), "k_step_windows": len(sw)}

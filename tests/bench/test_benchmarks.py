@@ -28,6 +28,20 @@ def test_score_is_zero_for_the_true_model_and_one_for_no_change():
     assert 0.7 < still["one_step"] < 1.3 and 0.7 < still["k_step"] < 1.3
 
 
+def test_score_leaves_out_a_coordinate_held_constant_but_for_rare_spikes():
+    from ..models.conftest import with_rare_coordinate
+
+    data, A, B, c = linear_system_data()
+    train, test = with_rare_coordinate(data).split_episodes(0.2, np.random.default_rng(0))
+    At, Bt, ct = (torch.as_tensor(x, dtype=torch.float32) for x in (A, B, c))
+
+    def true_but_constant_force(s, ap, a):  # a model that predicts the spike coordinate constant
+        return torch.cat([s[:, :4] @ At.T + a @ Bt.T + ct, s[:, 4:]], 1)
+
+    result = score(true_but_constant_force, train, test, horizon=5)
+    assert result["one_step"] < 1e-8 and result["k_step"] < 1e-8  # 0.2 from the spikes alone before
+
+
 def test_first_reaching_and_step_budgets():
     curve = [[500, 10.0], [1000, 960.0], [1500, 900.0]]
     assert first_reaching(curve, 950) == 1000 and first_reaching(curve, 1000) is None
