@@ -932,7 +932,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--algos",
         default="sac,sac-utd,mbpo,mnm,dim-sac",
         help="comma-separated, from the default and dim-sac-inc, sac-utd-inc (incremental policies), "
-        "dim-sac-nll (the model fitted by its likelihood), dim-sac-oracle (imagining with the simulator)",
+        "dim-sac-nll (the model fitted by its likelihood), dim-sac-ens (five such models), "
+        "dim-sac-oracle (imagining with the simulator)",
     )
     q.add_argument("--seeds", type=int, default=3, help="seeds 0..K-1 (default: 3)")
     q.add_argument("--steps", type=int, default=None, help="env steps per model-based / sac-utd run (preset's)")

@@ -81,8 +81,13 @@ class ModelConfig:
     """mse (squared error of the standardised state change) or nll (the same prediction
     plus a learned log-variance per coordinate, fitted by the Gaussian negative
     log-likelihood as MBPO's ensemble members are)."""
+    members: int = 1
+    """Networks of this form fitted side by side (each on its own minibatches) whose
+    predictions are averaged: the mean of affine-in-da predictions is affine in da again."""
 
     def __post_init__(self) -> None:
+        if self.members < 1:
+            raise ValueError(f"config field 'members' must be a positive integer, got {self.members}")
         if self.loss not in LOSSES:
             raise ValueError(f"config field 'loss' must be one of {', '.join(LOSSES)}, got {self.loss!r}")
         if self.form not in FORMS:
@@ -100,6 +105,7 @@ class ModelConfig:
     def label(self) -> str:
         """A short name such as ``paper[s,a_prev,a]`` or ``affine``."""
         suffix = ("-diag" if self.diagonal else "") + ("-nll" if self.loss == "nll" else "")
+        suffix += f"-x{self.members}" if self.members > 1 else ""
         if self.form == "paper" and self.inputs != ("s", "a_prev"):
             return f"paper[{','.join(self.inputs)}]{suffix}"
         return self.form + suffix

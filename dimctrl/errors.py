@@ -7,6 +7,11 @@ class DimctrlError(Exception):
     """Base class of the library's own errors; the CLI prints these without a traceback."""
 
 
+class Interrupted(DimctrlError):
+    """Work stopped on a signal (SIGINT, SIGTERM) at the user's request; a sweep that meets
+    it stops too instead of going on with its next cell."""
+
+
 class ScenarioError(DimctrlError, ValueError):
     """A scenario file is malformed or does not fit the environment it is applied to."""
 

@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from dimctrl.atomic import write_text
-from dimctrl.errors import DimctrlError
+from dimctrl.errors import DimctrlError, Interrupted
 
 BACKENDS = ("local", "ray")
 _SAFE = re.compile(r"[A-Za-z0-9._=+-]+")
@@ -105,6 +105,8 @@ def execute(cell: Cell) -> CellResult:
         # It must be recordable, and it is returned as it will be read back (tuples as lists).
         result = json.loads(json.dumps(fn(**cell.kwargs), allow_nan=True))
         return CellResult(cell.key, "done", result=result, seconds=time.perf_counter() - start)
+    except Interrupted:  # a signal asked to stop: the sweep ends, the cell stays unrecorded
+        raise
     except Exception as exc:  # a cell's failure is data, not the sweep's end
         error = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}"
         return CellResult(cell.key, "failed", error=error, seconds=time.perf_counter() - start)

@@ -31,6 +31,12 @@ def dies(x: int) -> None:
     os._exit(3)  # the worker process ends without an exception
 
 
+def interrupted(x: int) -> None:
+    from dimctrl.errors import Interrupted
+
+    raise Interrupted(f"cell {x} stopped on SIGTERM")
+
+
 def _cells(n: int, log: Path | None = None) -> list[Cell]:
     kwargs = {} if log is None else {"log": str(log)}
     return [Cell(f"task/seed={i}", "tests.test_sweep:square", {"x": i, **kwargs}) for i in range(n)]
@@ -64,6 +70,17 @@ def test_a_failing_cell_is_reported_and_the_others_finish(tmp_path):
     assert results["task/seed=1"].ok
     again = run_sweep(cells, tmp_path / "s")  # a failed cell is tried again; the finished are not
     assert again["task/bad"].status == "failed" and again["task/seed=0"].ok
+
+
+def test_a_signal_inside_a_cell_stops_the_sweep_and_leaves_the_cell_unrecorded(tmp_path):
+    from dimctrl.errors import Interrupted
+
+    log = tmp_path / "runs.log"
+    cells = [*_cells(1, log), Cell("task/stopped", "tests.test_sweep:interrupted", {"x": 1}), *_cells(3, log)[1:]]
+    with pytest.raises(Interrupted, match="stopped on SIGTERM"):
+        run_sweep(cells, tmp_path / "s")
+    assert log.read_text().split() == ["0"]  # the cells after it did not run
+    assert not (tmp_path / "s" / "task" / "stopped.json").exists()
 
 
 def test_worker_processes_give_the_same_results_and_survive_a_dying_cell(tmp_path):

@@ -24,6 +24,8 @@ sac-utd-inc sac-utd with the incremental policy (tells the policy form's effect 
             the model's)
 dim-sac-nll DIM-SAC whose incremental model is fitted by the Gaussian negative
             log-likelihood (``ModelConfig.loss="nll"``) instead of the squared error
+dim-sac-ens DIM-SAC with an ensemble of five incremental models fitted by their
+            likelihood (``ModelConfig(loss="nll", members=5)``), imagining with their mean
 dim-sac-    DIM-SAC imagining with the nominal simulator (``DynaConfig.oracle``): its
 oracle      scheme with perfect predictions, what no model can improve on
 =========== =======================================================================
@@ -53,10 +55,12 @@ THRESHOLDS = {"InvertedPendulum-v5": 950.0, "InvertedDoublePendulum-v5": 9100.0,
 
 ALGOS = ("sac", "sac-utd", "mbpo", "mnm", "dim-sac")
 """The paper's comparison (the default)."""
-VARIANTS = ("dim-sac-inc", "sac-utd-inc", "dim-sac-nll", "dim-sac-oracle")
+VARIANTS = ("dim-sac-inc", "sac-utd-inc", "dim-sac-nll", "dim-sac-ens", "dim-sac-oracle")
 """``-inc``: with the paper's incremental policy (dimctrl.envs.incremental) instead of an
-absolute one; ``-nll``: DIM-SAC's model fitted by its Gaussian likelihood; ``-oracle``:
-DIM-SAC imagining with the simulator itself."""
+absolute one; ``-nll``: DIM-SAC's model fitted by its Gaussian likelihood; ``-ens``: an
+ensemble of five such models; ``-oracle``: DIM-SAC imagining with the simulator itself."""
+MODEL_VARIANTS = {"-nll": ModelConfig(loss="nll"), "-ens": ModelConfig(loss="nll", members=5)}
+"""DIM-SAC's model in the variants that change it."""
 
 
 @dataclass(frozen=True)
@@ -166,7 +170,8 @@ def run_config(cfg: CurvesConfig, algo: str, seed: int) -> TrainConfig:
     if algo not in (*ALGOS, *VARIANTS):
         raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join((*ALGOS, *VARIANTS))}")
     s = cfg.settings
-    incremental, nll, oracle = algo.endswith("-inc"), algo.endswith("-nll"), algo.endswith("-oracle")
+    incremental, oracle = algo.endswith("-inc"), algo.endswith("-oracle")
+    model = next((m for suffix, m in MODEL_VARIANTS.items() if algo.endswith(suffix)), ModelConfig())
     algo = base_algo(algo)
     mbpo = MBPOConfig(epoch_length=s.epoch_length, rollout_schedule=s.rollout_schedule)
     sac = SACConfig(target_entropy=s.target_entropy) if algo in ("mbpo", "mnm") else SACConfig()
@@ -182,14 +187,14 @@ def run_config(cfg: CurvesConfig, algo: str, seed: int) -> TrainConfig:
         checkpoint_every=0,
         policy="incremental" if incremental else "absolute",
         sac=sac,
-        dyna=DynaConfig(epoch_length=s.epoch_length, model=ModelConfig(loss="nll" if nll else "mse"), oracle=oracle),
+        dyna=DynaConfig(epoch_length=s.epoch_length, model=model, oracle=oracle),
         mbpo=mbpo,
     )
 
 
 def base_algo(algo: str) -> str:
     """The algorithm a variant modifies (``dim-sac-inc`` -> ``dim-sac``)."""
-    for suffix in ("-inc", "-nll", "-oracle"):
+    for suffix in ("-inc", "-nll", "-ens", "-oracle"):
         algo = algo.removesuffix(suffix)
     return algo
 

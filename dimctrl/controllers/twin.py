@@ -161,10 +161,10 @@ def _fast_path_ok(model: Any) -> bool:
 
     if not isinstance(model, IncrementalModel) or model.config.form not in ("affine", "paper"):
         return False
-    if "a" in model.inputs:
+    if "a" in model.inputs or model.ensemble:  # an ensemble's mean goes through torch
         return False
     try:
-        FrozenMLP(model.net)
+        FrozenMLP(model.net)  # type: ignore[arg-type]
     except TypeError:
         return False
     return True

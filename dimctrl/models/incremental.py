@@ -32,6 +32,14 @@ MBPO's ensemble) and is fitted by the Gaussian negative log-likelihood
 ``L`` and the Jacobians keep their meaning. The variance only reweights the fit: rows whose
 change is hard to predict (an episode's fall) weigh less, so the steps a balancing policy
 makes are predicted more closely. The held-out error for early stopping stays the squared error.
+
+With ``members=E > 1`` the model is an ensemble of E such networks, evaluated as one batched
+network and fitted each on its own minibatches (as MBPO's ensemble). :meth:`predict` and
+:meth:`parts` give the members' mean; being an average of predictions affine in ``da``, the
+mean is affine in ``da`` with ``L`` the mean of the members' gains, so it is a deep
+incremental model of the same form. Averaging cancels much of each network's own error: on
+InvertedDoublePendulum the mean of 7 members predicts the latest transitions several times
+more closely than one network (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -44,7 +52,7 @@ from torch import Tensor, nn
 from dimctrl.config import ModelConfig
 from dimctrl.models.data import TransitionData
 from dimctrl.models.jacobian import linearize as jacobians
-from dimctrl.networks import mlp
+from dimctrl.networks import EnsembleMLP, mlp
 
 
 def standardised_change(change: Tensor, d_std: Tensor) -> Tensor:
@@ -91,7 +99,12 @@ class IncrementalModel(nn.Module):
         self._l_size = n if config.diagonal else n * m
         self._mean_size = {"paper": self._l_size, "affine": self._l_size + n, "delta": n}[config.form]
         out = self._mean_size + (n if config.loss == "nll" else 0)
-        self.net = mlp(sum(widths[i] for i in inputs), out, config.hidden, activation=nn.SiLU)
+        width = sum(widths[i] for i in inputs)
+        self.net: nn.Module
+        if config.members > 1:
+            self.net = EnsembleMLP(config.members, width, out, config.hidden, activation=nn.SiLU)
+        else:
+            self.net = mlp(width, out, config.hidden, activation=nn.SiLU)
         if config.loss == "nll":
             self.max_logvar = nn.Parameter(torch.full((n,), 0.5))
             self.min_logvar = nn.Parameter(torch.full((n,), -10.0))
@@ -99,10 +112,9 @@ class IncrementalModel(nn.Module):
         if l0.shape != (n, m):
             raise ValueError(f"prior L0 must have shape ({n}, {m}), got {l0.shape}")
         if prior is not None:
-            last = self.net[-1]
-            assert isinstance(last, nn.Linear)
-            nn.init.zeros_(last.weight)  # start exactly at L = L0 (and g = 0)
-            nn.init.zeros_(last.bias)
+            last = self.net.layers[-1] if isinstance(self.net, EnsembleMLP) else self.net[-1]
+            for param in (last.weight, last.bias):  # start exactly at L = L0 (and g = 0)
+                nn.init.zeros_(param)  # type: ignore[arg-type]
         self.register_buffer("L0", torch.as_tensor(l0))
         for name, size in (("s_mean", n), ("s_std", n), ("a_mean", m), ("a_std", m), ("d_std", n)):
             self.register_buffer(name, torch.zeros(size) if name.endswith("mean") else torch.ones(size))
@@ -133,7 +145,7 @@ class IncrementalModel(nn.Module):
         scale = self.d_std[:, None] / self.a_std[None, :]  # maps standardised da to physical ds
         if self.config.diagonal:
             return self.L0 + torch.diag_embed(raw) * scale
-        return self.L0 + raw.reshape(-1, n, m) * scale
+        return self.L0 + raw.reshape(*raw.shape[:-1], n, m) * scale
 
     def parts(self, s: Tensor, a_prev: Tensor, a: Tensor | None = None) -> tuple[Tensor | None, Tensor | None]:
         """The drift ``g`` ``(B, n)`` and gain ``L`` ``(B, n, m)`` in physical units.
@@ -142,7 +154,20 @@ class IncrementalModel(nn.Module):
         """
         if self.config.form == "delta":
             return None, None
-        return self._parts(self.net(self._features(s, a_prev, a)))
+        drift, gain = self._parts(self.net(self._features(s, a_prev, a)))
+        if self.ensemble:  # the members' mean
+            return (None if drift is None else drift.mean(0)), gain.mean(0)
+        return drift, gain
+
+    @property
+    def ensemble(self) -> bool:
+        """Whether the model averages several member networks (``members > 1``)."""
+        return self.config.members > 1
+
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        """Leading batch dimension along which the fitter gives each member its own rows."""
+        return (self.config.members,) if self.ensemble else ()
 
     def _parts(self, out: Tensor) -> tuple[Tensor | None, Tensor]:
         gain = self._gain(out[..., : self._l_size])
@@ -157,20 +182,27 @@ class IncrementalModel(nn.Module):
         return nxt + drift if drift is not None else nxt
 
     def predict(self, s: Tensor, a_prev: Tensor, a: Tensor) -> Tensor:
-        """Next states ``(B, n)`` for states ``(B, n)``, previous and current actions ``(B, m)``."""
-        return self._mean(self.net(self._features(s, a_prev, a)), s, a_prev, a)
+        """Next states ``(B, n)`` for states ``(B, n)``, previous and current actions ``(B, m)``
+        (the members' mean for an ensemble)."""
+        nxt = self._mean(self.net(self._features(s, a_prev, a)), s, a_prev, a)
+        return nxt.mean(0) if self.ensemble else nxt
+
+    def _per_member(self, x: Tensor) -> Tensor:
+        """Mean over rows and coordinates: a scalar, or ``(E,)`` for an ensemble."""
+        return x.mean((-2, -1)) if self.ensemble else x.mean()
 
     def loss(self, s: Tensor, a_prev: Tensor, a: Tensor, s_next: Tensor) -> Tensor:
         """The training loss: the mean squared error of the predicted state change, per
         coordinate in units of its std, or (``loss="nll"``) its Gaussian negative
-        log-likelihood under the learned variance."""
+        log-likelihood under the learned variance. An ensemble takes inputs ``(E, B, .)``,
+        one batch per member, and sums its members' losses."""
         out = self.net(self._features(s, a_prev, a))
         z = standardised_change(self._mean(out, s, a_prev, a) - s_next, self.d_std)
         if self.config.loss == "mse":
-            return z.square().mean()
+            return self._per_member(z.square()).sum()
         logvar = self._logvar(out)
         moving = (self.d_std > 0).to(z.dtype)  # held-constant coordinates add nothing
-        nll = ((z.square() * torch.exp(-logvar) + logvar) * moving).mean()
+        nll = self._per_member((z.square() * torch.exp(-logvar) + logvar) * moving).sum()
         return nll + 0.01 * (self.max_logvar.sum() - self.min_logvar.sum())
 
     def _logvar(self, out: Tensor) -> Tensor:
@@ -189,11 +221,18 @@ class IncrementalModel(nn.Module):
         """
         if self.config.loss != "nll":
             raise ValueError(f"a model with loss {self.config.loss!r} predicts no variance; fit one with loss='nll'")
-        return self._logvar(self.net(self._features(s, a_prev, a))).exp() * self.d_std.square()
+        out = self.net(self._features(s, a_prev, a))
+        var = self._logvar(out).exp() * self.d_std.square()
+        if not self.ensemble:
+            return var
+        means = self._mean(out, s, a_prev, a)  # total variance: within members plus between them
+        return var.mean(0) + means.var(0, unbiased=False)
 
     def errors(self, s: Tensor, a_prev: Tensor, a: Tensor, s_next: Tensor) -> Tensor:
-        """Mean squared error of the standardised state change, a scalar for early stopping."""
-        return standardised_change(self.predict(s, a_prev, a) - s_next, self.d_std).square().mean()
+        """Mean squared error of the standardised state change for early stopping: a scalar,
+        or one per member ``(E,)`` for an ensemble."""
+        nxt = self._mean(self.net(self._features(s, a_prev, a)), s, a_prev, a)
+        return self._per_member(standardised_change(nxt - s_next, self.d_std).square())
 
     # -- for controllers -----------------------------------------------------------------------
 

@@ -185,7 +185,7 @@ class MnM:
     def _model_steps(self, real: ReplayBuffer, agent: SAC) -> None:
         model, cfg = self.dyna.model, self.config
         batch_size = self.dyna.config.fit.batch_size
-        members = model.config.members  # type: ignore[union-attr]
+        members = model.config.members
         model.train()
         for _ in range(cfg.model_steps):
             b = real.sample(batch_size * members, self.generator)

@@ -45,7 +45,7 @@ from dimctrl.artifacts import save_policy
 from dimctrl.config import DynaConfig, MBPOConfig, TrainConfig, from_dict, to_dict
 from dimctrl.envs import make_env
 from dimctrl.envs.incremental import IncrementalActions, IncrementalMap
-from dimctrl.errors import ArtifactError, DimctrlError
+from dimctrl.errors import ArtifactError, DimctrlError, Interrupted
 from dimctrl.plotting import plot_learning_curve
 from dimctrl.training.buffer import ReplayBuffer
 from dimctrl.training.dyna import Dyna
@@ -60,7 +60,7 @@ EVAL_SEED_OFFSET = 10_000
 FINAL_EVAL_EPISODES = 10
 
 
-class TrainingInterrupted(DimctrlError):
+class TrainingInterrupted(Interrupted):
     """Training stopped on a signal after writing a checkpoint; resume to continue."""
 
     def __init__(self, run_dir: Path, step: int) -> None:

@@ -69,8 +69,11 @@ def test_model_twin_fast_path_matches_the_torch_model(form, diagonal):
         np.testing.assert_allclose(twin.predict(s, a_prev, a), expected, atol=1e-5)
 
 
-def test_model_twin_torch_path_for_the_delta_form():
-    model = IncrementalModel(3, 2, ModelConfig(form="delta", hidden=(16,))).eval()
+@pytest.mark.parametrize(
+    "config", [ModelConfig(form="delta", hidden=(16,)), ModelConfig(form="affine", hidden=(16,), members=3)]
+)
+def test_model_twin_torch_path_for_the_delta_form_and_ensembles(config):
+    model = IncrementalModel(3, 2, config).eval()
     twin = ModelTwin(model)
     assert not twin._fast
     s, a = np.ones(3), np.zeros(2)

@@ -13,6 +13,7 @@ CONFIGS = [
     ModelConfig("paper", inputs=("s", "a_prev", "a"), hidden=(32, 32)),
     ModelConfig("affine", hidden=(32, 32)),
     ModelConfig("affine", hidden=(32, 32), loss="nll"),
+    ModelConfig("affine", hidden=(32, 32), loss="nll", members=3),
     ModelConfig("delta", hidden=(32, 32)),
 ]
 
@@ -127,6 +128,7 @@ def test_diagonal_gain_on_a_square_system():
         ({"inputs": ("s", "velocity")}, "'inputs' must be distinct names"),
         ({"form": "affine", "inputs": ("s", "a_prev", "a")}, "no longer be linear in da"),
         ({"loss": "l2"}, "'loss' must be one of"),
+        ({"members": 0}, "'members' must be a positive integer"),
     ],
 )
 def test_bad_configs_are_refused(kwargs, message):
@@ -177,3 +179,22 @@ def test_the_likelihood_fit_learns_where_the_state_change_is_noisy(linear_data):
     assert error[calm].mean() < 0.3 * change  # predicting no change scores 1.0
     with pytest.raises(ValueError, match="predicts no variance"):
         IncrementalModel(4, 2, ModelConfig("affine")).variance(s, ap, a)
+
+
+def test_an_ensemble_is_the_mean_of_its_members_and_stays_affine_in_da(linear_data):
+    data, _, B, _ = linear_data
+    torch.manual_seed(0)
+    model = IncrementalModel(4, 2, ModelConfig("affine", hidden=(32, 32), members=4))
+    assert model.batch_shape == (4,)
+    report = fit_model(model, data, FAST, seed=0)
+    s, ap, a = (torch.as_tensor(x[:50]) for x in (data.obs, data.prev_action, data.action))
+    with torch.no_grad():
+        members = model._mean(model.net(model._features(s, ap, None)), s, ap, a)
+        assert members.shape == (4, 50, 4) and not torch.allclose(members[0], members[1])
+        torch.testing.assert_close(model.predict(s, ap, a), members.mean(0))
+        drift, gain = model.parts(s, ap)
+        torch.testing.assert_close(model.predict(s, ap, a), s + drift + (gain @ (a - ap)[..., None])[..., 0])
+        errors = model.errors(s, ap, a, torch.as_tensor(data.next_obs[:50]))
+    assert errors.shape == (4,)  # one held-out error per member for early stopping
+    _, B_hat = model.linearize(data.obs[0], data.prev_action[0])
+    assert _rel(B_hat, B) < 0.05 and report.holdout_error < 0.01

@@ -49,6 +49,20 @@ def test_tiny_dim_sac_run_end_to_end(tmp_path):
     assert "model_holdout_error" in header
 
 
+def test_an_ensemble_model_trains_and_comes_back_from_the_artifact(tmp_path):
+    from dataclasses import replace
+
+    model_config = ModelConfig("affine", hidden=(32, 32), loss="nll", members=3)
+    cfg = replace(_config(steps=200), dyna=replace(TINY_DYNA, model=model_config))
+    trainer = Trainer(cfg, tmp_path / "run", show_progress=False)
+    trainer.run()
+    model = load_model(tmp_path / "run", env_id="InvertedPendulum-v5")
+    assert model.config == model_config and model.ensemble
+    s, ap, a = torch.zeros(5, 4), torch.zeros(5, 1), torch.ones(5, 1)
+    assert trainer.dyna is not None
+    torch.testing.assert_close(model.predict(s, ap, a), trainer.dyna.model.predict(s, ap, a))
+
+
 def test_dim_sac_resumes_with_its_model_and_model_buffer(tmp_path):
     Trainer(_config(steps=200), tmp_path / "run", show_progress=False).run()
     ckpt = load_checkpoint(tmp_path / "run")
