@@ -59,6 +59,7 @@ _MODEL_FLAGS = {
     "hidden": "model-hidden",
     "diagonal": "model-diagonal",
     "loss": "model-loss",
+    "members": "model-members",
 }
 _FIT_FLAGS = {
     "lr": "model-lr",

@@ -95,8 +95,9 @@ def test_pretrain_dim_sac_flags_reach_the_config(tmp_path):
     r = dimctrl(
         "pretrain", "--env", "InvertedPendulum-v5", "--algo", "dim-sac", "--steps", "150", "--learning-starts", "100",
         "--updates-per-step", "2", "--hidden", "16", "--model-form", "paper", "--model-inputs", "s,a_prev,a",
-        "--model-hidden", "16", "--rollouts-per-step", "8", "--epoch-length", "50", "--model-max-epochs", "2",
-        "--eval-every", "0", "--no-progress", "--out", str(tmp_path / "run"),
+        "--model-hidden", "16", "--model-loss", "nll", "--model-members", "2", "--oracle", "--rollouts-per-step", "8",
+        "--epoch-length", "50", "--model-max-epochs", "2", "--eval-every", "0", "--no-progress",
+        "--out", str(tmp_path / "run"),
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     meta = json.loads((tmp_path / "run" / "policy" / "metadata.json").read_text())
@@ -105,8 +106,10 @@ def test_pretrain_dim_sac_flags_reach_the_config(tmp_path):
         "inputs": ["s", "a_prev", "a"],
         "hidden": [16],
         "diagonal": False,
+        "loss": "nll",
+        "members": 2,
     }
-    assert meta["config"]["dyna"]["rollouts_per_step"] == 8
+    assert meta["config"]["dyna"]["rollouts_per_step"] == 8 and meta["config"]["dyna"]["oracle"] is True
 
 
 # -- output paths are checked before the work, results are written before what can fail ----------

@@ -38,8 +38,9 @@ network and fitted each on its own minibatches (as MBPO's ensemble). :meth:`pred
 :meth:`parts` give the members' mean; being an average of predictions affine in ``da``, the
 mean is affine in ``da`` with ``L`` the mean of the members' gains, so it is a deep
 incremental model of the same form. Averaging cancels much of each network's own error: on
-InvertedDoublePendulum the mean of 7 members predicts the latest transitions several times
-more closely than one network (docs/benchmarks.md).
+InvertedDoublePendulum the mean of five members fitted by their likelihood predicts the
+latest transitions about three times more closely (median error) than one such network
+(docs/models.md).
 """
 
 from __future__ import annotations
