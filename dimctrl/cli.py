@@ -142,6 +142,8 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
     dyna = DynaConfig()
     model, fit = _build(dyna.model, args), _build(dyna.fit, args)
     config = _build(TrainConfig(), args, sac=_build(SACConfig(), args), dyna=_build(dyna, args, model=model, fit=fit))
+    if config.dyna.oracle and config.algo != "dim-sac":
+        raise DimctrlError(f"--oracle replaces DIM-SAC's model by the simulator; not for --algo {config.algo}")
     if config.algo in ("mbpo", "mnm"):
         config = _mbpo_defaults(config, args)
     return config

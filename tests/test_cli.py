@@ -110,6 +110,8 @@ def test_pretrain_dim_sac_flags_reach_the_config(tmp_path):
         "members": 2,
     }
     assert meta["config"]["dyna"]["rollouts_per_step"] == 8 and meta["config"]["dyna"]["oracle"] is True
+    r = dimctrl("pretrain", "--env", "InvertedPendulum-v5", "--algo", "mbpo", "--oracle", "--out", str(tmp_path / "m"))
+    assert r.returncode == 2 and "not for --algo mbpo" in r.stderr and not (tmp_path / "m").exists()
 
 
 # -- output paths are checked before the work, results are written before what can fail ----------

@@ -194,7 +194,7 @@ def run_config(cfg: CurvesConfig, algo: str, seed: int) -> TrainConfig:
 
 def base_algo(algo: str) -> str:
     """The algorithm a variant modifies (``dim-sac-inc`` -> ``dim-sac``)."""
-    for suffix in ("-inc", "-nll", "-ens", "-oracle"):
+    for suffix in ("-inc", *MODEL_VARIANTS, "-oracle"):
         algo = algo.removesuffix(suffix)
     return algo
 

@@ -127,7 +127,7 @@ class Dyna:
                 prior = simulator_prior(env_id, seed=seed) if config.prior == "simulator" else None
                 self.model = IncrementalModel(obs_dim, action_dim, config.model, prior=prior).to(device)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.fit.lr)
-        self.oracle = SimulatorPredictor(env_id) if getattr(config, "oracle", False) else None
+        self.oracle = SimulatorPredictor(env_id) if isinstance(config, DynaConfig) and config.oracle else None
         self.increments = increments
         longest = max(config.rollout_schedule[2:])
         capacity = config.rollouts_per_step * config.epoch_length * longest * config.model_retain_epochs
