@@ -35,8 +35,9 @@ def score(
     held-out spike into an error that outweighs every other coordinate.
     """
     t = lambda x: torch.as_tensor(x, dtype=torch.float32)  # noqa: E731
-    moving = train.scales(with_prev_action=False)["d_std"] > 0
-    d1 = np.maximum((train.next_obs - train.obs).std(0), 1e-6)
+    d1 = train.scales(with_prev_action=False)["d_std"]  # the one-step change's spread, 0 if held
+    moving = d1 > 0
+    d1 = np.where(moving, d1, 1.0)
     with torch.no_grad():
         pred = predict(t(test.obs), t(test.prev_action), t(test.action)).numpy()
     one = float(np.mean(np.square((pred - test.next_obs) / d1)[:, moving]))
