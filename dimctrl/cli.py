@@ -772,12 +772,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
     table = Table(title="SAC gradient updates (Hopper-v5 sizes, batch 256, 2x256 MLPs)")
     for col in ("implementation", "ms / update (median)", "updates / s", "updates / s per seed"):
         table.add_column(col)
-    names = ["dimctrl", *(f"dimctrl-x{e}" for e in cfg.batched_seeds), "sb3", "sbx"]
-    for name in names:
+    table.add_column("x the matmul floor")
+    names = ["dimctrl", "dimctrl-autograd", *(f"dimctrl-x{e}" for e in cfg.batched_seeds), "sb3", "sbx"]
+    for name in [*names, "matmul-floor"]:
         if name in result:
             r = result[name]
             per_seed = r.get("updates_per_s_per_seed", r["updates_per_s"])
-            table.add_row(name, f"{r['ms_per_update_median']:.2f}", f"{r['updates_per_s']:.0f}", f"{per_seed:.0f}")
+            ms, floor = f"{r['ms_per_update_median']:.2f}", f"{result['times_the_floor'][name]:.2f}"
+            table.add_row(name, ms, f"{r['updates_per_s']:.0f}", f"{per_seed:.0f}", floor)
     Console().print(table)
     for peer in ("sb3", "sbx"):
         if f"ratio_vs_{peer}" in result:

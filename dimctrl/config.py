@@ -37,6 +37,11 @@ class SACConfig:
     """Bounds of the actor's log standard deviation."""
     fast_matmul: bool = True
     """Use oneDNN's fp32 kernels where they are fp32-accurate on this machine (dimctrl.fastmath)."""
+    hand_backward: bool = True
+    """Compute the update's gradients with the backward pass written out in
+    ``dimctrl.agents.sac_backward`` (the same gradients as autograd on ``SAC.losses``, to
+    rounding, and faster on a CPU); False differentiates ``SAC.losses`` with autograd, for
+    anyone changing the losses."""
     actor_delay: int = 0
     """Updates in which only the critics learn (the actor and the temperature wait): fine-tuning
     a pretrained actor with fresh critics (``--init-from`` a policy artifact), an actor

@@ -56,14 +56,15 @@ class TanhGaussianActor(nn.Module):
             mlp(obs_dim, width, hidden) if members == 0 else EnsembleMLP(members, obs_dim, width, hidden)
         )
         lo, hi = log_std_bounds
-        self._log_std_mid = 0.5 * (hi + lo)
-        self._log_std_half = 0.5 * (hi - lo)
+        # log sigma = log_std_mid + log_std_half * tanh(raw): the bounds' midpoint and half-range.
+        self.log_std_mid = 0.5 * (hi + lo)
+        self.log_std_half = 0.5 * (hi - lo)
 
     def forward(self, obs: Tensor) -> tuple[Tensor, Tensor]:
         """Return the pre-squash mean and log standard deviation, each ``(B, action_dim)``
         (``(E, B, action_dim)`` for E members)."""
         mu, raw = self.net(obs).chunk(2, dim=-1)
-        return mu, self._log_std_mid + self._log_std_half * torch.tanh(raw)
+        return mu, self.log_std_mid + self.log_std_half * torch.tanh(raw)
 
     def sample(self, obs: Tensor, noise: Tensor) -> tuple[Tensor, Tensor]:
         """A reparameterised action for standard normal ``noise`` and its log density.

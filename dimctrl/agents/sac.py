@@ -12,6 +12,10 @@ What makes it fast on a CPU, where a SAC update is dominated by small-op overhea
   temperature loss uses a detached log-probability, the actor loss a detached
   temperature. (So the actor is improved against the critic of the same step rather than
   the freshly updated one, as in a simultaneous gradient step.)
+* that backward pass is written out by hand (:mod:`dimctrl.agents.sac_backward`; the
+  tests hold it to autograd's gradients of :meth:`SAC.losses`, which stays the readable
+  definition), with the actor and the online critics each run once on two batches'
+  rows: autograd's per-operation cost is gone and the matrix products are larger;
 * target critics are updated with one ``torch._foreach_lerp_`` call;
 * fp32 products go to oneDNN's kernels where they are fp32-accurate on the machine
   (:mod:`dimctrl.fastmath`; twice MKL's speed on AMD processors);
@@ -29,6 +33,7 @@ import torch
 from torch import Tensor
 
 from dimctrl.agents.actor import TanhGaussianActor
+from dimctrl.agents.sac_backward import Layers, affine_layers, update_gradients
 from dimctrl.config import SACConfig
 from dimctrl.fastmath import fast_fp32_matmul
 from dimctrl.networks import EnsembleMLP
@@ -106,6 +111,8 @@ class SAC:
         params = [*self.actor.parameters(), *self.critic.parameters(), self.log_alpha]
         self.optimizer = torch.optim.Adam(params, lr=config.lr, fused=fused)
         self._online: list[Tensor] = list(self.critic.parameters())
+        self.layers = Layers(affine_layers(self.actor), affine_layers(self.critic), affine_layers(self.critic_target))
+        """The networks' ``(weight, bias)`` pairs, for the hand-written backward pass."""
         self._target: list[Tensor] = list(self.critic_target.parameters())
         self.generator = torch.Generator(device=self.device).manual_seed(seed + 1)
         self.updates = 0
@@ -160,9 +167,12 @@ class SAC:
             (2, *batch.action.shape), generator=self.generator, device=self.device, dtype=batch.action.dtype
         )
         with fast_fp32_matmul(self.config.fast_matmul):
-            losses, metrics = self.losses(batch, noise)
-            self.optimizer.zero_grad(set_to_none=True)
-            sum(losses).backward()  # type: ignore[union-attr]
+            if self.config.hand_backward:
+                metrics = update_gradients(self, batch, noise)
+            else:
+                losses, metrics = self.losses(batch, noise)
+                self.optimizer.zero_grad(set_to_none=True)
+                sum(losses).backward()  # type: ignore[union-attr]
             self.optimizer.step()
             with torch.no_grad():
                 torch._foreach_lerp_(self._target, self._online, self.config.tau)

@@ -9,6 +9,15 @@ medians over rounds and the ratios of the medians (``ratio_vs_sb3``, ``ratio_vs_
 peer's time per update over ours, above 1 when ours is faster). SBX compiles its loop of
 ``updates_per_round`` updates once, in the untimed warm-up.
 
+Two rows put ours in context on the machine at hand, timed in the same rounds:
+
+* ``dimctrl-autograd``: the same agent differentiated by autograd (``hand_backward=False``),
+  what the hand-written backward pass (:mod:`dimctrl.agents.sac_backward`) saves;
+* ``matmul-floor``: only the matrix products of one of our updates, replayed on the
+  same tensors, with nothing between them: what no implementation with the same products
+  and the same matrix kernels can beat. Where a peer is near it, the machine's matrix
+  throughput, not the implementation, decides the ratio.
+
     dimctrl bench sac-throughput --json sac_throughput.json
 """
 
@@ -23,10 +32,12 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch.overrides import TorchFunctionMode
 
 import dimctrl
 from dimctrl.agents.sac import SAC
 from dimctrl.config import SACConfig
+from dimctrl.fastmath import fast_fp32_matmul
 from dimctrl.training.buffer import Batch, ReplayBuffer
 
 OBS_DIM, ACTION_DIM = 11, 3  # Hopper-v5
@@ -68,9 +79,18 @@ def _random_transitions(n: int, seed: int) -> dict[str, np.ndarray]:
     }
 
 
-def _ours(cfg: ThroughputConfig, data: dict[str, np.ndarray], seeds: int = 1) -> Callable[[int], None]:
+def _ours(
+    cfg: ThroughputConfig, data: dict[str, np.ndarray], seeds: int = 1, hand_backward: bool = True
+) -> Callable[[int], None]:
+    return _agent_and_runner(cfg, data, seeds, hand_backward)[1]
+
+
+def _agent_and_runner(
+    cfg: ThroughputConfig, data: dict[str, np.ndarray], seeds: int, hand_backward: bool
+) -> tuple[SAC, Callable[[int], None]]:
     box = (-np.ones(ACTION_DIM), np.ones(ACTION_DIM))
-    agent = SAC(OBS_DIM, *box, SACConfig(batch_size=cfg.batch_size), cfg.seed, seeds=seeds)
+    sac = SACConfig(batch_size=cfg.batch_size, hand_backward=hand_backward)
+    agent = SAC(OBS_DIM, *box, sac, cfg.seed, seeds=seeds)
     buffer = ReplayBuffer(OBS_DIM, ACTION_DIM, cfg.buffer_fill)
     zero = np.zeros(ACTION_DIM, dtype=np.float32)
     for i in range(cfg.buffer_fill):
@@ -87,7 +107,44 @@ def _ours(cfg: ThroughputConfig, data: dict[str, np.ndarray], seeds: int = 1) ->
                 batch = Batch(*(getattr(batch, f).reshape(seeds, cfg.batch_size, -1).squeeze(-1) for f in fields))
             agent.update(batch)
 
-    return run
+    return agent, run
+
+
+_PRODUCTS = {"mm", "bmm", "addmm", "baddbmm", "matmul", "linalg_vecdot"}  # `a @ b` arrives as matmul
+
+
+class _RecordProducts(TorchFunctionMode):
+    """Records every matrix product called inside it, with its arguments."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.calls: list[tuple[Callable[..., Any], tuple[Any, ...], dict[str, Any]]] = []
+
+    def __torch_function__(
+        self, func: Callable[..., Any], types: Any, args: tuple[Any, ...] = (), kwargs: dict[str, Any] | None = None
+    ) -> Any:
+        kwargs = kwargs or {}
+        if getattr(func, "__name__", None) in _PRODUCTS:
+            self.calls.append((func, args, kwargs))
+        return func(*args, **kwargs)
+
+
+def _matmul_floor(cfg: ThroughputConfig, data: dict[str, np.ndarray]) -> Callable[[int], None]:
+    agent, run = _agent_and_runner(cfg, data, 1, True)
+    run(1)
+    recorder = _RecordProducts()
+    with recorder:
+        run(1)  # one update: its products and the very tensors they multiplied
+    calls = recorder.calls
+    fast = agent.config.fast_matmul
+
+    def replay(n: int) -> None:
+        with fast_fp32_matmul(fast):
+            for _ in range(n):
+                for func, args, kwargs in calls:
+                    func(*args, **kwargs)
+
+    return replay
 
 
 def _sb3(cfg: ThroughputConfig, data: dict[str, np.ndarray]) -> Callable[[int], None]:
@@ -149,7 +206,11 @@ def _sbx(cfg: ThroughputConfig, data: dict[str, np.ndarray]) -> Callable[[int], 
 def run_benchmark(cfg: ThroughputConfig, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Time both implementations in alternating rounds and return the summary dict."""
     data = _random_transitions(cfg.buffer_fill, cfg.seed)
-    runners: dict[str, Callable[[int], None]] = {"dimctrl": _ours(cfg, data)}
+    runners: dict[str, Callable[[int], None]] = {
+        "dimctrl": _ours(cfg, data),
+        "dimctrl-autograd": _ours(cfg, data, hand_backward=False),
+        "matmul-floor": _matmul_floor(cfg, data),
+    }
     seeds_of = {"dimctrl": 1}
     for e in cfg.batched_seeds:
         if e > 1:
@@ -203,4 +264,6 @@ def run_benchmark(cfg: ThroughputConfig, progress: Callable[[str], None] | None 
             result[f"ratio_vs_{peer}"] = result[peer]["ms_per_update_median"] / ours
             paired = [s / o for s, o in zip(times[peer], times["dimctrl"], strict=True)]
             result[f"ratio_vs_{peer}_paired_median"] = statistics.median(paired)
+    floor = result["matmul-floor"]["ms_per_update_median"]
+    result["times_the_floor"] = {name: result[name]["ms_per_update_median"] / floor for name in times}
     return result
