@@ -28,6 +28,7 @@ import statistics
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -203,6 +204,27 @@ def _sbx(cfg: ThroughputConfig, data: dict[str, np.ndarray]) -> Callable[[int], 
     return run
 
 
+_VECTOR_FLAGS = (("avx512f", "AVX-512"), ("avx2", "AVX2"), ("avx", "AVX"))
+
+
+def cpu_model() -> str:
+    """The CPU's model name and its widest vector extension, from ``/proc/cpuinfo`` where there is one.
+
+    The matrix products decide much of a SAC update's time, and they run at very different
+    speeds on AVX2 and AVX-512 machines, so a throughput figure names the CPU it came from.
+    """
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return platform.processor() or platform.machine()
+    fields = dict(line.split(":", 1) for line in text.splitlines()[:40] if ":" in line)
+    fields = {k.strip(): v.strip() for k, v in fields.items()}
+    flags = set(fields.get("flags", "").split())
+    vector = next((name for flag, name in _VECTOR_FLAGS if flag in flags), "no AVX")
+    family = f"family {fields.get('cpu family', '?')} model {fields.get('model', '?')}"
+    return f"{fields.get('model name', platform.machine())} ({family}, {vector})"
+
+
 def run_benchmark(cfg: ThroughputConfig, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Time both implementations in alternating rounds and return the summary dict."""
     data = _random_transitions(cfg.buffer_fill, cfg.seed)
@@ -240,6 +262,7 @@ def run_benchmark(cfg: ThroughputConfig, progress: Callable[[str], None] | None 
         "config": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
         "machine": {
             "processor": platform.processor() or platform.machine(),
+            "cpu": cpu_model(),
             "torch": torch.__version__,
             "threads": torch.get_num_threads(),
             "dimctrl": dimctrl.__version__,
