@@ -334,27 +334,47 @@ def markdown(result: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def zoomed_budget(budgets: list[int]) -> int | None:
+    """The budget a second plot panel shows: the longest but one, where the longest is more than
+    twice it (None: one panel suffices)."""
+    distinct = sorted(set(budgets))
+    return distinct[-2] if len(distinct) > 1 and distinct[-1] > 2 * distinct[-2] else None
+
+
 def plot(result: dict[str, Any], path: Path) -> Path:
-    """Mean +/- std of the evaluation return against env steps, one band per algorithm."""
+    """Mean +/- std of the evaluation return against env steps, one band per algorithm.
+
+    Where one budget is more than twice every other (SAC at one update per step, run longer
+    than the rest), a second panel shows the first budgets only, where the others' curves
+    would otherwise be squeezed against the left edge.
+    """
     from dimctrl.plotting import pyplot, save_figure
 
     plt = pyplot()
-    fig, ax = plt.subplots(figsize=(6.5, 4), dpi=120)
-    for algo, row in result["algos"].items():
-        curves = list(row["curves"].values())
-        steps = sorted({s for c in curves for s, _ in c})
-        values = np.array([[dict(map(tuple, c)).get(s, np.nan) for s in steps] for c in curves], dtype=float)
-        mean, std = np.nanmean(values, 0), np.nanstd(values, 0)
-        label = f"{algo} ({row['updates_per_step']} upd/step)"
-        ax.plot(steps, mean, label=label)
-        ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
-    ax.axhline(result["threshold"], color="grey", linestyle="--", linewidth=0.8)
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("evaluation return")
+    zoom = zoomed_budget([int(r["budget"]) for r in result["algos"].values()])
+    panels = 1 if zoom is None else 2
+    fig, axes = plt.subplots(1, panels, figsize=(6.5 * panels, 4), dpi=120, squeeze=False)
     seeds = max((len(r["curves"]) for r in result["algos"].values()), default=0)
-    ax.set_title(f"{result['env']} ({result.get('preset', 'custom')}): mean ± std over {seeds} seeds")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    title = f"{result['env']} ({result.get('preset', 'custom')}): mean ± std over {seeds} seeds"
+    for k, ax in enumerate(axes[0]):
+        for algo, row in result["algos"].items():
+            curves = list(row["curves"].values())
+            steps = sorted({s for c in curves for s, _ in c})
+            values = np.array([[dict(map(tuple, c)).get(s, np.nan) for s in steps] for c in curves], dtype=float)
+            mean, std = np.nanmean(values, 0), np.nanstd(values, 0)
+            ax.plot(steps, mean, label=f"{algo} ({row['updates_per_step']} upd/step)")
+            ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+        ax.axhline(result["threshold"], color="grey", linestyle="--", linewidth=0.8)
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel("evaluation return")
+        ax.grid(alpha=0.3)
+        if k == 1:
+            assert zoom is not None
+            ax.set_xlim(0, zoom * 1.03)
+            ax.set_title(f"the first {zoom:,} steps")
+        else:
+            ax.set_title(title)
+            ax.legend(fontsize=8)
     return save_figure(fig, path)
 
 

@@ -12,6 +12,7 @@ from dimctrl.bench.learning_curves import (
     parse_steps,
     run_benchmark,
     run_config,
+    zoomed_budget,
 )
 from dimctrl.models.scoring import score
 
@@ -119,3 +120,9 @@ def test_model_variants_of_dim_sac():
     assert [base_algo(a) for a in ("dim-sac-inc", "dim-sac-nll", "sac-utd-inc", "mnm")] == [
         "dim-sac", "dim-sac", "sac-utd", "mnm",
     ]  # fmt: skip
+
+
+def test_a_budget_that_dwarfs_the_others_gets_a_zoomed_panel():
+    assert zoomed_budget([20_000, 6000, 6000, 6000]) == 6000
+    assert zoomed_budget([60_000, 15_000, 4000]) == 15_000
+    assert zoomed_budget([8000, 6000]) is None and zoomed_budget([6000, 6000]) is None
