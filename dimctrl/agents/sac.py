@@ -111,9 +111,9 @@ class SAC:
         params = [*self.actor.parameters(), *self.critic.parameters(), self.log_alpha]
         self.optimizer = torch.optim.Adam(params, lr=config.lr, fused=fused)
         self._online: list[Tensor] = list(self.critic.parameters())
+        self._target: list[Tensor] = list(self.critic_target.parameters())
         self.layers = Layers(affine_layers(self.actor), affine_layers(self.critic), affine_layers(self.critic_target))
         """The networks' ``(weight, bias)`` pairs, for the hand-written backward pass."""
-        self._target: list[Tensor] = list(self.critic_target.parameters())
         self.generator = torch.Generator(device=self.device).manual_seed(seed + 1)
         self.updates = 0
 

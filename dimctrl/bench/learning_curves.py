@@ -344,9 +344,9 @@ def zoomed_budget(budgets: list[int]) -> int | None:
 def plot(result: dict[str, Any], path: Path) -> Path:
     """Mean +/- std of the evaluation return against env steps, one band per algorithm.
 
-    Where one budget is more than twice every other (SAC at one update per step, run longer
-    than the rest), a second panel shows the first budgets only, where the others' curves
-    would otherwise be squeezed against the left edge.
+    Where the longest budget is more than twice the next (SAC at one update per step, run
+    longer than the rest), a second panel shows the steps up to the next budget, where the
+    others' curves would otherwise be squeezed against the left edge (:func:`zoomed_budget`).
     """
     from dimctrl.plotting import pyplot, save_figure
 
