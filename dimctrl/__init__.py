@@ -24,7 +24,10 @@ from dimctrl.artifacts import Policy, load_policy
 from dimctrl.config import SACConfig, TrainConfig
 from dimctrl.envs import list_envs, make_env, mujoco_handles
 from dimctrl.errors import ArtifactError, DimctrlError, ObservationError, ScenarioError, UnknownNameError
+from dimctrl.logs import route_mujoco_warnings
 from dimctrl.scenarios import Scenario, get_scenario, list_scenarios, load_scenario
+
+route_mujoco_warnings()
 
 if TYPE_CHECKING:
     from dimctrl.controllers.horizon import ResidualConfig, ResidualController

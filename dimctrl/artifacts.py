@@ -8,20 +8,24 @@ An artifact is a folder::
 
 ``metadata.json`` lists each weights file with its SHA-256 and carries a SHA-256 of its own
 content (``metadata_sha256``, over the canonical JSON of every other key), so an edited
-bound or configuration is reported like an edited weight. Weights files are written
-first under content-derived names, then the metadata is replaced atomically, then files
-the new metadata no longer names are removed; a crash at any point leaves either the old
-or the new artifact intact, never a mix. Loading checks the format, the version, every
-hash, and every tensor's shape against the metadata, and fails with a message that says
-which of these went wrong.
+bound or configuration is reported like an edited weight. A new artifact is written whole
+into a hidden folder beside its place and renamed into it. An existing one is replaced in
+place: weights files first under content-derived names, then the metadata atomically, then
+the files the old metadata named and the new one does not are removed (no other file is
+touched); a crash at any point leaves either the old or the new artifact intact, never a
+mix. Loading checks the format, the version, every hash, and every tensor's shape against
+the metadata, and fails with a message that says which of these went wrong.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import re
+import shutil
+import tempfile
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -41,6 +45,7 @@ from dimctrl.errors import ArtifactError
 from dimctrl.observations import ObservationError, check_observation
 from dimctrl.resources import resolve_artifact_path, shipped_policies
 
+log = logging.getLogger(__name__)
 FORMAT = "dimctrl-policy"
 FORMAT_VERSION = 2
 """2: the metadata carries its own checksum (1 had checksums of the weights only)."""
@@ -86,7 +91,32 @@ def save_artifact(
         The artifact folder.
     """
     directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
+    if directory.exists() and not (directory.is_dir() and not any(directory.iterdir())):
+        try:
+            previous = {f["file"] for f in read_metadata(directory)["files"].values()}
+        except ArtifactError:  # no artifact here yet (or not a readable one): nothing of ours to remove
+            previous = set()
+        _write_artifact(directory, weights, metadata, previous)
+        return directory
+    # A new artifact: written whole into a hidden sibling folder, then renamed into place, so
+    # that a failure leaves nothing half-written behind.
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    partial = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", suffix=".partial", dir=directory.parent))
+    try:
+        os.chmod(partial, 0o777 & ~atomic.umask())  # the folder as mkdir would make it
+        _write_artifact(partial, weights, metadata, set())
+        os.rename(partial, directory)  # replaces an empty folder, never a full one
+    finally:
+        shutil.rmtree(partial, ignore_errors=True)
+    return directory
+
+
+def _write_artifact(
+    directory: Path, weights: Mapping[str, Mapping[str, torch.Tensor]], metadata: Mapping[str, Any],
+    previous: set[str],
+) -> None:  # fmt: skip
+    """Weights files, then the metadata, then the weights files in ``previous`` (those the old
+    metadata named) that the new metadata does not name."""
     files: dict[str, Any] = {}
     for part, state in weights.items():
         tensors = {k: v.detach().cpu().contiguous() for k, v in state.items()}
@@ -109,11 +139,8 @@ def save_artifact(
         "files": files,
     }
     _write_metadata(directory, meta)
-    keep = {f["file"] for f in files.values()}
-    for stale in directory.glob("*.safetensors"):
-        if stale.name not in keep:
-            stale.unlink(missing_ok=True)
-    return directory
+    for stale in previous - {f["file"] for f in files.values()}:
+        (directory / stale).unlink(missing_ok=True)
 
 
 def read_metadata(directory: str | os.PathLike[str]) -> dict[str, Any]:
@@ -284,16 +311,23 @@ class Policy:
         (and, for an incremental policy, the previous actions ``(action_dim,)`` / ``(B, action_dim)``)."""
         who = f"policy for {self.env_id}"
         x = check_observation(obs, self.obs_dim, who)
+        prev = None
         if self.increment_limit is not None:
             if prev_action is None:
                 raise ObservationError(f"{who} is incremental: call act(obs, prev_action) with the last action applied")
             prev = check_observation(prev_action, self.action_dim, f"{who} (previous action)")
             if prev.shape[:-1] != x.shape[:-1]:
                 raise ObservationError(f"{who}: {x.shape} observations but {prev.shape} previous actions")
-            u = self.actor.deterministic(torch.from_numpy(np.concatenate([x, prev], -1))).numpy()
-            action = prev + self.increment_limit * (self._high - self._low) * u
+            x = np.concatenate([x, prev], -1)
+        squashed = self.actor.deterministic(torch.from_numpy(x)).numpy()
+        overflow = np.isnan(squashed)
+        if overflow.any():  # the float32 network overflowed on values near the float32 limit
+            log.warning("%s: the network's output is not finite for this observation; the action is %s", who,
+                        "the range's centre" if prev is None else "the previous one")  # fmt: skip
+            squashed = np.where(overflow, 0.0, squashed)
+        if prev is not None and self.increment_limit is not None:
+            action = prev + self.increment_limit * (self._high - self._low) * squashed
         else:
-            squashed = self.actor.deterministic(torch.from_numpy(x)).numpy()
             action = self._low + (squashed + 1.0) * 0.5 * (self._high - self._low)
         return np.clip(action, self._low, self._high)
 

@@ -1,7 +1,8 @@
 """Atomic file writes: write to a temporary file in the same folder, then rename.
 
 A reader never sees a half-written file, and an interrupted write leaves the previous
-version in place.
+version in place. Files get the permissions the process's umask gives a new file (the
+temporary file's own 0600 is not kept).
 """
 
 from __future__ import annotations
@@ -15,6 +16,25 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 
+def umask() -> int:
+    """The process's umask (Linux reports it in /proc; elsewhere it is set and put back)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as status:
+            for line in status:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def new_file_mode() -> int:
+    """The permissions ``open(path, "w")`` would give a new file: 0666 less the umask."""
+    return 0o666 & ~umask()
+
+
 @contextlib.contextmanager
 def atomic_open(path: str | os.PathLike[str]) -> Iterator[BinaryIO]:
     """Open a binary file for writing that replaces ``path`` only when the block succeeds."""
@@ -22,6 +42,7 @@ def atomic_open(path: str | os.PathLike[str]) -> Iterator[BinaryIO]:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, new_file_mode())
         with os.fdopen(fd, "wb") as f:
             yield f
             f.flush()
@@ -56,6 +77,34 @@ def prepare_output(path: str | os.PathLike[str]) -> Path:
         raise DimctrlError(
             f"{path}: cannot write there ({exc.strerror or exc}: {exc.filename or path.parent})"
         ) from exc
+    os.close(fd)
+    os.unlink(probe)
+    return path
+
+
+def prepare_folder(path: str | os.PathLike[str]) -> Path:
+    """Make sure files can be written in the folder ``path``, before any work that would write there.
+
+    An existing folder is probed with a temporary file; a missing one is not created (only
+    its parent folders are), its parent is probed instead. A path that is a file, or where
+    nothing can be written, is refused.
+
+    Raises
+    ------
+    DimctrlError
+        Naming the path and why it cannot be written.
+    """
+    from dimctrl.errors import DimctrlError
+
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise DimctrlError(f"{path}: is a file; give a folder")
+    where = path if path.is_dir() else path.parent
+    try:
+        where.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".probe.", dir=where)
+    except OSError as exc:
+        raise DimctrlError(f"{path}: cannot write there ({exc.strerror or exc}: {exc.filename or where})") from exc
     os.close(fd)
     os.unlink(probe)
     return path

@@ -6,6 +6,8 @@ result to its own JSON file in the sweep's folder the moment it finishes (atomic
 
 * an interrupted sweep, run again with the same folder, skips every finished cell and runs
   only what is left;
+* each record carries a checksum; one that was changed after it was written is not used
+  (the cell runs again, with a warning);
 * a cell that raises (or whose worker process dies) is recorded as failed, with its error,
   and the others carry on; a failed cell is tried again by the next run;
 * the result does not depend on the backend: ``local`` (this process with ``workers=1``,
@@ -19,8 +21,10 @@ result.
 
 from __future__ import annotations
 
+import hashlib
 import importlib
 import json
+import logging
 import os
 import re
 import threading
@@ -37,6 +41,7 @@ from typing import Any, Literal
 from dimctrl.atomic import write_text
 from dimctrl.errors import DimctrlError, Interrupted
 
+log = logging.getLogger(__name__)  # a child of the "dimctrl" logger
 BACKENDS = ("local", "ray")
 _SAFE = re.compile(r"[A-Za-z0-9._=+-]+")
 
@@ -116,18 +121,26 @@ def _path(folder: Path, key: str) -> Path:
     return folder / f"{key}.json"
 
 
+def _digest(record: dict[str, Any]) -> str:
+    """SHA-256 of a record's canonical JSON without its own checksum."""
+    body = {k: v for k, v in record.items() if k != "sha256"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode("utf-8")).hexdigest()
+
+
 def _write(folder: Path, cell: Cell, res: CellResult) -> None:
     path = _path(folder, cell.key)
     path.parent.mkdir(parents=True, exist_ok=True)
     record = {"key": cell.key, "fn": cell.fn, "kwargs": cell.kwargs, "status": res.status,
               "result": res.result, "error": res.error, "seconds": res.seconds}  # fmt: skip
-    write_text(path, json.dumps(record, indent=1) + "\n")
+    write_text(path, json.dumps({**record, "sha256": _digest(record)}, indent=1) + "\n")
 
 
-def load_finished(folder: Path, cells: Sequence[Cell]) -> dict[str, CellResult]:
+def load_finished(folder: Path, cells: Sequence[Cell], quiet: bool = False) -> dict[str, CellResult]:
     """The cells of ``cells`` that a sweep in ``folder`` already finished (status done, the same
     work recorded). A file for the same key but other work is an error: the folder belongs to
-    another sweep."""
+    another sweep. A record whose checksum does not match (edited after it was written, or
+    written by a dimctrl that kept none) is not used: the cell runs again, with a warning
+    (``quiet``: none)."""
     finished: dict[str, CellResult] = {}
     for cell in cells:
         path = _path(folder, cell.key)
@@ -137,8 +150,15 @@ def load_finished(folder: Path, cells: Sequence[Cell]) -> dict[str, CellResult]:
             record = json.loads(path.read_text())
         except (OSError, json.JSONDecodeError) as exc:  # a write is atomic: this is someone else's file
             raise DimctrlError(f"{path}: not a sweep cell's record ({exc}); remove it or use another folder") from exc
+        if not isinstance(record, dict):
+            raise DimctrlError(f"{path}: not a sweep cell's record (no JSON object); remove it or use another folder")
         if record.get("fn") != cell.fn or not _same_work(cell, record.get("kwargs")):
             raise DimctrlError(f"{path}: recorded for other work than cell {cell.key!r}; choose another folder")
+        if record.get("sha256") != _digest(record):
+            if not quiet:
+                log.warning("%s: the record does not match its checksum (changed after it was written); "
+                            "cell %s runs again", path, cell.key)  # fmt: skip
+            continue
         if record.get("status") == "done":
             finished[cell.key] = CellResult(cell.key, "done", result=record.get("result"), seconds=record["seconds"])
     return finished
@@ -246,12 +266,31 @@ def _run_pool(todo: list[Cell], workers: int, finish: Callable[[Cell, CellResult
         finish(cell, res)
 
 
+def _check_reachable(address: str, timeout: float = 5.0) -> None:
+    """Refuse a Ray address (``HOST:PORT`` or ``ray://HOST:PORT``) where nothing answers, which
+    ``ray.init`` would otherwise retry for minutes."""
+    import socket
+
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not host or not port.isdigit():
+        raise DimctrlError(f"--address takes HOST:PORT (or ray://HOST:PORT) of a Ray cluster, got {address!r}")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except OSError as exc:
+        raise DimctrlError(
+            f"no Ray cluster answers at {address} ({exc.strerror or exc}); start one with 'ray start --head' "
+            "or leave --address out to start a local one"
+        ) from exc
+
+
 def _run_ray(todo: list[Cell], address: str | None, finish: Callable[[Cell, CellResult], None]) -> None:
     try:
         import ray
     except ImportError as exc:
         raise DimctrlError("the ray backend needs Ray: pip install ray (or the 'ray' extra)") from exc
     if not ray.is_initialized():
+        if address not in (None, "auto", "local"):
+            _check_reachable(address)
         ray.init(address=address, include_dashboard=False, log_to_driver=False)
     remote = ray.remote(execute)
     running = {remote.remote(c): c for c in todo}

@@ -202,3 +202,27 @@ def test_shipped_policies_load_by_name_from_any_folder(tmp_path, monkeypatch):
     assert load_policy("policies/dim-sac-Hopper-v5").env_id == "Hopper-v5"  # the documented form, outside a checkout
     with pytest.raises(ArtifactError, match=r"shipped policies, usable by name: .*dim-sac-Hopper-v5"):
         load_policy("dim-sac-Walker-v5")
+
+
+def test_saving_removes_only_the_weights_files_its_own_metadata_named(saved):
+    path, _, env = saved
+    (path / "mine-12345678.safetensors").write_bytes(b"someone else's")
+    old = {p.name for p in path.glob("actor-*.safetensors")}
+    other = TanhGaussianActor(11, 3, (32, 32), (-5.0, 2.0))
+    save_policy(path, other, "Hopper-v5", env.observation_space, env.action_space, "sac", {}, {})
+    names = {p.name for p in path.iterdir()}
+    assert "mine-12345678.safetensors" in names and not old & names  # the old actor went, the stranger stayed
+    assert (path / "mine-12345678.safetensors").read_bytes() == b"someone else's"
+
+
+def test_a_new_artifact_that_fails_half_way_leaves_nothing(tmp_path, monkeypatch):
+    env = make_env("Hopper-v5")
+
+    def explode(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(artifacts.atomic, "write_json", explode)
+    actor = TanhGaussianActor(11, 3, (32, 32), (-5.0, 2.0))
+    with pytest.raises(OSError, match="disk full"):
+        save_policy(tmp_path / "new", actor, "Hopper-v5", env.observation_space, env.action_space, "sac", {}, {})
+    assert list(tmp_path.iterdir()) == []  # neither the folder nor a hidden partial one

@@ -179,3 +179,29 @@ def test_workers_end_when_the_sweep_process_is_killed(tmp_path):
     while any(_alive(w) for w in workers) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert not any(_alive(w) for w in workers)
+
+
+def test_an_edited_record_is_not_used_but_computed_again_with_a_warning(tmp_path, caplog):
+    log = tmp_path / "runs.log"
+    folder = tmp_path / "s"
+    run_sweep(_cells(2, log), folder)
+    path = folder / "task" / "seed=1.json"
+    record = json.loads(path.read_text())
+    record["result"]["square"] = 12345  # a number the cell cannot give
+    path.write_text(json.dumps(record))
+    with caplog.at_level("WARNING", logger="dimctrl"):
+        results = run_sweep(_cells(2, log), folder)
+    assert results["task/seed=1"].result["square"] == 1  # recomputed, not read back
+    assert log.read_text().split() == ["0", "1", "1"]  # only the edited cell ran again
+    assert "seed=1.json" in caplog.text and "checksum" in caplog.text
+    assert json.loads(path.read_text())["result"]["square"] == 1
+
+
+def test_an_unreachable_ray_cluster_fails_fast(tmp_path):
+    pytest.importorskip("ray")
+    start = time.perf_counter()
+    with pytest.raises(DimctrlError, match=r"no Ray cluster answers at 127\.0\.0\.1:1"):
+        run_sweep(_cells(1), tmp_path / "s", backend="ray", address="127.0.0.1:1")
+    assert time.perf_counter() - start < 30
+    with pytest.raises(DimctrlError, match="HOST:PORT"):
+        run_sweep(_cells(1), tmp_path / "s", backend="ray", address="nowhere")
