@@ -9,10 +9,15 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import functools
 import inspect
 import itertools
+import math
+import numbers
+import types
+import typing
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 
 @dataclass(frozen=True)
@@ -52,6 +57,7 @@ class SACConfig:
     285)."""
 
     def __post_init__(self) -> None:
+        check_types(self)
         _require(all(h > 0 for h in self.hidden) and len(self.hidden) > 0, "hidden", "positive widths")
         _require(self.actor_delay >= 0, "actor_delay", "a non-negative integer")
         for name in ("lr", "init_alpha"):
@@ -91,6 +97,7 @@ class ModelConfig:
     predictions are averaged: the mean of affine-in-da predictions is affine in da again."""
 
     def __post_init__(self) -> None:
+        check_types(self)
         if self.members < 1:
             raise ValueError(f"config field 'members' must be a positive integer, got {self.members}")
         if self.loss not in LOSSES:
@@ -128,6 +135,7 @@ class EnsembleConfig:
     """Hidden layer widths of each member."""
 
     def __post_init__(self) -> None:
+        check_types(self)
         if not 1 <= self.elites <= self.members:
             raise ValueError(f"need 1 <= elites <= members, got {self.elites} of {self.members}")
 
@@ -154,6 +162,7 @@ class FitConfig:
     """Upper bound on held-out rows (keeps evaluation cheap on large buffers)."""
 
     def __post_init__(self) -> None:
+        check_types(self)
         if not 0.0 < self.holdout < 1.0:
             raise ValueError("config field 'holdout' must be in (0, 1)")
         for name in ("lr", "batch_size", "patience", "max_epochs", "max_holdout"):
@@ -188,6 +197,7 @@ class DynaConfig:
     the model is still fitted and saved)."""
 
     def __post_init__(self) -> None:
+        check_types(self)
         _check_model_based(self)
         if self.prior not in ("none", "simulator"):
             raise ValueError(f"config field 'prior' must be none or simulator, got {self.prior!r}")
@@ -237,6 +247,7 @@ class MBPOConfig:
     """Share of real transitions in each SAC batch."""
 
     def __post_init__(self) -> None:
+        check_types(self)
         _check_model_based(self)
 
 
@@ -263,6 +274,7 @@ class MnMConfig:
     """Weight of the bound (log-ratio and value) against the likelihood in those steps."""
 
     def __post_init__(self) -> None:
+        check_types(self)
         _require(all(h > 0 for h in self.classifier_hidden), "classifier_hidden", "positive widths")
         for name in ("classifier_lr", "classifier_batch", "ratio_clip"):
             _require(getattr(self, name) > 0, name, "a positive number")
@@ -321,6 +333,7 @@ class TrainConfig:
     """MnM's classifier and bound (algo mnm only)."""
 
     def __post_init__(self) -> None:
+        check_types(self)
         _require(self.steps > 0, "steps", "a positive integer")
         _require(0 <= self.seed < 2**32, "seed", "an integer in [0, 2**32)")
         _require(self.learning_starts >= 0, "learning_starts", "a non-negative integer")
@@ -345,6 +358,76 @@ POLICIES = ("absolute", "incremental")
 def _require(ok: bool, name: str, expected: str) -> None:
     if not ok:
         raise ValueError(f"config field {name!r} must be {expected}")
+
+
+@functools.cache
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _fits(value: Any, hint: Any) -> bool:
+    """Whether ``value`` is of the annotation ``hint``: integers are integers (not booleans, not
+    2.5), floats are finite real numbers, literals one of their values, tuples item by item."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if hint is Any:
+        return True
+    if hint is type(None):
+        return value is None
+    if origin in (typing.Union, types.UnionType):
+        return any(_fits(value, a) for a in args)
+    if origin is Literal:
+        return any(value == a and type(value) is type(a) for a in args)
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+    if hint is float:
+        return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+    if origin is tuple:
+        if not isinstance(value, tuple):
+            return False
+        if len(args) == 2 and args[1] is Ellipsis:
+            return all(_fits(v, args[0]) for v in value)
+        return len(value) == len(args) and all(_fits(v, a) for v, a in zip(value, args, strict=True))
+    if origin is dict:
+        return isinstance(value, dict) and all(_fits(k, args[0]) and _fits(v, args[1]) for k, v in value.items())
+    if isinstance(hint, type):
+        return isinstance(value, hint)
+    return True  # an annotation this check does not read
+
+
+def _describe(hint: Any) -> str:
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(a) for a in args)
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in args)
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a tuple of {_describe(args[0])}"
+        return f"a tuple ({', '.join(_describe(a) for a in args)})"
+    named = {bool: "True or False", int: "an integer", float: "a finite number", str: "a string",
+             type(None): "None"}  # fmt: skip
+    return named.get(hint, getattr(hint, "__name__", str(hint)))
+
+
+def check_types(config: Any) -> None:
+    """Refuse a config whose fields do not hold what their annotations say.
+
+    Every config calls this first in ``__post_init__``, so that NaN, infinity, 2.5 steps, a
+    string where a number belongs or a name outside a ``Literal`` is refused where the config
+    is built, with the field named, instead of failing (or not failing) later.
+
+    Raises
+    ------
+    ValueError
+        Naming the field, what it must be and what it holds.
+    """
+    hints = _hints(type(config))  # type: ignore[arg-type]
+    for f in dataclasses.fields(config):
+        value, hint = getattr(config, f.name), hints[f.name]
+        if not _fits(value, hint):
+            raise ValueError(f"config field {f.name!r} must be {_describe(hint)}, got {value!r}")
 
 
 def to_dict(config: Any) -> dict[str, Any]:

@@ -32,3 +32,10 @@ class UnknownNameError(DimctrlError, KeyError):
 
     def __str__(self) -> str:
         return str(self.args[0]) if self.args else ""
+
+
+def refuse_copy(what: str, keep: str = "") -> TypeError:
+    """The error for pickling or copying a controller, which holds MuJoCo simulators and solver
+    workspaces; ``keep`` says what to keep instead."""
+    instead = f"; {keep}" if keep else "; build a new one from the same artifact"
+    return TypeError(f"a {what} cannot be pickled or copied (it holds simulators and solvers){instead}")

@@ -62,6 +62,8 @@ _MODEL_ARRAY = {
 """The ``MjModel`` array behind each table (body inertia follows the mass, see apply)."""
 
 FIELDS = tuple(_MODEL_ARRAY)
+MAX_DELAY = 100
+"""The longest action delay, in control steps, a scenario (or a controller) takes."""
 """Model quantities a scenario can change, as TOML table names."""
 
 _TOP_KEYS = {"name", "env", "description", *FIELDS, "action", "observation"}
@@ -277,8 +279,8 @@ def parse_scenario(data: Mapping[str, Any], where: str, default_name: str) -> Sc
     if not isinstance(action, dict) or set(action) - {"delay", "range", "slew"}:
         raise _fail(where, "[action]", "a table with the keys 'delay', 'range', 'slew'", action)
     delay = action.get("delay", 0)
-    if not isinstance(delay, int) or isinstance(delay, bool) or not 0 <= delay <= 100:
-        raise _fail(where, "[action].delay", "an integer number of steps in [0, 100]", delay)
+    if not isinstance(delay, int) or isinstance(delay, bool) or not 0 <= delay <= MAX_DELAY:
+        raise _fail(where, "[action].delay", f"an integer number of steps in [0, {MAX_DELAY}]", delay)
     action_range = action.get("range", 1.0)
     if not _number(action_range) or not 0 < action_range <= 1:
         raise _fail(where, "[action].range", "a share of the actuator range in (0, 1]", action_range)

@@ -49,3 +49,28 @@ def test_every_field_is_documented():
         docs = field_docs(cls)
         missing = [f for f in cls.__dataclass_fields__ if f not in docs]
         assert not missing, f"{cls.__name__} fields without docstring: {missing}"
+
+
+@pytest.mark.parametrize(
+    ("cls", "kwargs", "message"),
+    [
+        (FitConfig, {"lr": float("nan")}, "'lr' must be a finite number, got nan"),
+        (FitConfig, {"max_epochs": 2.5}, "'max_epochs' must be an integer, got 2.5"),
+        (TrainConfig, {"steps": True}, "'steps' must be an integer"),
+        (TrainConfig, {"algo": 3}, "'algo' must be a string"),
+        (SACConfig, {"hidden": (64, "x")}, "'hidden' must be a tuple of an integer"),
+        (SACConfig, {"log_std_bounds": (-5.0, float("inf"))}, "'log_std_bounds'"),
+        (SACConfig, {"target_entropy": float("nan")}, "'target_entropy' must be a finite number or None"),
+        (ModelConfig, {"diagonal": 1}, "'diagonal' must be True or False"),
+        (DynaConfig, {"model": "affine"}, "'model' must be ModelConfig"),
+    ],
+)
+def test_every_config_refuses_values_its_annotations_do_not_allow(cls, kwargs, message):
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        cls(**kwargs)
+
+
+def test_numbers_of_numpy_types_are_taken():
+    import numpy as np
+
+    assert FitConfig(lr=np.float32(1e-3), max_epochs=np.int64(3)).max_epochs == 3

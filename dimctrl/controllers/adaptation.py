@@ -26,6 +26,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from dimctrl.config import check_types
+
 
 @dataclass(frozen=True)
 class AdaptationConfig:
@@ -44,6 +46,7 @@ class AdaptationConfig:
     """Weight of the pull toward the pretrained weights (mean squared change)."""
 
     def __post_init__(self) -> None:
+        check_types(self)
         if self.every < 1 or self.gradient_steps < 1 or self.batch_size < 1 or self.buffer < 1:
             raise ValueError("config fields every, gradient_steps, batch_size and buffer must be >= 1")
         if self.lr <= 0 or self.anchor < 0:

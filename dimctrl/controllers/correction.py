@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from dimctrl.config import check_types
+
 
 @dataclass(frozen=True)
 class CorrectionConfig:
@@ -63,6 +65,7 @@ class CorrectionConfig:
     next disturbance needed)."""
 
     def __post_init__(self) -> None:
+        check_types(self)
         if not 0.0 < self.forgetting <= 1.0:
             raise ValueError("config field 'forgetting' must be in (0, 1]")
         if self.prior_variance <= 0 or self.bound <= 0:

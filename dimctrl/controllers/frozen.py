@@ -102,7 +102,8 @@ class FrozenPolicy:
     """The deterministic action of a :class:`~dimctrl.artifacts.Policy`, in NumPy.
 
     ``act(obs) = low + (tanh(mu(obs)) + 1) / 2 * (high - low)``, clipped to the box; the
-    same as ``Policy.act`` up to float32 rounding. An incremental policy
+    same as ``Policy.act`` up to float32 rounding (and, as there, the box's centre where an
+    observation near the float32 limit overflows the network). An incremental policy
     (:mod:`dimctrl.envs.incremental`) also takes the action applied a step earlier:
     ``act(obs, prev) = clip(prev + limit * (high - low) * tanh(mu(obs, prev)))``; a controller
     keeps ``prev`` (:attr:`rest` before an episode's first action, as in training).
@@ -129,9 +130,11 @@ class FrozenPolicy:
         return np.clip(np.zeros(self.action_dim), self._low, self._high)
 
     def __call__(self, obs: np.ndarray, prev: np.ndarray | None = None) -> np.ndarray:
+        """The action (an observation the network overflows on gives the range's centre, or
+        for an incremental policy no increment)."""
         if self._step is None:
-            mu = self._net(obs)[..., : self.action_dim]
-            action = self._low + (np.tanh(mu) + 1.0) * self._half
+            t = np.tanh(self._net(obs)[..., : self.action_dim])
+            action = self._low + (np.where(np.isnan(t), 0.0, t) + 1.0) * self._half
         else:
             if prev is None:
                 from dimctrl.controllers.lqr import ControllerError
@@ -139,7 +142,8 @@ class FrozenPolicy:
                 raise ControllerError("this policy is incremental: call it with the previous action too")
             obs, prev = np.asarray(obs, float), np.asarray(prev, float)
             mu = self._net(np.concatenate([obs, np.broadcast_to(prev, (*obs.shape[:-1], self.action_dim))], -1))
-            action = prev + self._step * np.tanh(mu[..., : self.action_dim])
+            t = np.tanh(mu[..., : self.action_dim])
+            action = prev + self._step * np.where(np.isnan(t), 0.0, t)
         return np.minimum(np.maximum(action, self._low), self._high)
 
     act = __call__

@@ -52,6 +52,7 @@ The paper's one-step error model :math:`e_{k+1} = e_k + L\,\Delta a_e` is the sp
 
 from __future__ import annotations
 
+import numbers
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -59,18 +60,22 @@ from typing import Any, Literal
 
 import numpy as np
 
+from dimctrl.config import check_types
 from dimctrl.controllers.adaptation import AdaptationConfig, NetworkAdaptation
 from dimctrl.controllers.correction import CorrectionConfig, TwinCorrection
 from dimctrl.controllers.frozen import FrozenMLP
 from dimctrl.controllers.horizon_solvers import HorizonMPC, plan_clamped_lqr, plan_lqr
 from dimctrl.controllers.learned_simulator import InputGains, LearnedSimulator, gain_parameters
+from dimctrl.controllers.limits import check_range, check_slew, robot_range
 from dimctrl.controllers.lqr import ControllerError
 from dimctrl.controllers.physics_id import PhysicalModel, PhysicsConfig, PhysicsIdentifier, parameters_of
 from dimctrl.controllers.simulator import BatchSimulator
 from dimctrl.controllers.state_filter import StateFilter
 from dimctrl.controllers.twin import CONSTANT_SCALE
 from dimctrl.envs.wrappers import actuate
+from dimctrl.errors import refuse_copy
 from dimctrl.observations import check_single_observation
+from dimctrl.scenarios import MAX_DELAY
 
 
 @dataclass(frozen=True)
@@ -153,6 +158,7 @@ class ResidualConfig:
     order (its gradient as a linear term). 0: tracking alone."""
 
     def __post_init__(self) -> None:
+        check_types(self)
         if self.twin not in ("simulator", "learned"):
             raise ValueError(f"config field 'twin' must be simulator or learned, got {self.twin!r}")
         if self.adaptation.enabled and self.twin != "learned":
@@ -169,6 +175,10 @@ class ResidualConfig:
             raise ValueError("config field 'linearize' must be first, each or a stride >= 1")
         if self.slew is not None and not 0 < self.slew <= 2:
             raise ValueError("config field 'slew' must be in (0, 2] (share of the actuator range)")
+        if not 0 < self.process_forgetting < 1:
+            raise ValueError(f"config field 'process_forgetting' must be in (0, 1), got {self.process_forgetting}")
+        if self.correction_reset < 0:
+            raise ValueError(f"config field 'correction_reset' must be >= 0, got {self.correction_reset}")
 
 
 @dataclass
@@ -193,6 +203,9 @@ class ResidualState:
     (None before one: 1)."""
     policy_output: np.ndarray | None = None
     """An incremental policy's last output, its previous action at this step (None: its rest)."""
+    predicted_last: bool = False
+    """``last_state`` is the prediction put in the place of a measurement the innovation gate
+    refused (nothing learns from the step out of it)."""
     steps: int = 0
 
 
@@ -219,6 +232,10 @@ class ResidualDiagnostics:
     timings_us: dict[str, float]
     """Microseconds spent in identification, rollouts (reference and prediction), jacobians,
     solve, and in total."""
+    gated: bool = False
+    """True when the identification's innovation gate refused the measurement (a sensor
+    glitch, :attr:`PhysicsConfig.gate`): the controller acted on the state predicted from the
+    last step instead, and nothing learned from it."""
 
 
 class ResidualController:
@@ -254,8 +271,6 @@ class ResidualController:
     ) -> None:  # fmt: skip
         self.config = cfg = config or ResidualConfig()
         self.policy, self.model_twin, self.env_id = policy, model_twin, env_id
-        self.low, self.high = np.asarray(low, float), np.asarray(high, float)
-        self.policy_low, self.policy_high = self.low.copy(), self.high.copy()
         self.nominal: BatchSimulator | LearnedSimulator
         self.predictor: BatchSimulator | LearnedSimulator
         if cfg.twin == "learned":
@@ -272,6 +287,9 @@ class ResidualController:
             self.value = FrozenMLP(value.folded(), np.float64)
         if (policy.obs_dim, policy.action_dim) != (self.n, self.m):
             raise ControllerError(f"the policy's sizes {(policy.obs_dim, policy.action_dim)} are not {env_id}'s")
+        # The policy's range must lie within the robot's (an artifact's bounds checked against the task's).
+        self.low, self.high = check_range(low, high, self.m, robot_range(env_id), "policy's action range")
+        self.policy_low, self.policy_high = self.low.copy(), self.high.copy()
         self.incremental = bool(getattr(policy, "incremental", False))
         if self.incremental and self.value is not None:
             raise ControllerError("terminal_value needs an absolute policy (the value takes no previous action)")
@@ -377,11 +395,20 @@ class ResidualController:
             raise ControllerError("set_oracle_values needs use_oracle first")
         self._perturber.apply(values)
 
-    def set_actuator_limits(self, low: np.ndarray, high: np.ndarray, slew: np.ndarray | None = None) -> None:
+    def set_actuator_limits(self, low: Any, high: Any, slew: Any = None) -> None:
         """The real robot's actuator range and slew per step (its datasheet), if narrower than the
-        simulator's: the prediction, the MPC's constraints and the output respect them."""
-        self.low, self.high = np.asarray(low, float), np.asarray(high, float)
-        self.slew = None if slew is None else np.asarray(slew, float)
+        simulator's: the prediction, the MPC's constraints and the output respect them.
+
+        Raises
+        ------
+        ControllerError
+            If a bound is not finite, of the wrong length, crossed (low >= high) or outside the
+            policy's range, or the slew is not positive; the limits in force stay as they were.
+        """
+        within = (self.policy_low, self.policy_high)
+        low, high = check_range(low, high, self.m, within, "actuator limits")
+        slew = check_slew(slew, self.m)
+        self.low, self.high, self.slew = low, high, slew
         self.mpc = self._make_mpc()
 
     def _actuate(self, commands: np.ndarray, previous: np.ndarray | None) -> np.ndarray:
@@ -411,19 +438,37 @@ class ResidualController:
         """The robot applies each action ``steps`` control steps after it is sent (known from its
         datasheet or measured). The actions sent but not yet applied become part of the state:
         each step the identified predictor rolls the measured state through them, and the
-        policy and the residual act on that predicted state. Takes effect at the next ``reset``."""
-        if steps < 0:
-            raise ControllerError(f"the action delay must be >= 0 steps, got {steps}")
+        policy and the residual act on that predicted state. Takes effect at the next ``reset``.
+
+        Raises
+        ------
+        ControllerError
+            Unless ``steps`` is a whole number in [0, :data:`MAX_DELAY`].
+        """
+        if isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or not 0 <= steps <= MAX_DELAY:
+            raise ControllerError(
+                f"the action delay must be a whole number of steps in [0, {MAX_DELAY}], got {steps!r}"
+            )
         self.delay = int(steps)
 
     def set_sensor_noise(self, std: float | np.ndarray) -> None:
         """The robot's sensor noise: the standard deviation of each observation coordinate (one
         number for all; 0 for none). With noise, every measured state is filtered
         (:class:`~dimctrl.controllers.state_filter.StateFilter`, the identified predictor as
-        the model) before the identification, the policy and the residual see it."""
-        var = np.broadcast_to(np.asarray(std, float), (self.n,)) ** 2
-        if not np.all(np.isfinite(var)):
-            raise ControllerError(f"the sensor noise must be finite, got {std}")
+        the model) before the identification, the policy and the residual see it.
+
+        Raises
+        ------
+        ControllerError
+            Unless ``std`` is one number or ``obs_dim`` numbers, each finite and >= 0.
+        """
+        try:
+            sd = np.broadcast_to(np.asarray(std, float), (self.n,))
+        except (TypeError, ValueError) as exc:
+            raise ControllerError(f"the sensor noise must be one number or {self.n}, got {std!r}") from exc
+        if not (np.all(np.isfinite(sd)) and np.all(sd >= 0)):
+            raise ControllerError(f"the sensor noise must be finite standard deviations >= 0, got {std!r}")
+        var = sd**2
         self._sensor_var = var.copy() if np.any(var > 0) else None
 
     def identification_state(self) -> dict[str, Any]:
@@ -445,13 +490,18 @@ class ResidualController:
         ControllerError
             If it names other parameters.
         """
+        if not isinstance(state, Mapping):
+            raise ControllerError(f"an identification state is a dict (identification_state()), got {type(state)}")
         names = [p.name for p in self.identifier.parameters]
         if list(state.get("parameters", [])) != names:
             raise ControllerError(
                 f"identification state for parameters {state.get('parameters')}; this one has {names}"
             )
         parts = ("parameters", "correction", "adaptation")
-        self.identifier.load_state_dict({k: v for k, v in state.items() if k not in parts})
+        try:
+            self.identifier.load_state_dict({k: v for k, v in state.items() if k not in parts})
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ControllerError(f"identification state refused: {exc}") from exc
         if self.adaptation is not None:
             if state.get("adaptation") is not None:
                 self.adaptation.load_state_dict(state["adaptation"])
@@ -475,7 +525,13 @@ class ResidualController:
         if self._sensor_var is not None:
             measured = self._filtered(measured, s)
             s = self.nominal.obs_of(measured)[0]
-        self._identify(measured, s)
+        gated = self._identify(measured, s)
+        st.predicted_last = False
+        if gated and st.last_state is not None and st.applied is not None:
+            # A glitch: act on (and continue from) the predicted state instead of the measurement.
+            measured = self.predictor.step_one(st.last_state, st.applied) + self.correction(st.last_state, st.applied)
+            s = self.nominal.obs_of(measured)[0]
+            st.predicted_last = True
         x = measured
         for a in st.pending:  # where the robot will be when this action reaches it
             x = self.predictor.step_one(x, a) + self.correction(x, a)
@@ -504,8 +560,8 @@ class ResidualController:
         t_solve = time.perf_counter()
         action = self._actuate((actions[0] + u0)[None], st.last_action)[0]
         clipped = bool(np.any(np.abs(action - actions[0] - u0) > 1e-12))
-        if not np.all(np.isfinite(action)):  # never emit NaN: the pretrained action instead
-            action, status, fallback = np.clip(actions[0], self.low, self.high), "non-finite", True
+        if not np.all(np.isfinite(action)):  # never emit NaN: the pretrained action, else the last one sent
+            action, status, fallback = self._safe_action(actions[0]), "non-finite", True
         err = 0.0 if st.expected is None else float(np.sqrt(np.mean((self.weight * (measured - st.expected)) ** 2)))
         st.pending.append(action)
         st.applied = st.pending.pop(0)
@@ -523,10 +579,27 @@ class ResidualController:
             fallback,
             clipped,
             {k: v * 1e6 for k, v in timings.items()},
+            gated,
         )
         return action
 
     act = compute
+
+    def _safe_action(self, pretrained: np.ndarray) -> np.ndarray:
+        """A finite action inside the limits in force where the computed one is not: the
+        pretrained action where that is finite, else the last action sent, else (an episode's
+        first step) the range's centre; each within the range and slew."""
+        last = self.state.last_action
+        for candidate in (pretrained, last, 0.5 * (self.low + self.high)):
+            if candidate is not None and np.all(np.isfinite(candidate)):
+                return self._actuate(np.asarray(candidate, float)[None], last)[0]
+        raise AssertionError("the range's centre is finite")  # pragma: no cover - limits are checked finite
+
+    def __reduce_ex__(self, protocol: Any) -> Any:
+        raise refuse_copy(
+            "ResidualController",
+            "keep what it identified with identification_state() and give it to a new one's load_identification()",
+        )
 
     # -- the parts -------------------------------------------------------------------------
 
@@ -558,14 +631,19 @@ class ResidualController:
         L = self.model_twin.local(obs, a_prev, with_A=False).B
         return np.asarray(self.nominal.state_jacobian(obs) @ L)
 
-    def _identify(self, x: np.ndarray, s: np.ndarray) -> None:
+    def _identify(self, x: np.ndarray, s: np.ndarray) -> bool:
+        """Learn from the last step, ending at the measured state ``x``; returns whether the
+        innovation gate refused ``x`` (a glitch: nothing learns from it)."""
         st = self.state
         if st.last_state is None or st.applied is None:
-            return
+            return False
         x_last, applied = st.last_state, st.applied
         if self.identifier.p:
             nominal_next = self.nominal.step_one(x_last, applied)
-            self.identifier.observe(self.predictor, self.physical, x_last, applied, x, self.weight, nominal_next)
+            learn = not st.predicted_last  # from a state put in a glitch's place: the gate only
+            self.identifier.observe(self.predictor, self.physical, x_last, applied, x, self.weight, nominal_next, learn)
+            if self.identifier.last_rejected or not learn:
+                return self.identifier.last_rejected
             used = self.identifier.used_scales
             basis = self.correction.basis if self.correction.basis is not None else np.ones_like(used)
             if np.max(np.abs(used / basis - 1.0)) > self.config.correction_reset:
@@ -578,6 +656,7 @@ class ResidualController:
             gained = applied * self.predictor.gain  # the network sees the action after the input gains
             if self.adaptation.observe(x_last, gained, x):
                 self._adapted()
+        return False
 
     def _filtered(self, measured: np.ndarray, s: np.ndarray) -> np.ndarray:
         """The Kalman filter's state from a noisy measurement (observation ``s``)."""

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dimctrl.config import check_types
 from dimctrl.controllers.small_linalg import solve
 
 
@@ -54,6 +55,7 @@ class IdentificationConfig:
     nominal, 0.3x, 5x poles and randomised unchanged; 2.0 lost an episode with heavy poles."""
 
     def __post_init__(self) -> None:
+        check_types(self)
         if self.mode not in ("gain", "rls", "off"):
             raise ValueError(f"config field 'mode' must be gain, rls or off, got {self.mode!r}")
         if not 0.0 < self.forgetting <= 1.0:
@@ -128,7 +130,9 @@ class GainIdentifier:
             ``(m,)`` the action applied (absolute, environment units).
         """
         cfg = self.config
-        if cfg.mode == "off" or not (np.isfinite(residual).all() and np.isfinite(action).all()):
+        if cfg.mode == "off" or not (
+            np.isfinite(residual).all() and np.isfinite(action).all() and np.isfinite(L).all()
+        ):
             return False
         lam = cfg.forgetting
         if cfg.mode == "gain":

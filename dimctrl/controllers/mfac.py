@@ -35,8 +35,10 @@ from typing import Any
 
 import numpy as np
 
+from dimctrl.config import check_types
 from dimctrl.controllers.lqr import ControllerError
 from dimctrl.controllers.twin import Twin, error_scale
+from dimctrl.errors import refuse_copy
 from dimctrl.observations import check_single_observation
 
 
@@ -58,6 +60,7 @@ class MFACConfig:
     """Reset the pseudo-Jacobian to its initial value when its norm falls below this."""
 
     def __post_init__(self) -> None:
+        check_types(self)
         if not 0 < self.step <= 2 or self.mu <= 0 or self.rho <= 0 or self.lam <= 0 or not 0 < self.du_max <= 1:
             raise ValueError("MFAC needs 0 < step <= 2, mu, rho, lam > 0 and 0 < du_max <= 1")
 
@@ -87,6 +90,9 @@ class MFACController:
         self._scale, self._inv_scale = error_scale(twin)
         self.diagnostics: dict[str, Any] = {}
         self._ready = False
+
+    def __reduce_ex__(self, protocol: Any) -> Any:
+        raise refuse_copy("MFACController")
 
     def reset(self, obs: Any, prev_action: Any | None = None) -> None:
         """Start an episode (``prev_action``: the action before it, default zeros)."""

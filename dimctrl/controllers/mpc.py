@@ -33,6 +33,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from dimctrl.config import check_types
 from dimctrl.controllers.lqr import ControllerError, check_weights
 
 _SOLVED = ("solved",)
@@ -62,6 +63,7 @@ class MPCConfig:
     """Check the stopping criteria every this many iterations (OSQP's default is 25)."""
 
     def __post_init__(self) -> None:
+        check_types(self)
         if self.horizon < 1:
             raise ValueError("config field 'horizon' must be >= 1")
         if self.time_limit <= 0 or self.eps <= 0 or self.max_iter <= 0:

@@ -57,12 +57,15 @@ from typing import Any
 
 import numpy as np
 
+from dimctrl.config import check_types
 from dimctrl.controllers.identification import GainIdentifier, IdentificationConfig
+from dimctrl.controllers.limits import check_range, robot_range
 from dimctrl.controllers.lqr import ControllerError, GainCache, check_weights, dlqr, moved
 from dimctrl.controllers.mpc import IncrementalMPC, MPCConfig
 from dimctrl.controllers.small_linalg import cholesky_upper, solve
 from dimctrl.controllers.supervisor import Supervisor, SupervisorConfig
 from dimctrl.controllers.twin import LocalModel, ModelTwin, SimulatorTwin, Twin, error_scale
+from dimctrl.errors import refuse_copy
 from dimctrl.observations import check_single_observation
 
 MODES = ("lqr", "mpc", "none")
@@ -130,6 +133,7 @@ class OneStepConfig:
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
 
     def __post_init__(self) -> None:
+        check_types(self)
         if self.mode not in MODES:
             raise ValueError(f"config field 'mode' must be one of {', '.join(MODES)}, got {self.mode!r}")
         if self.error_model not in ERROR_MODELS:
@@ -223,11 +227,7 @@ class OneStepController:
         self.n, self.m = int(twin.obs_dim), int(twin.action_dim)
         if self.linearizer.obs_dim != self.n or self.linearizer.action_dim != self.m:
             raise ControllerError("the twin and the linearizer have different state or action widths")
-        lo, hi = np.asarray(action_low, float).reshape(-1), np.asarray(action_high, float).reshape(-1)
-        if lo.shape != (self.m,) or hi.shape != (self.m,):
-            raise ControllerError(f"action bounds must have shape ({self.m},), got {lo.shape} and {hi.shape}")
-        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)):
-            raise ControllerError("action bounds must be finite with low < high (the actuator range)")
+        lo, hi = check_range(action_low, action_high, self.m, what="actuator range")
         if config.error_model == "linearized" and config.resync_every > 1 and not self.linearizer.can_linearize_state:
             raise ControllerError(
                 "error_model='linearized' needs A = ds'/ds, which this twin cannot give (dependent observation "
@@ -298,9 +298,13 @@ class OneStepController:
             raise ControllerError(f"twin must be 'model' or 'simulator', got {twin!r}")
         linearizer = model_twin if config.error_model == "linearized" else None
         spec = policy.action_spec
+        check_range(spec.low, spec.high, policy.action_dim, robot_range(policy.env_id), "policy's action range")
         return cls(FrozenPolicy(policy), reference, spec.low, spec.high, config, linearizer=linearizer)
 
     # -- the loop ----------------------------------------------------------------------------------
+
+    def __reduce_ex__(self, protocol: Any) -> Any:
+        raise refuse_copy("OneStepController")
 
     def reset(self, obs: Any, prev_action: Any | None = None) -> None:
         """Start an episode at observation ``obs``.
@@ -474,7 +478,7 @@ class OneStepController:
                 du_e, solver, status, iters, solve_time, fallback, recomputed = self._residual(
                     loc, L_id, a_d, a_ff, offset, e, e_base, base
                 )
-            except ControllerError as exc:  # the linearisation became unusable at this point
+            except (ControllerError, np.linalg.LinAlgError) as exc:  # the linearisation became unusable here
                 du_e, status = np.zeros(m), f"skipped: {exc}"
         elif self.supervisor.reason:
             status = "faded out"

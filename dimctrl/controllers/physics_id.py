@@ -15,7 +15,9 @@ the scales: one control step's weighted error :math:`W (x_{k+1} - f_\theta(x_k, 
 linearised by a forward difference per parameter, and exponentially weighted normal
 equations, pulled towards :math:`\phi = 0` (the nominal robot) by ``prior_weight`` and kept
 within ``bounds``, give the estimate. It is used only while it predicts better than the
-nominal parameters over a window of steps (each judged before learning from it).
+nominal parameters over a window of steps (each judged before learning from it). A step that
+neither the estimate nor the nominal parameters come near (``gate``, a sensor glitch) is left
+out, unless such steps persist.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from dimctrl.config import check_types
 from dimctrl.controllers.small_linalg import solve
 
 QUANTITIES = ("actuator_gear", "joint_damping", "joint_armature", "body_mass", "geom_friction")
@@ -70,7 +73,27 @@ class PhysicsConfig:
     the first episode was lost, on the motor and under 20x damping alike. A mismatch of one
     body or joint alone (heavier poles, a heavier torso) is then met by the group's scale."""
 
+    gate: float = 20.0
+    """Innovation gate: a step whose one-step error exceeds this many typical one-step changes
+    in some state coordinate, with the estimate and with the nominal parameters alike, is not
+    learned from (nor counted by the trust test): a sensor glitch, not the robot. Measured on
+    clean runs (the shipped policies on 15 scenarios of the four tasks without sensor noise,
+    3 episodes each) the smaller of those two errors stayed below 8.2 (idp-strong-actuator's
+    first steps); one observation of 1e3 on InvertedDoublePendulum gives 1e4 and more, a cart
+    velocity 10 m/s off 34."""
+    gate_spread: float = 10.0
+    """The gate is at least this multiple of the median error of the last ``window`` learned
+    steps (with Hopper's sensor noise of 0.2, filtered, that median was 8.4 and the largest
+    error 55)."""
+    gate_run: int = 2
+    """At most this many steps in a row are refused by the gate (a glitch spoils two
+    transitions: into the bad measurement and out of it); an error that persists is the robot,
+    and is learned from."""
+
     def __post_init__(self) -> None:
+        check_types(self)
+        if not (self.gate > 0 and self.gate_spread > 0) or self.gate_run < 0:
+            raise ValueError("config fields need gate > 0, gate_spread > 0 and gate_run >= 0")
         unknown = set(self.quantities) - set(QUANTITIES)
         if unknown:
             raise ValueError(f"config field 'quantities': unknown {sorted(unknown)}; known: {', '.join(QUANTITIES)}")
@@ -237,6 +260,12 @@ class PhysicsIdentifier:
         self._window: deque[tuple[float, float]] = deque(maxlen=self.config.window)
         self.updates = 0
         self.trusted = False
+        self.rejected = 0
+        """Steps the innovation gate (or a non-finite error) kept out of the estimate."""
+        self.last_rejected = False
+        """Whether the last step was kept out."""
+        self._run = 0  # consecutive steps beyond the gate
+        self._recent: deque[float] = deque(maxlen=self.config.window)  # the learned steps' errors
 
     @property
     def scales(self) -> np.ndarray:
@@ -250,32 +279,56 @@ class PhysicsIdentifier:
 
     def observe(
         self, sim: Any, physical: Any, x: np.ndarray, a: np.ndarray, x_next: np.ndarray,
-        weight: np.ndarray, nominal_next: np.ndarray,
+        weight: np.ndarray, nominal_next: np.ndarray, learn: bool = True,
     ) -> None:  # fmt: skip
         """Learn from one real transition ``(x, a) -> x_next``.
 
         ``sim`` steps states with ``physical``'s model (a
         :class:`~dimctrl.controllers.simulator.BatchSimulator`); ``nominal_next`` is the nominal
         robot's prediction (for the trust test); ``weight`` scales each state coordinate.
-        Leaves ``physical`` set to :attr:`used_scales`.
+        ``learn=False``: only the innovation gate judges ``x_next`` (:attr:`last_rejected`), for a
+        transition from a state that was not measured. Leaves ``physical`` set to
+        :attr:`used_scales`.
         """
         if self.p:
             h = self.config.fd_step
             stepped = np.empty((self.p + 1, len(x)))
             up = h * np.eye(self.p)
-            for i in range(self.p + 1):  # at the estimate, and one step up per parameter
+            for i in range(self.p + 1 if learn else 1):  # at the estimate, and one step up per parameter
                 physical.apply(np.exp(self.log_scale + (up[i - 1] if i else 0.0)))
                 stepped[i] = sim.step_one(x, a)
             J = weight[:, None] * (stepped[1:] - stepped[:1]).T / h
-            self.update(weight * (x_next - stepped[0]), J, nominal_residual=weight * (x_next - nominal_next))
+            self.update(weight * (x_next - stepped[0]), J, weight * (x_next - nominal_next), learn)
         physical.apply(self.used_scales)
 
-    def update(self, residual: np.ndarray, jacobian: np.ndarray, nominal_residual: np.ndarray) -> None:
+    def update(
+        self, residual: np.ndarray, jacobian: np.ndarray, nominal_residual: np.ndarray, learn: bool = True
+    ) -> None:
         """One step of data, all weighted: the error at the estimate ``(n,)``, its Jacobian in the
-        log-scales ``(n, p)``, and the error with the nominal parameters ``(n,)``."""
-        if not all(np.isfinite(a).all() for a in (residual, jacobian, nominal_residual)) or self.p == 0:
+        log-scales ``(n, p)``, and the error with the nominal parameters ``(n,)``.
+
+        The innovation gate first: where neither error comes within the gate (``gate`` typical
+        one-step changes, or ``gate_spread`` times the recent errors' median where that is
+        larger, as with sensor noise), the step is refused (:attr:`last_rejected`), unless
+        ``gate_run`` steps in a row were refused already (a persistent error is the robot). A
+        refused or a non-finite step, or one with ``learn=False``, changes no estimate.
+        """
+        if self.p == 0:
             return
-        cfg, J = self.config, jacobian
+        cfg = self.config
+        finite = all(np.isfinite(a).all() for a in (residual, jacobian, nominal_residual))
+        worst = min(np.max(np.abs(residual)), np.max(np.abs(nominal_residual))) if finite else np.inf
+        level = max(cfg.gate, cfg.gate_spread * float(np.median(self._recent))) if self._recent else cfg.gate
+        beyond = worst > level
+        self._run = self._run + 1 if beyond else 0
+        self.last_rejected = not finite or (beyond and self._run <= cfg.gate_run)
+        if self.last_rejected:  # a glitch: neither the estimate nor the nominal robot explains it
+            self.rejected += 1
+            return
+        if not learn:
+            return
+        self._recent.append(float(worst))
+        J = jacobian
         self._window.append((float(residual @ residual), float(nominal_residual @ nominal_residual)))
         identified = sum(e for e, _ in self._window)
         nominal = sum(e for _, e in self._window)
@@ -298,14 +351,36 @@ class PhysicsIdentifier:
                 "window": [list(pair) for pair in self._window]}  # fmt: skip
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore a :meth:`state_dict` (a state without the trust test's window starts it empty)."""
-        log_scale = np.asarray(state["log_scale"], float)
-        if log_scale.shape != (self.p,):
-            raise ValueError(f"identification state for {log_scale.shape} parameters; this robot has {self.p}")
-        self.log_scale = log_scale.copy()
-        self._info = np.asarray(state["info"], float).copy()
-        self._moment = np.asarray(state["moment"], float).copy()
-        self._energy, self.updates = np.asarray(state["energy"], float).copy(), int(state["updates"])
-        self.trusted = bool(state["trusted"])
+        """Restore a :meth:`state_dict` (a state without the trust test's window starts it empty).
+
+        Raises
+        ------
+        ValueError
+            If an entry has the wrong shape, is not finite, or a log-scale lies outside ``bounds``;
+            nothing is changed then.
+        """
+        p = self.p
+
+        def array(key: str, shape: tuple[int, ...]) -> np.ndarray:
+            value = np.array(state[key], dtype=float)
+            if value.shape != shape:
+                raise ValueError(f"'{key}' has shape {value.shape}; this robot's {p} parameters need {shape}")
+            if not np.all(np.isfinite(value)):
+                raise ValueError(f"'{key}' holds NaN or inf: {value}")
+            return value
+
+        log_scale = array("log_scale", (p,))
+        low, high = self._log_bounds
+        if np.any(log_scale < low - 1e-9) or np.any(log_scale > high + 1e-9):
+            raise ValueError(f"'log_scale' {log_scale} leaves the bounds of the scales {self.config.bounds} (in log)")
+        info, moment, energy = array("info", (p, p)), array("moment", (p,)), array("energy", (p,))
+        updates = state["updates"]
+        if isinstance(updates, bool) or not isinstance(updates, int | np.integer) or updates < 0:
+            raise ValueError(f"'updates' must be a count >= 0, got {updates!r}")
+        window = np.array(state.get("window", []), dtype=float).reshape(-1, 2)
+        if not (np.all(np.isfinite(window)) and np.all(window >= 0)):
+            raise ValueError("'window' must hold pairs of finite errors >= 0")
+        self.log_scale, self._info, self._moment, self._energy = log_scale, info, moment, energy
+        self.updates, self.trusted = int(updates), bool(state["trusted"])
         self._window.clear()
-        self._window.extend((float(e), float(n)) for e, n in state.get("window", []))
+        self._window.extend((float(e), float(n)) for e, n in window)

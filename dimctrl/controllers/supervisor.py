@@ -21,6 +21,8 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass
 
+from dimctrl.config import check_types
+
 
 @dataclass(frozen=True)
 class SupervisorConfig:
@@ -44,6 +46,7 @@ class SupervisorConfig:
     """Steps at weight 0 before fading back in."""
 
     def __post_init__(self) -> None:
+        check_types(self)
         if self.window < 2 or self.saturation_steps < 1 or self.fade_steps < 1 or self.cooldown < 0:
             raise ValueError("window >= 2, saturation_steps >= 1, fade_steps >= 1 and cooldown >= 0 are required")
         if self.growth_ratio <= 1 or self.mismatch_ratio <= 1 or self.error_floor < 0:

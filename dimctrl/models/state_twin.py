@@ -37,6 +37,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from dimctrl.config import check_types
 from dimctrl.controllers.twin import CONSTANT_SCALE
 from dimctrl.networks import mlp
 
@@ -62,6 +63,7 @@ class StateTwinConfig:
     """Share of the transitions held out for the reported errors."""
 
     def __post_init__(self) -> None:
+        check_types(self)
         if not self.hidden or min(self.hidden) < 1:
             raise ValueError("config field 'hidden' must list positive widths")
         if self.steps < 100 or self.epochs < 1 or self.batch_size < 1 or self.lr <= 0:

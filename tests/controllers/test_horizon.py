@@ -489,3 +489,250 @@ def test_an_incremental_policys_jacobians_are_those_of_the_closed_loop_in_x_and_
     np.testing.assert_allclose(B[:, 0], pushed[:nx], atol=1e-3 * np.abs(B).max())
     assert pushed[nx] == 0.0  # the residual does not reach the policy's own output
     np.testing.assert_allclose(F[0], numeric[nx], atol=1e-2 * np.abs(F).max())
+
+
+# -- inputs a careful user might get wrong, and glitches: refused clearly or survived ------------
+
+
+@pytest.fixture(scope="module")
+def ip_mpc():
+    return ResidualController.from_artifact("dim-sac-InvertedPendulum-v5", mode="mpc")
+
+
+@pytest.mark.parametrize("mode", ["mpc", "lqr"])
+@pytest.mark.parametrize("env_id", ["InvertedPendulum-v5", "InvertedDoublePendulum-v5"])
+def test_observations_near_the_float32_limit_give_a_finite_action_in_range(env_id, mode):
+    ctrl = ResidualController.from_artifact(f"dim-sac-{env_id}", mode=mode)
+    env = make_env(env_id, seed=0)
+    obs, _ = env.reset(seed=0)
+    ctrl.reset(obs)
+    ctrl.compute(obs)
+    for huge in (3e38, -3e38):
+        a = ctrl.compute(np.full(ctrl.n, huge))
+        assert np.all(np.isfinite(a)) and np.all(a >= ctrl.low) and np.all(a <= ctrl.high), a
+    a = ctrl.compute(obs)  # and it goes on
+    assert np.all(np.isfinite(a)) and np.all(a >= ctrl.low) and np.all(a <= ctrl.high)
+
+
+def test_a_policy_gives_a_finite_action_where_its_network_overflows():
+    from dimctrl.artifacts import load_policy
+    from dimctrl.controllers.frozen import FrozenPolicy
+
+    policy = load_policy("dim-sac-InvertedPendulum-v5")
+    for act in (policy.act, FrozenPolicy(policy)):
+        a = np.asarray(act(np.full((1, 4), 3e38)))
+        assert np.all(np.isfinite(a)) and np.all(np.abs(a) <= 3.0), a
+        np.testing.assert_allclose(a, 0.0, atol=1e-6)  # the range's centre
+
+
+@pytest.mark.parametrize(
+    ("low", "high", "slew", "message"),
+    [
+        ([np.nan], [0.5], None, "finite"),
+        ([-0.5], [np.inf], None, "finite"),
+        ([1.0], [-1.0], None, "low < high"),
+        ([-1.0, -1.0], [1.0, 1.0], None, "shape"),
+        ([-1.0], [1.0], [np.nan], "finite"),
+        ([-1.0], [1.0], [-0.1], "positive"),
+        ([-1.0], [1.0], [0.0], "positive"),
+        ([-5.0], [5.0], None, "leaves the actuators' range"),
+        ("low", [1.0], None, "numbers"),
+    ],
+)
+def test_bad_actuator_limits_are_refused_where_they_are_set(ip_mpc, low, high, slew, message):
+    from dimctrl.controllers.lqr import ControllerError
+
+    before = (ip_mpc.low.copy(), ip_mpc.high.copy(), ip_mpc.slew)
+    with pytest.raises(ControllerError, match=message):
+        ip_mpc.set_actuator_limits(low, high, slew)
+    np.testing.assert_array_equal(ip_mpc.low, before[0])  # the limits in force stay
+    np.testing.assert_array_equal(ip_mpc.high, before[1])
+    assert ip_mpc.slew is before[2]
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("horizon", 2.5),
+        ("effort", float("nan")),
+        ("fd_step", float("nan")),
+        ("input_matrix", "bogus"),
+        ("process_forgetting", 5.0),
+        ("process_std", float("inf")),
+        ("correction_reset", -1.0),
+        ("time_limit", float("nan")),
+        ("linearize", 2.5),
+    ],
+)
+def test_a_bad_residual_config_is_refused_at_construction(field, value):
+    with pytest.raises(ValueError, match=f"config field '{field}'"):
+        ResidualConfig(**{field: value})
+
+
+def test_nested_configs_refuse_nan_too():
+    with pytest.raises(ValueError, match="prior_weight"):
+        PhysicsConfig(prior_weight=float("nan"))
+    with pytest.raises(ValueError, match="window"):
+        PhysicsConfig(window=2.5)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="bound"):
+        CorrectionConfig(bound=float("nan"))
+
+
+@pytest.mark.parametrize(("steps", "message"), [(1.7, "whole number"), (float("nan"), "whole number"),
+                                                ("2", "whole number"), (10**8, r"\[0, 100\]"), (-1, r"\[0, 100\]"),
+                                                (True, "whole number")])  # fmt: skip
+def test_a_bad_action_delay_is_refused(ip_mpc, steps, message):
+    from dimctrl.controllers.lqr import ControllerError
+
+    with pytest.raises(ControllerError, match=message):
+        ip_mpc.set_action_delay(steps)
+    assert ip_mpc.delay == 0
+    ip_mpc.set_action_delay(np.int64(2))  # a whole number of any integer type is taken
+    assert ip_mpc.delay == 2
+    ip_mpc.set_action_delay(0)
+
+
+@pytest.mark.parametrize("std", [-1.0, float("nan"), [0.1, 0.2], "much"])
+def test_bad_sensor_noise_is_refused(ip_mpc, std):
+    from dimctrl.controllers.lqr import ControllerError
+
+    with pytest.raises(ControllerError, match="sensor noise"):
+        ip_mpc.set_sensor_noise(std)
+    assert ip_mpc._sensor_var is None
+
+
+@pytest.mark.parametrize("bad", [np.nan, 50.0, -50.0])
+def test_an_identification_state_with_impossible_scales_is_refused(ip_mpc, bad):
+    from dimctrl.controllers.lqr import ControllerError
+
+    state = ip_mpc.identification_state()
+    before = ip_mpc.identifier.log_scale.copy()
+    state["log_scale"] = np.full(ip_mpc.identifier.p, bad)
+    with pytest.raises(ControllerError, match="log_scale"):
+        ip_mpc.load_identification(state)
+    np.testing.assert_array_equal(ip_mpc.identifier.log_scale, before)
+    state = ip_mpc.identification_state()
+    state["info"] = np.full((ip_mpc.identifier.p, ip_mpc.identifier.p), np.nan)
+    with pytest.raises(ControllerError, match="info"):
+        ip_mpc.load_identification(state)
+
+
+def test_a_controller_refuses_pickling_and_copying_alike_with_what_to_keep_instead(ip_mpc):
+    import copy
+    import pickle
+
+    env = make_env("InvertedPendulum-v5", seed=0)
+    obs, _ = env.reset(seed=0)
+    ip_mpc.reset(obs)
+    for _ in range(2):  # after reset, then mid-episode
+        for attempt in (pickle.dumps, copy.deepcopy, copy.copy):
+            with pytest.raises(TypeError, match="identification_state"):
+                attempt(ip_mpc)
+        obs, *_ = env.step(ip_mpc.compute(obs))
+
+
+def test_an_artifact_whose_bounds_exceed_the_robots_range_is_refused():
+    from dimctrl.artifacts import load_policy
+    from dimctrl.controllers.frozen import FrozenPolicy
+    from dimctrl.controllers.lqr import ControllerError
+
+    policy = load_policy("dim-sac-InvertedPendulum-v5")
+    with pytest.raises(ControllerError, match="leaves the actuators' range"):
+        ResidualController(FrozenPolicy(policy), None, "InvertedPendulum-v5", np.full(1, -1e30), np.full(1, 1e30))
+
+
+def test_a_sensor_glitch_is_gated_and_the_episode_holds_as_without_it():
+    # One observation of 1e3 at step 50 on the damped pendulum: before the gate the identified
+    # scales jumped to their bounds and the episode fell at step 85; the clean run holds.
+    def run(glitch):
+        ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", mode="mpc")
+        env = make_env("InvertedDoublePendulum-v5", scenario="idp-damped", seed=3)
+        obs, _ = env.reset(seed=3)
+        ctrl.reset(obs)
+        total, scales = 0.0, []
+        for k in range(200):
+            seen = np.full_like(obs, 1e3) if glitch and k == 50 else obs
+            a = ctrl.compute(seen)
+            assert ctrl.diagnostics.gated == (glitch and k == 50)
+            scales.append(ctrl.identifier.scales.copy())
+            obs, r, terminated, _, _ = env.step(a)
+            total += r
+            assert not terminated, f"fell at step {k}"
+        return total, np.array(scales), ctrl
+
+    clean, clean_scales, _ = run(False)
+    glitched, scales, ctrl = run(True)
+    assert ctrl.identifier.rejected == 1
+    np.testing.assert_allclose(scales[49], scales[51])  # nothing learned from the glitch
+    np.testing.assert_allclose(scales[-1], clean_scales[-1], rtol=0.02)
+    assert glitched > 0.999 * clean
+
+
+def test_the_gate_refuses_isolated_outliers_but_learns_a_persistent_error():
+    params = parameters_of(BatchSimulator("InvertedPendulum-v5").model, ("actuator_gear",))
+    ident = PhysicsIdentifier(params, PhysicsConfig())
+    J = np.array([[1.0], [0.5], [0.0], [0.0]])
+    for _ in range(10):  # ordinary steps
+        ident.update(0.01 * J[:, 0], J, nominal_residual=0.01 * J[:, 0])
+    before = ident.log_scale.copy()
+    ident.update(np.full(4, 1e4), J, nominal_residual=np.full(4, 1e4))  # a glitch
+    assert ident.last_rejected and ident.rejected == 1
+    np.testing.assert_array_equal(ident.log_scale, before)
+    ident.update(0.01 * J[:, 0], J, nominal_residual=0.01 * J[:, 0])  # and the robot as before
+    assert not ident.last_rejected
+    outcome = []
+    for _ in range(4):  # the same large error, step after step: the robot, not a glitch
+        ident.update(40.0 * J[:, 0], J, nominal_residual=40.0 * J[:, 0])
+        outcome.append(ident.last_rejected)
+    assert outcome == [True, True, False, False] and ident.log_scale[0] > before[0]
+
+
+def _bounded(a, low, high):
+    return bool(np.all(np.isfinite(a)) and np.all(a >= low - 1e-9) and np.all(a <= high + 1e-9))
+
+
+_CONFIGS = {
+    "default": {},
+    "each": {"linearize": "each", "horizon": 4},
+    "feedforward": {"feedforward": True},
+    "effort": {"effort": 1.0, "lqr_limits": False},
+    "no-physics": {"physics": PhysicsConfig(enabled=False), "correction": CorrectionConfig(enabled=True)},
+}
+_BUILT: dict = {}
+
+
+def _controller(config: str, mode: str) -> ResidualController:
+    if (config, mode) not in _BUILT:
+        cfg = ResidualConfig(mode=mode, **_CONFIGS[config])  # type: ignore[arg-type]
+        _BUILT[config, mode] = ResidualController.from_artifact("dim-sac-InvertedPendulum-v5", config=cfg)
+    return _BUILT[config, mode]
+
+
+_OBSERVATION = st.one_of(
+    st.floats(width=32, allow_nan=False, allow_infinity=False),
+    st.sampled_from([3.4e38, -3.4e38, 0.0, 1e-30]),
+    st.floats(-2.0, 2.0),
+)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.sampled_from(list(_CONFIGS)), st.sampled_from(["lqr", "mpc"]),
+    st.lists(st.lists(_OBSERVATION, min_size=4, max_size=4), min_size=1, max_size=5),
+    st.floats(-3.0, 2.9), st.floats(0.01, 1.0), st.one_of(st.none(), st.floats(1e-3, 6.0)),
+)  # fmt: skip
+def test_every_action_is_finite_and_within_the_limits_whatever_the_observations(config, mode, rows, low, width, slew):
+    # Observations anywhere in float32's range (glitches near its limit among ordinary ones),
+    # any actuator limits inside the policy's range, any slew: the action is always finite and
+    # inside the limits, its change within the slew.
+    ctrl = _controller(config, mode)
+    high = min(low + width * 6.0, 3.0)
+    ctrl.set_actuator_limits([low], [high], None if slew is None else [slew])
+    ctrl.reset(np.zeros(4), keep_identification=False)
+    previous = None
+    for row in [[0.0, 0.01, 0.0, 0.0], *rows]:
+        a = ctrl.compute(np.array(row))
+        assert _bounded(a, low, high), (row, a, ctrl.diagnostics.status)
+        if slew is not None and previous is not None:
+            assert np.all(np.abs(a - previous) <= slew + 1e-9)
+        previous = a

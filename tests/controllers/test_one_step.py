@@ -220,3 +220,23 @@ def test_reduced_error_model_has_the_same_optimum_as_the_augmented_one():
     K_red, _, _ = dlqr(np.eye(m), W, np.eye(m), R)
     z = rng.normal(size=m)
     np.testing.assert_allclose(-K_red @ (W @ z), -K_aug @ np.concatenate([B @ z, z]), rtol=1e-6)
+
+
+@pytest.mark.parametrize("mode", ["lqr", "mpc"])
+def test_the_artifact_controller_stays_finite_and_in_range_near_the_float32_limit(mode):
+    import copy
+    import pickle
+
+    from dimctrl.controllers.one_step import OneStepController
+    from dimctrl.envs import make_env
+
+    ctrl = OneStepController.from_artifact("dim-sac-InvertedPendulum-v5", mode=mode)
+    env = make_env("InvertedPendulum-v5", seed=0)
+    obs, _ = env.reset(seed=0)
+    ctrl.reset(obs)
+    for seen in (obs, np.full(4, 3e38), np.full(4, -3e38), obs):
+        a = ctrl.compute(seen)
+        assert np.all(np.isfinite(a)) and np.all(np.abs(a) <= 3.0), (seen, a)
+    for attempt in (pickle.dumps, copy.deepcopy):
+        with pytest.raises(TypeError, match="cannot be pickled or copied"):
+            attempt(ctrl)
