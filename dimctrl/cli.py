@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import logging
 import os
 import statistics
 import sys
@@ -82,6 +83,16 @@ def _parse_tuple(text: str) -> tuple[int, ...]:
         return tuple(int(x) for x in text.replace(" ", "").split(",") if x)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers such as 256,256, got {text!r}") from exc
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from exc
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
 
 
 def _parse_names(text: str) -> tuple[str, ...]:
@@ -307,9 +318,11 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         raise DimctrlError(f"--warmup-steps must be >= 0, got {args.warmup_steps!r}")
     cfg = evaluate.EvaluateConfig(base=base, scenarios=args.scenarios, baselines=tuple(baselines), warmups=warmups)
     sweep = evaluate.cells(cfg)
+    if args.out:
+        atomic.prepare_folder(args.out)
     folder = Path(args.out) / "cells" if args.out else None
-    already = len(load_finished(folder, sweep)) if folder is not None and folder.exists() else 0
-    workers = args.workers or 1
+    already = len(load_finished(folder, sweep, quiet=True)) if folder is not None and folder.exists() else 0
+    workers = args.workers or 1  # None: not given
     with _sweep_progress(len(sweep), already, f"evaluate {ctrl_env_id(base)}: cells") as progress:
         result = evaluate.run(cfg, folder, args.backend, workers, args.address, progress=progress)
     _write_json(args.json, result)  # results first: nothing after this can lose them
@@ -397,6 +410,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
     from dimctrl.envs import make_env
     from dimctrl.models.data import collect, smooth_random_actor
 
+    if not (np.isfinite(args.noise) and args.noise >= 0):
+        raise DimctrlError(f"--noise must be a finite share of the action range >= 0, got {args.noise}")
     env = make_env(args.env, scenario=args.scenario, seed=args.seed)
     rng = np.random.default_rng(args.seed)
     act: Any
@@ -432,6 +447,12 @@ def cmd_fit_model(args: argparse.Namespace) -> int:
     env_id = args.env or meta.get("env")
     if not env_id:
         raise DimctrlError(f"{args.data} does not say which environment it is from; pass --env")
+    _check_env_fits(env_id, data.obs_dim, data.action_dim, f"the data in {args.data}")
+    try:
+        data.check_fittable()
+    except ValueError as exc:
+        raise DimctrlError(f"{args.data}: {exc}") from exc
+    out = _model_out(Path(args.out))
     try:
         fit = _build(FitConfig(), args)
         torch.manual_seed(args.seed)
@@ -446,15 +467,56 @@ def cmd_fit_model(args: argparse.Namespace) -> int:
     train, test = data.split_episodes(0.2, np.random.default_rng(args.seed))
     report = fit_model(model, train, fit, seed=args.seed)
     scores = score(model.eval().predict, train, test, horizon=10)
+    errors = {"training loss": report.train_loss, "held-out error": report.holdout_error, **scores}
+    broken = [k for k, v in errors.items() if v is not None and not np.isfinite(v)]
+    if broken:
+        raise DimctrlError(
+            f"the fit diverged ({', '.join(broken)} not finite); nothing was saved: try a smaller --lr or more data"
+        )
     training = {"data": Path(args.data).name, "fit": report.to_dict(), "fit_config": to_dict(fit), "test": scores}
-    save_model(args.out, model, env_id, training)
+    save_model(out, model, env_id, training)
     summary = {"env": env_id, "model": type(model).__name__, "out": args.out, **report.to_dict(), **scores}
     _write_json(args.json, summary)
     print(
         f"{summary['model']} fitted in {report.wall_s:.1f} s ({report.epochs} epochs): held-out episodes "
-        f"one-step error {scores['one_step']:.4f}, 10-step {scores['k_step']:.4f}; saved to {args.out}"
+        f"one-step error {scores['one_step']:.4f}, 10-step {_num(scores['k_step'])}; saved to {args.out}"
     )
     return 0
+
+
+def _check_env_fits(env_id: str, obs_dim: int, action_dim: int, what: str) -> None:
+    """Refuse an environment that does not exist or whose sizes are not ``what``'s."""
+    from dimctrl.envs import make_env
+
+    env = make_env(env_id)  # an unknown id fails here, naming the known ones
+    try:
+        sizes = (env.observation_space.shape, env.action_space.shape)
+    finally:
+        env.close()
+    if sizes != ((obs_dim,), (action_dim,)):
+        raise DimctrlError(
+            f"{env_id} has observations {sizes[0]} and actions {sizes[1]}, {what} ({obs_dim},) and ({action_dim},); "
+            "pass the --env the data was collected on"
+        )
+
+
+def _model_out(out: Path) -> Path:
+    """``fit-model --out``, checked before the fit: a new folder, an empty one, or a model artifact
+    to replace (never a policy or anything else), in a place that can be written."""
+    from dimctrl.artifacts import read_metadata
+    from dimctrl.errors import ArtifactError
+
+    if out.is_dir() and any(out.iterdir()):
+        try:
+            kind = read_metadata(out).get("kind")
+        except ArtifactError as exc:
+            raise DimctrlError(f"--out {out} exists and is not a model artifact ({exc}); choose a new folder") from exc
+        if kind != "model":
+            raise DimctrlError(
+                f"--out {out} holds a {kind or 'policy'} artifact; fit-model replaces only a model artifact, "
+                "choose a new folder"
+            )
+    return atomic.prepare_folder(out)
 
 
 def cmd_fit_twin(args: argparse.Namespace) -> int:
@@ -488,11 +550,18 @@ def _part_setup(args: argparse.Namespace, command: str, defaults: Any, flags: di
     """The policy, where its fitted part goes (in place, or a new ``--out`` folder) and the
     fit's configuration (``defaults`` with the flags given), checked before any work."""
     from dimctrl.artifacts import artifact_dir, load_policy
+    from dimctrl.resources import is_shipped_policy
 
     policy = load_policy(args.policy)
     target = Path(args.out) if args.out else artifact_dir(args.policy)
     if args.out and target.exists():
         raise DimctrlError(f"--out {target} exists; choose a new folder")
+    if not args.out and is_shipped_policy(target):
+        raise DimctrlError(
+            f"{args.policy} is a policy shipped with dimctrl, which no command changes; "
+            f"pass --out NEW_FOLDER to write a copy with the fitted part"
+        )
+    atomic.prepare_folder(target)
     try:
         cfg = dataclasses.replace(defaults, **{k: v for k, v in flags.items() if v is not None})
     except ValueError as exc:
@@ -573,7 +642,9 @@ def _mean_std(mean: float, std: float) -> str:
     return f"{mean:.{digits}f} ± {std:.{digits}f}"
 
 
-def _num(x: float) -> str:
+def _num(x: float | None) -> str:
+    if x is None:
+        return "-"
     return f"{x:.4f}" if abs(x) >= 1e-3 or x == 0 else f"{x:.1e}"
 
 
@@ -664,7 +735,7 @@ def _bench_learning_curves(args: argparse.Namespace) -> int:
         raise DimctrlError(str(exc)) from exc
     out = Path(args.out)
     sweep = bench.cells(cfg, out)
-    already = len(load_finished(out / "cells", sweep))
+    already = len(load_finished(out / "cells", sweep, quiet=True))
     workers = args.workers or os.cpu_count() or 1
     label = f"{cfg.env_id} ({cfg.preset}): runs"
     with _sweep_progress(len(sweep), already, label) as progress:
@@ -706,7 +777,7 @@ def _add_sweep_flags(
     parser.add_argument("--backend", default="local", choices=["local", "ray"], help="where cells run")
     parser.add_argument("--address", default=None, help="ray: the cluster to join (default: start one here)")
     parser.add_argument(
-        "--workers", type=int, default=None, help=f"local: parallel processes (default: {default_workers})"
+        "--workers", type=_positive_int, default=None, help=f"local: parallel processes (default: {default_workers})"
     )
     parser.add_argument("--out", default=out, help=f"folder for {what}; run again with it to resume")
 
@@ -716,14 +787,18 @@ def _bench_controller_latency(args: argparse.Namespace) -> int:
 
     from dimctrl.bench import controller_latency as bench
 
-    cfg = bench.LatencyConfig(
-        envs=tuple(e for e in args.env.split(",") if e),
-        steps=args.steps,
-        cvxpy_samples=args.cvxpy_samples,
-        data_steps=args.data_steps,
-        only=args.only,
-        seed=args.seed,
-    )
+    try:
+        cfg = bench.LatencyConfig(
+            envs=tuple(e for e in args.env.split(",") if e),
+            steps=args.steps,
+            cvxpy_samples=args.cvxpy_samples,
+            data_steps=args.data_steps,
+            only=args.only,
+            seed=args.seed,
+        )
+    except ValueError as exc:
+        raise DimctrlError(str(exc)) from exc
+    bench.plan(cfg)  # an unknown environment, or nothing to time, is refused before any work
     with Console(stderr=True).status("controller latency") as status:
         result = bench.run_benchmark(cfg, progress=lambda m: status.update(f"controller latency: {m}"))
     _write_json(args.json, result)
@@ -913,7 +988,7 @@ def build_parser() -> argparse.ArgumentParser:
         "controller-latency", help="OneStepController / ResidualController compute() time, LQR and MPC, vs cvxpy"
     )
     q.add_argument("--env", default="InvertedPendulum-v5,Hopper-v5", help="comma-separated env ids")
-    q.add_argument("--steps", type=int, default=2000, help="timed calls per setting (default: 2000)")
+    q.add_argument("--steps", type=_positive_int, default=2000, help="timed calls per setting (default: 2000)")
     q.add_argument("--cvxpy-samples", type=int, default=100, help="MPC problems re-solved by cvxpy per setting")
     q.add_argument("--data-steps", type=int, default=4000, help="transitions the benchmark's model is fitted on")
     q.add_argument("--only", default="", metavar="TEXT", help="time only settings whose name contains TEXT")
@@ -940,7 +1015,7 @@ def build_parser() -> argparse.ArgumentParser:
         "dim-sac-nll (the model fitted by its likelihood), dim-sac-ens (five such models), "
         "dim-sac-oracle (imagining with the simulator)",
     )
-    q.add_argument("--seeds", type=int, default=3, help="seeds 0..K-1 (default: 3)")
+    q.add_argument("--seeds", type=_positive_int, default=3, help="seeds 0..K-1 (default: 3)")
     q.add_argument("--steps", type=int, default=None, help="env steps per model-based / sac-utd run (preset's)")
     q.add_argument("--steps-for", action="append", default=[], metavar="ALGO=N", help="per-algorithm step budget")
     q.add_argument("--utd", type=int, default=None, help="updates per env step of sac-utd and model-based (preset's)")
@@ -955,7 +1030,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("collect", help="record transitions for model fitting")
     p.add_argument("--env", required=True)
-    p.add_argument("--steps", type=int, default=20_000)
+    p.add_argument("--steps", type=_positive_int, default=20_000)
     p.add_argument("--policy", help="policy artifact to act with (default: smooth random actions)")
     p.add_argument("--noise", type=float, default=0.1, help="policy action noise, share of the action range")
     p.add_argument("--scenario", help="collect on a perturbed scenario")
@@ -971,7 +1046,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jacobian-weight", type=float, help="Sobolev weight on the simulator's Jacobians (default: 0)")
     p.add_argument("--hidden", help="hidden widths, comma-separated (default: 256,256,256)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", help="write a copy of the artifact with the twin here (default: add it in place)")
+    p.add_argument(
+        "--out",
+        help="write a copy of the artifact with the twin here (default: add it in place; a shipped policy "
+        "is never changed, it needs --out)",
+    )
     p.add_argument("--json", metavar="PATH", help="write the fit's report as JSON")
     p.set_defaults(func=cmd_fit_twin)
 
@@ -983,7 +1062,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iterations", type=int, help="regression steps (default: 20000)")
     p.add_argument("--gamma", type=float, help="discount (default: 0.99)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", help="write a copy of the artifact with the value here (default: add it in place)")
+    p.add_argument(
+        "--out",
+        help="write a copy of the artifact with the value here (default: add it in place; a shipped policy "
+        "is never changed, it needs --out)",
+    )
     p.add_argument("--json", metavar="PATH", help="write the fit's report as JSON")
     p.set_defaults(func=cmd_fit_value)
 
@@ -995,15 +1078,38 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--prior", choices=("none", "simulator"), default="none", help="prior for L")
     p.add_argument("--ensemble", action="store_true", help="fit MBPO's probabilistic ensemble instead")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", required=True, help="model artifact folder")
+    p.add_argument("--out", required=True, help="model artifact folder: a new one, or a model artifact to replace")
     p.add_argument("--json", metavar="PATH", help="write a summary as JSON")
     p.set_defaults(func=cmd_fit_model)
     return parser
 
 
+class _Stderr(logging.StreamHandler):
+    """A log handler that writes to whatever ``sys.stderr`` is when it writes."""
+
+    @property
+    def stream(self) -> Any:
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value: Any) -> None:
+        pass
+
+
+def _print_warnings() -> None:
+    """The library's warnings as ``warning: ...`` lines on standard error (once per process)."""
+    log = logging.getLogger("dimctrl")
+    if not any(h.get_name() == "dimctrl-cli" for h in log.handlers):
+        handler = _Stderr()
+        handler.set_name("dimctrl-cli")
+        handler.setFormatter(logging.Formatter("warning: %(message)s"))
+        log.addHandler(handler)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `dimctrl` command."""
     args = build_parser().parse_args(argv)
+    _print_warnings()
     try:
         for path in _output_files(args):  # refuse a bad path before the work, not after it
             atomic.prepare_output(path)

@@ -27,9 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from dimctrl.config import same_config, to_dict
+from dimctrl.config import check_types, same_config, to_dict
 from dimctrl.errors import DimctrlError
-from dimctrl.finetune import HORIZON, FinetuneConfig, ctrl_env_id
+from dimctrl.finetune import HORIZON, FinetuneConfig, check_parts, ctrl_env_id
 from dimctrl.finetune import run as run_finetune
 from dimctrl.resources import shown_path
 from dimctrl.stats import format_ci
@@ -54,6 +54,9 @@ class EvaluateConfig:
     """(column name, policy artifact) pairs run alone on every scenario, e.g. a policy trained
     with domain randomisation; ``{scenario}`` in the path picks one policy per scenario (e.g.
     the pretrained policy fine-tuned on each). Tracked against the same model as the main policy."""
+
+    def __post_init__(self) -> None:
+        check_types(self)
 
 
 def matching_scenarios(env_id: str, pattern: str) -> dict[str, str]:
@@ -181,6 +184,11 @@ def run(
     """
     env_id = ctrl_env_id(cfg.base)
     scenarios = matching_scenarios(env_id, cfg.scenarios)
+    check_parts(cfg.base)
+    names = [column for column, _ in cfg.baselines]
+    repeated = sorted({c for c in names if names.count(c) > 1})
+    if repeated:
+        raise DimctrlError(f"baseline name(s) {', '.join(map(repr, repeated))} given more than once; name each once")
     for column, path in cfg.baselines:
         if column in cfg.base.controllers:
             raise DimctrlError(f"baseline name {column!r} is also a controller setting; choose another")

@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from dimctrl import rollout
+from dimctrl.config import check_types
 from dimctrl.controllers.identification import IdentificationConfig
 from dimctrl.controllers.one_step import OneStepConfig, OneStepController
 from dimctrl.envs import make_env
@@ -97,6 +98,7 @@ class FinetuneConfig:
     what fits in 5 ms on a quiet 2-core machine)."""
 
     def __post_init__(self) -> None:
+        check_types(self)
         known = (*CONTROLLERS, *(c for c in HORIZON if c not in CONTROLLERS))
         unknown = [c for c in self.controllers if c not in known]
         if unknown or not self.controllers:
@@ -186,6 +188,42 @@ def horizon_config(variant: list[str]) -> Any:
     if "value" in variant:  # the policy's value at the horizon's end in the objective
         return ResidualConfig(terminal_value=VALUE_WEIGHT)
     return None
+
+
+_PARTS = {
+    "model": "a dynamics model (train with --algo dim-sac, or pass --model a fit-model output)",
+    "state_twin": "a learned state twin (dimctrl fit-twin --policy POLICY --out NEW)",
+    "value": "the policy's value (dimctrl fit-value --policy POLICY --out NEW)",
+}
+
+
+def required_parts(name: str) -> tuple[str, ...]:
+    """The artifact parts controller setting ``name`` builds on (``none``: the policy alone)."""
+    if name == "none":
+        return ()
+    words = name.removeprefix("h-").split("-")[1:] if name in HORIZON else []
+    twin = ("state_twin",) if "learned" in words or "adapted" in words else ()
+    return ("model", *twin, *(("value",) if "value" in words else ()))
+
+
+def check_parts(cfg: FinetuneConfig) -> None:
+    """Refuse, before any episode runs, controller settings whose artifact parts are missing.
+
+    Raises
+    ------
+    ArtifactError
+        Naming the setting, the part it needs and how to add it.
+    """
+    from dimctrl.artifacts import artifact_dir, read_metadata
+    from dimctrl.errors import ArtifactError
+
+    policy = read_metadata(artifact_dir(cfg.policy))
+    model = policy if cfg.model is None else read_metadata(artifact_dir(cfg.model))
+    for name in cfg.controllers:
+        for part in required_parts(name):
+            if part not in (model if part == "model" else policy):
+                where = cfg.model if part == "model" and cfg.model is not None else cfg.policy
+                raise ArtifactError(f"controller setting {name!r} needs {_PARTS[part]}; {where} has none")
 
 
 def horizon_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[], tuple[float, bool, Any]]]:
@@ -282,6 +320,7 @@ def run(cfg: FinetuneConfig, progress: Callable[[str], None] | None = None) -> d
     """Every controller setting for ``cfg.episodes`` episodes; returns the JSON-ready result."""
     say = progress or (lambda _msg: None)
     env_id = ctrl_env_id(cfg)
+    check_parts(cfg)
     rows: dict[str, Any] = {}
     traces: dict[str, list[list[float]]] = {}
     for name in cfg.controllers:

@@ -57,6 +57,18 @@ def shipped_policy(name: str) -> Path:
     return shipped_policies()[name]
 
 
+def is_shipped_policy(path: str | os.PathLike[str]) -> bool:
+    """Whether ``path`` is (inside) a policy shipped with dimctrl, which no command may change."""
+    root = shipped_policies_dir()
+    if root is None:
+        return False
+    try:
+        Path(path).resolve().relative_to(root.resolve())
+    except ValueError:
+        return False
+    return True
+
+
 def resolve_artifact_path(path: str | os.PathLike[str]) -> Path:
     """``path`` itself where it exists or names no shipped policy, else the shipped policy.
 

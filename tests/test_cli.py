@@ -3,8 +3,12 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
+import numpy as np
 import pytest
+
+from dimctrl.errors import DimctrlError
 
 
 def dimctrl(*args, timeout=300):
@@ -276,3 +280,185 @@ def test_pretrain_mbpo_takes_mbpos_task_settings_unless_a_flag_says_otherwise():
     assert mine.mbpo.rollout_schedule == (20, 100, 1, 15)
     sac = parse("--env", "Hopper-v5", "--algo", "sac")
     assert sac.updates_per_step == 1 and sac.sac.target_entropy is None
+
+
+# -- nothing a command did not write is deleted or changed; bad input stops before the work ------
+
+
+def _run(args, capsys):
+    """``dimctrl ARGS`` in this process: (exit status, standard error); argparse's own refusals
+    count as status 2 too."""
+    from dimctrl.cli import main
+
+    try:
+        code = main([str(a) for a in args])
+    except SystemExit as exc:
+        code = exc.code
+    return code, capsys.readouterr().err
+
+
+def _contents(folder):
+    return {p.relative_to(folder): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def ip_data(tmp_path_factory):
+    from dimctrl.envs import make_env
+    from dimctrl.models.data import collect, smooth_random_actor
+
+    env = make_env("InvertedPendulum-v5", seed=0)
+    rng = np.random.default_rng(0)
+    data = collect(env, 400, smooth_random_actor(env.action_space.low, env.action_space.high, rng), seed=0, rng=rng)
+    path = tmp_path_factory.mktemp("data") / "ip.npz"
+    data.save(path, env="InvertedPendulum-v5")
+    return path
+
+
+def test_fit_model_never_replaces_a_policy_or_deletes_what_it_did_not_write(ip_data, tmp_path, capsys):
+    import shutil
+
+    from dimctrl.resources import shipped_policy
+
+    victim = tmp_path / "victim"
+    shutil.copytree(shipped_policy("dim-sac-InvertedPendulum-v5"), victim)
+    before = _contents(victim)
+    fit = ["fit-model", "--data", ip_data, "--hidden", "16", "--max-epochs", "1"]
+    code, err = _run([*fit, "--out", victim], capsys)
+    assert code == 2 and "holds a policy artifact" in err, err
+    assert _contents(victim) == before
+    folder = tmp_path / "mine"
+    folder.mkdir()
+    (folder / "my-12345678.safetensors").write_bytes(b"mine")
+    code, err = _run([*fit, "--out", folder], capsys)
+    assert code == 2 and "not a model artifact" in err, err
+    assert _contents(folder) == {Path("my-12345678.safetensors"): b"mine"}
+    model = tmp_path / "model"
+    assert _run([*fit, "--out", model], capsys)[0] == 0
+    (model / "notes-0000abcd.safetensors").write_bytes(b"notes")  # someone's file beside the model
+    old = {p.name for p in model.glob("model-*.safetensors")}
+    assert _run([*fit, "--seed", "1", "--out", model], capsys)[0] == 0  # a model of the same kind is replaced
+    new = {p.name for p in model.glob("model-*.safetensors")}
+    assert len(new) == 1 and new != old and (model / "notes-0000abcd.safetensors").read_bytes() == b"notes"
+
+
+@pytest.mark.parametrize("command", ["fit-value", "fit-twin"])
+def test_a_shipped_policy_is_never_changed_in_place(command, capsys):
+    from dimctrl.resources import shipped_policy
+
+    for name in ("sac-InvertedPendulum-v5", str(shipped_policy("dim-sac-Hopper-v5"))):
+        folder = shipped_policy(Path(name).name)
+        before = _contents(folder)
+        code, err = _run([command, "--policy", name, "--steps", "300"], capsys)
+        assert code == 2 and "shipped with dimctrl" in err and "--out" in err, err
+        assert _contents(folder) == before
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["collect", "--env", "InvertedPendulum-v5", "--steps", "0", "--out", "{tmp}/d.npz"], "positive integer"),
+        (["collect", "--env", "InvertedPendulum-v5", "--steps", "-5", "--out", "{tmp}/d.npz"], "positive integer"),
+        (["collect", "--env", "InvertedPendulum-v5", "--policy", "sac-InvertedPendulum-v5", "--noise", "-1",
+          "--out", "{tmp}/d.npz"], "--noise"),
+        (["collect", "--env", "InvertedPendulum-v5", "--policy", "sac-InvertedPendulum-v5", "--noise", "nan",
+          "--out", "{tmp}/d.npz"], "--noise"),
+        (["fit-model", "--data", "{data}", "--lr", "nan", "--out", "{tmp}/m"], "'lr' must be a finite number"),
+        (["fit-twin", "--policy", "dim-sac-InvertedPendulum-v5", "--jacobian-weight", "nan", "--out", "{tmp}/t"],
+         "'jacobian_weight' must be a finite number"),
+        (["bench", "controller-latency", "--steps", "0"], "positive integer"),
+        (["bench", "controller-latency", "--env", "Nope-v5"], "unknown environment 'Nope-v5'"),
+        (["bench", "controller-latency", "--only", "zzz"], "nothing to time"),
+        (["evaluate", "--policy", "dim-sac-InvertedPendulum-v5", "--out", "{tmp}/a-file"], "is a file"),
+        (["bench", "learning-curves", "--seeds", "0"], "positive integer"),
+        (["bench", "learning-curves", "--seeds", "-1"], "positive integer"),
+        (["bench", "learning-curves", "--workers", "0"], "positive integer"),
+        (["evaluate", "--workers", "0"], "positive integer"),
+        (["evaluate", "--workers", "-2"], "positive integer"),
+    ],
+)  # fmt: skip
+def test_bad_input_is_one_clear_line_before_any_work(args, message, ip_data, tmp_path, capsys):
+    (tmp_path / "a-file").write_text("a file")
+    args = [a.format(tmp=tmp_path, data=ip_data) for a in args]
+    code, err = _run(args, capsys)
+    assert code == 2 and message in err and "Traceback" not in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file"]  # nothing written
+
+
+@pytest.mark.parametrize("extra", [[], ["--ensemble"]])
+def test_too_little_data_is_refused_before_fitting_and_leaves_nothing(extra, tmp_path, capsys):
+    from dimctrl.models.data import TransitionData
+
+    rows = 3
+    tiny = TransitionData(
+        obs=np.zeros((rows, 4), np.float32), action=np.zeros((rows, 1), np.float32),
+        prev_action=np.zeros((rows, 1), np.float32), next_obs=np.ones((rows, 4), np.float32),
+        reward=np.ones(rows, np.float32), terminated=np.zeros(rows, bool), episode=np.zeros(rows, np.int64),
+        t=np.arange(rows),
+    )  # fmt: skip
+    tiny.save(tmp_path / "tiny.npz", env="InvertedPendulum-v5")
+    code, err = _run(["fit-model", "--data", tmp_path / "tiny.npz", *extra, "--out", tmp_path / "m"], capsys)
+    assert code == 2 and "too few to fit a model" in err and "Traceback" not in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["tiny.npz"]
+
+
+def test_a_new_model_artifact_is_whole_or_absent(ip_data, tmp_path, capsys, monkeypatch):
+    from dimctrl import artifacts
+
+    def broken(directory, meta):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(artifacts, "_write_metadata", broken)
+    with pytest.raises(OSError, match="disk full"):
+        _run(["fit-model", "--data", ip_data, "--hidden", "16", "--max-epochs", "1", "--out", tmp_path / "m"], capsys)
+    assert list(tmp_path.iterdir()) == []  # no weights file without metadata, no hidden folder
+
+
+@pytest.mark.parametrize("command", ["fit-model", "fit-value", "evaluate"])
+def test_an_out_that_cannot_be_written_is_refused_before_the_work(command, ip_data, tmp_path, capsys, monkeypatch):
+    from dimctrl import evaluate
+    from dimctrl.models import fit, value
+
+    def started(*args, **kwargs):
+        raise AssertionError("the work started although --out cannot be written")
+
+    for module, name in ((fit, "fit_model"), (value, "fit_value"), (evaluate, "run")):
+        monkeypatch.setattr(module, name, started)
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    out = blocker / "out"  # a folder inside a file: nothing can be written there
+    args = {
+        "fit-model": ["fit-model", "--data", ip_data, "--out", out],
+        "fit-value": ["fit-value", "--policy", "dim-sac-InvertedPendulum-v5", "--out", out],
+        "evaluate": ["evaluate", "--policy", "dim-sac-InvertedPendulum-v5", "--out", out],
+    }[command]
+    code, err = _run(args, capsys)
+    assert code == 2 and "cannot write there" in err, err
+
+
+def test_fit_model_checks_the_environment_against_the_data(ip_data, tmp_path, capsys):
+    code, err = _run(["fit-model", "--data", ip_data, "--env", "Bogus-v9", "--out", tmp_path / "m"], capsys)
+    assert code == 2 and "unknown environment 'Bogus-v9'" in err, err
+    code, err = _run(["fit-model", "--data", ip_data, "--env", "Hopper-v5", "--out", tmp_path / "m"], capsys)
+    assert code == 2 and "Hopper-v5 has observations (11,)" in err and "(4,)" in err, err
+    assert not (tmp_path / "m").exists()
+
+
+def test_evaluate_checks_baselines_and_artifact_parts_before_the_sweep(monkeypatch):
+    from dimctrl import evaluate
+    from dimctrl.errors import ArtifactError
+    from dimctrl.finetune import FinetuneConfig
+
+    def started(*args, **kwargs):
+        raise AssertionError("the sweep started")
+
+    monkeypatch.setattr(evaluate, "run_sweep", started)
+    base = FinetuneConfig(policy="dim-sac-InvertedPendulum-v5", controllers=("h-mpc",), episodes=1)
+    twice = (("b", "sac-InvertedPendulum-v5"), ("b", "sac-InvertedPendulum-v5"))
+    with pytest.raises(DimctrlError, match="'b' given more than once"):
+        evaluate.run(evaluate.EvaluateConfig(base=base, scenarios="ip-damped", baselines=twice))
+    valueless = FinetuneConfig(policy="dim-sac-InvertedPendulum-v5", controllers=("h-mpc-value",), episodes=1)
+    with pytest.raises(ArtifactError, match="'h-mpc-value' needs the policy's value"):
+        evaluate.run(evaluate.EvaluateConfig(base=valueless, scenarios="ip-damped"))
+    modelless = FinetuneConfig(policy="sac-InvertedPendulum-v5", controllers=("none", "h-lqr"), episodes=1)
+    with pytest.raises(ArtifactError, match="'h-lqr' needs a dynamics model"):
+        evaluate.run(evaluate.EvaluateConfig(base=modelless, scenarios="ip-damped"))

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from dimctrl.artifacts import load_policy
-from dimctrl.config import FitConfig, ModelConfig
+from dimctrl.config import FitConfig, ModelConfig, check_types
 from dimctrl.controllers.frozen import FrozenPolicy
 from dimctrl.controllers.mpc import MPCConfig
 from dimctrl.controllers.mpc_reference import ReferenceMPC
@@ -76,6 +76,13 @@ class LatencyConfig:
     only: str = ""
     """Time only the settings whose name contains this text (empty: all)."""
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        check_types(self)
+        if self.steps < 1 or self.warmup < 0 or self.cvxpy_samples < 0 or self.data_steps < 1:
+            raise ValueError("config fields need steps >= 1, warmup >= 0, cvxpy_samples >= 0 and data_steps >= 1")
+        if not self.envs:
+            raise ValueError("config field 'envs' must name at least one environment")
 
 
 @dataclass(frozen=True)
@@ -294,24 +301,60 @@ def _cvxpy(mpc: Any, problems: list[tuple[tuple[np.ndarray, ...], float]]) -> di
     }
 
 
+def plan(cfg: LatencyConfig) -> list[tuple[str, list[Setting], list[str]]]:
+    """What the benchmark times: per environment the one-step settings (with the shipped SAC
+    policy) and the horizon settings (with the shipped DIM-SAC policy and the parts they need).
+
+    Raises
+    ------
+    DimctrlError
+        On an unknown environment, or when nothing at all would be timed (no shipped policy for
+        the environments, or no setting whose name contains ``cfg.only``), listing what exists.
+    """
+    from dimctrl.envs import list_envs
+    from dimctrl.errors import DimctrlError, UnknownNameError
+
+    known = list_envs()
+    for env_id in cfg.envs:
+        if env_id not in known:
+            raise UnknownNameError(f"unknown environment {env_id!r}; dimctrl envs lists the known ones")
+    shipped = shipped_policies()
+    out = []
+    for env_id in cfg.envs:
+        one_step = [s for s in settings() if cfg.only in s.name] if f"sac-{env_id}" in shipped else []
+        horizon = []
+        for name in [h for h in HORIZON_SETTINGS if cfg.only in h]:
+            part = "state_twin" if "learned" in name or "adapted" in name else "value" if "value" in name else None
+            if f"dim-sac-{env_id}" in shipped and (part is None or _has_part(env_id, part)):
+                horizon.append(name)
+        out.append((env_id, one_step, horizon))
+    if not any(one_step or horizon for _, one_step, horizon in out):
+        tasks = sorted({name.removeprefix("dim-").removeprefix("sac-") for name in shipped})
+        names = [s.name for s in settings()] + list(HORIZON_SETTINGS)
+        raise DimctrlError(
+            f"nothing to time on {', '.join(cfg.envs)}"
+            + (f" with settings containing {cfg.only!r}" if cfg.only else "")
+            + f"; the benchmark times the shipped policies of {', '.join(tasks)}, settings: {'; '.join(names)}"
+        )
+    return out
+
+
 def run_benchmark(cfg: LatencyConfig, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Every setting on every environment; returns the JSON-ready result."""
     say = progress or (lambda _msg: None)
     rows = []
+    todo = plan(cfg)
     torch.set_num_threads(1)
-    for env_id in cfg.envs:
-        chosen = [s for s in settings() if cfg.only in s.name]
-        if chosen and f"sac-{env_id}" in shipped_policies():
+    for env_id, one_step, horizon in todo:
+        if one_step:
             say(f"{env_id}: fitting the benchmark model")
             policy, model = benchmark_model(env_id, cfg)
-            for setting in chosen:
+            for setting in one_step:
                 say(f"{env_id}: {setting.name}")
                 rows.append(time_setting(env_id, policy, model, setting, cfg))
-        for name in [h for h in HORIZON_SETTINGS if cfg.only in h]:
-            part = "state_twin" if "learned" in name or "adapted" in name else "value" if "value" in name else None
-            if f"dim-sac-{env_id}" in shipped_policies() and (part is None or _has_part(env_id, part)):
-                say(f"{env_id}: {name}")
-                rows.append(time_horizon(env_id, name, cfg))
+        for name in horizon:
+            say(f"{env_id}: {name}")
+            rows.append(time_horizon(env_id, name, cfg))
     return {
         "benchmark": "controller-latency",
         "machine": {

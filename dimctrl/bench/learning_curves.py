@@ -47,7 +47,17 @@ from typing import Any
 
 import numpy as np
 
-from dimctrl.config import DynaConfig, MBPOConfig, ModelConfig, SACConfig, TrainConfig, from_dict, same_config, to_dict
+from dimctrl.config import (
+    DynaConfig,
+    MBPOConfig,
+    ModelConfig,
+    SACConfig,
+    TrainConfig,
+    check_types,
+    from_dict,
+    same_config,
+    to_dict,
+)
 from dimctrl.sweep import Cell, CellResult, run_sweep
 
 THRESHOLDS = {"InvertedPendulum-v5": 950.0, "InvertedDoublePendulum-v5": 9100.0, "Hopper-v5": 3800.0}
@@ -83,6 +93,9 @@ class EnvPreset:
     """MBPO's rollout length schedule (first epoch, last epoch, length before, after)."""
     target_entropy: float
     """MBPO's per-task SAC entropy target (mbpo and mnm only; the others use -action_dim)."""
+
+    def __post_init__(self) -> None:
+        check_types(self)
 
 
 def _pendulum(steps: int, sac_steps: int, utd: int, target_entropy: float) -> EnvPreset:
@@ -131,6 +144,11 @@ class CurvesConfig:
     """Episodes per evaluation."""
     threshold: float | None = None
     """Return counted as solved; None: the env's usual threshold."""
+
+    def __post_init__(self) -> None:
+        check_types(self)
+        if not self.seeds or min(self.seeds) < 0 or len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"config field 'seeds' must be distinct seeds >= 0, at least one, got {self.seeds}")
 
 
 def curves_config(

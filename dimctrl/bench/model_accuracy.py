@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from dimctrl.artifacts import load_policy
-from dimctrl.config import EnsembleConfig, FitConfig, ModelConfig
+from dimctrl.config import EnsembleConfig, FitConfig, ModelConfig, check_types
 from dimctrl.envs import make_env
 from dimctrl.errors import DimctrlError
 from dimctrl.models.data import TransitionData, collect, smooth_random_actor
@@ -59,6 +59,9 @@ class AccuracyConfig:
     """Stopping rule and optimiser, the same for every form."""
     seed: int = 0
     """Seed of data collection, splits and initialisation."""
+
+    def __post_init__(self) -> None:
+        check_types(self)
 
 
 def _policy_path(env_id: str) -> Path | None:
@@ -157,7 +160,7 @@ def plot(result: dict[str, Any], path: Path) -> Path:
         names = list(forms)
         x = np.arange(len(names))
         for offset, key, label in ((-0.2, "one_step", "1 step"), (0.2, "k_step", f"{result['horizon']} steps")):
-            ax.bar(x + offset, [max(forms[n][key], 1e-6) for n in names], width=0.4, label=label)
+            ax.bar(x + offset, [max(forms[n][key] or 0.0, 1e-6) for n in names], width=0.4, label=label)
         ax.set_yscale("log")
         ax.set_xticks(x, names, rotation=30, ha="right")
         ax.set_ylabel("normalised error (1 = no change)")

@@ -37,7 +37,7 @@ from torch.overrides import TorchFunctionMode
 
 import dimctrl
 from dimctrl.agents.sac import SAC
-from dimctrl.config import SACConfig
+from dimctrl.config import SACConfig, check_types
 from dimctrl.fastmath import fast_fp32_matmul
 from dimctrl.training.buffer import Batch, ReplayBuffer
 
@@ -67,6 +67,9 @@ class ThroughputConfig:
     each E here; reported per seed (``dimctrl-xE``: a batched update is E seeds' updates)."""
     seed: int = 0
     """Seed of the random transitions and both agents."""
+
+    def __post_init__(self) -> None:
+        check_types(self)
 
 
 def _random_transitions(n: int, seed: int) -> dict[str, np.ndarray]:

@@ -24,6 +24,8 @@ RARE_SHARE = 0.01
 """A state coordinate that varies (or changes) in fewer than this share of the rows is
 switched off by :meth:`TransitionData.scales`."""
 _SAME = 1e-9  # relative difference below which two values count as equal
+MIN_ROWS = 50
+"""Fewest transitions :meth:`TransitionData.check_fittable` accepts."""
 
 
 @dataclass(frozen=True)
@@ -142,6 +144,22 @@ class TransitionData:
             "d_std": np.where(moves, np.maximum(change.std(0), floor), 0.0),
         }
 
+    def check_fittable(self, min_rows: int = MIN_ROWS) -> None:
+        """Refuse data too small to fit a model on: a fit holds out whole episodes to score it,
+        so it needs two episodes or more, and ``min_rows`` transitions.
+
+        Raises
+        ------
+        ValueError
+            Saying how much data there is and how much is needed.
+        """
+        episodes = len(np.unique(self.episode))
+        if episodes < 2 or len(self) < min_rows:
+            raise ValueError(
+                f"{len(self)} transitions in {episodes} episode(s) are too few to fit a model on; it needs "
+                f"at least {min_rows} transitions in 2 episodes or more (one is held out to score the fit)"
+            )
+
     def save(self, path: str | os.PathLike[str], **meta: Any) -> None:
         """Write an ``.npz`` file atomically (``meta`` values are stored as strings)."""
         arrays = {f.name: getattr(self, f.name) for f in fields(self)}
@@ -221,6 +239,10 @@ def collect(
     rng : numpy Generator, optional
         Source of the action noise.
     """
+    if steps < 1:
+        raise ValueError(f"collect needs steps >= 1, got {steps}")
+    if not (np.isfinite(action_noise) and action_noise >= 0):
+        raise ValueError(f"action_noise must be a finite share of the action range >= 0, got {action_noise}")
     rng = rng or np.random.default_rng(seed)
     low, high = env.action_space.low, env.action_space.high
     rows: dict[str, list[Any]] = {f.name: [] for f in fields(TransitionData)}

@@ -25,8 +25,9 @@ def score(
     train: TransitionData,
     test: TransitionData,
     horizon: int,
-) -> dict[str, float]:
-    """One-step and ``horizon``-step normalised errors of ``predict`` on ``test``.
+) -> dict[str, float | None]:
+    """One-step and ``horizon``-step normalised errors of ``predict`` on ``test`` (the latter
+    None where no episode of ``train`` and of ``test`` runs ``horizon`` steps).
 
     Both are normalised by statistics of the training rows, the same for every model. A
     coordinate the training rows hold constant in all but a few steps (``d_std = 0`` in
@@ -43,6 +44,8 @@ def score(
     one = float(np.mean(np.square((pred - test.next_obs) / d1)[:, moving]))
 
     tw, sw = _windows(train, horizon), _windows(test, horizon)
+    if len(tw) == 0 or len(sw) == 0:  # no episode runs that long: there is no k-step error to give
+        return {"one_step": one, "k_step": None, "k_step_windows": 0}
     dk = np.maximum((train.next_obs[tw + horizon - 1] - train.obs[tw]).std(0), 1e-6)
     s = t(test.obs[sw])
     with torch.no_grad():

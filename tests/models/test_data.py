@@ -64,3 +64,22 @@ def test_rare_and_constant_coordinates_are_switched_off(linear_data):
     # The same spike in 2% of the rows is data, not an accident.
     common = with_rare_coordinate(linear_data[0], every=50).scales(with_prev_action=True)
     assert 0 < common["s_std"][4] < np.inf and common["d_std"][4] > 0
+
+
+def test_collect_refuses_no_steps_and_bad_noise():
+    env = make_env("InvertedPendulum-v5", seed=0)
+    act = smooth_random_actor(env.action_space.low, env.action_space.high, np.random.default_rng(0))
+    for steps in (0, -5):
+        with pytest.raises(ValueError, match="steps >= 1"):
+            collect(env, steps, act, seed=0)
+    for noise in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="action_noise"):
+            collect(env, 10, act, seed=0, action_noise=noise)
+
+
+def test_too_little_data_to_fit_on_is_refused(data):
+    data.check_fittable()  # 500 rows in many episodes
+    with pytest.raises(ValueError, match="1 episode"):
+        data.subset(data.episode == 0).check_fittable(min_rows=1)
+    with pytest.raises(ValueError, match="too few"):
+        data.subset(np.arange(10)).check_fittable()
