@@ -578,15 +578,17 @@ def _save_part(args: argparse.Namespace, target: Path, save: Callable[[Path], An
         save(target)
         return
     import shutil
+    import tempfile
 
-    partial = target.with_name(f".{target.name}.partial")
-    shutil.rmtree(partial, ignore_errors=True)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".partial", dir=target.parent))  # its own
     try:
+        partial = work / "artifact"
         shutil.copytree(artifact_dir(args.policy), partial)
         save(partial)
         partial.rename(target)
     finally:
-        shutil.rmtree(partial, ignore_errors=True)
+        shutil.rmtree(work, ignore_errors=True)
 
 
 def cmd_fit_value(args: argparse.Namespace) -> int:
