@@ -645,7 +645,8 @@ def test_a_sensor_glitch_is_gated_and_the_episode_holds_as_without_it():
     # One observation of 1e3 at step 50 on the damped pendulum: before the gate the identified
     # scales jumped to their bounds and the episode fell at step 85; the clean run holds.
     def run(glitch):
-        ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", mode="mpc")
+        solves = ResidualConfig(time_limit=3600.0, max_iter=1000)  # bounded by iterations: the same on any machine
+        ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", config=solves)
         env = make_env("InvertedDoublePendulum-v5", scenario="idp-damped", seed=3)
         obs, _ = env.reset(seed=3)
         ctrl.reset(obs)
