@@ -10,6 +10,7 @@ the chain rule :math:`J = W_L D_{L-1} W_{L-1} \cdots D_1 W_1` with
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -98,6 +99,13 @@ class FrozenMLP:
         return np.asarray(out, np.float64), np.asarray(self.weights[-1][rows] @ J, np.float64)
 
 
+def _finite(t: np.ndarray) -> np.ndarray:
+    """A squashed output with NaN (a network overflowed by an input near the float32 limit) as 0."""
+    if math.isfinite(t.sum()):  # one reduction: tanh's outputs are bounded, so only NaN can stop it
+        return t
+    return np.where(np.isnan(t), 0.0, t)
+
+
 class FrozenPolicy:
     """The deterministic action of a :class:`~dimctrl.artifacts.Policy`, in NumPy.
 
@@ -133,8 +141,8 @@ class FrozenPolicy:
         """The action (an observation the network overflows on gives the range's centre, or
         for an incremental policy no increment)."""
         if self._step is None:
-            t = np.tanh(self._net(obs)[..., : self.action_dim])
-            action = self._low + (np.where(np.isnan(t), 0.0, t) + 1.0) * self._half
+            t = _finite(np.tanh(self._net(obs)[..., : self.action_dim]))
+            action = self._low + (t + 1.0) * self._half
         else:
             if prev is None:
                 from dimctrl.controllers.lqr import ControllerError
@@ -142,8 +150,7 @@ class FrozenPolicy:
                 raise ControllerError("this policy is incremental: call it with the previous action too")
             obs, prev = np.asarray(obs, float), np.asarray(prev, float)
             mu = self._net(np.concatenate([obs, np.broadcast_to(prev, (*obs.shape[:-1], self.action_dim))], -1))
-            t = np.tanh(mu[..., : self.action_dim])
-            action = prev + self._step * np.where(np.isnan(t), 0.0, t)
+            action = prev + self._step * _finite(np.tanh(mu[..., : self.action_dim]))
         return np.minimum(np.maximum(action, self._low), self._high)
 
     act = __call__

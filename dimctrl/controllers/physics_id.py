@@ -22,6 +22,7 @@ out, unless such steps persist.
 
 from __future__ import annotations
 
+import statistics
 from collections import deque
 from dataclasses import dataclass
 from typing import Any
@@ -318,7 +319,7 @@ class PhysicsIdentifier:
         cfg = self.config
         finite = all(np.isfinite(a).all() for a in (residual, jacobian, nominal_residual))
         worst = min(np.max(np.abs(residual)), np.max(np.abs(nominal_residual))) if finite else np.inf
-        level = max(cfg.gate, cfg.gate_spread * float(np.median(self._recent))) if self._recent else cfg.gate
+        level = max(cfg.gate, cfg.gate_spread * statistics.median(self._recent)) if self._recent else cfg.gate
         beyond = worst > level
         self._run = self._run + 1 if beyond else 0
         self.last_rejected = not finite or (beyond and self._run <= cfg.gate_run)
