@@ -293,12 +293,13 @@ class PhysicsIdentifier:
         """
         if self.p:
             h = self.config.fd_step
-            stepped = np.empty((self.p + 1, len(x)))
+            probes = self.p + 1 if learn else 1  # at the estimate, and one step up per parameter
+            stepped = np.empty((probes, len(x)))
             up = h * np.eye(self.p)
-            for i in range(self.p + 1 if learn else 1):  # at the estimate, and one step up per parameter
+            for i in range(probes):
                 physical.apply(np.exp(self.log_scale + (up[i - 1] if i else 0.0)))
                 stepped[i] = sim.step_one(x, a)
-            J = weight[:, None] * (stepped[1:] - stepped[:1]).T / h
+            J = weight[:, None] * (stepped[1:] - stepped[:1]).T / h if learn else np.zeros((len(x), self.p))
             self.update(weight * (x_next - stepped[0]), J, weight * (x_next - nominal_next), learn)
         physical.apply(self.used_scales)
 
@@ -317,7 +318,8 @@ class PhysicsIdentifier:
         if self.p == 0:
             return
         cfg = self.config
-        finite = all(np.isfinite(a).all() for a in (residual, jacobian, nominal_residual))
+        checked = (residual, nominal_residual, jacobian) if learn else (residual, nominal_residual)
+        finite = all(np.isfinite(a).all() for a in checked)
         worst = min(np.max(np.abs(residual)), np.max(np.abs(nominal_residual))) if finite else np.inf
         level = max(cfg.gate, cfg.gate_spread * statistics.median(self._recent)) if self._recent else cfg.gate
         beyond = worst > level

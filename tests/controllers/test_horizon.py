@@ -737,3 +737,19 @@ def test_every_action_is_finite_and_within_the_limits_whatever_the_observations(
         if slew is not None and previous is not None:
             assert np.all(np.abs(a - previous) <= slew + 1e-9)
         previous = a
+
+
+def test_a_step_from_a_predicted_state_is_judged_by_the_gate_but_not_learned_from():
+    params = parameters_of(BatchSimulator("InvertedPendulum-v5").model, ("actuator_gear",))
+    ident = PhysicsIdentifier(params, PhysicsConfig())
+    J = np.array([[1.0], [0.5], [0.0], [0.0]])
+    for _ in range(5):
+        ident.update(0.1 * J[:, 0], J, nominal_residual=0.1 * J[:, 0])
+    before = ident.state_dict()
+    ident.update(0.1 * J[:, 0], np.full_like(J, np.nan), nominal_residual=0.1 * J[:, 0], learn=False)
+    assert not ident.last_rejected  # its Jacobian is not looked at
+    ident.update(np.full(4, 1e4), J, nominal_residual=np.full(4, 1e4), learn=False)
+    assert ident.last_rejected
+    after = ident.state_dict()
+    assert after["updates"] == before["updates"] and after["window"] == before["window"]
+    np.testing.assert_array_equal(after["log_scale"], before["log_scale"])
