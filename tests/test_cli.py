@@ -397,7 +397,7 @@ def test_too_little_data_is_refused_before_fitting_and_leaves_nothing(extra, tmp
     )  # fmt: skip
     tiny.save(tmp_path / "tiny.npz", env="InvertedPendulum-v5")
     code, err = _run(["fit-model", "--data", tmp_path / "tiny.npz", *extra, "--out", tmp_path / "m"], capsys)
-    assert code == 2 and "too few to fit a model" in err and "Traceback" not in err, err
+    assert code == 2 and "too few to fit a model on" in err and "Traceback" not in err, err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["tiny.npz"]
 
 

@@ -154,10 +154,13 @@ class TransitionData:
             Saying how much data there is and how much is needed.
         """
         episodes = len(np.unique(self.episode))
-        if episodes < 2 or len(self) < min_rows:
+        if len(self) < min_rows:
+            raise ValueError(f"{len(self)} transitions are too few to fit a model on; it needs at least {min_rows}")
+        if episodes < 2:
             raise ValueError(
-                f"{len(self)} transitions in {episodes} episode(s) are too few to fit a model on; it needs "
-                f"at least {min_rows} transitions in 2 episodes or more (one is held out to score the fit)"
+                f"the {len(self)} transitions form {episodes} episode: too few to fit a model on, which holds out "
+                "whole episodes to score the fit; collect until a second episode begins (dm_control's last "
+                "1000 steps)"
             )
 
     def save(self, path: str | os.PathLike[str], **meta: Any) -> None:

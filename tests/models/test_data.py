@@ -79,7 +79,7 @@ def test_collect_refuses_no_steps_and_bad_noise():
 
 def test_too_little_data_to_fit_on_is_refused(data):
     data.check_fittable()  # 500 rows in many episodes
-    with pytest.raises(ValueError, match="1 episode"):
+    with pytest.raises(ValueError, match="form 1 episode"):
         data.subset(data.episode == 0).check_fittable(min_rows=1)
     with pytest.raises(ValueError, match="too few"):
         data.subset(np.arange(10)).check_fittable()
