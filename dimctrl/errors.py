@@ -24,6 +24,11 @@ class ObservationError(DimctrlError, ValueError):
     """An observation given to a policy or controller has the wrong shape or is not finite."""
 
 
+class ControllerError(DimctrlError, ValueError):
+    """A controller or robot description that cannot work (shapes, weights, ranges,
+    stabilisability, a state the robot did not give)."""
+
+
 class UnknownNameError(DimctrlError, KeyError):
     """An environment, scenario or algorithm name is not known.
 

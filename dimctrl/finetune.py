@@ -201,9 +201,11 @@ def required_parts(name: str) -> tuple[str, ...]:
     """The artifact parts controller setting ``name`` builds on (``none``: the policy alone)."""
     if name == "none":
         return ()
-    words = name.removeprefix("h-").split("-")[1:] if name in HORIZON else []
+    if name not in HORIZON:
+        return ("model",)  # the one-step baselines linearise the deep incremental model
+    words = name.removeprefix("h-").split("-")[1:]
     twin = ("state_twin",) if "learned" in words or "adapted" in words else ()
-    return ("model", *twin, *(("value",) if "value" in words else ()))
+    return (*twin, *(("value",) if "value" in words else ()))
 
 
 def check_parts(cfg: FinetuneConfig) -> None:
@@ -237,7 +239,7 @@ def horizon_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[]
         from dimctrl.controllers.horizon import ResidualConfig
 
         config = replace(config or ResidualConfig(), time_limit=3600.0, max_iter=cfg.solve_iterations)
-    ctrl = ResidualController.from_artifact(cfg.policy, mode=solver, config=config, model_path=cfg.model)
+    ctrl = ResidualController.from_artifact(cfg.policy, mode=solver, config=config)
     if oracle and cfg.scenario is not None:
         ctrl.use_oracle(cfg.scenario, seed=cfg.seed)
     if cfg.scenario is not None:  # the robot's actuator limits are known (its datasheet)

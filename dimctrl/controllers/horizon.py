@@ -18,8 +18,7 @@ Each control step, from the measured observation :math:`s_k`:
    :math:`A_j = \partial \hat f_\theta(x, \pi(x)) / \partial x` (forward differences through
    the simulator, the policy's feedback included; at the first point and held over the
    horizon, or at every point) and the input matrix :math:`B_j = \partial \hat f_\theta / \partial a`
-   (forward differences, or the deep incremental model's :math:`L_\theta` times the identified
-   gains with ``input_matrix="model"``), and from the same probes the policy's Jacobian
+   (forward differences), and from the same probes the policy's Jacobian
    :math:`F_j = \partial \pi / \partial x` (for the constraints on the applied action).
 5. **Solve** for the residual sequence that brings the prediction onto the reference
    (:mod:`~dimctrl.controllers.horizon_solvers`: OSQP MPC with the applied actions inside the
@@ -55,7 +54,7 @@ from __future__ import annotations
 import numbers
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -64,18 +63,21 @@ from dimctrl.config import check_types
 from dimctrl.controllers.adaptation import AdaptationConfig, NetworkAdaptation
 from dimctrl.controllers.correction import CorrectionConfig, TwinCorrection
 from dimctrl.controllers.frozen import FrozenMLP
-from dimctrl.controllers.horizon_solvers import HorizonMPC, plan_clamped_lqr, plan_lqr
+from dimctrl.controllers.horizon_solvers import HorizonMPC, plan_clamped_lqr
 from dimctrl.controllers.learned_simulator import InputGains, LearnedSimulator, gain_parameters
-from dimctrl.controllers.limits import check_range, check_slew, robot_range
+from dimctrl.controllers.limits import check_range, check_slew
 from dimctrl.controllers.lqr import ControllerError
 from dimctrl.controllers.physics_id import PhysicalModel, PhysicsConfig, PhysicsIdentifier, parameters_of
-from dimctrl.controllers.simulator import BatchSimulator
 from dimctrl.controllers.state_filter import StateFilter
 from dimctrl.controllers.twin import CONSTANT_SCALE
 from dimctrl.envs.wrappers import actuate
 from dimctrl.errors import refuse_copy
 from dimctrl.observations import check_single_observation
+from dimctrl.robot.simulator import BatchSimulator
 from dimctrl.scenarios import MAX_DELAY
+
+_PREPARED = frozenset({"scale", "weight", "Q", "R", "physical", "identifier", "_gears", "correction", "filter"})
+"""The controller's attributes that :meth:`ResidualController._prepare` builds."""
 
 
 @dataclass(frozen=True)
@@ -89,9 +91,8 @@ class ResidualConfig:
     """Steps of the reference and the prediction."""
     effort: float = 0.01
     """Weight of the residual (per actuator, relative to a normalised tracking error of 1)."""
-    linearize: Literal["first", "each"] | int = "first"
-    """State Jacobian at the first predicted point, held over the horizon, at every point, or
-    at every ``k``-th."""
+    linearize: Literal["first", "each"] = "first"
+    """State Jacobian at the first predicted point, held over the horizon, or at every point."""
     fd_step: float = 1e-4
     """Finite-difference step of the state Jacobian (observation units)."""
     feedforward: bool = False
@@ -103,11 +104,6 @@ class ResidualConfig:
     it and none without (as with ``linearize="each"``; strides of 3 and 5 did not), the
     identified predictor 3 of 4; with 20x damping, whose input response is not a gain, it
     lost one more episode (4 of 6 held against 5)."""
-    input_matrix: Literal["model", "simulator"] = "simulator"
-    """B by forward differences through the identified simulator (default), or the deep
-    incremental model's L(theta) times the identified gains. Measured on InvertedDoublePendulum
-    under 20x damping with the perturbed simulator as the predictor (10 starts): 9 held with the
-    simulator's B, 4 with L(theta), whose nominal input response is not the damped robot's."""
     slew: float | None = None
     """MPC: largest change of the applied action per step, as a share of the actuator range."""
     time_limit: float = 0.005
@@ -118,10 +114,6 @@ class ResidualConfig:
     max_iter: int = 4000
     """MPC: most OSQP iterations per solve (then the LQR plan), a bound that does not depend on
     the machine's speed."""
-    lqr_limits: bool = True
-    """LQR: plan with the applied actions inside the actuator range (control-limited DDP's
-    clamping, :func:`~dimctrl.controllers.horizon_solvers.plan_clamped_lqr`) instead of
-    clipping the unconstrained plan's first residual."""
     twin: Literal["simulator", "learned"] = "simulator"
     """What the reference and the prediction are rolled through: the nominal MuJoCo simulator
     with its physical parameters identified (default), or a learned
@@ -171,8 +163,8 @@ class ResidualConfig:
             raise ValueError(f"config field 'terminal_value' must be >= 0, got {self.terminal_value}")
         if self.effort <= 0 or self.fd_step <= 0 or self.time_limit <= 0 or self.process_std <= 0:
             raise ValueError("config fields 'effort', 'fd_step', 'time_limit' and 'process_std' must be positive")
-        if self.linearize not in ("first", "each") and not (isinstance(self.linearize, int) and self.linearize >= 1):
-            raise ValueError("config field 'linearize' must be first, each or a stride >= 1")
+        if self.linearize not in ("first", "each"):
+            raise ValueError(f"config field 'linearize' must be first or each, got {self.linearize!r}")
         if self.slew is not None and not 0 < self.slew <= 2:
             raise ValueError("config field 'slew' must be in (0, 2] (share of the actuator range)")
         if not 0 < self.process_forgetting < 1:
@@ -247,86 +239,119 @@ class ResidualController:
 
     Parameters
     ----------
-    policy : FrozenPolicy
-        The pretrained policy, with ``with_jacobian(obs)``.
-    model_twin : ModelTwin
-        The deep incremental model: its ``L(theta)`` is the input matrix.
-    env_id : str
-        The task (the nominal simulator is built for it).
-    low, high : ndarray
-        Actuator range.
+    robot : Robot, environment or str
+        The robot (:class:`~dimctrl.robot.Robot`), a MuJoCo environment it is read from
+        (:meth:`Robot.from_env`), or an environment id.
+    policy : callable, Policy, Stable-Baselines3 model or str
+        The pretrained policy (:func:`~dimctrl.policies.as_policy`).
     config : ResidualConfig
         Horizon, solver, identification.
     seed : int
-        Seed of the short nominal run that sets the tracking weights.
+        Seed of the short nominal run that sets the tracking weights (run once per robot and
+        policy, at the first ``reset``, and kept).
     state_twin : StateTwin, optional
         The learned twin, required with ``config.twin == "learned"``.
     value : ValueFunction, optional
         The policy's value on the nominal robot, required with ``config.terminal_value > 0``.
+    true_model : mujoco.MjModel, optional
+        The ceiling: predict with this model (the real robot's, e.g. a perturbed copy of the
+        nominal one) instead of identifying one; see :meth:`set_true_model`.
     """
 
     def __init__(
-        self, policy: Any, model_twin: Any, env_id: str, low: np.ndarray, high: np.ndarray,
-        config: ResidualConfig | None = None, seed: int = 0, state_twin: Any = None, value: Any = None,
+        self, robot: Any, policy: Any, config: ResidualConfig | None = None, *, seed: int = 0,
+        state_twin: Any = None, value: Any = None, true_model: Any = None,
     ) -> None:  # fmt: skip
+        from dimctrl.policies import as_policy
+        from dimctrl.robot import Robot
+
         self.config = cfg = config or ResidualConfig()
-        self.policy, self.model_twin, self.env_id = policy, model_twin, env_id
+        if isinstance(robot, str):
+            robot = Robot.from_env_id(robot)
+        elif not isinstance(robot, Robot):
+            robot = Robot.from_env(robot)
+        self.robot, self.env_id, self.seed = robot, robot.name, seed
+        self.policy = as_policy(policy, robot)
         self.nominal: BatchSimulator | LearnedSimulator
         self.predictor: BatchSimulator | LearnedSimulator
         if cfg.twin == "learned":
-            if state_twin is None or state_twin.env_id != env_id:
-                raise ControllerError(f"twin='learned' needs a state twin fitted for {env_id} (dimctrl fit-twin)")
+            if state_twin is None or state_twin.env_id != robot.name:
+                raise ControllerError(f"twin='learned' needs a state twin fitted for {robot.name} (dimctrl fit-twin)")
+            if true_model is not None:
+                raise ControllerError("the ceiling predicts with the true robot's simulator: it needs twin='simulator'")
             self.nominal, self.predictor = LearnedSimulator(state_twin), LearnedSimulator(state_twin)
         else:
-            self.nominal, self.predictor = BatchSimulator(env_id), BatchSimulator(env_id)
-        self.n, self.m, self.nx = self.nominal.obs_dim, self.nominal.action_dim, self.nominal.state_dim
+            self.nominal, self.predictor = BatchSimulator(robot), BatchSimulator(robot, model=true_model)
+        self.n, self.m, self.nx = robot.obs_dim, robot.action_dim, robot.state_dim
         self.value: FrozenMLP | None = None
         if cfg.terminal_value > 0:
-            if value is None or value.env_id != env_id:
-                raise ControllerError(f"terminal_value needs the policy's value for {env_id} (dimctrl fit-value)")
+            if value is None or value.env_id != robot.name:
+                raise ControllerError(f"terminal_value needs the policy's value for {robot.name} (dimctrl fit-value)")
             self.value = FrozenMLP(value.folded(), np.float64)
-        if (policy.obs_dim, policy.action_dim) != (self.n, self.m):
-            raise ControllerError(f"the policy's sizes {(policy.obs_dim, policy.action_dim)} are not {env_id}'s")
         # The policy's range must lie within the robot's (an artifact's bounds checked against the task's).
-        self.low, self.high = check_range(low, high, self.m, robot_range(env_id), "policy's action range")
+        spec = getattr(self.policy, "_low", robot.low), getattr(self.policy, "_high", robot.high)
+        self.low, self.high = check_range(*spec, self.m, (robot.low, robot.high), "policy's action range")
         self.policy_low, self.policy_high = self.low.copy(), self.high.copy()
-        self.incremental = bool(getattr(policy, "incremental", False))
+        self.incremental = bool(getattr(self.policy, "incremental", False))
         if self.incremental and self.value is not None:
             raise ControllerError("terminal_value needs an absolute policy (the value takes no previous action)")
-        self.scale, self.weight, contacts = state_scale(self.nominal, policy, seed)
+        self._exact = true_model is not None  # the predictor is the true robot: nothing to identify
+        self.adaptation = NetworkAdaptation(state_twin, cfg.adaptation, seed) if cfg.adaptation.enabled else None
+        self.slew = None if cfg.slew is None else cfg.slew * (self.high - self.low)
+        self.mpc = self._make_mpc()
+        self.delay = 0
+        self._sensor_var: np.ndarray | None = None
+        self._ready = False  # the tracking weights and what depends on them: at the first reset
+        self.state = ResidualState()
+        self.diagnostics: ResidualDiagnostics | None = None
+
+    def _prepare(self) -> None:
+        """The tracking weights (a short nominal run, once per robot and policy: cached on the
+        robot) and the identification built on them."""
+        cfg = self.config
+        key = ("state_scale", _policy_key(self.policy), self.seed, type(self.nominal).__name__)
+        if key not in self.robot.cache:
+            self.robot.cache[key] = state_scale(self.nominal, self.policy, self.seed)
+        self.scale, self.weight, contacts = self.robot.cache[key]
         # The closed loop's state: x, and for an incremental policy the previous action (not tracked).
         self.Q = np.diag(np.concatenate([self.weight**2, np.zeros(self.m if self.incremental else 0)]))
         self.R = cfg.effort * np.eye(self.m)
         # Friction is identifiable only where something touches (Hopper's foot), not in free swinging.
         quantities = tuple(q for q in cfg.physics.quantities if contacts or q != "geom_friction")
         self.physical: PhysicalModel | InputGains
+        identify = cfg.physics.enabled and not self._exact
         if isinstance(self.predictor, LearnedSimulator):  # its one physical structure: the input gains
-            params = gain_parameters(self.m) if cfg.physics.enabled and "actuator_gear" in quantities else []
+            params = gain_parameters(self.m) if identify and "actuator_gear" in quantities else []
             self.physical = InputGains(self.predictor, params)
         else:
-            params = parameters_of(self.predictor.model, quantities, cfg.physics.grouped) if cfg.physics.enabled else []
+            params = parameters_of(self.predictor.model, quantities, cfg.physics.grouped) if identify else []
             self.physical = PhysicalModel(self.predictor.model, params)
         self.identifier = PhysicsIdentifier(params, cfg.physics)
         self._gears = [i for i, p in enumerate(params) if p.quantity == "actuator_gear"]
-        self.correction = TwinCorrection(self.nx, self.m, self.scale, cfg.correction)
+        correction = cfg.correction if not self._exact else replace(cfg.correction, enabled=False)
+        self.correction = TwinCorrection(self.nx, self.m, self.scale, correction)
         self.correction.reset(basis=self.identifier.used_scales)  # what it is fitted on top of
-        self._oracle = False
-        self._perturber: Any = None  # the oracle's (use_oracle)
-        self.adaptation = NetworkAdaptation(state_twin, cfg.adaptation, seed) if cfg.adaptation.enabled else None
-        self.slew = None if cfg.slew is None else cfg.slew * (self.high - self.low)
-        self.mpc = self._make_mpc()
-        self.delay = 0
         self.filter = StateFilter(self.scale, cfg.process_std, cfg.process_forgetting)
-        self._sensor_var: np.ndarray | None = None
-        self.state = ResidualState()
-        self.diagnostics: ResidualDiagnostics | None = None
+        self._ready = True
+
+    def __getattr__(self, name: str) -> Any:
+        """The parts built on the tracking weights, prepared on first use (:meth:`_prepare`)."""
+        if name in _PREPARED and not self.__dict__.get("_ready", True):
+            self._prepare()
+            return getattr(self, name)
+        raise AttributeError(f"'ResidualController' object has no attribute {name!r}")
+
+    @classmethod
+    def from_env(cls, env: Any, policy: Any, config: ResidualConfig | None = None, **kwargs: Any) -> ResidualController:
+        """The controller for the robot behind a MuJoCo environment (:meth:`Robot.from_env`:
+        its nominal model and its own observation code) and any policy."""
+        return cls(env, policy, config, **kwargs)
 
     @classmethod
     def from_artifact(
         cls, path: Any, mode: str | None = None, env_id: str | None = None, config: ResidualConfig | None = None,
-        model_path: Any | None = None,
     ) -> ResidualController:  # fmt: skip
-        """Build from a policy artifact with a deep incremental model (``--algo dim-sac``).
+        """Build from a dimctrl policy artifact.
 
         Parameters
         ----------
@@ -338,62 +363,65 @@ class ResidualController:
             The environment it will run on; must match the artifact's.
         config : ResidualConfig, optional
             Everything else.
-        model_path : path, optional
-            Take the model from this artifact instead.
 
         With ``config.twin == "learned"`` the artifact must carry a state twin
         (``dimctrl fit-twin``), with ``config.terminal_value > 0`` the policy's value
         (``dimctrl fit-value``).
         """
-        from dataclasses import replace
-
-        from dimctrl.artifacts import load_model, load_policy, load_state_twin, load_value
-        from dimctrl.controllers.frozen import FrozenPolicy
-        from dimctrl.controllers.twin import ModelTwin
+        from dimctrl.artifacts import load_policy, load_state_twin, load_value
 
         policy = load_policy(path, env_id=env_id)
-        model = ModelTwin(load_model(model_path or path, policy.env_id))
         cfg = config or ResidualConfig()
         if mode is not None:
             cfg = replace(cfg, mode=mode)  # type: ignore[arg-type]
-        spec = policy.action_spec
         state_twin = load_state_twin(path, policy.env_id) if cfg.twin == "learned" else None
         value = load_value(path, policy.env_id) if cfg.terminal_value > 0 else None
-        return cls(
-            FrozenPolicy(policy), model, policy.env_id, spec.low, spec.high, cfg, state_twin=state_twin, value=value
-        )
+        return cls(policy.env_id, policy, cfg, state_twin=state_twin, value=value)
+
+    def set_true_model(self, model: Any) -> None:
+        """The ceiling's robot for the episodes from now on: the predictor steps a copy of
+        ``model`` (the true robot's parameters; in a simulation, the environment's own model,
+        ``dimctrl.mujoco_handles(env)[0]``). Only for a controller built with ``true_model``.
+
+        Raises
+        ------
+        ControllerError
+            For a controller that identifies its predictor, or a model of other sizes.
+        """
+        if not self._exact or not isinstance(self.predictor, BatchSimulator):
+            raise ControllerError("set_true_model is for the ceiling: build the controller with true_model=...")
+        self.predictor = BatchSimulator(self.robot, model=model)
+        if self._ready:
+            self.physical = PhysicalModel(self.predictor.model, [])
 
     def use_oracle(self, scenario: Any, seed: int = 0) -> None:
-        """Evaluation only: predict with the perturbed simulator itself (the scenario's changes
-        applied to the predictor's model, its ranges drawn once with ``seed``; pass each
-        episode's own draw to :meth:`set_oracle_values`), no identification.
+        """Evaluation only: predict with the nominal model perturbed by ``scenario`` (its ranges
+        drawn once with ``seed``; :meth:`set_oracle_values` sets each episode's draw), no
+        identification: the ceiling of the control structure (delay and sensor noise are not
+        in the model). The same as building the controller with ``true_model``."""
+        from dimctrl.scenarios import get_scenario
 
-        This is the ceiling of the control structure: what the horizon residual reaches with a
-        perfect model of the real robot's dynamics (delay and sensor noise are not modelled).
-        """
-        from dataclasses import replace
-
-        from dimctrl.scenarios import ModelPerturber, get_scenario
-
-        if not isinstance(self.predictor, BatchSimulator):
+        if not isinstance(self.nominal, BatchSimulator):
             raise ControllerError("the oracle predicts with the perturbed simulator: it needs twin='simulator'")
         spec = get_scenario(scenario)
-        self._perturber = ModelPerturber(self.predictor.model, self.predictor._data, spec, self.env_id)
-        self._perturber.apply(spec.sample(np.random.default_rng(seed)))
-        self.config = replace(self.config, correction=replace(self.config.correction, enabled=False))
-        self.physical = PhysicalModel(self.predictor.model, [])
-        self.identifier = PhysicsIdentifier([], self.config.physics)
-        self._gears = []
-        self._oracle = True
-        self.correction.reset(basis=self.identifier.used_scales)
+        self._oracle_scenario = spec
+        self._exact = True
+        self.predictor = BatchSimulator(self.robot)  # the nominal model, then perturbed
+        self._ready = False
+        self.set_oracle_values(spec.sample(np.random.default_rng(seed)))
 
     def set_oracle_values(self, values: Mapping[str, float]) -> None:
         """Evaluation only, after :meth:`use_oracle`: the scenario's values in force this episode
         (a randomised scenario draws new ones at every reset; the environment reports them as
         ``info["scenario"]``), so the oracle predicts with the robot of this episode."""
-        if self._perturber is None:
+        from dimctrl.scenarios import ModelPerturber
+
+        spec = getattr(self, "_oracle_scenario", None)
+        if spec is None:
             raise ControllerError("set_oracle_values needs use_oracle first")
-        self._perturber.apply(values)
+        true = BatchSimulator(self.robot)
+        ModelPerturber(true.model, true._data, spec, self.env_id).apply(values)
+        self.set_true_model(true.model)
 
     def set_actuator_limits(self, low: Any, high: Any, slew: Any = None) -> None:
         """The real robot's actuator range and slew per step (its datasheet), if narrower than the
@@ -420,10 +448,15 @@ class ResidualController:
 
     # -- the protocol ----------------------------------------------------------------------
 
-    def reset(self, obs: Any, keep_identification: bool = True) -> None:
-        """Start an episode at ``obs``; the identification is kept unless asked otherwise."""
+    def reset(self, obs: Any, state: Any = None, keep_identification: bool = True) -> None:
+        """Start an episode at ``obs`` (and the robot's measured ``state``, where it gives one:
+        see :meth:`compute`); the identification is kept unless asked otherwise."""
         check_single_observation(obs, self.n, "ResidualController")
-        if not keep_identification:
+        if state is not None:
+            self.robot.as_state(state)
+        if not self._ready:
+            self._prepare()
+        elif not keep_identification:
             self.identifier.reset()
             self.correction.reset(basis=self.identifier.used_scales)
             self.physical.apply(self.identifier.used_scales)
@@ -469,6 +502,11 @@ class ResidualController:
         if not (np.all(np.isfinite(sd)) and np.all(sd >= 0)):
             raise ControllerError(f"the sensor noise must be finite standard deviations >= 0, got {std!r}")
         var = sd**2
+        if np.any(var > 0) and not self.nominal.has_layout:
+            raise ControllerError(
+                f"{self.env_id}: the state filter needs an observation that determines the state (a layout); "
+                "give the filtered state with compute(obs, state=...)"
+            )
         self._sensor_var = var.copy() if np.any(var > 0) else None
 
     def identification_state(self) -> dict[str, Any]:
@@ -514,15 +552,36 @@ class ResidualController:
             self.correction.reset(basis=self.identifier.used_scales)
         self.physical.apply(self.identifier.used_scales)
 
-    def compute(self, obs: Any) -> np.ndarray:
-        """The action for observation ``obs``: the pretrained one plus the horizon residual."""
+    def compute(self, obs: Any, state: Any = None) -> np.ndarray:
+        """The action for observation ``obs``: the pretrained one plus the horizon residual.
+
+        Parameters
+        ----------
+        obs : array_like
+            What the policy sees.
+        state : array_like, MjData or (model, data), optional
+            The robot's measured state ``[qpos, qvel, act]`` (its encoders; in a simulation,
+            ``dimctrl.mujoco_handles(env)``). Needed where the observation does not determine
+            the state (every robot but the four with a layout); where it does, the state is
+            read from ``obs`` unless given.
+
+        Raises
+        ------
+        ControllerError
+            Where the state is needed and not given, or is malformed.
+        """
         s = check_single_observation(obs, self.n, "ResidualController")
+        if not self._ready:
+            self._prepare()
         start = time.perf_counter()
         st = self.state
-        measured = self.nominal.state_of(s)[0]
-        if st.last_state is not None:
-            measured = self.nominal.unwrap(measured, st.last_state)
-        if self._sensor_var is not None:
+        if state is not None:
+            measured = self.robot.as_state(state)
+        else:
+            measured = self.nominal.state_of(s)[0]
+            if st.last_state is not None:
+                measured = self.nominal.unwrap(measured, st.last_state)
+        if self._sensor_var is not None and state is None:
             measured = self._filtered(measured, s)
             s = self.nominal.obs_of(measured)[0]
         gated = self._identify(measured, s)
@@ -626,11 +685,6 @@ class ResidualController:
             gains[k] = used[i]
         return gains
 
-    def _input_matrix(self, obs: np.ndarray, a_prev: np.ndarray) -> np.ndarray:
-        """The learned ``L(theta)`` at ``(obs, a_prev)``, mapped to simulator-state coordinates."""
-        L = self.model_twin.local(obs, a_prev, with_A=False).B
-        return np.asarray(self.nominal.state_jacobian(obs) @ L)
-
     def _identify(self, x: np.ndarray, s: np.ndarray) -> bool:
         """Learn from the last step, ending at the measured state ``x``; returns whether the
         innovation gate refused ``x`` (a glitch: nothing learns from it)."""
@@ -691,7 +745,7 @@ class ResidualController:
         limited = self.slew is not None or np.any(self.low > self.policy_low) or np.any(self.high < self.policy_high)
         if (
             not limited
-            and not self._oracle
+            and not self._exact
             and np.all(self.identifier.used_scales == 1.0)
             and not self.correction.trusted
             and (self.adaptation is None or self.adaptation.rounds == 0)
@@ -767,15 +821,12 @@ class ResidualController:
         Acl: list[np.ndarray] = []
         Bs: list[np.ndarray] = []
         Fs: list[np.ndarray] = []
-        stride = 1 if cfg.linearize == "each" else H if cfg.linearize == "first" else int(cfg.linearize)
+        stride = 1 if cfg.linearize == "each" else H
         for j in range(H):
             if j % stride == 0:
                 a_prev = last if j == 0 else actions[j - 1]
                 own = (self._previous() if j == 0 else outputs[j - 1]) if self.incremental else a_prev
                 A, B, F = self._jacobians(xb[j], xb[j + 1], actions[j], own)
-                if cfg.input_matrix == "model":
-                    obs = self.nominal.obs_of(xb[j])[0]
-                    B = self._input_matrix(obs, a_prev) * self.gain[None, :] + self.correction.action_jacobian
                 if self.incremental:  # the residual does not reach the policy's own previous action
                     B = np.vstack([B, np.zeros((self.m, self.m))])
                 Acl.append(A)
@@ -808,13 +859,11 @@ class ResidualController:
             if result.solved:
                 return result.u[0], result.status, False
             status = result.status  # fall back to the LQR plan
-        if cfg.lqr_limits:
-            # Started from no actuator held: warm-started from the last step's held set (shifted)
-            # the passes cycled on 12% of Hopper's solves and returned plans costing up to 1000x
-            # the box-constrained optimum (the cold start: none 10% above it, and fewer passes).
-            u, _, _ = plan_clamped_lqr(A, B, d, self.Q, self.R, F, actions, self.low, self.high, terminal_gradient=g)
-        else:
-            u = plan_lqr(A, B, d, self.Q, self.R, terminal_gradient=g)
+        # The plan keeps the applied actions inside the actuator range (control-limited DDP's
+        # clamping). Started from no actuator held: warm-started from the last step's held set
+        # (shifted) the passes cycled on 12% of Hopper's solves and returned plans costing up to
+        # 1000x the box-constrained optimum (the cold start: none 10% above it, and fewer passes).
+        u, _, _ = plan_clamped_lqr(A, B, d, self.Q, self.R, F, actions, self.low, self.high, terminal_gradient=g)
         return u[0], status, cfg.mode == "mpc"
 
 
@@ -822,36 +871,76 @@ def state_scale(
     sim: BatchSimulator | LearnedSimulator, policy: Any, seed: int, steps: int = 1000
 ) -> tuple[np.ndarray, np.ndarray, bool]:
     """Typical one-step change of each state coordinate under the policy on the nominal robot,
-    its inverse as the tracking weight (0 for coordinates that never change, such as
-    Reacher's target, and for Hopper's x position, which the task does not track), and
-    whether any contact occurred.
+    its inverse as the tracking weight, and whether any contact occurred.
 
-    Measured on a seeded run of ``steps`` steps with small action noise (restarted where the
-    task would end: a state whose observation leaves the policy's training range)."""
-    import gymnasium as gym
-
-    env = gym.make(sim.env_id)
-    obs, _ = env.reset(seed=seed)
+    The weight is 0 for coordinates that never change (Reacher's target) and for those the
+    observation does not see (the x position of Hopper, Walker2d, HalfCheetah: progress, not a
+    deviation the task corrects). Measured on a seeded run of ``steps`` steps with small action
+    noise, on a fresh environment of the nominal robot where it has one (restarted where the
+    task ends), else on the nominal simulator from the model's reference state (restarted every
+    200 steps or where the state stops being finite)."""
+    mapper = sim if isinstance(sim, BatchSimulator) else sim._map  # observations <-> states
+    robot = mapper.robot
     rng = np.random.default_rng(seed)
-    changes, contacts = [], False
     incremental = bool(getattr(policy, "incremental", False))
-    prev = np.asarray(policy.rest) if incremental else None
-    for _ in range(steps):
-        x = sim.state_of(obs)[0]
+    m = robot.action_dim
+
+    def act(obs: np.ndarray, prev: np.ndarray | None) -> np.ndarray:
         pi = policy(obs[None], prev[None]) if prev is not None else policy(obs[None])
-        a = np.clip(pi[0] + 0.05 * rng.normal(size=sim.action_dim), -1e9, 1e9)
-        obs, _, terminated, truncated, _ = env.step(a.astype(np.float32))
-        changes.append(sim.state_of(obs)[0] - x)
-        contacts = contacts or int(env.unwrapped.data.ncon) > 0  # type: ignore[attr-defined]
-        if prev is not None:
-            prev = pi[0]  # the policy's own output, as the controller feeds it
-        if terminated or truncated:
-            obs, _ = env.reset()
-            prev = np.asarray(policy.rest) if incremental else None
-    env.close()
-    raw = np.std(np.array(changes), 0)
+        return np.asarray(pi[0], float)
+
+    changes, contacts = [], False
+    start = robot.reference_state()
+    if robot.make_env is not None:
+        env = robot.make_env()
+        obs, _ = env.reset(seed=seed)
+
+        def measure() -> np.ndarray:
+            return mapper.state_of(obs)[0] if mapper.has_layout else robot.state_of_data(env.unwrapped.data)
+
+        prev = np.asarray(policy.rest) if incremental else None
+        for _ in range(steps):
+            x = measure()
+            pi = act(obs, prev)
+            a = np.clip(pi + 0.05 * rng.normal(size=m), -1e9, 1e9)
+            obs, _, terminated, truncated, _ = env.step(a.astype(np.float32))
+            changes.append(measure() - x)
+            contacts = contacts or int(env.unwrapped.data.ncon) > 0
+            if prev is not None:
+                prev = pi  # the policy's own output, as the controller feeds it
+            if terminated or truncated:
+                obs, _ = env.reset()
+                prev = np.asarray(policy.rest) if incremental else None
+        start = measure()
+        env.close()
+    else:
+        x, prev = start.copy(), (np.asarray(policy.rest) if incremental else None)
+        for k in range(steps):
+            pi = act(mapper.obs_of(x)[0], prev)
+            nxt = mapper.step_one(x, np.clip(pi + 0.05 * rng.normal(size=m), robot.low, robot.high))
+            contacts = contacts or int(mapper._data.ncon) > 0
+            if np.all(np.isfinite(nxt)):
+                changes.append(nxt - x)
+            prev = pi if prev is not None else None
+            x = nxt if (k + 1) % 200 and np.all(np.isfinite(nxt)) else start.copy()
+            if not (k + 1) % 200 and prev is not None:
+                prev = np.asarray(policy.rest)
+    raw = np.std(np.array(changes), 0) if changes else np.ones(robot.state_dim)
     constant = raw <= CONSTANT_SCALE * raw.max()
-    if sim.env_id.startswith("Hopper"):
-        constant[0] = True  # the x position: progress, not a deviation to correct
+    constant |= ~np.any(np.abs(mapper.obs_jacobian(start)) > 1e-9, axis=0)  # coordinates the observation does not see
     scale = np.where(constant, 1.0, np.maximum(raw, 1e-12))
     return scale, np.where(constant, 0.0, 1.0 / scale), contacts
+
+
+def _policy_key(policy: Any) -> Any:
+    """What identifies a policy's actions for the cache of tracking weights: a digest of a
+    dimctrl policy's weights; the identity of any other policy object."""
+    net = getattr(policy, "_net", None)
+    if net is not None and hasattr(net, "weights"):
+        import hashlib
+
+        digest = hashlib.sha256()
+        for w in (*net.weights, *net.biases):
+            digest.update(np.ascontiguousarray(w).tobytes())
+        return ("weights", digest.hexdigest(), getattr(policy, "increment_limit", None))
+    return ("object", id(getattr(policy, "_act", policy)))

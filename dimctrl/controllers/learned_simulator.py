@@ -17,10 +17,10 @@ import numpy as np
 
 from dimctrl.controllers.frozen import FrozenMLP
 from dimctrl.controllers.physics_id import Parameter
-from dimctrl.controllers.simulator import LAYOUTS, ObservationMap
+from dimctrl.robot.simulator import BatchSimulator
 
 
-class LearnedSimulator(ObservationMap):
+class LearnedSimulator:
     """Steps ``(B, nx)`` states through a learned state twin (no MuJoCo).
 
     Parameters
@@ -31,9 +31,12 @@ class LearnedSimulator(ObservationMap):
 
     def __init__(self, twin: Any) -> None:
         self.env_id = str(twin.env_id)
-        if self.env_id not in LAYOUTS:
-            raise ValueError(f"no observation layout for {self.env_id}")
-        self._layout = LAYOUTS[self.env_id]()
+        self._map = BatchSimulator(self.env_id)  # observations and states, as the simulator maps them
+        if not self._map.has_layout:
+            raise ValueError(f"no observation layout for {self.env_id}: the learned twin needs one")
+        self.state_of, self.obs_of, self.unwrap = self._map.state_of, self._map.obs_of, self._map.unwrap
+        self.state_jacobian, self.obs_jacobian = self._map.state_jacobian, self._map.obs_jacobian
+        self.has_layout = True
         self.obs_dim, self.action_dim = int(twin.obs_dim), int(twin.action_dim)
         self.state_dim, self.nq = int(twin.state_dim), int(twin.nq)
         self.nv = self.state_dim - self.nq

@@ -19,11 +19,7 @@ import control
 import numpy as np
 
 from dimctrl.controllers.small_linalg import solve
-from dimctrl.errors import DimctrlError
-
-
-class ControllerError(DimctrlError, ValueError):
-    """A controller configuration that cannot work (shapes, weights, stabilisability)."""
+from dimctrl.errors import ControllerError
 
 
 def check_weights(Q: np.ndarray, R: np.ndarray, n: int, m: int) -> None:

@@ -450,8 +450,7 @@ class _Slewed:
 
 
 def _incremental(idp, **config):
-    return ResidualController(_Slewed(idp.policy), None, "InvertedDoublePendulum-v5", -np.ones(1), np.ones(1),
-                              ResidualConfig(**config))  # fmt: skip
+    return ResidualController("InvertedDoublePendulum-v5", _Slewed(idp.policy), ResidualConfig(**config))
 
 
 def test_an_incremental_policys_closed_loop_follows_the_nominal_one_with_a_perfect_predictor(idp):
@@ -556,7 +555,7 @@ def test_bad_actuator_limits_are_refused_where_they_are_set(ip_mpc, low, high, s
         ("horizon", 2.5),
         ("effort", float("nan")),
         ("fd_step", float("nan")),
-        ("input_matrix", "bogus"),
+        ("linearize", "bogus"),
         ("process_forgetting", 5.0),
         ("process_std", float("inf")),
         ("correction_reset", -1.0),
@@ -636,9 +635,10 @@ def test_an_artifact_whose_bounds_exceed_the_robots_range_is_refused():
     from dimctrl.controllers.frozen import FrozenPolicy
     from dimctrl.controllers.lqr import ControllerError
 
-    policy = load_policy("dim-sac-InvertedPendulum-v5")
+    policy = FrozenPolicy(load_policy("dim-sac-InvertedPendulum-v5"))
+    policy._low, policy._high = np.full(1, -1e30), np.full(1, 1e30)
     with pytest.raises(ControllerError, match="leaves the actuators' range"):
-        ResidualController(FrozenPolicy(policy), None, "InvertedPendulum-v5", np.full(1, -1e30), np.full(1, 1e30))
+        ResidualController("InvertedPendulum-v5", policy)
 
 
 def test_a_sensor_glitch_is_gated_and_the_episode_holds_as_without_it():
@@ -696,7 +696,7 @@ _CONFIGS = {
     "default": {},
     "each": {"linearize": "each", "horizon": 4},
     "feedforward": {"feedforward": True},
-    "effort": {"effort": 1.0, "lqr_limits": False},
+    "effort": {"effort": 1.0},
     "no-physics": {"physics": PhysicsConfig(enabled=False), "correction": CorrectionConfig(enabled=True)},
 }
 _BUILT: dict = {}

@@ -94,24 +94,19 @@ def test_the_learned_twin_needs_a_twin(fitted):
         ResidualController.from_artifact(
             shipped_policy("sac-InvertedPendulum-v5"),
             config=cfg,
-            model_path=shipped_policy("dim-sac-InvertedPendulum-v5"),
         )
     with pytest.raises(ControllerError, match="state twin fitted for"):
-        ResidualController(policy, None, ENV, -np.ones(1), np.ones(1), cfg)
+        ResidualController(ENV, policy, cfg)
     with pytest.raises(ControllerError, match="simulator"):
-        ResidualController(policy, None, ENV, -np.ones(1), np.ones(1), cfg, state_twin=twin).use_oracle("idp-damped")
+        ResidualController(ENV, policy, cfg, state_twin=twin).use_oracle("idp-damped")
 
 
 def test_the_horizon_residual_identifies_the_input_gain_of_a_learned_plant(fitted):
     """The plant is the twin itself with its motor at half strength: the controller, planning
     with the twin, identifies the gain and keeps every action finite and in range."""
     policy, twin, _ = fitted
-    from dimctrl.artifacts import load_model
-    from dimctrl.controllers.twin import ModelTwin
-
-    model = ModelTwin(load_model(f"dim-sac-{ENV}", ENV))
     cfg = ResidualConfig(twin="learned", correction=CorrectionConfig(enabled=True))
-    ctrl = ResidualController(policy, model, ENV, -np.ones(1), np.ones(1), cfg, state_twin=twin)
+    ctrl = ResidualController(ENV, policy, cfg, state_twin=twin)
     plant = LearnedSimulator(twin)
     InputGains(plant, gain_parameters(1)).apply(np.array([0.5]))
     rng = np.random.default_rng(0)

@@ -96,20 +96,15 @@ def _actions(ctrl, steps=30):
 
 def test_the_terminal_value_enters_the_residual(fitted):
     policy, value, _ = fitted
-    from dimctrl.artifacts import load_model
-    from dimctrl.controllers.twin import ModelTwin
-
-    model = ModelTwin(load_model(f"dim-sac-{ENV}", ENV))
-    low, high = -np.ones(1), np.ones(1)
     with pytest.raises(ControllerError, match="fit-value"):
-        ResidualController(policy, model, ENV, low, high, ResidualConfig(terminal_value=1.0))
+        ResidualController(ENV, policy, ResidualConfig(terminal_value=1.0))
     # An iteration bound instead of the 5 ms time limit, so that load cannot change the solves.
     bounded = ResidualConfig(time_limit=10.0, max_iter=1000)
-    plain = _actions(ResidualController(policy, model, ENV, low, high, bounded))
+    plain = _actions(ResidualController(ENV, policy, bounded))
     flat = type(value)(ENV, 9, (32, 32), 0.99)  # a value without a gradient: the tracking alone
     torch.nn.init.zeros_(flat.net[-1].weight)
     cfg = replace(bounded, terminal_value=1.0)
-    np.testing.assert_allclose(_actions(ResidualController(policy, model, ENV, low, high, cfg, value=flat)), plain)
-    valued = _actions(ResidualController(policy, model, ENV, low, high, cfg, value=value))
+    np.testing.assert_allclose(_actions(ResidualController(ENV, policy, cfg, value=flat)), plain)
+    valued = _actions(ResidualController(ENV, policy, cfg, value=value))
     assert np.all(np.isfinite(valued)) and np.all(np.abs(valued) <= 1.0)
     assert not np.allclose(valued, plain)

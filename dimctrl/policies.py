@@ -1,0 +1,180 @@
+"""Any policy as the batched NumPy function the controllers call.
+
+The controllers roll the policy in closed loop through the simulator and differentiate it by
+finite differences, so they call it on batches of observations ``(B, n) -> (B, m)``.
+:func:`as_policy` takes what a user has:
+
+* a dimctrl :class:`~dimctrl.artifacts.Policy` (or a shipped policy's name): its NumPy copy,
+  :class:`~dimctrl.controllers.frozen.FrozenPolicy`;
+* a Stable-Baselines3 model: its deterministic ``predict``; a SAC model's actor is copied to
+  NumPy (the same actions, no torch call in the loop);
+* any callable from one observation to one action (or from a batch to a batch);
+* an object that already speaks the controllers' protocol (``obs_dim``, ``action_dim``,
+  ``incremental``, ``rest``, called on batches ``policy(obs)`` or, incremental,
+  ``policy(obs, prev)``), as it is.
+
+Every action is clipped into the robot's actuator range.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from dimctrl.errors import ControllerError
+
+
+class BatchPolicy:
+    """A policy called on batches: ``policy(obs (B, n)) -> (B, m)`` within ``[low, high]``.
+
+    Parameters
+    ----------
+    act : callable
+        ``(B, n) -> (B, m)``.
+    obs_dim, action_dim : int
+        Sizes.
+    low, high : ndarray
+        The actuator range the actions are clipped into.
+    name : str
+        What the policy is, for messages.
+    """
+
+    incremental = False
+
+    def __init__(
+        self, act: Callable[[np.ndarray], np.ndarray], obs_dim: int, action_dim: int, low: np.ndarray,
+        high: np.ndarray, name: str,
+    ) -> None:  # fmt: skip
+        self._act, self.obs_dim, self.action_dim, self.name = act, int(obs_dim), int(action_dim), name
+        self._low, self._high = np.asarray(low, float), np.asarray(high, float)
+
+    @property
+    def rest(self) -> np.ndarray:
+        """The range's centre (what a controller falls back to)."""
+        return 0.5 * (self._low + self._high)
+
+    def __call__(self, obs: np.ndarray, prev: np.ndarray | None = None) -> np.ndarray:
+        obs = np.asarray(obs, float)
+        single = obs.ndim == 1
+        batch = obs[None] if single else obs
+        out = np.asarray(self._act(batch), float).reshape(batch.shape[0], self.action_dim)
+        out = np.minimum(np.maximum(out, self._low), self._high)
+        return out[0] if single else out
+
+    act = __call__
+
+
+def _sb3_sac_actor(model: Any) -> Callable[[np.ndarray], np.ndarray] | None:
+    """A Stable-Baselines3 SAC (or TD3) model's deterministic action in NumPy, where its actor
+    is a plain MLP on the flat observation (no normalisation, no state-dependent noise); else None."""
+    try:
+        import torch.nn as nn
+        from stable_baselines3.common.preprocessing import is_image_space
+        from stable_baselines3.common.torch_layers import FlattenExtractor
+    except ImportError:  # pragma: no cover - SB3 is what made the model
+        return None
+    from dimctrl.controllers.frozen import FrozenMLP
+
+    actor = getattr(model.policy, "actor", None)
+    if actor is None or (getattr(model.policy, "normalize_images", False) and is_image_space(model.observation_space)):
+        return None
+    if not isinstance(getattr(actor, "features_extractor", None), FlattenExtractor):
+        return None
+    space = model.action_space
+    low, high = np.asarray(space.low, float), np.asarray(space.high, float)
+    half, mid = 0.5 * (high - low), 0.5 * (high + low)
+    if hasattr(actor, "latent_pi") and hasattr(actor, "mu") and not getattr(actor, "use_sde", False):  # SAC
+        net = FrozenMLP(nn.Sequential(*actor.latent_pi, actor.mu), np.float64)
+    elif isinstance(getattr(actor, "mu", None), nn.Sequential):  # TD3: mu ends in tanh
+        layers = list(actor.mu)
+        if not isinstance(layers[-1], nn.Tanh):
+            return None
+        net = FrozenMLP(nn.Sequential(*layers[:-1]), np.float64)
+    else:
+        return None
+    return lambda obs: mid + half * np.tanh(net(obs))
+
+
+def is_sb3_model(policy: Any) -> bool:
+    """Whether ``policy`` looks like a Stable-Baselines3 model (``predict`` and a ``policy``)."""
+    return callable(getattr(policy, "predict", None)) and hasattr(policy, "policy") and hasattr(policy, "action_space")
+
+
+def _vectorised(fn: Callable[[np.ndarray], Any], obs_dim: int, action_dim: int, name: str) -> Callable[..., Any]:
+    """``fn`` on batches: itself where it maps a batch row by row as it maps one observation
+    (checked once on three probe observations), else a loop over the rows."""
+    probes = np.random.default_rng(0).normal(0.0, 0.1, (3, obs_dim))
+    try:
+        one = [np.asarray(fn(p), float).ravel() for p in probes]
+    except Exception as exc:
+        raise ControllerError(f"{name}: the policy failed on an observation of length {obs_dim}: {exc}") from exc
+    if any(a.shape != (action_dim,) for a in one):
+        raise ControllerError(
+            f"{name}: the policy returned {one[0].shape} actions; the robot has {action_dim} actuators"
+        )
+    try:
+        batch = np.asarray(fn(probes), float)
+        if batch.shape == (3, action_dim) and np.allclose(batch, np.stack(one), rtol=1e-9, atol=1e-12):
+            return fn
+    except Exception:
+        pass
+    return lambda obs: np.stack([np.asarray(fn(o), float).ravel() for o in obs])
+
+
+def as_policy(policy: Any, robot: Any) -> Any:
+    """What the controllers call for ``policy`` on ``robot``.
+
+    Parameters
+    ----------
+    policy : Policy, FrozenPolicy, Stable-Baselines3 model, callable or str
+        A dimctrl policy (or the name of a shipped one / an artifact folder), a
+        Stable-Baselines3 model (its deterministic action), or a function from an observation
+        ``(n,)`` to an action ``(m,)``.
+    robot : Robot
+        The robot it acts on (its sizes and actuator range).
+
+    Raises
+    ------
+    ControllerError
+        Where the policy's sizes are not the robot's, or it fails on an observation.
+    """
+    from dimctrl.artifacts import Policy, load_policy
+    from dimctrl.controllers.frozen import FrozenPolicy
+
+    n, m = robot.obs_dim, robot.action_dim
+    if isinstance(policy, str):
+        policy = load_policy(policy)
+    if isinstance(policy, Policy):
+        policy = FrozenPolicy(policy)
+    if isinstance(policy, FrozenPolicy):
+        if (policy.obs_dim, policy.action_dim) != (n, m):
+            raise ControllerError(
+                f"the policy's sizes {(policy.obs_dim, policy.action_dim)} are not {robot.name}'s {(n, m)}"
+            )
+        return policy
+    if all(hasattr(policy, k) for k in ("incremental", "obs_dim", "action_dim", "rest")):
+        # already the controllers' protocol: called on batches (and an incremental one with the previous actions)
+        if (policy.obs_dim, policy.action_dim) != (n, m):
+            raise ControllerError(
+                f"the policy's sizes {(policy.obs_dim, policy.action_dim)} are not {robot.name}'s {(n, m)}"
+            )
+        return policy
+    if is_sb3_model(policy):
+        shape = getattr(policy.observation_space, "shape", None)
+        if shape is None or int(np.prod(shape)) != n or int(np.prod(policy.action_space.shape)) != m:
+            raise ControllerError(
+                f"the Stable-Baselines3 model acts on {shape} observations and {policy.action_space.shape} actions; "
+                f"{robot.name} has ({n},) and ({m},)"
+            )
+        fast = _sb3_sac_actor(policy)
+        act = fast if fast is not None else (lambda obs: policy.predict(obs, deterministic=True)[0])
+        return BatchPolicy(act, n, m, robot.low, robot.high, f"Stable-Baselines3 {type(policy).__name__}")
+    if callable(policy):
+        name = getattr(policy, "__name__", type(policy).__name__)
+        return BatchPolicy(_vectorised(policy, n, m, name), n, m, robot.low, robot.high, name)
+    raise ControllerError(
+        "a policy is a callable obs -> action, a dimctrl Policy or a Stable-Baselines3 model; "
+        f"got {type(policy).__name__}"
+    )

@@ -1,0 +1,142 @@
+r"""A robot's MuJoCo model as a batched step function on the controllers' states.
+
+The horizon residual rolls the nominal closed loop, the predicted real closed loop and their
+finite-difference perturbations forward. :class:`BatchSimulator` steps a batch of states
+``x = [qpos, qvel, act]`` (the control step's ``frame_skip`` physics steps each) on one
+private ``MjData``, and gives the policy's observation of each state: by the robot's layout
+(the fast path, vectorised) or by the environment's own observation code on that ``MjData``
+(:class:`~dimctrl.robot.description.Observer`). A plain loop over ``mj_step`` is used rather
+than MuJoCo's ``rollout`` module: measured on this project's 2-core machines, ``rollout``
+costs about 80 µs per call before any physics and more per state than the loop at the batch
+sizes used here (10 states of InvertedDoublePendulum: 526 µs against 380 µs).
+
+The private model's physical parameters can be changed (``model``; see
+:class:`~dimctrl.controllers.physics_id.PhysicalModel`): the predictor of a robot whose motors,
+damping or masses differ from nominal is the simulator with them scaled, and the ceiling's
+predictor is the simulator of the true robot (``model=`` a perturbed copy).
+"""
+
+from __future__ import annotations
+
+import copy
+
+import mujoco
+import numpy as np
+
+from dimctrl.errors import ControllerError
+from dimctrl.robot.description import STATE_SPEC, Robot
+
+
+def can_collide(model: mujoco.MjModel) -> bool:
+    """Whether any two geoms of ``model`` can touch: an explicit contact pair, or two geoms of
+    different bodies that pass MuJoCo's ``contype``/``conaffinity`` filter."""
+    if model.npair > 0:
+        return True
+    contype, conaffinity, body = model.geom_contype, model.geom_conaffinity, model.geom_bodyid
+    passes = (contype[:, None] & conaffinity[None, :]) | (contype[None, :] & conaffinity[:, None])
+    return bool(np.any((passes != 0) & (body[:, None] != body[None, :])))
+
+
+class BatchSimulator:
+    """Steps batches of states through a private copy of a robot's model.
+
+    Parameters
+    ----------
+    robot : Robot or str
+        The robot, or an environment id (:meth:`Robot.from_env_id`).
+    model : mujoco.MjModel, optional
+        Step this model instead of the robot's nominal one (copied): the true robot's, for the
+        ceiling. It must have the nominal model's sizes.
+
+    Raises
+    ------
+    ControllerError
+        For a model whose sizes are not the robot's.
+    """
+
+    def __init__(self, robot: Robot | str, model: mujoco.MjModel | None = None) -> None:
+        self.robot = robot = Robot.from_env_id(robot) if isinstance(robot, str) else robot
+        self.env_id = robot.name
+        if model is not None:
+            sizes = (model.nq, model.nv, model.na, model.nu)
+            if sizes != (robot.nq, robot.nv, robot.na, robot.nu):
+                raise ControllerError(
+                    f"the predictor's model has sizes (nq, nv, na, nu) = {sizes}; {robot.name}'s are "
+                    f"{(robot.nq, robot.nv, robot.na, robot.nu)}"
+                )
+        self.model = copy.deepcopy(model if model is not None else robot.model)
+        self.frame_skip = robot.frame_skip
+        self.obs_dim, self.action_dim = robot.obs_dim, robot.action_dim
+        self.nq, self.nv, self.na = robot.nq, robot.nv, robot.na
+        self.state_dim = robot.state_dim
+        self._layout = robot.layout
+        self.contacts_possible = can_collide(self.model)
+        if not self.contacts_possible:
+            # No contact can ever occur, so collision detection is skipped: the same physics,
+            # about 30% less time per step (InvertedDoublePendulum, Reacher, InvertedPendulum).
+            self.model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+        self._observer = robot.observer(self.model)
+        self._data = self._observer.data
+        self._ctrl = self._data.ctrl  # a view fetched once: each attribute access builds an array
+
+    # -- observations and states ------------------------------------------------------------
+
+    @property
+    def has_layout(self) -> bool:
+        """Whether the observation determines the state (a layout's fast path)."""
+        return self._layout is not None
+
+    def state_of(self, obs: np.ndarray) -> np.ndarray:
+        """``(B, nx)`` states of ``(B, n)`` observations (a layout's robot only; see
+        :meth:`Robot.state_of_obs`)."""
+        return self.robot.state_of_obs(obs)
+
+    def obs_of(self, x: np.ndarray) -> np.ndarray:
+        """``(B, n)`` observations of ``(B, nx)`` states."""
+        x = np.atleast_2d(x)
+        if self._layout is not None:
+            return self._layout.to_obs(x[:, : self.nq], x[:, self.nq : self.nq + self.nv])
+        return np.stack([self._observer.observe(row) for row in x])
+
+    def unwrap(self, x: np.ndarray, near: np.ndarray) -> np.ndarray:
+        """``x`` ``(nx,)`` with the angles that observations give modulo 2 pi moved to within pi
+        of ``near``'s: a measured state continues the simulator's own (a revolving joint's
+        angle grows past pi in MuJoCo; its observation wraps)."""
+        if self._layout is None:
+            return x
+        out = x.copy()
+        for i in self._layout.angles:
+            out[i] = near[i] + (x[i] - near[i] + np.pi) % (2 * np.pi) - np.pi
+        return out
+
+    def state_jacobian(self, obs: np.ndarray, h: float = 1e-6) -> np.ndarray:
+        """``(nx, n)`` derivative of :meth:`state_of` at one observation (central differences)."""
+        probes = np.concatenate([obs[None] + h * np.eye(self.obs_dim), obs[None] - h * np.eye(self.obs_dim)])
+        x = self.state_of(probes)
+        return ((x[: self.obs_dim] - x[self.obs_dim :]) / (2 * h)).T
+
+    def obs_jacobian(self, x: np.ndarray, h: float = 1e-6) -> np.ndarray:
+        """``(n, nx)`` derivative of :meth:`obs_of` at one state (central differences)."""
+        eye = np.eye(self.state_dim)
+        o = self.obs_of(np.concatenate([x[None] + h * eye, x[None] - h * eye]))
+        return ((o[: self.state_dim] - o[self.state_dim :]) / (2 * h)).T
+
+    # -- stepping --------------------------------------------------------------------------
+
+    def step(self, x: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """Next states of a batch: ``(B, nx)`` states, ``(B, m)`` actions -> ``(B, nx)``."""
+        x = np.atleast_2d(x)
+        action = np.atleast_2d(action)
+        out = np.empty_like(x)
+        for i in range(x.shape[0]):
+            out[i] = self.step_one(x[i], action[i])
+        return out
+
+    def step_one(self, x: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """The next state ``(nx,)`` of one state ``(nx,)`` under one action ``(m,)``."""
+        mujoco.mj_setState(self.model, self._data, np.ascontiguousarray(x, float), STATE_SPEC)
+        self._ctrl[:] = action
+        mujoco.mj_step(self.model, self._data, self.frame_skip)
+        out = np.empty(self.state_dim)
+        mujoco.mj_getState(self.model, self._data, out, STATE_SPEC)  # [qpos, qvel, act]
+        return out
