@@ -32,12 +32,17 @@ route_mujoco_warnings()
 if TYPE_CHECKING:
     from dimctrl.controllers.horizon import ResidualConfig, ResidualController
     from dimctrl.controllers.one_step import OneStepConfig, OneStepController
+    from dimctrl.policies import as_policy, load_sb3
+    from dimctrl.robot import Robot
 
 _LAZY = {
     "ResidualController": "dimctrl.controllers.horizon",
     "ResidualConfig": "dimctrl.controllers.horizon",
     "OneStepController": "dimctrl.controllers.one_step",
     "OneStepConfig": "dimctrl.controllers.one_step",
+    "Robot": "dimctrl.robot",
+    "as_policy": "dimctrl.policies",
+    "load_sb3": "dimctrl.policies",
 }
 
 
@@ -58,16 +63,19 @@ __all__ = [
     "Policy",
     "ResidualConfig",
     "ResidualController",
+    "Robot",
     "SACConfig",
     "Scenario",
     "ScenarioError",
     "TrainConfig",
     "UnknownNameError",
     "__version__",
+    "as_policy",
     "get_scenario",
     "list_envs",
     "list_scenarios",
     "load_policy",
+    "load_sb3",
     "load_scenario",
     "make_env",
     "mujoco_handles",

@@ -18,7 +18,11 @@ Every action is clipped into the robot's actuator range.
 
 from __future__ import annotations
 
+import json
+import os
+import zipfile
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -178,3 +182,40 @@ def as_policy(policy: Any, robot: Any) -> Any:
         "a policy is a callable obs -> action, a dimctrl Policy or a Stable-Baselines3 model; "
         f"got {type(policy).__name__}"
     )
+
+
+_SB3_ALGORITHMS = ("SAC", "TD3", "DDPG", "PPO", "A2C")
+
+
+def load_sb3(path: str | os.PathLike[str]) -> Any:
+    """A Stable-Baselines3 model from its ``.zip`` (``model.save``), or a shipped one by name
+    (``"sb3-sac-HalfCheetah-v5"``); the algorithm is read from the file. Loaded on the CPU.
+
+    Raises
+    ------
+    ArtifactError
+        For a file that is missing, not a Stable-Baselines3 save, or of an algorithm not
+        among SAC, TD3, DDPG, PPO, A2C.
+    """
+    from dimctrl.errors import ArtifactError
+    from dimctrl.resources import shipped_policies_dir
+
+    file = Path(path)
+    if not file.exists():
+        shipped = shipped_policies_dir()
+        name = file.name if file.name.endswith(".zip") else f"{file.name}.zip"
+        if shipped is not None and str(path) == file.name and (shipped / name).is_file():
+            file = shipped / name
+        else:
+            raise ArtifactError(f"{path}: no such Stable-Baselines3 file (nor a shipped one of that name)")
+    try:
+        with zipfile.ZipFile(file) as archive:
+            module = str(json.loads(archive.read("data"))["policy_class"].get("__module__", ""))
+    except (zipfile.BadZipFile, KeyError, ValueError, AttributeError) as exc:
+        raise ArtifactError(f"{file}: not a Stable-Baselines3 save ({type(exc).__name__}: {exc})") from exc
+    algorithm = module.split(".")[1].upper() if module.startswith("stable_baselines3.") else ""
+    if algorithm not in _SB3_ALGORITHMS:
+        raise ArtifactError(f"{file}: a policy of {module or 'an unknown module'}; dimctrl loads {_SB3_ALGORITHMS}")
+    import stable_baselines3
+
+    return getattr(stable_baselines3, algorithm).load(file, device="cpu")

@@ -7,11 +7,14 @@ number of timed calls over as many episodes as they take). The controller protoc
 one of :class:`~dimctrl.controllers.horizon.ResidualController`,
 :class:`~dimctrl.controllers.one_step.OneStepController` and
 :class:`~dimctrl.controllers.mfac.MFACController`: ``reset(obs)`` at an episode's start and
-``compute(obs)`` for each action; a plain callable (a policy's ``act``) works too.
+``compute(obs)`` for each action; a plain callable (a policy's ``act``) works too. A controller
+whose ``wants_state`` is true gets the robot's measured state too (``compute(obs, state=data)``,
+the environment's ``MjData``: a simulated robot's encoders).
 """
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -68,6 +71,12 @@ def run_episode(
     """
     compute = getattr(controller, "compute", controller)
     reset = getattr(controller, "reset", None)
+    if getattr(controller, "wants_state", False):  # the robot's measured state with each observation
+        from dimctrl.envs import mujoco_handles
+
+        data = mujoco_handles(env)[1]
+        compute = functools.partial(compute, state=data)
+        reset = functools.partial(reset, state=data) if reset is not None else None
     obs, info = env.reset(seed=seed)
     if on_reset is not None:
         on_reset(obs, info)

@@ -84,9 +84,10 @@ _PREPARED = frozenset({"scale", "weight", "Q", "R", "physical", "identifier", "_
 class ResidualConfig:
     """Settings of the horizon residual."""
 
-    mode: Literal["lqr", "mpc", "none"] = "mpc"
+    mode: Literal["lqr", "mpc", "none", "gain"] = "mpc"
     """mpc (OSQP, the actuator range and slew as constraints), lqr (time-varying Riccati, the
-    range by clamping) or none (the pretrained policy)."""
+    range by clamping), none (the pretrained policy) or gain (the plain gain correction: the
+    pretrained action divided by the identified actuator gains, no horizon)."""
     horizon: int = 10
     """Steps of the reference and the prediction."""
     effort: float = 0.01
@@ -155,8 +156,8 @@ class ResidualConfig:
             raise ValueError(f"config field 'twin' must be simulator or learned, got {self.twin!r}")
         if self.adaptation.enabled and self.twin != "learned":
             raise ValueError("config field 'adaptation' adapts the learned twin's network: it needs twin='learned'")
-        if self.mode not in ("lqr", "mpc", "none"):
-            raise ValueError(f"config field 'mode' must be lqr, mpc or none, got {self.mode!r}")
+        if self.mode not in ("lqr", "mpc", "none", "gain"):
+            raise ValueError(f"config field 'mode' must be lqr, mpc, none or gain, got {self.mode!r}")
         if self.horizon < 1 or self.max_iter < 1:
             raise ValueError("config fields 'horizon' and 'max_iter' must be >= 1")
         if not (np.isfinite(self.terminal_value) and self.terminal_value >= 0):
@@ -597,6 +598,8 @@ class ResidualController:
         if st.pending:
             s = self.nominal.obs_of(x)[0]
         t_id = time.perf_counter()
+        if self.config.mode == "gain":
+            return self._gain_corrected(s, measured, gated, start, t_id)
         ref, xb, actions, outputs, ref_outputs = self._rollouts(x, s)
         t_roll = time.perf_counter()
         A, B, F = self._linearize(xb, actions, outputs)
@@ -643,6 +646,35 @@ class ResidualController:
         return action
 
     act = compute
+
+    def _gain_corrected(
+        self, s: np.ndarray, measured: np.ndarray, gated: bool, start: float, t_id: float
+    ) -> np.ndarray:
+        """``mode="gain"``: the pretrained action divided by the identified actuator gains."""
+        st = self.state
+        prev = self._previous()[None] if self.incremental else None
+        pretrained = self._policy(s[None], prev)[0]
+        st.policy_output = pretrained if self.incremental else None
+        action = self._actuate((pretrained / self.gain)[None], st.last_action)[0]
+        if not np.all(np.isfinite(action)):
+            action = self._safe_action(pretrained)
+        st.pending.append(action)
+        st.applied = st.pending.pop(0)
+        st.last_state, st.last_action, st.expected = measured, action, None
+        st.steps += 1
+        total = time.perf_counter() - start
+        self.diagnostics = ResidualDiagnostics(
+            action - pretrained, self.gain, 0.0, "gain", "gain", False, bool(np.any(action != pretrained / self.gain)),
+            {"identification": (t_id - start) * 1e6, "rollouts": 0.0, "jacobians": 0.0, "solve": 0.0,
+             "total": total * 1e6}, gated,
+        )  # fmt: skip
+        return action
+
+    @property
+    def wants_state(self) -> bool:
+        """Whether the robot must give its measured state with each observation (no layout
+        reads it from the observation): ``compute(obs, state=...)``."""
+        return not self.nominal.has_layout
 
     def _safe_action(self, pretrained: np.ndarray) -> np.ndarray:
         """A finite action inside the limits in force where the computed one is not: the
@@ -850,7 +882,7 @@ class ResidualController:
         g: np.ndarray | None = None,
     ) -> tuple[np.ndarray, str, bool]:  # fmt: skip
         cfg = self.config
-        if cfg.mode == "none":
+        if cfg.mode in ("none", "gain"):
             return np.zeros(self.m), "off", False
         status = "lqr"
         if cfg.mode == "mpc":

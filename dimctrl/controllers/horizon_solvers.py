@@ -344,17 +344,23 @@ class HorizonMPC:
         px = _triu_values(hess)
         ax = Acon.T.reshape(-1)  # column-major, matching the dense CSC pattern
         start = time.perf_counter()
-        if self._solver is None:
-            self._solver = osqp.OSQP()
-            P = sp.csc_matrix((px, self._P_pattern.indices, self._P_pattern.indptr), shape=self._P_pattern.shape)
-            Am = sp.csc_matrix((ax, self._A_pattern.indices, self._A_pattern.indptr), shape=self._A_pattern.shape)
-            self._solver.setup(
-                P=P, q=q, A=Am, l=lo, u=hi, verbose=False, warm_starting=True, polishing=False,
-                eps_abs=self.eps, eps_rel=self.eps, max_iter=self.max_iter, time_limit=self.time_limit,
-            )  # fmt: skip
-        else:
-            self._solver.update(Px=px, Ax=ax, q=q, l=lo, u=hi)
-        res = self._solver.solve(raise_error=False)
+        try:
+            if self._solver is None:
+                self._solver = osqp.OSQP()
+                P = sp.csc_matrix((px, self._P_pattern.indices, self._P_pattern.indptr), shape=self._P_pattern.shape)
+                Am = sp.csc_matrix((ax, self._A_pattern.indices, self._A_pattern.indptr), shape=self._A_pattern.shape)
+                self._solver.setup(
+                    P=P, q=q, A=Am, l=lo, u=hi, verbose=False, warm_starting=True, polishing=False,
+                    eps_abs=self.eps, eps_rel=self.eps, max_iter=self.max_iter, time_limit=self.time_limit,
+                )  # fmt: skip
+            else:
+                self._solver.update(Px=px, Ax=ax, q=q, l=lo, u=hi)
+            res = self._solver.solve(raise_error=False)
+        except (osqp.OSQPException, ValueError) as exc:
+            # The factorisation of an ill-conditioned problem failed (OSQP calls it non-convex
+            # when rounding leaves the Hessian indefinite): the caller falls back to LQR.
+            self._solver = None
+            return HorizonMPCResult(np.zeros((H, m)), f"setup failed ({exc})", False, 0, time.perf_counter() - start)
         elapsed = time.perf_counter() - start
         status = str(res.info.status)
         ok = status in _SOLVED and res.x is not None and bool(np.all(np.isfinite(res.x)))

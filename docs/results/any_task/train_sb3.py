@@ -3,11 +3,12 @@
 The policies ``policies/sb3-sac-*.zip`` were made with this script, to show the
 ResidualController around a policy trained outside dimctrl::
 
-    python docs/examples/train_sb3.py HalfCheetah-v5 --steps 60000 --out policies/sb3-sac-HalfCheetah-v5.zip
-    python docs/examples/train_sb3.py dmc:cartpole-swingup --steps 60000 --out policies/sb3-sac-dmc-cartpole-swingup.zip
+    python docs/results/any_task/train_sb3.py HalfCheetah-v5 --out policies/sb3-sac-HalfCheetah-v5.zip
+    python docs/results/any_task/train_sb3.py dmc:cartpole-swingup --out policies/sb3-sac-dmc-cartpole-swingup.zip
 
-Only the policy network is kept (``model.policy``); load it with
-``stable_baselines3.SAC.load(path)`` or ``dimctrl.load_sb3(path)``.
+(60k steps each, one torch thread: 10.6 and 12.3 minutes on 2 cores, the second beside other
+work). The model is saved without its replay buffer; load it with
+``stable_baselines3.SAC.load(path)`` or ``dimctrl.load_sb3(name_or_path)``.
 """
 
 from __future__ import annotations
