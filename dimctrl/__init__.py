@@ -18,28 +18,27 @@ to import)::
 
 from typing import TYPE_CHECKING, Any
 
-__version__ = "0.1.0"
-
 from dimctrl.artifacts import Policy, load_policy
 from dimctrl.config import SACConfig, TrainConfig
 from dimctrl.envs import list_envs, make_env, mujoco_handles
 from dimctrl.errors import ArtifactError, DimctrlError, ObservationError, ScenarioError, UnknownNameError
 from dimctrl.logs import route_mujoco_warnings
 from dimctrl.scenarios import Scenario, get_scenario, list_scenarios, load_scenario
+from dimctrl.version import __version__
 
 route_mujoco_warnings()
 
 if TYPE_CHECKING:
+    from dimctrl.baselines.one_step import OneStepConfig, OneStepController
     from dimctrl.controllers.horizon import ResidualConfig, ResidualController
-    from dimctrl.controllers.one_step import OneStepConfig, OneStepController
     from dimctrl.policies import as_policy, load_sb3
     from dimctrl.robot import Robot
 
 _LAZY = {
     "ResidualController": "dimctrl.controllers.horizon",
     "ResidualConfig": "dimctrl.controllers.horizon",
-    "OneStepController": "dimctrl.controllers.one_step",
-    "OneStepConfig": "dimctrl.controllers.one_step",
+    "OneStepController": "dimctrl.baselines.one_step",
+    "OneStepConfig": "dimctrl.baselines.one_step",
     "Robot": "dimctrl.robot",
     "as_policy": "dimctrl.policies",
     "load_sb3": "dimctrl.policies",

@@ -38,12 +38,12 @@ from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
-import dimctrl
 from dimctrl import atomic
 from dimctrl.agents.actor import TanhGaussianActor
 from dimctrl.errors import ArtifactError
 from dimctrl.observations import ObservationError, check_observation
 from dimctrl.resources import resolve_artifact_path, shipped_policies
+from dimctrl.version import __version__
 
 log = logging.getLogger(__name__)
 FORMAT = "dimctrl-policy"
@@ -133,7 +133,7 @@ def _write_artifact(
     meta = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
-        "dimctrl_version": dimctrl.__version__,
+        "dimctrl_version": __version__,
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         **metadata,
         "files": files,
@@ -168,7 +168,7 @@ def read_metadata(directory: str | os.PathLike[str]) -> dict[str, Any]:
     if not isinstance(version, int) or version > FORMAT_VERSION:
         raise ArtifactError(
             f"{path}: artifact format version {version!r} is newer than this dimctrl "
-            f"({dimctrl.__version__}) reads (<= {FORMAT_VERSION}); upgrade dimctrl"
+            f"({__version__}) reads (<= {FORMAT_VERSION}); upgrade dimctrl"
         )
     if version < FORMAT_VERSION:
         raise ArtifactError(

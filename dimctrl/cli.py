@@ -264,8 +264,8 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     from rich.console import Console
 
     from dimctrl import finetune
-    from dimctrl.controllers.mpc import MPCConfig
-    from dimctrl.controllers.one_step import OneStepConfig
+    from dimctrl.baselines.mpc import MPCConfig
+    from dimctrl.baselines.one_step import OneStepConfig
 
     try:
         residual = OneStepConfig(mpc=MPCConfig(horizon=args.horizon))
@@ -524,7 +524,7 @@ def cmd_fit_twin(args: argparse.Namespace) -> int:
 
     from dimctrl.artifacts import save_state_twin
     from dimctrl.config import to_dict
-    from dimctrl.controllers.frozen import FrozenPolicy
+    from dimctrl.frozen import FrozenPolicy
     from dimctrl.models.state_twin import StateTwinConfig, fit_state_twin
 
     policy, target, cfg = _part_setup(args, "fit-twin", StateTwinConfig(), _twin_flags(args))
@@ -596,7 +596,7 @@ def cmd_fit_value(args: argparse.Namespace) -> int:
 
     from dimctrl.artifacts import save_value
     from dimctrl.config import to_dict
-    from dimctrl.controllers.frozen import FrozenPolicy
+    from dimctrl.frozen import FrozenPolicy
     from dimctrl.models.value import ValueConfig, fit_value
 
     flags = {"steps": args.steps, "iterations": args.iterations, "gamma": args.gamma}

@@ -2,7 +2,7 @@
 
 ``dimctrl finetune`` in library form: for each controller setting and episode, one run of
 the pretrained policy (plus, for the residual settings, the
-:class:`~dimctrl.controllers.one_step.OneStepController`) on the scenario, recording the
+:class:`~dimctrl.baselines.one_step.OneStepController`) on the scenario, recording the
 return, the tracking error against the twin's nominal response, the share of steps whose
 residual was clipped, and the time per ``compute()`` call.
 
@@ -16,7 +16,7 @@ Controller settings:
 ``lqr-drift``  the LQR residual also aimed at the identified drift offset (``cancel_drift``):
                feedback on the measured one-step error, which the defaults leave to the policy
 ``mfac``       the classical anchor: a model-free adaptive (MFAC) incremental residual,
-               pseudo-Jacobian by normalised LMS (:mod:`dimctrl.controllers.mfac`)
+               pseudo-Jacobian by normalised LMS (:mod:`dimctrl.baselines.mfac`)
 ``h-lqr``      the horizon residual (:mod:`dimctrl.controllers.horizon`): the nominal
                closed loop as the reference, the identified real robot as the predictor,
                time-varying LQR over 10 steps; identification kept across the episodes
@@ -28,7 +28,7 @@ Controller settings:
                simulator (``dimctrl fit-twin``): input gains and the linear correction identified
 ``h-lqr-adapted``, ``h-mpc-adapted``
                the learned twin with its network adapted online instead
-               (:mod:`dimctrl.controllers.adaptation`: gradient steps on the recent real steps)
+               (:mod:`dimctrl.estimators.adaptation`: gradient steps on the recent real steps)
 ``h-lqr-value``, ``h-mpc-value``, ``h-oracle-value``
                ``h-lqr`` / ``h-mpc`` / ``h-oracle`` with the policy's value at the horizon's
                end in the objective (``ResidualConfig.terminal_value``; ``dimctrl fit-value``)
@@ -45,10 +45,10 @@ from typing import Any
 import numpy as np
 
 from dimctrl import rollout
+from dimctrl.baselines.identification import IdentificationConfig
+from dimctrl.baselines.one_step import OneStepConfig, OneStepController
 from dimctrl.config import check_types
-from dimctrl.controllers.identification import IdentificationConfig
-from dimctrl.controllers.one_step import OneStepConfig, OneStepController
-from dimctrl.envs import make_env
+from dimctrl.envs import make_env, mujoco_handles
 from dimctrl.resources import shown_path
 
 CONTROLLERS = ("none", "gain", "lqr", "mpc", "lqr-drift", "mfac", "h-lqr", "h-mpc", "h-oracle")
@@ -148,9 +148,9 @@ def make_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[], t
     """The controller for a setting's name, and a reader of (error_rms, saturated, gain) after a step."""
     if name == "mfac":
         from dimctrl.artifacts import load_model, load_policy
-        from dimctrl.controllers.frozen import FrozenPolicy
-        from dimctrl.controllers.mfac import MFACController
-        from dimctrl.controllers.twin import ModelTwin, SimulatorTwin
+        from dimctrl.baselines.mfac import MFACController
+        from dimctrl.baselines.twin import ModelTwin, SimulatorTwin
+        from dimctrl.frozen import FrozenPolicy
 
         policy = load_policy(cfg.policy)
         model_twin = ModelTwin(load_model(cfg.model or cfg.policy, policy.env_id))
@@ -176,12 +176,12 @@ def horizon_config(variant: list[str]) -> Any:
     from dimctrl.controllers.horizon import ResidualConfig
 
     if "learned" in variant:  # the learned twin: its gains and the linear correction identified
-        from dimctrl.controllers.correction import CorrectionConfig
+        from dimctrl.estimators.correction import CorrectionConfig
 
         return ResidualConfig(twin="learned", correction=CorrectionConfig(enabled=True))
     if "adapted" in variant:  # the learned twin, its network adapted (no structured identification)
-        from dimctrl.controllers.adaptation import AdaptationConfig
-        from dimctrl.controllers.physics_id import PhysicsConfig
+        from dimctrl.estimators.adaptation import AdaptationConfig
+        from dimctrl.estimators.physics_id import PhysicsConfig
 
         return ResidualConfig(twin="learned", physics=PhysicsConfig(enabled=False),
                               adaptation=AdaptationConfig(enabled=True))  # fmt: skip
@@ -239,18 +239,13 @@ def horizon_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[]
         from dimctrl.controllers.horizon import ResidualConfig
 
         config = replace(config or ResidualConfig(), time_limit=3600.0, max_iter=cfg.solve_iterations)
-    ctrl = ResidualController.from_artifact(cfg.policy, mode=solver, config=config)
-    if oracle and cfg.scenario is not None:
-        ctrl.use_oracle(cfg.scenario, seed=cfg.seed)
-    if cfg.scenario is not None:  # the robot's actuator limits are known (its datasheet)
-        from dimctrl.scenarios import Range, get_scenario
+    # The ceiling predicts with the true robot's model: each episode's own (run_episode gives it).
+    ceiling = oracle and cfg.scenario is not None
+    ctrl = ResidualController.from_artifact(cfg.policy, mode=solver, config=config, ceiling=ceiling)
+    if cfg.scenario is not None:  # the robot's delay, actuator limits and sensor noise are known (its datasheet)
+        from dimctrl.controllers.facts import RobotFacts
 
-        spec = get_scenario(cfg.scenario)
-        ctrl.set_action_delay(spec.action_delay)  # and its delay
-        noise = spec.observation_noise  # and its sensors' noise (a range: its middle)
-        ctrl.set_sensor_noise(float(noise) if not isinstance(noise, Range) else 0.5 * (noise.low + noise.high))
-        if spec.action_range != 1.0 or spec.action_slew is not None:
-            ctrl.set_actuator_limits(*spec.actuator_limits(ctrl.low, ctrl.high))
+        ctrl.set_facts(RobotFacts.of_scenario(cfg.scenario, ctrl.policy_low, ctrl.policy_high))
 
     def read() -> tuple[float, bool, Any]:
         d = ctrl.diagnostics
@@ -286,7 +281,7 @@ def run_episode(cfg: FinetuneConfig, name: str, index: int, made: Any = None) ->
 
         def robot(obs: np.ndarray, info: dict[str, Any]) -> None:
             if name.startswith("h-oracle") and cfg.scenario is not None:  # the ceiling: this episode's robot
-                ctrl.set_oracle_values(info["scenario"])
+                ctrl.set_true_model(mujoco_handles(env)[0])
 
         episode = rollout.run_episode(env, ctrl, seed, cfg.max_steps, record, robot)
     finally:

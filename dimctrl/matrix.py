@@ -35,8 +35,8 @@ SETTINGS = ("pretrained", "gain", "lqr", "mpc", "oracle")
 
 def build(setting: str, robot: Any, policy: Any, scenario: Any, solve_iterations: int | None, horizon: int = 10) -> Any:
     """The controller of one setting (None: the policy alone) for a scenario's robot."""
+    from dimctrl.controllers.facts import RobotFacts
     from dimctrl.controllers.horizon import ResidualConfig, ResidualController
-    from dimctrl.scenarios import get_scenario
 
     if setting == "pretrained":
         return None
@@ -49,11 +49,9 @@ def build(setting: str, robot: Any, policy: Any, scenario: Any, solve_iterations
     if solve_iterations is not None:  # the MPC's work bounded by iterations: the same on any machine
         cfg = replace(cfg, time_limit=3600.0, max_iter=solve_iterations)
     ctrl = ResidualController(robot, policy, cfg, true_model=robot.model if setting == "oracle" else None)
-    if scenario is not None:
-        spec = get_scenario(scenario)
-        ctrl.set_action_delay(spec.action_delay)
-        if spec.action_range != 1.0 or spec.action_slew is not None:
-            ctrl.set_actuator_limits(*spec.actuator_limits(ctrl.low, ctrl.high))
+    if scenario is not None:  # what the robot's datasheet says (the sensors' noise needs a layout's filter)
+        facts = RobotFacts.of_scenario(scenario, ctrl.policy_low, ctrl.policy_high)
+        ctrl.set_facts(replace(facts, sensor_noise=facts.sensor_noise if ctrl.nominal.has_layout else 0.0))
     return ctrl
 
 

@@ -5,7 +5,7 @@ finite differences, so they call it on batches of observations ``(B, n) -> (B, m
 :func:`as_policy` takes what a user has:
 
 * a dimctrl :class:`~dimctrl.artifacts.Policy` (or a shipped policy's name): its NumPy copy,
-  :class:`~dimctrl.controllers.frozen.FrozenPolicy`;
+  :class:`~dimctrl.frozen.FrozenPolicy`;
 * a Stable-Baselines3 model: its deterministic ``predict``; a SAC model's actor is copied to
   NumPy (the same actions, no torch call in the loop);
 * any callable from one observation to one action (or from a batch to a batch);
@@ -79,7 +79,7 @@ def _sb3_sac_actor(model: Any) -> Callable[[np.ndarray], np.ndarray] | None:
         from stable_baselines3.common.torch_layers import FlattenExtractor
     except ImportError:  # pragma: no cover - SB3 is what made the model
         return None
-    from dimctrl.controllers.frozen import FrozenMLP
+    from dimctrl.frozen import FrozenMLP
 
     actor = getattr(model.policy, "actor", None)
     if actor is None or (getattr(model.policy, "normalize_images", False) and is_image_space(model.observation_space)):
@@ -145,7 +145,7 @@ def as_policy(policy: Any, robot: Any) -> Any:
         Where the policy's sizes are not the robot's, or it fails on an observation.
     """
     from dimctrl.artifacts import Policy, load_policy
-    from dimctrl.controllers.frozen import FrozenPolicy
+    from dimctrl.frozen import FrozenPolicy
 
     n, m = robot.obs_dim, robot.action_dim
     if isinstance(policy, str):

@@ -5,8 +5,8 @@ Every closed loop of the library runs through :func:`run_episode`: ``dimctrl fin
 (:func:`~dimctrl.training.evaluate.run_episodes`) and the controller-latency benchmark (a fixed
 number of timed calls over as many episodes as they take). The controller protocol is the
 one of :class:`~dimctrl.controllers.horizon.ResidualController`,
-:class:`~dimctrl.controllers.one_step.OneStepController` and
-:class:`~dimctrl.controllers.mfac.MFACController`: ``reset(obs)`` at an episode's start and
+:class:`~dimctrl.baselines.one_step.OneStepController` and
+:class:`~dimctrl.baselines.mfac.MFACController`: ``reset(obs)`` at an episode's start and
 ``compute(obs)`` for each action; a plain callable (a policy's ``act``) works too. A controller
 whose ``wants_state`` is true gets the robot's measured state too (``compute(obs, state=data)``,
 the environment's ``MjData``: a simulated robot's encoders).

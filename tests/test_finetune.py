@@ -48,11 +48,11 @@ def test_an_iteration_bound_replaces_the_mpcs_time_limit():
     cfg = FinetuneConfig("dim-sac-InvertedDoublePendulum-v5", "idp-damped", controllers=("h-mpc",), episodes=1,
                          max_steps=5, solve_iterations=7)  # fmt: skip
     ctrl, _ = finetune.horizon_controller(cfg, "h-mpc")
-    assert ctrl.mpc.max_iter == 7 and ctrl.mpc.time_limit >= 3600
+    assert ctrl.loop.mpc.max_iter == 7 and ctrl.loop.mpc.time_limit >= 3600
     result = run(cfg)
     assert result["solve_iterations"] == 7 and result["controllers"]["h-mpc"]["steps"] == [5]
     default, _ = finetune.horizon_controller(FinetuneConfig(controllers=("h-mpc",)), "h-mpc")
-    assert default.mpc.time_limit == 0.005
+    assert default.loop.mpc.time_limit == 0.005
 
 
 def _cli(*args):
@@ -170,7 +170,7 @@ def test_a_warm_up_budget_is_run_and_every_measured_episode_starts_from_it(monke
 
 def test_the_identification_state_round_trips_and_names_its_parameters():
     from dimctrl.controllers.horizon import ResidualController
-    from dimctrl.controllers.lqr import ControllerError
+    from dimctrl.errors import ControllerError
 
     a = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
     state = a.identification_state()
@@ -178,15 +178,15 @@ def test_the_identification_state_round_trips_and_names_its_parameters():
     state["trusted"] = True
     b = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
     b.load_identification(json.loads(json.dumps(state, default=lambda v: v.tolist())))
-    np.testing.assert_allclose(b.identifier.used_scales, np.exp(0.1))
+    np.testing.assert_allclose(b.model.identifier.used_scales, np.exp(0.1))
     other = ResidualController.from_artifact("dim-sac-Hopper-v5")
     with pytest.raises(ControllerError, match="parameters"):
         other.load_identification(state)
 
 
 def test_the_identification_state_carries_the_twin_correction_and_the_trust_windows():
-    from dimctrl.controllers.correction import CorrectionConfig
     from dimctrl.controllers.horizon import ResidualConfig, ResidualController
+    from dimctrl.estimators.correction import CorrectionConfig
 
     config = ResidualConfig(correction=CorrectionConfig(enabled=True))
     a = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", config=config)
@@ -199,13 +199,13 @@ def test_the_identification_state_carries_the_twin_correction_and_the_trust_wind
     assert state["correction"]["updates"] > 0 and len(state["window"]) > 0
     b = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", config=config)
     b.load_identification(state)
-    np.testing.assert_allclose(b.correction.theta, a.correction.theta)
-    np.testing.assert_allclose(b.correction.basis, a.correction.basis)
-    assert list(b.identifier._window) == list(a.identifier._window)
-    assert list(b.correction._window) == list(a.correction._window)
+    np.testing.assert_allclose(b.model.correction.theta, a.model.correction.theta)
+    np.testing.assert_allclose(b.model.correction.basis, a.model.correction.basis)
+    assert list(b.model.identifier._window) == list(a.model.identifier._window)
+    assert list(b.model.correction._window) == list(a.model.correction._window)
     del state["correction"]  # a state saved without one: the correction starts from its prior
     b.load_identification(state)
-    assert b.correction.updates == 0 and not np.any(b.correction.theta)
+    assert b.model.correction.updates == 0 and not np.any(b.model.correction.theta)
 
 
 def test_reacher_reports_the_distance_to_the_target():

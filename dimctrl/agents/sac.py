@@ -34,10 +34,10 @@ from torch import Tensor
 
 from dimctrl.agents.actor import TanhGaussianActor
 from dimctrl.agents.sac_backward import Layers, affine_layers, update_gradients
+from dimctrl.batch import Batch
 from dimctrl.config import SACConfig
 from dimctrl.fastmath import fast_fp32_matmul
 from dimctrl.networks import EnsembleMLP
-from dimctrl.training.buffer import Batch
 
 
 class SAC:

@@ -40,7 +40,7 @@ from dimctrl.networks import EnsembleLinear
 
 if TYPE_CHECKING:
     from dimctrl.agents.sac import SAC
-    from dimctrl.training.buffer import Batch
+    from dimctrl.batch import Batch
 
 _threshold_backward = torch.ops.aten.threshold_backward
 _LOG_2 = math.log(2.0)

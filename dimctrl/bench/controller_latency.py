@@ -8,7 +8,7 @@ active, the identified gain moves) and every ``compute()`` call is timed: the po
 and model evaluation, the identification, the gain update and the solve. The OSQP solve
 alone comes from the controller's diagnostics. For MPC, a sample of the very problems the
 controller solved is re-solved by the cvxpy formulation
-(:class:`~dimctrl.controllers.mpc_reference.ReferenceMPC`, parametrised, compiled once);
+(:class:`~dimctrl.baselines.mpc_reference.ReferenceMPC`, parametrised, compiled once);
 ``ratio_vs_cvxpy`` is the cvxpy re-solve median over OSQP's median on the same problems.
 
 The horizon residual (``horizon lqr``, ``horizon mpc``,
@@ -33,13 +33,13 @@ import numpy as np
 import torch
 
 from dimctrl.artifacts import load_policy
+from dimctrl.baselines.mpc import MPCConfig
+from dimctrl.baselines.mpc_reference import ReferenceMPC
+from dimctrl.baselines.one_step import OneStepConfig, OneStepController
+from dimctrl.baselines.twin import ModelTwin
 from dimctrl.config import FitConfig, ModelConfig, check_types
-from dimctrl.controllers.frozen import FrozenPolicy
-from dimctrl.controllers.mpc import MPCConfig
-from dimctrl.controllers.mpc_reference import ReferenceMPC
-from dimctrl.controllers.one_step import OneStepConfig, OneStepController
-from dimctrl.controllers.twin import ModelTwin
 from dimctrl.envs import make_env
+from dimctrl.frozen import FrozenPolicy
 from dimctrl.models.data import collect
 from dimctrl.models.fit import fit_model
 from dimctrl.models.incremental import IncrementalModel
@@ -256,7 +256,7 @@ def time_horizon(env_id: str, name: str, cfg: LatencyConfig) -> dict[str, Any]:
         "split_us": split,
         "solve_us": {"median": split["solve"], "p99": None, "mean": None},
         "fallbacks": counts["fallbacks"],
-        "identified_scales": len(ctrl.identifier.parameters),
+        "identified_scales": len(ctrl.model.identifier.parameters),
     }
 
 

@@ -35,11 +35,12 @@ import numpy as np
 import torch
 from torch.overrides import TorchFunctionMode
 
-import dimctrl
 from dimctrl.agents.sac import SAC
+from dimctrl.batch import Batch
 from dimctrl.config import SACConfig, check_types
 from dimctrl.fastmath import fast_fp32_matmul
-from dimctrl.training.buffer import Batch, ReplayBuffer
+from dimctrl.training.buffer import ReplayBuffer
+from dimctrl.version import __version__
 
 OBS_DIM, ACTION_DIM = 11, 3  # Hopper-v5
 
@@ -268,7 +269,7 @@ def run_benchmark(cfg: ThroughputConfig, progress: Callable[[str], None] | None 
             "cpu": cpu_model(),
             "torch": torch.__version__,
             "threads": torch.get_num_threads(),
-            "dimctrl": dimctrl.__version__,
+            "dimctrl": __version__,
         },
     }
     for name, ts in times.items():

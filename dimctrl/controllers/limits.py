@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from dimctrl.controllers.lqr import ControllerError
+from dimctrl.errors import ControllerError
 
 
 def _vector(values: Any, m: int, what: str) -> np.ndarray:

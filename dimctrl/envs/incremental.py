@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from dimctrl.training.buffer import Batch
+from dimctrl.batch import Batch
 
 
 class IncrementalActions(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray]):

@@ -38,8 +38,8 @@ import torch
 from torch import Tensor, nn
 
 from dimctrl.config import check_types
-from dimctrl.controllers.twin import CONSTANT_SCALE
 from dimctrl.networks import mlp
+from dimctrl.robot.description import CONSTANT_SCALE
 
 
 @dataclass(frozen=True)
@@ -145,13 +145,13 @@ def collect_transitions(
     """The simulator's transitions along the policy's noisy closed loop.
 
     Returns ``x``, ``a``, ``x_next`` (the nominal simulator's step of each state, as
-    :class:`~dimctrl.controllers.simulator.BatchSimulator` computes it) and, with
+    :class:`~dimctrl.robot.simulator.BatchSimulator` computes it) and, with
     ``jacobians``, ``jacobian`` ``(N, nx, nx + m)``: central differences of the step in the
     state and the action.
     """
     import gymnasium as gym
 
-    from dimctrl.controllers.simulator import BatchSimulator
+    from dimctrl.robot.simulator import BatchSimulator
 
     sim = BatchSimulator(env_id)
     env = gym.make(env_id)
@@ -196,7 +196,7 @@ def fit_state_twin(
     """
     from torch.func import jacrev, vmap
 
-    from dimctrl.controllers.simulator import BatchSimulator
+    from dimctrl.robot.simulator import BatchSimulator
 
     start = time.perf_counter()
     torch.manual_seed(seed)
@@ -282,8 +282,8 @@ def rollout_error(
     stayed finite, and the share that diverged. Non-finite values (a median over mostly
     diverged starts) are reported as None.
     """
-    from dimctrl.controllers.learned_simulator import LearnedSimulator
-    from dimctrl.controllers.simulator import BatchSimulator
+    from dimctrl.robot.learned_simulator import LearnedSimulator
+    from dimctrl.robot.simulator import BatchSimulator
 
     sim, learned = BatchSimulator(twin.env_id), LearnedSimulator(twin)
     xs, xl = starts.copy(), starts.copy()

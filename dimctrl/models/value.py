@@ -115,7 +115,7 @@ class ValueFunction(nn.Module):
     def folded(self) -> nn.Sequential:
         """A copy of the network with the standardisation folded into its first and last layers,
         ``V(obs)`` as a plain ``Linear -> SiLU -> ... -> Linear`` stack (for
-        :class:`~dimctrl.controllers.frozen.FrozenMLP` and its input gradient)."""
+        :class:`~dimctrl.frozen.FrozenMLP` and its input gradient)."""
         import copy
 
         net = copy.deepcopy(self.net)

@@ -45,6 +45,10 @@ ObserveFn = Callable[[mujoco.MjModel, mujoco.MjData], np.ndarray]
 STATE_SPEC = int(mujoco.mjtState.mjSTATE_QPOS | mujoco.mjtState.mjSTATE_QVEL | mujoco.mjtState.mjSTATE_ACT)
 """The parts of MuJoCo's state the controllers' state holds: ``[qpos, qvel, act]``."""
 
+CONSTANT_SCALE = 1e-4
+"""A state coordinate whose typical one-step change is at most this share of the largest
+coordinate's is taken as constant (Reacher's target): no tracking weight, no model output."""
+
 LAYOUT_TOLERANCE = 1e-6
 """Largest difference between a layout's observation and the environment's own (at the
 model's reference state) for the layout to be used."""

@@ -11,7 +11,7 @@ costs about 80 µs per call before any physics and more per state than the loop 
 sizes used here (10 states of InvertedDoublePendulum: 526 µs against 380 µs).
 
 The private model's physical parameters can be changed (``model``; see
-:class:`~dimctrl.controllers.physics_id.PhysicalModel`): the predictor of a robot whose motors,
+:class:`~dimctrl.estimators.physics_id.PhysicalModel`): the predictor of a robot whose motors,
 damping or masses differ from nominal is the simulator with them scaled, and the ceiling's
 predictor is the simulator of the true robot (``model=`` a perturbed copy).
 """

@@ -38,6 +38,7 @@ import torch
 from torch import Tensor
 
 from dimctrl.agents.sac import SAC
+from dimctrl.batch import Batch
 from dimctrl.config import DynaConfig, MBPOConfig, rollout_length
 from dimctrl.envs.incremental import IncrementalMap
 from dimctrl.errors import DimctrlError
@@ -47,7 +48,7 @@ from dimctrl.models.fit import FitReport, fit_model
 from dimctrl.models.incremental import IncrementalModel
 from dimctrl.models.prior import simulator_prior
 from dimctrl.models.tasks import TaskFunctions, known_tasks, task_functions
-from dimctrl.training.buffer import Batch, ReplayBuffer
+from dimctrl.training.buffer import ReplayBuffer
 
 
 class SimulatorPredictor:
@@ -56,7 +57,7 @@ class SimulatorPredictor:
     determines, stepped with its action and mapped back."""
 
     def __init__(self, env_id: str) -> None:
-        from dimctrl.controllers.simulator import BatchSimulator
+        from dimctrl.robot.simulator import BatchSimulator
 
         self.simulator = BatchSimulator(env_id)
 

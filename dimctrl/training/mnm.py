@@ -46,10 +46,11 @@ from torch import Tensor
 from torch.nn import functional as F
 
 from dimctrl.agents.sac import SAC
+from dimctrl.batch import Batch
 from dimctrl.config import MBPOConfig, MnMConfig
 from dimctrl.models.fit import FitReport
 from dimctrl.networks import mlp
-from dimctrl.training.buffer import Batch, ReplayBuffer
+from dimctrl.training.buffer import ReplayBuffer
 from dimctrl.training.dyna import Dyna
 
 

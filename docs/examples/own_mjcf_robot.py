@@ -91,7 +91,9 @@ def main() -> None:
             ctrl.reset(observe(real, data), state=data)
             errors.append(episode(real, lambda o, d, c=ctrl: c.compute(o, state=d), s))
         print(f"{name:>16}  {np.mean(errors):.4f}")
-    scales = dict(zip([p.name for p in ctrl_id.identifier.parameters], ctrl_id.identifier.used_scales, strict=True))
+    scales = dict(
+        zip([p.name for p in ctrl_id.model.identifier.parameters], ctrl_id.model.identifier.used_scales, strict=True)
+    )
     print("identified scales:", {k: round(float(v), 2) for k, v in scales.items()})
     # An arm that mostly holds still shows the motors' strength relative to its weight, not each:
     print(f"motor strength / weight: {scales['actuator_gear[#0]'] / scales['body_mass[*]']:.2f} (true 0.50)")

@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from dimctrl.controllers.identification import IdentificationConfig
-from dimctrl.controllers.one_step import OneStepConfig
-from dimctrl.controllers.testbed import controller, make_plant, nominal, run
+from dimctrl.baselines.identification import IdentificationConfig
+from dimctrl.baselines.one_step import OneStepConfig
+from dimctrl.baselines.testbed import controller, make_plant, nominal, run
 
 PRETRAINED_ONLY = OneStepConfig(mode="none", identification=IdentificationConfig(mode="off"))
 SETTINGS = {

@@ -5,8 +5,8 @@ import torch
 from torch import nn
 
 from dimctrl.agents.sac import SAC
+from dimctrl.batch import Batch
 from dimctrl.config import SACConfig
-from dimctrl.training.buffer import Batch
 
 CFG = SACConfig(hidden=(16, 16), batch_size=8)
 

@@ -6,8 +6,8 @@ import torch
 
 from dimctrl.agents.sac import SAC
 from dimctrl.agents.sac_backward import update_gradients
+from dimctrl.batch import Batch
 from dimctrl.config import SACConfig
-from dimctrl.training.buffer import Batch
 
 OBS, ACT, B = 5, 2, 16
 

@@ -7,13 +7,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dimctrl.controllers.correction import CorrectionConfig, TwinCorrection
+from dimctrl.controllers.facts import RobotFacts
 from dimctrl.controllers.horizon import ResidualConfig, ResidualController
-from dimctrl.controllers.horizon_solvers import HorizonMPC, condense, plan_clamped_lqr, plan_lqr
-from dimctrl.controllers.physics_id import QUANTITIES, PhysicalModel, PhysicsConfig, PhysicsIdentifier, parameters_of
-from dimctrl.controllers.simulator import BatchSimulator
+from dimctrl.controllers.solvers import HorizonMPC, condense, plan_clamped_lqr, plan_lqr
 from dimctrl.envs import make_env
 from dimctrl.errors import ObservationError
+from dimctrl.estimators.correction import CorrectionConfig, TwinCorrection
+from dimctrl.estimators.physics_id import PhysicsConfig, PhysicsIdentifier
+from dimctrl.robot.physics import QUANTITIES, PhysicalModel, parameters_of
+from dimctrl.robot.simulator import BatchSimulator
 
 TASKS = ["InvertedPendulum-v5", "InvertedDoublePendulum-v5", "Hopper-v5", "Reacher-v5"]
 
@@ -303,7 +305,7 @@ def test_the_horizon_residual_recovers_the_weakened_motor():
     ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
     assert _episode(ctrl, "idp-weak-actuator", 1, 300) > 0.99 * 300 * 9.35  # pretrained alone falls in ~15 steps
     # A weaker motor and heavier bodies look alike: the motor's scale over the masses' is the 0.3.
-    mass = ctrl.identifier.used_scales[[p.quantity == "body_mass" for p in ctrl.identifier.parameters]][0]
+    mass = ctrl.model.identifier.used_scales[[p.quantity == "body_mass" for p in ctrl.model.identifier.parameters]][0]
     assert abs(ctrl.gain[0] / mass - 0.3) < 0.03
 
 
@@ -344,8 +346,8 @@ def test_with_a_perfect_predictor_the_real_closed_loop_follows_the_nominal_one(i
     # The weakened motor: the whole trajectory stays on the nominal robot's from the same start,
     # which the pretrained policy alone leaves within ~20 steps (and falls).
     nominal = _trajectory(_Pretrained(idp), None, 3, 60)
-    oracle = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
-    oracle.use_oracle("idp-weak-actuator")
+    oracle = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", ceiling=True)
+    oracle.set_true_model(_true_model("InvertedDoublePendulum-v5", "idp-weak-actuator"))
     tracked = _trajectory(oracle, "idp-weak-actuator", 3, 60)
     alone = _trajectory(_Pretrained(idp), "idp-weak-actuator", 3, 60)
     k = min(len(alone), len(nominal))
@@ -357,8 +359,10 @@ def test_with_a_perfect_predictor_the_real_closed_loop_follows_the_nominal_one(i
 
 def test_a_diverging_identification_falls_back_to_the_pretrained_action():
     ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
-    p = ctrl.identifier.p
-    log_scale = np.array([np.log(4.0) if q.quantity == "actuator_gear" else 0.0 for q in ctrl.identifier.parameters])
+    p = ctrl.model.identifier.p
+    log_scale = np.array(
+        [np.log(4.0) if q.quantity == "actuator_gear" else 0.0 for q in ctrl.model.identifier.parameters]
+    )
     wild = {
         "log_scale": log_scale,
         "info": 1e3 * np.eye(p),
@@ -367,8 +371,8 @@ def test_a_diverging_identification_falls_back_to_the_pretrained_action():
         "updates": 100,
         "trusted": True,
     }  # a motor four times too strong, believed
-    ctrl.identifier.load_state_dict(wild)
-    ctrl.physical.apply(ctrl.identifier.used_scales)
+    ctrl.model.identifier.load_state_dict(wild)
+    ctrl.model.physical.apply(ctrl.model.identifier.used_scales)
     env = make_env("InvertedDoublePendulum-v5", seed=4)  # the nominal robot: every scale is 1
     obs, _ = env.reset(seed=4)
     ctrl.reset(obs)
@@ -379,7 +383,7 @@ def test_a_diverging_identification_falls_back_to_the_pretrained_action():
         obs, _, terminated, _, _ = env.step(a)
         assert not terminated
     assert residuals[0] > 0.01  # the wild estimate was used at first
-    assert not ctrl.identifier.trusted  # it predicts worse than nominal: dropped
+    assert not ctrl.model.identifier.trusted  # it predicts worse than nominal: dropped
     assert max(residuals[-10:]) < 1e-9  # the nominal predictor: the pretrained action itself
 
 
@@ -388,9 +392,11 @@ def test_a_diverging_identification_falls_back_to_the_pretrained_action():
        st.sampled_from(["lqr", "mpc"]))  # fmt: skip
 def test_every_action_is_finite_and_in_range(seed, gain, share, slew, mode):
     ctrl = ResidualController.from_artifact("dim-sac-InvertedPendulum-v5", mode=mode)
-    ctrl.physical.apply(np.array([gain if p.quantity == "actuator_gear" else 1.0 for p in ctrl.identifier.parameters]))
+    ctrl.model.physical.apply(
+        np.array([gain if p.quantity == "actuator_gear" else 1.0 for p in ctrl.model.identifier.parameters])
+    )
     low, high = -3.0 * share * np.ones(1), 3.0 * share * np.ones(1)
-    ctrl.set_actuator_limits(low, high, None if slew is None else np.full(1, slew * 6.0))
+    ctrl.set_facts(RobotFacts(low=low, high=high, slew=None if slew is None else np.full(1, slew * 6.0)))
     rng = np.random.default_rng(seed)
     obs = rng.normal(0, 0.3, 4)
     ctrl.reset(obs)
@@ -414,16 +420,16 @@ def test_config_is_checked():
 
 
 def test_a_known_action_delay_is_carried_in_the_predictor(idp):
-    from dimctrl.controllers.lqr import ControllerError
+    from dimctrl.errors import ControllerError
 
     alone = _episode(_Pretrained(idp), "idp-delay", 0, 200)  # one step late: falls at once
     ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
-    ctrl.set_action_delay(1)
+    ctrl.set_facts(RobotFacts(action_delay=1))
     held = _episode(ctrl, "idp-delay", 0, 200)
     assert alone < 20 * 9.35 and held > 0.99 * 200 * 9.35
     assert len(ctrl.state.pending) == 1  # the action sent but not yet applied
     with pytest.raises(ControllerError, match="delay"):
-        ctrl.set_action_delay(-1)
+        ctrl.set_facts(RobotFacts(action_delay=-1))
 
 
 class _Slewed:
@@ -449,16 +455,25 @@ class _Slewed:
         return self.prev
 
 
-def _incremental(idp, **config):
-    return ResidualController("InvertedDoublePendulum-v5", _Slewed(idp.policy), ResidualConfig(**config))
+def _incremental(idp, true_model=None, **config):
+    return ResidualController(
+        "InvertedDoublePendulum-v5", _Slewed(idp.policy), ResidualConfig(**config), true_model=true_model
+    )
+
+
+def _true_model(env_id, scenario):
+    """The model of a scenario's robot (the ceiling's predictor)."""
+    from dimctrl.envs import mujoco_handles
+
+    return mujoco_handles(make_env(env_id, scenario=scenario, seed=0))[0]
 
 
 def test_an_incremental_policys_closed_loop_follows_the_nominal_one_with_a_perfect_predictor(idp):
     # As above, with the previous action in the closed loop's state: the weakened motor's
     # trajectory stays on the nominal one, which the slewed policy alone leaves and falls.
     nominal = _trajectory(_Slewed(idp.policy), None, 3, 60)
-    oracle = _incremental(idp, mode="mpc", max_iter=20000, time_limit=10.0)
-    oracle.use_oracle("idp-weak-actuator")
+    oracle = _incremental(idp, true_model=_true_model("InvertedDoublePendulum-v5", "idp-weak-actuator"),
+                          mode="mpc", max_iter=20000, time_limit=10.0)  # fmt: skip
     tracked = _trajectory(oracle, "idp-weak-actuator", 3, 60)
     alone = _trajectory(_Slewed(idp.policy), "idp-weak-actuator", 3, 60)
     k = min(len(alone), len(nominal))
@@ -473,7 +488,8 @@ def test_an_incremental_policys_jacobians_are_those_of_the_closed_loop_in_x_and_
     obs, _ = make_env("InvertedDoublePendulum-v5", seed=0).reset(seed=0)
     x, prev = ctrl.nominal.state_of(obs)[0], np.array([0.3])
     a = ctrl.policy(obs[None], prev[None])[0]
-    A, B, F = ctrl._jacobians(x, ctrl.predictor.step_one(x, a), a, prev)
+    ctrl.reset(obs)
+    A, B, F = ctrl.loop.jacobians(ctrl.state, ctrl.actuators, x, ctrl.predictor.step_one(x, a), a, prev)
     nx = ctrl.nx
 
     def closed_loop(z, u=0.0):  # (x, the policy's previous output) -> the same a step later
@@ -515,7 +531,7 @@ def test_observations_near_the_float32_limit_give_a_finite_action_in_range(env_i
 
 def test_a_policy_gives_a_finite_action_where_its_network_overflows():
     from dimctrl.artifacts import load_policy
-    from dimctrl.controllers.frozen import FrozenPolicy
+    from dimctrl.frozen import FrozenPolicy
 
     policy = load_policy("dim-sac-InvertedPendulum-v5")
     for act in (policy.act, FrozenPolicy(policy)):
@@ -539,11 +555,11 @@ def test_a_policy_gives_a_finite_action_where_its_network_overflows():
     ],
 )
 def test_bad_actuator_limits_are_refused_where_they_are_set(ip_mpc, low, high, slew, message):
-    from dimctrl.controllers.lqr import ControllerError
+    from dimctrl.errors import ControllerError
 
     before = (ip_mpc.low.copy(), ip_mpc.high.copy(), ip_mpc.slew)
     with pytest.raises(ControllerError, match=message):
-        ip_mpc.set_actuator_limits(low, high, slew)
+        ip_mpc.set_facts(RobotFacts(low=low, high=high, slew=slew))
     np.testing.assert_array_equal(ip_mpc.low, before[0])  # the limits in force stay
     np.testing.assert_array_equal(ip_mpc.high, before[1])
     assert ip_mpc.slew is before[2]
@@ -581,37 +597,37 @@ def test_nested_configs_refuse_nan_too():
                                                 ("2", "whole number"), (10**8, r"\[0, 100\]"), (-1, r"\[0, 100\]"),
                                                 (True, "whole number")])  # fmt: skip
 def test_a_bad_action_delay_is_refused(ip_mpc, steps, message):
-    from dimctrl.controllers.lqr import ControllerError
+    from dimctrl.errors import ControllerError
 
     with pytest.raises(ControllerError, match=message):
-        ip_mpc.set_action_delay(steps)
+        ip_mpc.set_facts(RobotFacts(action_delay=steps))
     assert ip_mpc.delay == 0
-    ip_mpc.set_action_delay(np.int64(2))  # a whole number of any integer type is taken
+    ip_mpc.set_facts(RobotFacts(action_delay=np.int64(2)))  # a whole number of any integer type is taken
     assert ip_mpc.delay == 2
-    ip_mpc.set_action_delay(0)
+    ip_mpc.set_facts(RobotFacts())
 
 
 @pytest.mark.parametrize("std", [-1.0, float("nan"), [0.1, 0.2], "much"])
 def test_bad_sensor_noise_is_refused(ip_mpc, std):
-    from dimctrl.controllers.lqr import ControllerError
+    from dimctrl.errors import ControllerError
 
     with pytest.raises(ControllerError, match="sensor noise"):
-        ip_mpc.set_sensor_noise(std)
+        ip_mpc.set_facts(RobotFacts(sensor_noise=std))
     assert ip_mpc._sensor_var is None
 
 
 @pytest.mark.parametrize("bad", [np.nan, 50.0, -50.0])
 def test_an_identification_state_with_impossible_scales_is_refused(ip_mpc, bad):
-    from dimctrl.controllers.lqr import ControllerError
+    from dimctrl.errors import ControllerError
 
     state = ip_mpc.identification_state()
-    before = ip_mpc.identifier.log_scale.copy()
-    state["log_scale"] = np.full(ip_mpc.identifier.p, bad)
+    before = ip_mpc.model.identifier.log_scale.copy()
+    state["log_scale"] = np.full(ip_mpc.model.identifier.p, bad)
     with pytest.raises(ControllerError, match="log_scale"):
         ip_mpc.load_identification(state)
-    np.testing.assert_array_equal(ip_mpc.identifier.log_scale, before)
+    np.testing.assert_array_equal(ip_mpc.model.identifier.log_scale, before)
     state = ip_mpc.identification_state()
-    state["info"] = np.full((ip_mpc.identifier.p, ip_mpc.identifier.p), np.nan)
+    state["info"] = np.full((ip_mpc.model.identifier.p, ip_mpc.model.identifier.p), np.nan)
     with pytest.raises(ControllerError, match="info"):
         ip_mpc.load_identification(state)
 
@@ -632,8 +648,8 @@ def test_a_controller_refuses_pickling_and_copying_alike_with_what_to_keep_inste
 
 def test_an_artifact_whose_bounds_exceed_the_robots_range_is_refused():
     from dimctrl.artifacts import load_policy
-    from dimctrl.controllers.frozen import FrozenPolicy
-    from dimctrl.controllers.lqr import ControllerError
+    from dimctrl.errors import ControllerError
+    from dimctrl.frozen import FrozenPolicy
 
     policy = FrozenPolicy(load_policy("dim-sac-InvertedPendulum-v5"))
     policy._low, policy._high = np.full(1, -1e30), np.full(1, 1e30)
@@ -655,7 +671,7 @@ def test_a_sensor_glitch_is_gated_and_the_episode_holds_as_without_it():
             seen = np.full_like(obs, 1e3) if glitch and k == 50 else obs
             a = ctrl.compute(seen)
             assert ctrl.diagnostics.gated == (glitch and k == 50)
-            scales.append(ctrl.identifier.scales.copy())
+            scales.append(ctrl.model.identifier.scales.copy())
             obs, r, terminated, _, _ = env.step(a)
             total += r
             assert not terminated, f"fell at step {k}"
@@ -663,7 +679,7 @@ def test_a_sensor_glitch_is_gated_and_the_episode_holds_as_without_it():
 
     clean, clean_scales, _ = run(False)
     glitched, scales, ctrl = run(True)
-    assert ctrl.identifier.rejected == 1
+    assert ctrl.model.identifier.rejected == 1
     np.testing.assert_allclose(scales[49], scales[51])  # nothing learned from the glitch
     np.testing.assert_allclose(scales[-1], clean_scales[-1], rtol=0.02)
     assert glitched > 0.999 * clean
@@ -728,7 +744,7 @@ def test_every_action_is_finite_and_within_the_limits_whatever_the_observations(
     # inside the limits, its change within the slew.
     ctrl = _controller(config, mode)
     high = min(low + width * 6.0, 3.0)
-    ctrl.set_actuator_limits([low], [high], None if slew is None else [slew])
+    ctrl.set_facts(RobotFacts(low=[low], high=[high], slew=None if slew is None else [slew]))
     ctrl.reset(np.zeros(4), keep_identification=False)
     previous = None
     for row in [[0.0, 0.01, 0.0, 0.0], *rows]:

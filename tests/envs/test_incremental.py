@@ -92,11 +92,11 @@ def _episode(controller, policy, steps=25):
 
 
 def test_the_controllers_run_an_incremental_policy_on_the_previous_applied_action(dim_sac_run):
-    from dimctrl.controllers.frozen import FrozenPolicy
+    from dimctrl.baselines.one_step import OneStepConfig, OneStepController
     from dimctrl.controllers.horizon import ResidualController
-    from dimctrl.controllers.lqr import ControllerError
-    from dimctrl.controllers.one_step import OneStepConfig, OneStepController
+    from dimctrl.errors import ControllerError
     from dimctrl.finetune import controller_config
+    from dimctrl.frozen import FrozenPolicy
 
     _, folder = dim_sac_run
     policy = load_policy(folder)

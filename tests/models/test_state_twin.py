@@ -9,13 +9,14 @@ import pytest
 import torch
 
 from dimctrl.artifacts import ArtifactError, load_policy, load_state_twin, save_state_twin
-from dimctrl.controllers.correction import CorrectionConfig
-from dimctrl.controllers.frozen import FrozenPolicy
 from dimctrl.controllers.horizon import ResidualConfig, ResidualController
-from dimctrl.controllers.learned_simulator import InputGains, LearnedSimulator, gain_parameters
-from dimctrl.controllers.lqr import ControllerError
+from dimctrl.errors import ControllerError
+from dimctrl.estimators.correction import CorrectionConfig
+from dimctrl.frozen import FrozenPolicy
 from dimctrl.models.state_twin import StateTwinConfig, collect_transitions, fit_state_twin
 from dimctrl.resources import shipped_policy
+from dimctrl.robot import Robot
+from dimctrl.robot.learned_simulator import InputGains, LearnedSimulator, gain_parameters
 
 ENV = "InvertedDoublePendulum-v5"
 TINY = StateTwinConfig(hidden=(64, 64), steps=2000, epochs=10, batch_size=64, jacobian_weight=1.0)
@@ -31,7 +32,7 @@ def fitted():
 def test_collected_jacobians_are_the_simulators_sensitivities():
     policy = FrozenPolicy(load_policy(f"dim-sac-{ENV}"))
     data = collect_transitions(ENV, policy, 20, (0.1,), seed=0, jacobians=True)
-    from dimctrl.controllers.simulator import BatchSimulator
+    from dimctrl.robot.simulator import BatchSimulator
 
     sim = BatchSimulator(ENV)
     x, a, J = data["x"][5], data["a"][5], data["jacobian"][5]
@@ -98,7 +99,7 @@ def test_the_learned_twin_needs_a_twin(fitted):
     with pytest.raises(ControllerError, match="state twin fitted for"):
         ResidualController(ENV, policy, cfg)
     with pytest.raises(ControllerError, match="simulator"):
-        ResidualController(ENV, policy, cfg, state_twin=twin).use_oracle("idp-damped")
+        ResidualController(ENV, policy, cfg, state_twin=twin, true_model=Robot.from_env_id(ENV).model)
 
 
 def test_the_horizon_residual_identifies_the_input_gain_of_a_learned_plant(fitted):
@@ -119,7 +120,7 @@ def test_the_horizon_residual_identifies_the_input_gain_of_a_learned_plant(fitte
         assert np.all(np.isfinite(action)) and np.all(np.abs(action) <= 1.0)
         x = plant.step_one(x, action + 0.05 * rng.normal(size=1))  # excitation
         obs = plant.obs_of(x)[0]
-    assert ctrl.identifier.trusted
+    assert ctrl.model.identifier.trusted
     assert abs(ctrl.gain[0] - 0.5) < 0.1
 
 

@@ -10,10 +10,10 @@ import pytest
 import torch
 
 from dimctrl.artifacts import ArtifactError, load_policy, load_value, save_value
-from dimctrl.controllers.frozen import FrozenMLP, FrozenPolicy
 from dimctrl.controllers.horizon import ResidualConfig, ResidualController
-from dimctrl.controllers.lqr import ControllerError
 from dimctrl.envs import make_env
+from dimctrl.errors import ControllerError
+from dimctrl.frozen import FrozenMLP, FrozenPolicy
 from dimctrl.models.value import ValueConfig, collect_returns, fit_value
 from dimctrl.resources import shipped_policy
 

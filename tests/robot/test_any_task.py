@@ -82,7 +82,7 @@ def test_the_ceiling_controller_predicts_with_the_true_model():
     a = ctrl.compute(obs, state=data)
     env.step(a)
     np.testing.assert_allclose(ctrl.predictor.step_one(x, a), ctrl.robot.state_of_data(data), atol=1e-8)
-    assert ctrl.identifier.p == 0  # nothing to identify
+    assert ctrl.model.identifier.p == 0  # nothing to identify
     model.actuator_gear[:, 0] *= 2.0  # another episode's robot
     ctrl.set_true_model(model)
     assert ctrl.predictor.model.actuator_gear[0, 0] == pytest.approx(model.actuator_gear[0, 0])

@@ -2,8 +2,8 @@ import numpy as np
 import torch
 
 from dimctrl.agents.sac import SAC
+from dimctrl.batch import Batch
 from dimctrl.config import MnMConfig, SACConfig
-from dimctrl.training.buffer import Batch
 from dimctrl.training.mnm import MnM, RatioClassifier
 from dimctrl.training.trainer import Trainer
 

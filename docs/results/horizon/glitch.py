@@ -16,7 +16,7 @@ import warnings
 import dimctrl
 from dimctrl import atomic
 from dimctrl.controllers.horizon import ResidualConfig, ResidualController
-from dimctrl.controllers.physics_id import PhysicsConfig
+from dimctrl.estimators.physics_id import PhysicsConfig
 from dimctrl.stats import format_ci
 
 GLITCHES = {

@@ -9,12 +9,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dimctrl.controllers.identification import IdentificationConfig
-from dimctrl.controllers.lqr import ControllerError
-from dimctrl.controllers.mpc import MPCConfig
-from dimctrl.controllers.one_step import OneStepConfig
-from dimctrl.controllers.testbed import BOUND, START, controller, make_plant, nominal, policy, run
-from dimctrl.errors import ObservationError
+from dimctrl.baselines.identification import IdentificationConfig
+from dimctrl.baselines.mpc import MPCConfig
+from dimctrl.baselines.one_step import OneStepConfig
+from dimctrl.baselines.testbed import BOUND, START, controller, make_plant, nominal, policy, run
+from dimctrl.errors import ControllerError, ObservationError
 
 SETTINGS = [("lqr", "linearized"), ("mpc", "linearized"), ("lqr", "paper"), ("mpc", "paper")]
 
@@ -207,7 +206,7 @@ def test_ten_thousand_steps_do_not_grow_memory(mode):
 def test_reduced_error_model_has_the_same_optimum_as_the_augmented_one():
     # With a one-step reference, x = [e; z] with e+ = B (z + du) (+ what B cannot reach) and
     # z+ = z + du; the reduced model x = W z, W'W = B'QB + q I, must give the same LQR action.
-    from dimctrl.controllers.lqr import dlqr
+    from dimctrl.baselines.lqr import dlqr
 
     rng = np.random.default_rng(0)
     n, m, q_rho = 6, 2, 0.1
@@ -227,7 +226,7 @@ def test_the_artifact_controller_stays_finite_and_in_range_near_the_float32_limi
     import copy
     import pickle
 
-    from dimctrl.controllers.one_step import OneStepController
+    from dimctrl.baselines.one_step import OneStepController
     from dimctrl.envs import make_env
 
     ctrl = OneStepController.from_artifact("dim-sac-InvertedPendulum-v5", mode=mode)

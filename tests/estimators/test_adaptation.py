@@ -9,12 +9,12 @@ import pytest
 import torch
 
 from dimctrl.artifacts import load_policy
-from dimctrl.controllers.adaptation import AdaptationConfig, NetworkAdaptation
-from dimctrl.controllers.frozen import FrozenPolicy
 from dimctrl.controllers.horizon import ResidualConfig
-from dimctrl.controllers.learned_simulator import LearnedSimulator
-from dimctrl.controllers.simulator import BatchSimulator
+from dimctrl.estimators.adaptation import AdaptationConfig, NetworkAdaptation
+from dimctrl.frozen import FrozenPolicy
 from dimctrl.models.state_twin import StateTwinConfig, collect_transitions, fit_state_twin
+from dimctrl.robot.learned_simulator import LearnedSimulator
+from dimctrl.robot.simulator import BatchSimulator
 from dimctrl.scenarios import ModelPerturber, get_scenario
 
 ENV = "InvertedDoublePendulum-v5"
@@ -84,8 +84,8 @@ def test_adaptation_is_configured_only_for_the_learned_twin():
 
 def test_the_controller_predicts_with_the_adapted_network_and_keeps_it():
     from dimctrl.controllers.horizon import ResidualController
-    from dimctrl.controllers.physics_id import PhysicsConfig
     from dimctrl.envs import make_env
+    from dimctrl.estimators.physics_id import PhysicsConfig
 
     config = ResidualConfig(twin="learned", physics=PhysicsConfig(enabled=False),
                             adaptation=AdaptationConfig(enabled=True, every=20, batch_size=32))  # fmt: skip

@@ -7,12 +7,12 @@ import pytest
 import torch
 
 from dimctrl.artifacts import load_model, load_policy
+from dimctrl.baselines.one_step import OneStepConfig, OneStepController
+from dimctrl.baselines.twin import LinearTwin, ModelTwin, SimulatorTwin, error_scale
 from dimctrl.config import ModelConfig
-from dimctrl.controllers.frozen import FrozenMLP, FrozenPolicy
-from dimctrl.controllers.lqr import ControllerError
-from dimctrl.controllers.one_step import OneStepConfig, OneStepController
-from dimctrl.controllers.twin import LinearTwin, ModelTwin, SimulatorTwin, error_scale
 from dimctrl.envs import make_env
+from dimctrl.errors import ControllerError
+from dimctrl.frozen import FrozenMLP, FrozenPolicy
 from dimctrl.models.incremental import IncrementalModel
 from dimctrl.networks import mlp
 

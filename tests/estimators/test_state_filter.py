@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from dimctrl.controllers.horizon import ResidualController
-from dimctrl.controllers.lqr import ControllerError
-from dimctrl.controllers.state_filter import StateFilter
 from dimctrl.envs import make_env
+from dimctrl.errors import ControllerError
+from dimctrl.estimators.state_filter import StateFilter
 
 
 def test_the_filter_removes_most_of_the_noise_of_a_known_linear_plant():

@@ -145,7 +145,7 @@ class FrozenPolicy:
             action = self._low + (t + 1.0) * self._half
         else:
             if prev is None:
-                from dimctrl.controllers.lqr import ControllerError
+                from dimctrl.errors import ControllerError
 
                 raise ControllerError("this policy is incremental: call it with the previous action too")
             obs, prev = np.asarray(obs, float), np.asarray(prev, float)

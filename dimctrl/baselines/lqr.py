@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 import control
 import numpy as np
 
-from dimctrl.controllers.small_linalg import solve
 from dimctrl.errors import ControllerError
+from dimctrl.small_linalg import solve
 
 
 def check_weights(Q: np.ndarray, R: np.ndarray, n: int, m: int) -> None:

@@ -27,13 +27,11 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
-import mujoco
 import numpy as np
 
 from dimctrl.config import check_types
-from dimctrl.controllers.small_linalg import solve
-
-QUANTITIES = ("actuator_gear", "joint_damping", "joint_armature", "body_mass", "geom_friction")
+from dimctrl.robot.physics import QUANTITIES, Parameter
+from dimctrl.small_linalg import solve
 
 
 @dataclass(frozen=True)
@@ -106,135 +104,6 @@ class PhysicsConfig:
             raise ValueError("config fields need prior_weight >= 0, window >= 1, trust_ratio in (0, 1], fd_step > 0")
 
 
-@dataclass(frozen=True)
-class Parameter:
-    """One identified scale: a quantity of some model elements."""
-
-    name: str
-    """``quantity[element]``, e.g. ``joint_damping[hinge]``."""
-    quantity: str
-    rows: tuple[int, ...]
-    """Rows of the ``MjModel`` array it scales."""
-
-
-def parameters_of(model: mujoco.MjModel, quantities: tuple[str, ...], grouped: bool = False) -> list[Parameter]:
-    """The scales a model has among ``quantities``: elements whose nominal value is not zero
-    (a scale of zero changes nothing), and the masses of the bodies the actuators move whose
-    doubling changes the joint-space inertia by at least 1% (Reacher's links weigh 36 g beside
-    a reflected inertia that is nearly all of the arm's: their masses cannot be identified,
-    and an estimate driven to its bound made the predictor stiff)."""
-    out: list[Parameter] = []
-
-    def name(obj: mujoco.mjtObj, i: int) -> str:
-        return mujoco.mj_id2name(model, obj, i) or f"#{i}"
-
-    if "actuator_gear" in quantities:
-        for a in range(model.nu):
-            if model.actuator_gear[a, 0] != 0:
-                out.append(Parameter(f"actuator_gear[{name(mujoco.mjtObj.mjOBJ_ACTUATOR, a)}]", "actuator_gear", (a,)))
-    for quantity, array in (("joint_damping", model.dof_damping), ("joint_armature", model.dof_armature)):
-        if quantity not in quantities:
-            continue
-        for j in range(model.njnt):
-            start = int(model.jnt_dofadr[j])
-            width = {0: 6, 1: 3}.get(int(model.jnt_type[j]), 1)
-            rows = tuple(range(start, start + width))
-            if np.any(array[list(rows)] != 0):
-                out.append(Parameter(f"{quantity}[{name(mujoco.mjtObj.mjOBJ_JOINT, j)}]", quantity, rows))
-    if "body_mass" in quantities:
-        bodies = _massive(model)
-        out += [Parameter(f"body_mass[{name(mujoco.mjtObj.mjOBJ_BODY, b)}]", "body_mass", (b,)) for b in bodies]
-    if "geom_friction" in quantities and np.any(model.geom_contype | model.geom_conaffinity):
-        out.append(Parameter("geom_friction[*]", "geom_friction", tuple(range(model.ngeom))))
-    if grouped:  # one scale per quantity (the gears stay per actuator)
-        merged: dict[str, Parameter] = {}
-        for p in out:
-            if p.quantity == "actuator_gear":
-                merged[p.name] = p
-            elif p.quantity in merged:
-                q = merged[p.quantity]
-                merged[p.quantity] = Parameter(f"{p.quantity}[*]", p.quantity, q.rows + p.rows)
-            else:
-                merged[p.quantity] = Parameter(f"{p.quantity}[*]", p.quantity, p.rows)
-        out = list(merged.values())
-    return out
-
-
-def _massive(model: mujoco.MjModel, share: float = 0.01) -> list[int]:
-    """Bodies of a kinematic tree with an actuated joint (not Reacher's target) whose doubled mass and
-    inertia change the joint-space inertia matrix, restricted to those bodies' joints, by at
-    least ``share`` of its largest diagonal entry (at the model's reference pose)."""
-    actuated = {int(model.jnt_bodyid[model.actuator_trnid[a, 0]]) for a in range(model.nu)}
-    root = [b for b in range(model.nbody)]
-    for b in range(1, model.nbody):  # the body below the world that each body hangs from
-        while int(model.body_parentid[root[b]]) > 0:
-            root[b] = int(model.body_parentid[root[b]])
-    driven = {root[b] for b in actuated}
-    moved = [b for b in range(1, model.nbody) if root[b] in driven]
-    dofs = [d for d in range(model.nv) if int(model.dof_bodyid[d]) in moved]
-    data = mujoco.MjData(model)
-
-    def inertia() -> np.ndarray:
-        mujoco.mj_forward(model, data)
-        M = np.zeros((model.nv, model.nv))
-        try:
-            mujoco.mj_fullM(model, data, M)
-        except TypeError:  # MuJoCo before 3.3: (model, dst, qM)
-            mujoco.mj_fullM(model, M, data.qM)
-        return M[np.ix_(dofs, dofs)]
-
-    base = inertia()
-    scale = float(np.max(np.abs(np.diag(base)))) if dofs else 0.0
-    keep = []
-    for b in moved:
-        mass, body_inertia = float(model.body_mass[b]), model.body_inertia[b].copy()
-        model.body_mass[b], model.body_inertia[b] = 2 * mass, 2 * body_inertia
-        changed = float(np.max(np.abs(inertia() - base)))
-        model.body_mass[b], model.body_inertia[b] = mass, body_inertia
-        if mass > 0 and changed >= share * scale:
-            keep.append(b)
-    return keep
-
-
-class PhysicalModel:
-    """Sets a simulator model's parameters to nominal times per-parameter scales."""
-
-    def __init__(self, model: mujoco.MjModel, parameters: list[Parameter]) -> None:
-        self.model, self.parameters = model, parameters
-        self._nominal = {
-            "actuator_gear": model.actuator_gear[:, 0].copy(),
-            "joint_damping": model.dof_damping.copy(),
-            "joint_armature": model.dof_armature.copy(),
-            "body_mass": model.body_mass.copy(),
-            "body_inertia": model.body_inertia.copy(),
-            "geom_friction": model.geom_friction[:, 0].copy(),
-        }
-        arrays = {"actuator_gear": model.actuator_gear[:, 0], "joint_damping": model.dof_damping,
-                  "joint_armature": model.dof_armature, "body_mass": model.body_mass,
-                  "geom_friction": model.geom_friction[:, 0]}  # fmt: skip
-        self._writes: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]] = []
-        for p in parameters:
-            rows = np.array(p.rows)
-            inertia = p.quantity == "body_mass"
-            self._writes.append((
-                arrays[p.quantity], self._nominal[p.quantity][rows], rows,
-                model.body_inertia if inertia else None, self._nominal["body_inertia"][rows] if inertia else None,
-            ))  # fmt: skip
-
-    def apply(self, scales: np.ndarray) -> None:
-        """Nominal values times ``scales`` (one per parameter; 1 everywhere is the nominal robot).
-
-        Only the parameters' own entries are written (the identification's finite differences
-        call this once per parameter and step). Body inertia scales with mass. ``mj_setConst``
-        is not run: the quantities it derives (subtree masses, solver scalings) do not enter
-        the smooth dynamics of a step.
-        """
-        for (target, nominal, rows, twin, twin_nominal), scale in zip(self._writes, scales, strict=True):
-            target[rows] = nominal * scale
-            if twin is not None:
-                twin[rows] = twin_nominal * scale
-
-
 class PhysicsIdentifier:
     r"""Recursive Gauss-Newton estimate of the physical scales (see the module docstring).
 
@@ -285,7 +154,7 @@ class PhysicsIdentifier:
         """Learn from one real transition ``(x, a) -> x_next``.
 
         ``sim`` steps states with ``physical``'s model (a
-        :class:`~dimctrl.controllers.simulator.BatchSimulator`); ``nominal_next`` is the nominal
+        :class:`~dimctrl.robot.simulator.BatchSimulator`); ``nominal_next`` is the nominal
         robot's prediction (for the trust test); ``weight`` scales each state coordinate.
         ``learn=False``: only the innovation gate judges ``x_next`` (:attr:`last_rejected`), for a
         transition from a state that was not measured. Leaves ``physical`` set to

@@ -35,10 +35,9 @@ from typing import Any
 
 import numpy as np
 
+from dimctrl.baselines.twin import Twin, error_scale
 from dimctrl.config import check_types
-from dimctrl.controllers.lqr import ControllerError
-from dimctrl.controllers.twin import Twin, error_scale
-from dimctrl.errors import refuse_copy
+from dimctrl.errors import ControllerError, refuse_copy
 from dimctrl.observations import check_single_observation
 
 
@@ -94,8 +93,9 @@ class MFACController:
     def __reduce_ex__(self, protocol: Any) -> Any:
         raise refuse_copy("MFACController")
 
-    def reset(self, obs: Any, prev_action: Any | None = None) -> None:
-        """Start an episode (``prev_action``: the action before it, default zeros)."""
+    def reset(self, obs: Any, state: Any = None, prev_action: Any | None = None) -> None:
+        """Start an episode (``state``: not used, MFAC works on observations; ``prev_action``:
+        the action before it, default zeros)."""
         s = self._check(obs)
         prev = np.zeros(self.m) if prev_action is None else np.asarray(prev_action, float)
         self._a_prev = np.clip(prev, self.low, self.high)
@@ -109,8 +109,8 @@ class MFACController:
         self._resets = 0
         self._ready = True
 
-    def compute(self, obs: Any) -> np.ndarray:
-        """The action for ``obs``: finite, inside the actuator range."""
+    def compute(self, obs: Any, state: Any = None) -> np.ndarray:
+        """The action for ``obs`` (``state`` is not used): finite, inside the actuator range."""
         if not self._ready:
             raise ControllerError("call reset(obs) before compute(obs)")
         cfg = self.config

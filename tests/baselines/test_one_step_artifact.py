@@ -5,11 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dimctrl.controllers.lqr import ControllerError
-from dimctrl.controllers.mpc import MPCConfig
-from dimctrl.controllers.one_step import OneStepConfig, OneStepController
+from dimctrl.baselines.mpc import MPCConfig
+from dimctrl.baselines.one_step import OneStepConfig, OneStepController
 from dimctrl.envs import make_env
-from dimctrl.errors import ArtifactError, ObservationError
+from dimctrl.errors import ArtifactError, ControllerError, ObservationError
 from tests.conftest import IP_POLICY
 
 

@@ -1,6 +1,6 @@
 """The incremental MPC problem written in cvxpy: the reference for tests and benchmarks.
 
-Same variables, cost and constraints as :class:`~dimctrl.controllers.mpc.IncrementalMPC`,
+Same variables, cost and constraints as :class:`~dimctrl.baselines.mpc.IncrementalMPC`,
 expressed as a parametrised (DPP) cvxpy problem so that re-solves reuse the compiled
 problem. Too slow for the control loop (milliseconds per solve), exact enough to check it.
 """
@@ -12,7 +12,7 @@ from typing import Any
 import cvxpy as cp
 import numpy as np
 
-from dimctrl.controllers.mpc import IncrementalMPC
+from dimctrl.baselines.mpc import IncrementalMPC
 
 
 def _sqrt_psd(W: np.ndarray) -> np.ndarray:

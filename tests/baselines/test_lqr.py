@@ -2,7 +2,8 @@ import control
 import numpy as np
 import pytest
 
-from dimctrl.controllers.lqr import ControllerError, GainCache, dlqr, saturate, unreachable_modes
+from dimctrl.baselines.lqr import GainCache, dlqr, saturate, unreachable_modes
+from dimctrl.errors import ControllerError
 
 
 def _system(n=4, m=2, seed=0):

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dimctrl.config import check_types
-from dimctrl.controllers.small_linalg import solve
+from dimctrl.small_linalg import solve
 
 
 @dataclass(frozen=True)

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dimctrl.controllers.one_step import OneStepConfig, OneStepController
-from dimctrl.controllers.twin import LinearTwin
+from dimctrl.baselines.one_step import OneStepConfig, OneStepController
+from dimctrl.baselines.twin import LinearTwin
 
 DT, OMEGA = 0.05, 0.8
 GAINS = np.array([[4.0, 3.0, 0.0, 0.0], [0.0, 0.0, 4.0, 3.0]])

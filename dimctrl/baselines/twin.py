@@ -24,8 +24,9 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from dimctrl.controllers.frozen import FrozenMLP
-from dimctrl.controllers.lqr import ControllerError
+from dimctrl.errors import ControllerError
+from dimctrl.frozen import FrozenMLP
+from dimctrl.robot.description import CONSTANT_SCALE
 
 
 @dataclass(frozen=True)
@@ -44,10 +45,6 @@ class LocalModel:
     def predict(self, a_prev: np.ndarray, a: np.ndarray) -> np.ndarray:
         """First-order (or, when ``exact``, exact) prediction for action ``a``."""
         return self.f_prev + self.B @ (a - a_prev)
-
-
-CONSTANT_SCALE = 1e-4
-"""A coordinate whose typical one-step change is below this share of the largest is constant."""
 
 
 def error_scale(twin: Twin) -> tuple[np.ndarray, np.ndarray]:

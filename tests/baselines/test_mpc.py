@@ -3,9 +3,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dimctrl.controllers.lqr import dlqr, saturate
-from dimctrl.controllers.mpc import IncrementalMPC, MPCConfig
-from dimctrl.controllers.mpc_reference import ReferenceMPC
+from dimctrl.baselines.lqr import dlqr, saturate
+from dimctrl.baselines.mpc import IncrementalMPC, MPCConfig
+from dimctrl.baselines.mpc_reference import ReferenceMPC
 
 N, M = 5, 2
 RNG = np.random.default_rng(0)

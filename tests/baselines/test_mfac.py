@@ -5,13 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dimctrl.controllers.identification import IdentificationConfig
-from dimctrl.controllers.lqr import ControllerError
-from dimctrl.controllers.mfac import MFACConfig, MFACController
-from dimctrl.controllers.one_step import OneStepConfig
-from dimctrl.controllers.testbed import BOUND, START, controller, make_plant, nominal, policy, run
-from dimctrl.controllers.twin import LinearTwin
-from dimctrl.errors import ObservationError
+from dimctrl.baselines.identification import IdentificationConfig
+from dimctrl.baselines.mfac import MFACConfig, MFACController
+from dimctrl.baselines.one_step import OneStepConfig
+from dimctrl.baselines.testbed import BOUND, START, controller, make_plant, nominal, policy, run
+from dimctrl.baselines.twin import LinearTwin
+from dimctrl.errors import ControllerError, ObservationError
 
 
 def mfac(plant):

@@ -39,7 +39,7 @@ actuator half-range):
 
 In both, :math:`d` is the one-step-lookback disturbance: the measured error minus what
 the error model predicted for it. :math:`B = L_{id}` is the identified input matrix
-(:class:`~dimctrl.controllers.identification.GainIdentifier`, on by default).
+(:class:`~dimctrl.baselines.identification.GainIdentifier`, on by default).
 
 **Safety.** Increments are bounded (``du_max``), accumulated actions stay in the actuator
 range, an MPC status other than solved falls back to the saturated LQR action, a
@@ -57,16 +57,16 @@ from typing import Any
 
 import numpy as np
 
+from dimctrl.baselines.identification import GainIdentifier, IdentificationConfig
+from dimctrl.baselines.lqr import GainCache, check_weights, dlqr, moved
+from dimctrl.baselines.mpc import IncrementalMPC, MPCConfig
+from dimctrl.baselines.twin import LocalModel, ModelTwin, SimulatorTwin, Twin, error_scale
 from dimctrl.config import check_types
-from dimctrl.controllers.identification import GainIdentifier, IdentificationConfig
 from dimctrl.controllers.limits import check_range, robot_range
-from dimctrl.controllers.lqr import ControllerError, GainCache, check_weights, dlqr, moved
-from dimctrl.controllers.mpc import IncrementalMPC, MPCConfig
-from dimctrl.controllers.small_linalg import cholesky_upper, solve
 from dimctrl.controllers.supervisor import Supervisor, SupervisorConfig
-from dimctrl.controllers.twin import LocalModel, ModelTwin, SimulatorTwin, Twin, error_scale
-from dimctrl.errors import refuse_copy
+from dimctrl.errors import ControllerError, refuse_copy
 from dimctrl.observations import check_single_observation
+from dimctrl.small_linalg import cholesky_upper, solve
 
 MODES = ("lqr", "mpc", "none")
 
@@ -194,9 +194,9 @@ class OneStepController:
     policy : callable
         ``obs (n,) -> action (m,)``, the pretrained policy (deterministic).
     twin : Twin
-        The nominal robot: :class:`~dimctrl.controllers.twin.ModelTwin`,
-        :class:`~dimctrl.controllers.twin.SimulatorTwin` or
-        :class:`~dimctrl.controllers.twin.LinearTwin`.
+        The nominal robot: :class:`~dimctrl.baselines.twin.ModelTwin`,
+        :class:`~dimctrl.baselines.twin.SimulatorTwin` or
+        :class:`~dimctrl.baselines.twin.LinearTwin`.
     action_low, action_high : array_like
         The actuator range (MuJoCo ctrlrange); finite.
     config : OneStepConfig
@@ -280,7 +280,7 @@ class OneStepController:
             policy with a model fitted offline.
         """
         from dimctrl.artifacts import load_model, load_policy
-        from dimctrl.controllers.frozen import FrozenPolicy
+        from dimctrl.frozen import FrozenPolicy
 
         policy = load_policy(path, env_id)
         model = load_model(path if model_path is None else model_path, policy.env_id)
@@ -306,10 +306,12 @@ class OneStepController:
     def __reduce_ex__(self, protocol: Any) -> Any:
         raise refuse_copy("OneStepController")
 
-    def reset(self, obs: Any, prev_action: Any | None = None) -> None:
+    def reset(self, obs: Any, state: Any = None, prev_action: Any | None = None) -> None:
         """Start an episode at observation ``obs``.
 
-        ``prev_action`` is the action applied before the episode (default zeros, clipped
+        ``state`` (the robot's measured state) is accepted for the controllers' common
+        protocol and not used: the one-step error model lives in the observation. ``prev_action``
+        is the action applied before the episode (default zeros, clipped
         into the actuator range, as MuJoCo's initial ``ctrl``). Checks the configuration
         at this point: weights, and stabilisability of the error model.
         """
@@ -419,8 +421,8 @@ class OneStepController:
                 break
         return np.asarray(sorted(chosen), int)
 
-    def compute(self, obs: Any) -> np.ndarray:
-        """The action for observation ``obs``; call :meth:`reset` first.
+    def compute(self, obs: Any, state: Any = None) -> np.ndarray:
+        """The action for observation ``obs`` (``state`` is not used); call :meth:`reset` first.
 
         Returns
         -------

@@ -42,7 +42,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from dimctrl.controllers.small_linalg import solve
+from dimctrl.small_linalg import solve
 
 _SOLVED = ("solved",)
 

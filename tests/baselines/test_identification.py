@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from dimctrl.controllers.identification import GainIdentifier, IdentificationConfig
+from dimctrl.baselines.identification import GainIdentifier, IdentificationConfig
 
 N, M = 4, 2
 RNG = np.random.default_rng(0)

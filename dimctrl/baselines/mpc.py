@@ -33,8 +33,9 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from dimctrl.baselines.lqr import check_weights
 from dimctrl.config import check_types
-from dimctrl.controllers.lqr import ControllerError, check_weights
+from dimctrl.errors import ControllerError
 
 _SOLVED = ("solved",)
 
@@ -299,7 +300,7 @@ class IncrementalMPC:
 
         With ``update_matrices=False`` the matrices of the previous solve are kept (only the
         bounds change; no KKT refactorisation): pass the same ``A`` as then, e.g. from a
-        :class:`~dimctrl.controllers.lqr.GainCache` that did not recompute.
+        :class:`~dimctrl.baselines.lqr.GainCache` that did not recompute.
         """
         A, B = np.asarray(A, float), np.asarray(B, float)
         self.last_problem = (A, B, np.asarray(e0, float), np.asarray(d, float), np.asarray(base, float), P_term)

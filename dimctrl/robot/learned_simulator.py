@@ -1,12 +1,12 @@
 r"""A learned :class:`~dimctrl.models.state_twin.StateTwin` behind the simulator's interface.
 
 :class:`LearnedSimulator` steps batches of simulator states as
-:class:`~dimctrl.controllers.simulator.BatchSimulator` does, with the twin's network (a
+:class:`~dimctrl.robot.simulator.BatchSimulator` does, with the twin's network (a
 NumPy copy, float64) instead of MuJoCo, so the horizon residual runs on it unchanged
 (``ResidualConfig(twin="learned")``). Its one identifiable structure is the input gain of
 each actuator, :math:`x' = f(x, g \odot a)` (:class:`InputGains`, the role the gears play
 in the simulator); everything else the real robot does differently is left to the linear
-correction of :mod:`~dimctrl.controllers.correction`.
+correction of :mod:`~dimctrl.estimators.correction`.
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from dimctrl.controllers.frozen import FrozenMLP
-from dimctrl.controllers.physics_id import Parameter
+from dimctrl.frozen import FrozenMLP
+from dimctrl.robot.physics import Parameter
 from dimctrl.robot.simulator import BatchSimulator
 
 

@@ -1,0 +1,224 @@
+r"""The residual's tracking problem along the predicted closed loop: :class:`ClosedLoop`.
+
+The reference (the nominal closed loop rolled :math:`H` steps from the state), the prediction
+(the real robot's closed loop without residual, through :class:`~dimctrl.controllers.model.RobotModel`),
+their linearisation (the closed-loop Jacobians with the policy's feedback, the input matrices
+and the policy's Jacobians, by forward differences in one batch) and the solve (OSQP MPC,
+falling back to the clamped LQR plan; or that plan alone). See
+:mod:`dimctrl.controllers.horizon` for the method.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from dimctrl.controllers.config import ResidualConfig
+from dimctrl.controllers.diagnostics import ResidualState
+from dimctrl.controllers.facts import Actuators
+from dimctrl.controllers.model import RobotModel
+from dimctrl.controllers.solvers import HorizonMPC, plan_clamped_lqr
+
+
+class ClosedLoop:
+    """The policy in closed loop with the nominal and the predicted robot.
+
+    Parameters
+    ----------
+    policy : callable
+        The policy on batches (:func:`~dimctrl.policies.as_policy`).
+    model : RobotModel
+        The nominal simulator and the predictor.
+    config : ResidualConfig
+        Horizon, linearisation, effort, solver.
+    value : FrozenMLP, optional
+        The policy's value (the objective's terminal term).
+    """
+
+    def __init__(self, policy: Any, model: RobotModel, config: ResidualConfig, value: Any = None) -> None:
+        self.policy, self.model, self.config, self.value = policy, model, config, value
+        self.incremental = bool(getattr(policy, "incremental", False))
+        self.n, self.m, self.nx = model.robot.obs_dim, model.robot.action_dim, model.robot.state_dim
+
+    def prepare(self, weight: np.ndarray) -> None:
+        """The tracking and effort weights (the closed loop's state: x, and for an incremental
+        policy the previous action, not tracked)."""
+        self.Q = np.diag(np.concatenate([weight**2, np.zeros(self.m if self.incremental else 0)]))
+        self.R = self.config.effort * np.eye(self.m)
+
+    def set_actuators(self, act: Actuators) -> None:
+        """The MPC for the actuators' range and slew."""
+        cfg = self.config
+        self.mpc = HorizonMPC(cfg.horizon, self.m, act.low, act.high, act.slew, cfg.time_limit, max_iter=cfg.max_iter)
+
+    def plan(
+        self, st: ResidualState, act: Actuators, x: np.ndarray, s: np.ndarray, filtered: bool
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, str, bool, list[float]]:
+        """One step's plan from the state ``x`` (observation ``s``): the pretrained action, the
+        residual ``u_0``, the reference's next state, the solver's status, whether it fell back
+        (to the LQR plan, or with anything non-finite to no residual), and the clock after the
+        rollouts, the linearisation and the solve. ``filtered``: keep the predictor's open-loop
+        Jacobian for the state filter's next step."""
+        ref, xb, actions, outputs, ref_outputs = self.rollouts(st, act, act.limited, x, s)
+        t_roll = time.perf_counter()
+        A, B, F = self.linearize(st, act, xb, actions, outputs)
+        if filtered:  # the filter's model for the next step
+            st.open_loop_jacobian = (A[0] - B[0] @ F[0])[: self.nx, : self.nx]
+        g = self.terminal_gradient(xb[-1])  # the value's gradient, if the objective has one
+        t_jac = time.perf_counter()
+        d = [xb[j + 1] - ref[j + 1] for j in range(self.config.horizon)]
+        if self.incremental:  # and the deviation of the policy's own previous action
+            d = [np.concatenate([dj, outputs[j] - ref_outputs[j]]) for j, dj in enumerate(d)]
+            st.policy_output = outputs[0]
+        u0, status, fallback = np.zeros(self.m), "non-finite", True  # the pretrained action
+        try:
+            distinct = {id(M): M for M in (*A, *B, *F)}.values()  # held matrices repeat over the horizon
+            finite = g is None or np.isfinite(g).all()
+            if finite and np.isfinite(d).all() and all(np.isfinite(M).all() for M in distinct):
+                u0, status, fallback = self.solve(st, act, A, B, d, F, actions, g)
+        except np.linalg.LinAlgError:  # a predictor gone stiff
+            status = "singular"
+        return actions[0], u0, ref[1], status, fallback, [t_roll, t_jac, time.perf_counter()]
+
+    def input_gain(self, st: ResidualState) -> np.ndarray:
+        """``feedforward``: the robot's input gain from the last linearisation (1 before one)."""
+        return np.ones(self.m) if st.input_gain is None else st.input_gain
+
+    def previous(self, st: ResidualState) -> np.ndarray:
+        """An incremental policy's previous action: its own last output (its rest before the first)."""
+        last = st.policy_output
+        return last if last is not None else np.asarray(self.policy.rest, float)
+
+    def policy_actions(self, obs: np.ndarray, prev: np.ndarray | None) -> np.ndarray:
+        """The pretrained actions for observations ``(B, n)`` (previous actions ``(B, m)``, used
+        by an incremental policy only)."""
+        return np.asarray(self.policy(obs, prev) if self.incremental else self.policy(obs))
+
+    def rollouts(
+        self, st: ResidualState, act: Actuators, limited: bool, x: np.ndarray, s: np.ndarray
+    ) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+        """The nominal closed loop (reference) and the predicted real one, H steps from ``x``:
+        their states, the predicted applied actions, and the policy's outputs along the
+        prediction and along the reference."""
+        H = self.config.horizon
+        ref, xb = [x], [x]
+        actions = np.empty((H, self.m))
+        prev = self.previous(st) if self.incremental else np.zeros(self.m)  # unused by an absolute policy
+        if not limited and self.model.identity:
+            for j in range(H):  # the predictor is the nominal robot: one rollout serves both
+                seen = (s if j == 0 else self.model.nominal.obs_of(ref[j])[0])[None]
+                actions[j] = prev = self.policy_actions(seen, prev[None])[0]
+                ref.append(self.model.nominal.step_one(ref[j], actions[j]))
+            return ref, list(ref), actions, actions, actions
+        previous = st.last_action
+        outputs = np.empty((2, H, self.m))  # the policy's, along the reference and the prediction
+        prevs = np.array([prev, prev])
+        for j in range(H):
+            seen = np.array([s, s]) if j == 0 else self.model.nominal.obs_of(np.array([ref[j], xb[j]]))
+            both = prevs = outputs[:, j] = self.policy_actions(seen, prevs)
+            command = both[1] / self.input_gain(st) if self.config.feedforward else both[1]
+            actions[j] = previous = act(command[None], previous)[0]  # the robot's actuators
+            ref.append(self.model.nominal.step_one(ref[j], both[0]))
+            xb.append(self.model.step(xb[j], actions[j]))
+        return ref, xb, actions, outputs[1], outputs[0]
+
+    def jacobians(
+        self, st: ResidualState, act: Actuators, x: np.ndarray, x_next: np.ndarray, a: np.ndarray, prev: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """At ``(x, a)``, by forward differences in one batch: the closed-loop Jacobian
+        ``d/dx [f(x, pi(obs(x))) + c(x, pi(obs(x)))]`` (policy feedback included), the input
+        matrix ``d f / d a`` and the policy's Jacobian ``F = d pi(obs(x)) / d x`` (from the same
+        probes); ``x_next`` is the unperturbed prediction. For an incremental policy (``prev``
+        its previous output) ``A`` and ``F`` are of the state ``(x, prev)``: ``A`` also holds
+        ``d/dprev`` and the rows of the policy's next output, ``F`` is ``(m, nx + m)``; ``B``
+        is the state's rows only."""
+        h, hu = self.config.fd_step, self.config.fd_step * (act.high - act.low)
+        nx, m = self.nx, self.m
+        probes = x[None] + h * np.eye(nx)
+        obs = self.model.nominal.obs_of(np.concatenate([x[None], probes]))
+        prevs = None
+        if self.incremental:  # and the previous action's probes, at x
+            obs = np.concatenate([obs, np.repeat(obs[:1], m, 0)])
+            prevs = np.concatenate([np.repeat(prev[None], nx + 1, 0), prev[None] + np.diag(hu)])
+        seen = self.policy_actions(obs, prevs)
+        if self.config.feedforward:
+            seen = seen / self.input_gain(st)[None]
+        pi, a_probes, p_probes = seen[0], seen[1 : nx + 1], seen[nx + 1 :]
+        states = np.concatenate([probes, np.repeat(x[None], m + len(p_probes), 0)])
+        nxt = self.model.predictor.step(states, np.concatenate([a_probes, a[None] + np.diag(hu), p_probes]))
+        uncorrected = x_next - self.model.correction(x[None], a[None])[0]
+        A = (nxt[:nx] + self.model.correction(probes, a_probes) - x_next[None]).T / h
+        B = (nxt[nx : nx + m] - uncorrected[None]).T / hu[None, :] + self.model.correction.action_jacobian
+        if self.config.feedforward:  # the robot's input gain: its input matrix against the nominal one
+            pushed = self.model.nominal.step(
+                np.repeat(x[None], self.m + 1, 0), a[None] + np.vstack([np.zeros(self.m), np.diag(hu)])
+            )
+            B_nominal = (pushed[1:] - pushed[:1]).T / hu[None, :]
+            gain = np.sum(B * B_nominal, 0) / np.maximum(np.sum(B_nominal * B_nominal, 0), 1e-30)
+            st.input_gain = np.clip(gain, 0.1, 10.0)
+        F = (a_probes - pi[None]).T / h
+        if not self.incremental:
+            return A, B, F
+        at_x = np.repeat(x[None], m, 0)
+        A_prev = (nxt[nx + m :] + self.model.correction(at_x, p_probes) - x_next[None]).T / hu[None, :]
+        F = np.hstack([F, (p_probes - pi[None]).T / hu[None, :]])
+        # The policy's next output is its action before the feedforward's division.
+        output = F * self.input_gain(st)[:, None] if self.config.feedforward else F
+        return np.block([[A, A_prev], [output]]), B, F
+
+    def linearize(
+        self, st: ResidualState, act: Actuators, xb: list[np.ndarray], actions: np.ndarray, outputs: np.ndarray
+    ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+        """Closed-loop Jacobians, input matrices and policy Jacobians along the prediction
+        (``outputs``: an incremental policy's along it)."""
+        cfg, H = self.config, self.config.horizon
+        last = st.last_action if st.last_action is not None else actions[0]
+        Acl: list[np.ndarray] = []
+        Bs: list[np.ndarray] = []
+        Fs: list[np.ndarray] = []
+        stride = 1 if cfg.linearize == "each" else H
+        for j in range(H):
+            if j % stride == 0:
+                a_prev = last if j == 0 else actions[j - 1]
+                own = (self.previous(st) if j == 0 else outputs[j - 1]) if self.incremental else a_prev
+                A, B, F = self.jacobians(st, act, xb[j], xb[j + 1], actions[j], own)
+                if self.incremental:  # the residual does not reach the policy's own previous action
+                    B = np.vstack([B, np.zeros((self.m, self.m))])
+                Acl.append(A)
+                Bs.append(B)
+                Fs.append(F)
+            else:
+                Acl.append(Acl[-1])
+                Bs.append(Bs[-1])
+                Fs.append(Fs[-1])
+        return Acl, Bs, Fs
+
+    def terminal_gradient(self, x_last: np.ndarray) -> np.ndarray | None:
+        """``-terminal_value * dV/dx`` at the predicted last state (None without a value)."""
+        if self.value is None:
+            return None
+        _, dv = self.value.with_jacobian(self.model.nominal.obs_of(x_last)[0], slice(0, self.n), slice(0, 1))
+        return -self.config.terminal_value * (dv @ self.model.nominal.obs_jacobian(x_last))[0]
+
+    def solve(
+        self, st: ResidualState, act: Actuators, A: list[np.ndarray], B: list[np.ndarray], d: list[np.ndarray],
+        F: list[np.ndarray], actions: np.ndarray, g: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, str, bool]:  # fmt: skip
+        cfg = self.config
+        if cfg.mode in ("none", "gain"):
+            return np.zeros(self.m), "off", False
+        status = "lqr"
+        if cfg.mode == "mpc":
+            previous = st.last_action if st.last_action is not None else actions[0]
+            result = self.mpc.solve(A, B, d, self.Q, self.R, F, actions, previous, terminal_gradient=g)
+            if result.solved:
+                return result.u[0], result.status, False
+            status = result.status  # fall back to the LQR plan
+        # The plan keeps the applied actions inside the actuator range (control-limited DDP's
+        # clamping). Started from no actuator held: warm-started from the last step's held set
+        # (shifted) the passes cycled on 12% of Hopper's solves and returned plans costing up to
+        # 1000x the box-constrained optimum (the cold start: none 10% above it, and fewer passes).
+        u, _, _ = plan_clamped_lqr(A, B, d, self.Q, self.R, F, actions, act.low, act.high, terminal_gradient=g)
+        return u[0], status, cfg.mode == "mpc"

@@ -1,0 +1,107 @@
+"""The horizon residual's settings, built at the CLI's edge (or by the user) and passed down."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from dimctrl.config import check_types
+from dimctrl.estimators.adaptation import AdaptationConfig
+from dimctrl.estimators.correction import CorrectionConfig
+from dimctrl.estimators.physics_id import PhysicsConfig
+
+
+@dataclass(frozen=True)
+class ResidualConfig:
+    """Settings of the horizon residual."""
+
+    mode: Literal["lqr", "mpc", "none", "gain"] = "mpc"
+    """mpc (OSQP, the actuator range and slew as constraints), lqr (time-varying Riccati, the
+    range by clamping), none (the pretrained policy) or gain (the plain gain correction: the
+    pretrained action divided by the identified actuator gains, no horizon)."""
+    horizon: int = 10
+    """Steps of the reference and the prediction."""
+    effort: float = 0.01
+    """Weight of the residual (per actuator, relative to a normalised tracking error of 1)."""
+    linearize: Literal["first", "each"] = "first"
+    """State Jacobian at the first predicted point, held over the horizon, or at every point."""
+    fd_step: float = 1e-4
+    """Finite-difference step of the state Jacobian (observation units)."""
+    feedforward: bool = False
+    """Predict the real closed loop with the policy's actions divided by the robot's input gain
+    (per actuator, its input matrix projected on the nominal one, from the last step's
+    linearisation), so the residual corrects what is left. Measured on InvertedDoublePendulum
+    (MPC, seeds 0-5, identification kept): with the motor at 2x, where the predicted closed
+    loop without it oscillates away within the horizon, the oracle held 3 of 3 episodes with
+    it and none without (as with ``linearize="each"``; strides of 3 and 5 did not), the
+    identified predictor 3 of 4; with 20x damping, whose input response is not a gain, it
+    lost one more episode (4 of 6 held against 5)."""
+    slew: float | None = None
+    """MPC: largest change of the applied action per step, as a share of the actuator range."""
+    time_limit: float = 0.005
+    """MPC: seconds per OSQP solve; past it the LQR plan is used. Where it binds, the result
+    depends on how busy the machine is: about 1% of Hopper's solves need 2-18 ms, and its
+    evaluation cells moved by up to 0.4 between runs of the same code. For reproducible
+    evaluation set it high and bound the work by ``max_iter`` instead."""
+    max_iter: int = 4000
+    """MPC: most OSQP iterations per solve (then the LQR plan), a bound that does not depend on
+    the machine's speed."""
+    twin: Literal["simulator", "learned"] = "simulator"
+    """What the reference and the prediction are rolled through: the nominal MuJoCo simulator
+    with its physical parameters identified (default), or a learned
+    :class:`~dimctrl.models.state_twin.StateTwin` (for a robot whose simulator is not at hand
+    at run time) with its input gains identified; turn on ``correction`` with it, it is what
+    models a damping or mass change there."""
+    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+    """The physical parameters of the predictor (gears, damping, armature, masses, friction)."""
+    correction: CorrectionConfig = field(default_factory=CorrectionConfig)
+    """The twin correction linear in [s, a, 1]."""
+    adaptation: AdaptationConfig = field(default_factory=AdaptationConfig)
+    """With ``twin="learned"``: gradient steps of the twin's network on the robot's recent
+    transitions (:mod:`~dimctrl.estimators.adaptation`), the alternative to the structured
+    identification (turn ``physics`` off with it)."""
+    process_std: float = 0.01
+    """The Kalman filter's least model error per step, in typical one-step changes (above it the
+    error is estimated from the innovations); the filter runs once the robot's sensor noise is
+    given (:class:`~dimctrl.controllers.facts.RobotFacts`). With the error fixed at this value
+    (no estimate) InvertedDoublePendulum with sensor noise 0.05 recovered 0.56 at 0.003, 0.60
+    at 0.01 and 0.32 at 0.03 (seeds 0-9, the filtered pretrained policy; 0.00 unfiltered), but
+    Hopper with noise 0.2 -0.34 at 0.01, 0.20 at 0.1, 0.99 at 0.3: its predicted steps through
+    a contact are far less exact."""
+    process_forgetting: float = 0.95
+    """Memory of the filter's model-error estimate (covariance matching of its innovations),
+    ``1 / (1 - process_forgetting)`` steps. Measured over seeds 0-19 (filtered pretrained
+    policy): 0.95 gave InvertedDoublePendulum 0.51 and Hopper 0.55, 0.99 0.49 and -0.16."""
+    correction_reset: float = 0.05
+    """Restart the correction when an identified scale in use moves by more than this share
+    (the correction fitted on top of the old parameters would count the change twice)."""
+    terminal_value: float = 0.0
+    """A task-aware objective beside the tracking: this weight times the pretrained policy's
+    value (:class:`~dimctrl.models.value.ValueFunction`, its return on the nominal robot;
+    ``dimctrl fit-value``) at the predicted last state is subtracted from the cost, to first
+    order (its gradient as a linear term). 0: tracking alone."""
+
+    def __post_init__(self) -> None:
+        check_types(self)
+        if self.twin not in ("simulator", "learned"):
+            raise ValueError(f"config field 'twin' must be simulator or learned, got {self.twin!r}")
+        if self.adaptation.enabled and self.twin != "learned":
+            raise ValueError("config field 'adaptation' adapts the learned twin's network: it needs twin='learned'")
+        if self.mode not in ("lqr", "mpc", "none", "gain"):
+            raise ValueError(f"config field 'mode' must be lqr, mpc, none or gain, got {self.mode!r}")
+        if self.horizon < 1 or self.max_iter < 1:
+            raise ValueError("config fields 'horizon' and 'max_iter' must be >= 1")
+        if not (np.isfinite(self.terminal_value) and self.terminal_value >= 0):
+            raise ValueError(f"config field 'terminal_value' must be >= 0, got {self.terminal_value}")
+        if self.effort <= 0 or self.fd_step <= 0 or self.time_limit <= 0 or self.process_std <= 0:
+            raise ValueError("config fields 'effort', 'fd_step', 'time_limit' and 'process_std' must be positive")
+        if self.linearize not in ("first", "each"):
+            raise ValueError(f"config field 'linearize' must be first or each, got {self.linearize!r}")
+        if self.slew is not None and not 0 < self.slew <= 2:
+            raise ValueError("config field 'slew' must be in (0, 2] (share of the actuator range)")
+        if not 0 < self.process_forgetting < 1:
+            raise ValueError(f"config field 'process_forgetting' must be in (0, 1), got {self.process_forgetting}")
+        if self.correction_reset < 0:
+            raise ValueError(f"config field 'correction_reset' must be >= 0, got {self.correction_reset}")

@@ -1,0 +1,69 @@
+"""What one control step of the horizon residual hands to the next, and what it reports."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class ResidualState:
+    """What one control step hands to the next (everything else is recomputed)."""
+
+    last_state: np.ndarray | None = None
+    """The simulator state of the last observation."""
+    last_action: np.ndarray | None = None
+    """The latest action sent (absolute): the one the robot applies just before the next."""
+    applied: np.ndarray | None = None
+    """The action the robot applied during the last step (with a delay, one sent earlier)."""
+    pending: list[np.ndarray] = field(default_factory=list)
+    """Actions sent but not yet applied (as many as the robot's action delay), oldest first."""
+    open_loop_jacobian: np.ndarray | None = None
+    """The predictor's state Jacobian at the last step, without the policy's feedback (the
+    Kalman filter's)."""
+    expected: np.ndarray | None = None
+    """The nominal closed loop's next state planned at the last step (the reference's first)."""
+    input_gain: np.ndarray | None = None
+    """``feedforward``: the robot's input gain per actuator from the last step's linearisation
+    (None before one: 1)."""
+    policy_output: np.ndarray | None = None
+    """An incremental policy's last output, its previous action at this step (None: its rest)."""
+    predicted_last: bool = False
+    """``last_state`` is the prediction put in the place of a measurement the innovation gate
+    refused (nothing learns from the step out of it)."""
+    steps: int = 0
+
+    def hold(self, delay: int, rest: np.ndarray) -> None:
+        """As many actions in flight as ``delay``: the newest kept, ``rest`` added in front."""
+        pending = [rest] * max(delay - len(self.pending), 0) + self.pending
+        self.pending = pending[len(pending) - delay :]
+
+
+@dataclass(frozen=True)
+class ResidualDiagnostics:
+    """The last ``compute()`` call."""
+
+    residual: np.ndarray
+    """The residual applied, ``clip(pi + u_0) - pi``."""
+    gain: np.ndarray
+    """The identified actuator gains."""
+    tracking_error: float
+    """How far the robot's last step went from the nominal closed loop's: the RMS, in typical
+    one-step changes, of the measured state minus the reference's first step planned at the
+    last call (0 at an episode's first step and with an action delay). The horizon residual departs from that step
+    where doing so brings the horizon back onto the reference, so this is not what it
+    minimises; it compares with the one-step controller's tracking error."""
+    solver: str
+    status: str
+    fallback: bool
+    """True when the MPC did not report solved and the LQR solution was used."""
+    clipped: bool
+    """True when the actuator range cut the residual."""
+    timings_us: dict[str, float]
+    """Microseconds spent in identification, rollouts (reference and prediction), jacobians,
+    solve, and in total."""
+    gated: bool = False
+    """True when the identification's innovation gate refused the measurement (a sensor
+    glitch, :attr:`PhysicsConfig.gate`): the controller acted on the state predicted from the
+    last step instead, and nothing learned from it."""

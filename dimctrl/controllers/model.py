@@ -1,0 +1,216 @@
+"""What the horizon residual knows of the real robot: :class:`RobotModel`.
+
+The nominal simulator (the reference's) and the predictor (a private copy whose physical
+parameters are identified online, or a learned twin with its input gains, or, for the ceiling,
+the true robot's model), the correction linear in ``[x; a; 1]`` of what the parameters leave,
+the learned twin's network adaptation and the state filter. It learns from each step
+(:meth:`RobotModel.learn`), predicts the next state (:meth:`RobotModel.step`) and keeps or
+restores what it learned as one state (:meth:`RobotModel.state_dict`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from dimctrl.controllers.config import ResidualConfig
+from dimctrl.controllers.diagnostics import ResidualState
+from dimctrl.errors import ControllerError
+from dimctrl.estimators.adaptation import NetworkAdaptation
+from dimctrl.estimators.correction import TwinCorrection
+from dimctrl.estimators.physics_id import PhysicsIdentifier
+from dimctrl.estimators.state_filter import StateFilter
+from dimctrl.robot.learned_simulator import InputGains, LearnedSimulator, gain_parameters
+from dimctrl.robot.physics import PhysicalModel, parameters_of
+from dimctrl.robot.simulator import BatchSimulator
+
+
+class RobotModel:
+    """The nominal simulator, the identified predictor and their estimators.
+
+    Parameters
+    ----------
+    robot : Robot
+        The robot.
+    config : ResidualConfig
+        The twin, the identification, the correction, the adaptation and the filter's settings.
+    seed : int
+        Seed of the adaptation's minibatches.
+    state_twin : StateTwin, optional
+        The learned twin (``config.twin == "learned"``).
+    true_model : mujoco.MjModel, optional
+        The ceiling's predictor: the true robot's model, nothing identified.
+    """
+
+    def __init__(
+        self, robot: Any, config: ResidualConfig, seed: int = 0, state_twin: Any = None, true_model: Any = None
+    ) -> None:
+        self.robot, self.config = robot, config
+        self.nominal: BatchSimulator | LearnedSimulator
+        self.predictor: BatchSimulator | LearnedSimulator
+        if config.twin == "learned":
+            if state_twin is None or state_twin.env_id != robot.name:
+                raise ControllerError(f"twin='learned' needs a state twin fitted for {robot.name} (dimctrl fit-twin)")
+            if true_model is not None:
+                raise ControllerError("the ceiling predicts with the true robot's simulator: it needs twin='simulator'")
+            self.nominal, self.predictor = LearnedSimulator(state_twin), LearnedSimulator(state_twin)
+        else:
+            self.nominal, self.predictor = BatchSimulator(robot), BatchSimulator(robot, model=true_model)
+        self.exact = true_model is not None
+        self.m, self.nx = robot.action_dim, robot.state_dim
+        self.adaptation = NetworkAdaptation(state_twin, config.adaptation, seed) if config.adaptation.enabled else None
+        self.ready = False
+
+    def prepare(self, scale: np.ndarray, weight: np.ndarray, contacts: bool) -> None:
+        """The identification, correction and filter on the tracking weights' scales."""
+        cfg = self.config
+        self.scale, self.weight = scale, weight
+        # Friction is identifiable only where something touches (Hopper's foot), not in free swinging.
+        quantities = tuple(q for q in cfg.physics.quantities if contacts or q != "geom_friction")
+        self.physical: PhysicalModel | InputGains
+        identify = cfg.physics.enabled and not self.exact
+        if isinstance(self.predictor, LearnedSimulator):  # its one physical structure: the input gains
+            params = gain_parameters(self.m) if identify and "actuator_gear" in quantities else []
+            self.physical = InputGains(self.predictor, params)
+        else:
+            params = parameters_of(self.predictor.model, quantities, cfg.physics.grouped) if identify else []
+            self.physical = PhysicalModel(self.predictor.model, params)
+        self.identifier = PhysicsIdentifier(params, cfg.physics)
+        self._gears = [i for i, p in enumerate(params) if p.quantity == "actuator_gear"]
+        correction = cfg.correction if not self.exact else replace(cfg.correction, enabled=False)
+        self.correction = TwinCorrection(self.nx, self.m, scale, correction)
+        self.correction.reset(basis=self.identifier.used_scales)  # what it is fitted on top of
+        self.filter = StateFilter(scale, cfg.process_std, cfg.process_forgetting)
+        self.ready = True
+
+    # -- predicting and learning ----------------------------------------------------------
+
+    def step(self, x: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """The predicted next state: the predictor's step plus the correction."""
+        return self.predictor.step_one(x, a) + self.correction(x, a)
+
+    @property
+    def identity(self) -> bool:
+        """Whether the predictor is the nominal robot (then one rollout serves both)."""
+        return (
+            not self.exact
+            and bool(np.all(self.identifier.used_scales == 1.0))
+            and not self.correction.trusted
+            and (self.adaptation is None or self.adaptation.rounds == 0)
+        )
+
+    @property
+    def gain(self) -> np.ndarray:
+        """The actuator gains the predictor uses (the identified gear scales, or 1)."""
+        used = self.identifier.used_scales
+        gains = np.ones(self.m)
+        for k, i in enumerate(self._gears):
+            gains[k] = used[i]
+        return gains
+
+    def learn(self, st: ResidualState, x: np.ndarray) -> bool:
+        """Learn from the last step, ending at the measured state ``x``; returns whether the
+        innovation gate refused ``x`` (a glitch: nothing learns from it)."""
+        if st.last_state is None or st.applied is None:
+            return False
+        x_last, applied = st.last_state, st.applied
+        if self.identifier.p:
+            nominal_next = self.nominal.step_one(x_last, applied)
+            learn = not st.predicted_last  # from a state put in a glitch's place: the gate only
+            self.identifier.observe(self.predictor, self.physical, x_last, applied, x, self.weight, nominal_next, learn)
+            if self.identifier.last_rejected or not learn:
+                return self.identifier.last_rejected
+            used = self.identifier.used_scales
+            basis = self.correction.basis if self.correction.basis is not None else np.ones_like(used)
+            if np.max(np.abs(used / basis - 1.0)) > self.config.correction_reset:
+                # The correction was fitted on top of other parameters: start it again from the prior.
+                self.correction.reset(basis=used)
+        if self.config.correction.enabled:
+            predicted = self.predictor.step_one(x_last, applied)
+            self.correction.update(x_last, applied, x - predicted)
+        if self.adaptation is not None and isinstance(self.predictor, LearnedSimulator):
+            gained = applied * self.predictor.gain  # the network sees the action after the input gains
+            if self.adaptation.observe(x_last, gained, x):
+                self._adapted()
+        return False
+
+    def filtered(self, st: ResidualState, measured: np.ndarray, s: np.ndarray, sensor_var: np.ndarray) -> np.ndarray:
+        """The Kalman filter's state from a noisy measurement (observation ``s``)."""
+        J = self.nominal.state_jacobian(s)
+        R = (J * sensor_var) @ J.T + 1e-12 * np.eye(self.nx)
+        prior = None
+        if st.last_state is not None and st.applied is not None:
+            prior = self.step(st.last_state, st.applied)
+        return self.filter.update(measured, R, prior, st.open_loop_jacobian)
+
+    def _adapted(self) -> None:
+        """The predictor steps with the adaptation's network from now on."""
+        if self.adaptation is not None and isinstance(self.predictor, LearnedSimulator):
+            self.predictor.set_network(self.adaptation.twin.net)
+
+    # -- the ceiling ----------------------------------------------------------------------
+
+    def set_true_model(self, model: Any) -> None:
+        """Predict with a copy of ``model`` from now on (the ceiling only)."""
+        if not self.exact or not isinstance(self.predictor, BatchSimulator):
+            raise ControllerError("set_true_model is for the ceiling: build the controller with true_model=...")
+        self.predictor = BatchSimulator(self.robot, model=model)
+        if self.ready:
+            self.physical = PhysicalModel(self.predictor.model, [])
+
+    # -- what it learned, as one state ----------------------------------------------------
+
+    def reset(self, keep_identification: bool = True) -> None:
+        """Start an episode: the filter anew, the identification kept unless asked otherwise."""
+        if not keep_identification:
+            self.identifier.reset()
+            self.correction.reset(basis=self.identifier.used_scales)
+            self.physical.apply(self.identifier.used_scales)
+            if self.adaptation is not None:
+                self.adaptation.reset()
+                self._adapted()
+        self.filter.reset()
+
+    def state_dict(self) -> dict[str, Any]:
+        """The physical scales' recursive estimate, the correction's and the adaptation's."""
+        return {
+            "parameters": [p.name for p in self.identifier.parameters],
+            **self.identifier.state_dict(),
+            "correction": self.correction.state_dict(),
+            "adaptation": None if self.adaptation is None else self.adaptation.state_dict(),
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restore a :meth:`state_dict` (of a model of the same robot).
+
+        Raises
+        ------
+        ControllerError
+            If it is not a dict or names other parameters.
+        """
+        if not isinstance(state, Mapping):
+            raise ControllerError(f"an identification state is a dict (identification_state()), got {type(state)}")
+        names = [p.name for p in self.identifier.parameters]
+        if list(state.get("parameters", [])) != names:
+            raise ControllerError(
+                f"identification state for parameters {state.get('parameters')}; this one has {names}"
+            )
+        parts = ("parameters", "correction", "adaptation")
+        try:
+            self.identifier.load_state_dict({k: v for k, v in state.items() if k not in parts})
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ControllerError(f"identification state refused: {exc}") from exc
+        if self.adaptation is not None:
+            if state.get("adaptation") is not None:
+                self.adaptation.load_state_dict(state["adaptation"])
+            else:
+                self.adaptation.reset()
+            self._adapted()
+        if state.get("correction") is not None:
+            self.correction.load_state_dict(state["correction"])
+        else:  # a state without one: the correction had learned nothing
+            self.correction.reset(basis=self.identifier.used_scales)
+        self.physical.apply(self.identifier.used_scales)
