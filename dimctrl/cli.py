@@ -241,11 +241,20 @@ def _print_summary(summary: dict[str, Any]) -> None:
 
 
 def _finetune_config(args: argparse.Namespace, controllers: str, **extra: Any) -> Any:
-    """The FinetuneConfig behind the flags finetune and evaluate share."""
+    """The FinetuneConfig behind the flags finetune and evaluate share (``--horizon``: both
+    residuals' horizon, the one-step MPC's and the horizon residual's)."""
     from dimctrl import finetune
+    from dimctrl.baselines.mpc import MPCConfig
+    from dimctrl.baselines.one_step import OneStepConfig
 
     try:
+        residual = OneStepConfig(mpc=MPCConfig(horizon=args.horizon))
+    except ValueError as exc:
+        raise DimctrlError(f"--horizon {args.horizon}: {exc}") from exc
+    try:
         return finetune.FinetuneConfig(
+            horizon=args.horizon,
+            residual=residual,
             policy=args.policy or str(finetune.DEFAULT_POLICY),
             controllers=tuple(c.strip() for c in controllers.split(",") if c.strip()),
             episodes=args.episodes,
@@ -264,16 +273,8 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     from rich.console import Console
 
     from dimctrl import finetune
-    from dimctrl.baselines.mpc import MPCConfig
-    from dimctrl.baselines.one_step import OneStepConfig
 
-    try:
-        residual = OneStepConfig(mpc=MPCConfig(horizon=args.horizon))
-    except ValueError as exc:
-        raise DimctrlError(f"--horizon {args.horizon}: {exc}") from exc
-    cfg = _finetune_config(
-        args, args.controller, scenario=None if args.scenario == "nominal" else args.scenario, residual=residual
-    )
+    cfg = _finetune_config(args, args.controller, scenario=None if args.scenario == "nominal" else args.scenario)
     if cfg.scenario is not None:
         from dimctrl.scenarios import get_scenario
 
@@ -906,7 +907,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=1000, help="step limit per episode")
     p.add_argument("--seed", type=int, default=0, help="episode i starts from seed + i")
     p.add_argument("--twin", default="model", choices=["model", "simulator"], help="what gives the reference")
-    p.add_argument("--horizon", type=int, default=10, help="MPC horizon")
+    p.add_argument(
+        "--horizon", type=int, default=10, help="steps of both residuals' horizon (h-* and the one-step MPC)"
+    )
     p.add_argument(
         "--solve-iterations",
         type=int,
@@ -926,10 +929,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--scenarios", default="*", help="comma-separated globs over the env's scenario names, or scenario file paths"
     )
     p.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated settings (see finetune)")
-    p.add_argument("--episodes", type=int, default=5)
+    p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--max-steps", type=int, default=1000, help="step limit per episode")
     p.add_argument("--seed", type=int, default=0, help="episode i starts from seed + i")
     p.add_argument("--twin", default="model", choices=["model", "simulator"], help="what gives the reference")
+    p.add_argument(
+        "--horizon", type=int, default=10, help="steps of both residuals' horizon (h-* and the one-step MPC)"
+    )
     p.add_argument("--plot", metavar="PNG", help="write the heatmap here (default: beside --json, or evaluate.png)")
     p.add_argument(
         "--solve-iterations",

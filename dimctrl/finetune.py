@@ -84,6 +84,8 @@ class FinetuneConfig:
     model: str | None = None
     """Take the dynamics model from this artifact instead of the policy's (None: the policy's own)."""
     twin: str = "model"
+    horizon: int = 10
+    """Steps of the horizon residual's reference and prediction (the ``h-*`` settings)."""
     residual: OneStepConfig = field(default_factory=OneStepConfig)
     """Settings of the one-step controller (its mode is set per controller)."""
     warmup_steps: int | None = None
@@ -103,8 +105,8 @@ class FinetuneConfig:
         unknown = [c for c in self.controllers if c not in known]
         if unknown or not self.controllers:
             raise ValueError(f"controllers must be among {', '.join(known)}, got {self.controllers}")
-        if self.episodes < 1 or self.max_steps < 1:
-            raise ValueError("episodes and max_steps must be >= 1")
+        if self.episodes < 1 or self.max_steps < 1 or self.horizon < 1:
+            raise ValueError("episodes, max_steps and horizon must be >= 1")
         if self.warmup_steps is not None and self.warmup_steps < 0:
             raise ValueError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
         if self.solve_iterations is not None and self.solve_iterations < 1:
@@ -234,11 +236,11 @@ def horizon_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[]
 
     oracle = name.startswith("h-oracle")
     solver = "mpc" if oracle else name.removeprefix("h-").split("-")[0]
-    config = horizon_config(name.removeprefix("h-").split("-")[1:])
-    if cfg.solve_iterations is not None:  # the MPC's work bounded by iterations, not by the clock
-        from dimctrl.controllers.horizon import ResidualConfig
+    from dimctrl.controllers.horizon import ResidualConfig
 
-        config = replace(config or ResidualConfig(), time_limit=3600.0, max_iter=cfg.solve_iterations)
+    config = replace(horizon_config(name.removeprefix("h-").split("-")[1:]) or ResidualConfig(), horizon=cfg.horizon)
+    if cfg.solve_iterations is not None:  # the MPC's work bounded by iterations, not by the clock
+        config = replace(config, time_limit=3600.0, max_iter=cfg.solve_iterations)
     # The ceiling predicts with the true robot's model: each episode's own (run_episode gives it).
     ceiling = oracle and cfg.scenario is not None
     ctrl = ResidualController.from_artifact(cfg.policy, mode=solver, config=config, ceiling=ceiling)

@@ -57,7 +57,7 @@ def build(setting: str, robot: Any, policy: Any, scenario: Any, solve_iterations
 
 def run_cell(
     env_id: str, robot: Any, policy: Any, scenario: str | None, setting: str, episodes: int, seed: int,
-    solve_iterations: int | None = 1000, horizon: int = 10,
+    solve_iterations: int | None = 1000, horizon: int = 10, max_steps: int | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """One cell: the episode returns (and mean step latency) of a setting on a scenario."""
     from dimctrl.policies import as_policy
@@ -70,7 +70,7 @@ def run_cell(
         model = mujoco_handles(env)[0]
         if setting == "oracle":
             ctrl.set_true_model(model)  # this episode's robot (a randomised scenario draws anew)
-        episode = rollout.run_episode(env, act, seed + k)  # a controller keeps its identification
+        episode = rollout.run_episode(env, act, seed + k, max_steps)  # a controller keeps its identification
         returns.append(episode.ret)
         latency.append(float(np.median(episode.latency_us)))
         env.close()
@@ -79,7 +79,7 @@ def run_cell(
 
 def run(
     env_id: str, policy: Any, scenarios: Sequence[str], settings: Sequence[str] = SETTINGS, episodes: int = 10,
-    seed: int = 0, solve_iterations: int | None = 1000, horizon: int = 10,
+    seed: int = 0, solve_iterations: int | None = 1000, horizon: int = 10, max_steps: int | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """The matrix: the nominal robot with the policy alone, then every scenario x setting.
@@ -92,14 +92,14 @@ def run(
     say = progress or (lambda _m: None)
     robot = Robot.from_env_id(env_id)
     start = time.perf_counter()
-    nominal = run_cell(env_id, robot, policy, None, "pretrained", episodes, seed)
+    nominal = run_cell(env_id, robot, policy, None, "pretrained", episodes, seed, max_steps=max_steps)
     say(f"nominal robot: {format_ci(nominal['returns'], '.1f')}")
     cells: dict[str, dict[str, Any]] = {}
     for scenario in scenarios:
         cells[scenario] = {}
         for setting in settings:
             cells[scenario][setting] = cell = run_cell(
-                env_id, robot, policy, scenario, setting, episodes, seed, solve_iterations, horizon
+                env_id, robot, policy, scenario, setting, episodes, seed, solve_iterations, horizon, max_steps
             )
             say(f"{scenario} {setting}: {format_ci(cell['returns'], '.1f')} ({time.perf_counter() - start:.0f} s)")
     return {

@@ -459,6 +459,9 @@ def test_evaluate_checks_baselines_and_artifact_parts_before_the_sweep(monkeypat
     valueless = FinetuneConfig(policy="dim-sac-InvertedPendulum-v5", controllers=("h-mpc-value",), episodes=1)
     with pytest.raises(ArtifactError, match="'h-mpc-value' needs the policy's value"):
         evaluate.run(evaluate.EvaluateConfig(base=valueless, scenarios="ip-damped"))
-    modelless = FinetuneConfig(policy="sac-InvertedPendulum-v5", controllers=("none", "h-lqr"), episodes=1)
-    with pytest.raises(ArtifactError, match="'h-lqr' needs a dynamics model"):
+    modelless = FinetuneConfig(policy="sac-InvertedPendulum-v5", controllers=("none", "lqr"), episodes=1)
+    with pytest.raises(ArtifactError, match="'lqr' needs a dynamics model"):
         evaluate.run(evaluate.EvaluateConfig(base=modelless, scenarios="ip-damped"))
+    from dimctrl.finetune import required_parts
+
+    assert required_parts("h-lqr") == () and required_parts("h-mpc") == ()  # the simulator twin needs no model

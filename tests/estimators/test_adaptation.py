@@ -100,7 +100,7 @@ def test_the_controller_predicts_with_the_adapted_network_and_keeps_it():
             obs, _, terminated, truncated, _ = env.step(ctrl.compute(obs))
             done, steps = terminated or truncated, steps + 1
         seed += 1
-    adaptation = ctrl.adaptation
+    adaptation = ctrl.model.adaptation
     assert adaptation is not None and 100 < adaptation.count < 120  # an episode's first step is no transition
     assert adaptation.rounds == adaptation.count // 20 - 1  # every 20, from 32 transitions on
     x = ctrl.state.last_state
