@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from dimctrl.controllers.facts import RobotFacts
 from dimctrl.controllers.horizon import ResidualController
 from dimctrl.envs import make_env
 from dimctrl.errors import ControllerError
@@ -36,8 +37,8 @@ def test_the_filter_removes_most_of_the_noise_of_a_known_linear_plant():
 def test_the_controller_filters_a_noisy_robots_measurements():
     ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", mode="none")
     with pytest.raises(ControllerError, match="finite"):
-        ctrl.set_sensor_noise(float("nan"))
-    ctrl.set_sensor_noise(0.05)
+        ctrl.set_facts(RobotFacts(sensor_noise=float("nan")))
+    ctrl.set_facts(RobotFacts(sensor_noise=0.05))
     env = make_env("InvertedDoublePendulum-v5", scenario="idp-noisy", seed=0)
     obs, _ = env.reset(seed=0)
     ctrl.reset(obs)
@@ -57,5 +58,5 @@ def test_the_controller_filters_a_noisy_robots_measurements():
     # Positions and angles: most of the noise gone; velocities (the unstable modes'): some.
     assert np.all(filtered_rms[:3] < 0.4 * raw_rms[:3]), (raw_rms, filtered_rms)
     assert np.all(filtered_rms < 0.9 * raw_rms), (raw_rms, filtered_rms)
-    ctrl.set_sensor_noise(0.0)  # off again
+    ctrl.set_facts(RobotFacts(sensor_noise=0.0))  # off again
     assert ctrl._sensor_var is None
