@@ -45,22 +45,14 @@ from typing import Any
 import numpy as np
 
 from dimctrl import rollout
-from dimctrl.baselines.identification import IdentificationConfig
 from dimctrl.baselines.one_step import OneStepConfig, OneStepController
 from dimctrl.config import check_types
 from dimctrl.envs import make_env, mujoco_handles
 from dimctrl.resources import shown_path
+from dimctrl.settings import DEFAULTS, HORIZON, SETTINGS, get_setting
 
-CONTROLLERS = ("none", "gain", "lqr", "mpc", "lqr-drift", "mfac", "h-lqr", "h-mpc", "h-oracle")
-HORIZON = (
-    "h-lqr", "h-mpc", "h-oracle", "h-lqr-learned", "h-mpc-learned", "h-lqr-adapted", "h-mpc-adapted",
-    "h-lqr-value", "h-mpc-value", "h-oracle-value",
-)  # fmt: skip
-"""The horizon residual's settings (the ``-learned`` and ``-adapted`` ones need a state twin in
-the artifact, the ``-value`` ones the policy's value, so they are not among the defaults of
-:data:`CONTROLLERS`)."""
-VALUE_WEIGHT = 1.0
-"""``ResidualConfig.terminal_value`` of the ``-value`` settings."""
+CONTROLLERS = DEFAULTS
+"""The settings run when none are named (:mod:`dimctrl.settings` holds them all)."""
 # The embedded default: the shipped DIM-SAC InvertedDoublePendulum policy (return 9357) and its
 # deep incremental model, on the weakened cart motor (where the policy falls on its own).
 DEFAULT_POLICY = "dim-sac-InvertedDoublePendulum-v5"
@@ -101,7 +93,7 @@ class FinetuneConfig:
 
     def __post_init__(self) -> None:
         check_types(self)
-        known = (*CONTROLLERS, *(c for c in HORIZON if c not in CONTROLLERS))
+        known = tuple(SETTINGS)
         unknown = [c for c in self.controllers if c not in known]
         if unknown or not self.controllers:
             raise ValueError(f"controllers must be among {', '.join(known)}, got {self.controllers}")
@@ -116,14 +108,11 @@ class FinetuneConfig:
 
 
 def controller_config(name: str, base: OneStepConfig) -> OneStepConfig:
-    """The residual configuration behind a controller setting's name."""
-    if name == "none":
-        return replace(base, mode="none", identification=IdentificationConfig(mode="off"))
-    if name == "gain":
-        return replace(base, mode="none")
-    if name == "lqr-drift":
-        return replace(base, mode="lqr", cancel_drift=True)
-    return replace(base, mode=name)
+    """The one-step configuration behind a one-step setting's name (:mod:`dimctrl.settings`)."""
+    change = get_setting(name).one_step
+    if change is None:
+        raise ValueError(f"{name!r} is not a one-step setting")
+    return change(base)
 
 
 @dataclass
@@ -148,7 +137,7 @@ class Episode:
 
 def make_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[], tuple[float, bool, Any]]]:
     """The controller for a setting's name, and a reader of (error_rms, saturated, gain) after a step."""
-    if name == "mfac":
+    if get_setting(name).kind == "mfac":
         from dimctrl.artifacts import load_model, load_policy
         from dimctrl.baselines.mfac import MFACController
         from dimctrl.baselines.twin import ModelTwin, SimulatorTwin
@@ -159,37 +148,23 @@ def make_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[], t
         twin = model_twin if cfg.twin == "model" else SimulatorTwin(policy.env_id, scale=model_twin.scale())
         spec = policy.action_spec
         mfac = MFACController(FrozenPolicy(policy), twin, spec.low, spec.high)
-        return mfac, lambda: (mfac.diagnostics["error_rms"], mfac.diagnostics["saturated"], None)
+        return mfac, reader(mfac)
     ctrl = OneStepController.from_artifact(
         cfg.policy, twin=cfg.twin, config=controller_config(name, cfg.residual), model_path=cfg.model
     )
+    return ctrl, reader(ctrl)
+
+
+def reader(ctrl: Any) -> Callable[[], tuple[float, bool, Any]]:
+    """(tracking error, clipped, gain) of a controller's last step: the fields every
+    controller's ``diagnostics`` shares."""
 
     def read() -> tuple[float, bool, Any]:
         d = ctrl.diagnostics
         assert d is not None
-        return d.error_rms, d.saturated, None if d.gain is None else [float(g) for g in d.gain]
+        return float(d.tracking_error), bool(d.clipped), None if d.gain is None else [float(g) for g in d.gain]
 
-    return ctrl, read
-
-
-def horizon_config(variant: list[str]) -> Any:
-    """The ``ResidualConfig`` behind a horizon setting's variant words (``["learned"]`` for
-    ``h-mpc-learned``; none: the defaults, returned as None); shared with the latency bench."""
-    from dimctrl.controllers.horizon import ResidualConfig
-
-    if "learned" in variant:  # the learned twin: its gains and the linear correction identified
-        from dimctrl.estimators.correction import CorrectionConfig
-
-        return ResidualConfig(twin="learned", correction=CorrectionConfig(enabled=True))
-    if "adapted" in variant:  # the learned twin, its network adapted (no structured identification)
-        from dimctrl.estimators.adaptation import AdaptationConfig
-        from dimctrl.estimators.physics_id import PhysicsConfig
-
-        return ResidualConfig(twin="learned", physics=PhysicsConfig(enabled=False),
-                              adaptation=AdaptationConfig(enabled=True))  # fmt: skip
-    if "value" in variant:  # the policy's value at the horizon's end in the objective
-        return ResidualConfig(terminal_value=VALUE_WEIGHT)
-    return None
+    return read
 
 
 _PARTS = {
@@ -200,14 +175,8 @@ _PARTS = {
 
 
 def required_parts(name: str) -> tuple[str, ...]:
-    """The artifact parts controller setting ``name`` builds on (``none``: the policy alone)."""
-    if name == "none":
-        return ()
-    if name not in HORIZON:
-        return ("model",)  # the one-step baselines linearise the deep incremental model
-    words = name.removeprefix("h-").split("-")[1:]
-    twin = ("state_twin",) if "learned" in words or "adapted" in words else ()
-    return (*twin, *(("value",) if "value" in words else ()))
+    """The artifact parts controller setting ``name`` builds on beside the policy."""
+    return get_setting(name).parts
 
 
 def check_parts(cfg: FinetuneConfig) -> None:
@@ -234,27 +203,19 @@ def horizon_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[]
     """The horizon residual controller for ``h-lqr`` / ``h-mpc``, and its reader."""
     from dimctrl.controllers.horizon import ResidualController
 
-    oracle = name.startswith("h-oracle")
-    solver = "mpc" if oracle else name.removeprefix("h-").split("-")[0]
-    from dimctrl.controllers.horizon import ResidualConfig
-
-    config = replace(horizon_config(name.removeprefix("h-").split("-")[1:]) or ResidualConfig(), horizon=cfg.horizon)
+    setting = get_setting(name)
+    config = replace(setting.residual_config(), horizon=cfg.horizon)
     if cfg.solve_iterations is not None:  # the MPC's work bounded by iterations, not by the clock
         config = replace(config, time_limit=3600.0, max_iter=cfg.solve_iterations)
     # The ceiling predicts with the true robot's model: each episode's own (run_episode gives it).
-    ceiling = oracle and cfg.scenario is not None
-    ctrl = ResidualController.from_artifact(cfg.policy, mode=solver, config=config, ceiling=ceiling)
+    ceiling = setting.ceiling and cfg.scenario is not None
+    ctrl = ResidualController.from_artifact(cfg.policy, config=config, ceiling=ceiling)
     if cfg.scenario is not None:  # the robot's delay, actuator limits and sensor noise are known (its datasheet)
         from dimctrl.controllers.facts import RobotFacts
 
         ctrl.set_facts(RobotFacts.of_scenario(cfg.scenario, ctrl.policy_low, ctrl.policy_high))
 
-    def read() -> tuple[float, bool, Any]:
-        d = ctrl.diagnostics
-        assert d is not None
-        return d.tracking_error, d.clipped, [float(g) for g in d.gain]
-
-    return ctrl, read
+    return ctrl, reader(ctrl)
 
 
 def run_episode(cfg: FinetuneConfig, name: str, index: int, made: Any = None) -> Episode:
@@ -282,7 +243,7 @@ def run_episode(cfg: FinetuneConfig, name: str, index: int, made: Any = None) ->
     try:
 
         def robot(obs: np.ndarray, info: dict[str, Any]) -> None:
-            if name.startswith("h-oracle") and cfg.scenario is not None:  # the ceiling: this episode's robot
+            if get_setting(name).ceiling and cfg.scenario is not None:  # the ceiling: this episode's robot
                 ctrl.set_true_model(mujoco_handles(env)[0])
 
         episode = rollout.run_episode(env, ctrl, seed, cfg.max_steps, record, robot)

@@ -24,6 +24,7 @@ LAYERS = [
     {"policies"},
     {"controllers"},
     {"baselines"},
+    {"settings"},
     {"training", "finetune", "matrix"},
     {"evaluate", "bench"},
     {"cli", "dimctrl"},

@@ -64,6 +64,20 @@ class MFACConfig:
             raise ValueError("MFAC needs 0 < step <= 2, mu, rho, lam > 0 and 0 < du_max <= 1")
 
 
+@dataclass(frozen=True)
+class MFACDiagnostics:
+    """The last ``compute()`` call (the fields every controller's diagnostics share first)."""
+
+    tracking_error: float
+    """RMS of the normalised error against the twin's predicted nominal response."""
+    clipped: bool
+    """Whether the increment bound or the actuator range cut the residual."""
+    pseudo_jacobian_norm: float
+    resets: int
+    gain: None = None
+    """MFAC identifies no input gain."""
+
+
 class MFACController:
     """Pretrained policy plus the MFAC residual.
 
@@ -87,7 +101,7 @@ class MFACController:
             raise ControllerError(f"action bounds must be ({self.m},) with low < high")
         self._half = 0.5 * (self.high - self.low)
         self._scale, self._inv_scale = error_scale(twin)
-        self.diagnostics: dict[str, Any] = {}
+        self.diagnostics: MFACDiagnostics | None = None
         self._ready = False
 
     def __reduce_ex__(self, protocol: Any) -> Any:
@@ -132,12 +146,10 @@ class MFACController:
         self._drho, self._rho, self._e_prev = rho - self._rho, rho, e
         self._s_ref = self.twin.predict(s, self._a_prev, a_d)
         self._a_prev = action
-        self.diagnostics = {
-            "error_rms": float(np.sqrt(np.mean(e**2))),
-            "saturated": bool(np.any(np.abs(du_e) >= bound * (1 - 1e-6)) or np.any(action != a_d + rho * self._half)),
-            "pseudo_jacobian_norm": float(np.linalg.norm(self._phi)),
-            "resets": self._resets,
-        }
+        saturated = bool(np.any(np.abs(du_e) >= bound * (1 - 1e-6)) or np.any(action != a_d + rho * self._half))
+        self.diagnostics = MFACDiagnostics(
+            float(np.sqrt(np.mean(e**2))), saturated, float(np.linalg.norm(self._phi)), self._resets
+        )
         return action
 
     act = compute

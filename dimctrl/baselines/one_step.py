@@ -185,6 +185,16 @@ class OneStepDiagnostics:
     counts: dict[str, int]
     """Totals since construction: steps, fallbacks, saturated, gain recomputes, supervisor trips."""
 
+    @property
+    def tracking_error(self) -> float:
+        """The field every controller's diagnostics share: here :attr:`error_rms`."""
+        return self.error_rms
+
+    @property
+    def clipped(self) -> bool:
+        """The field every controller's diagnostics share: here :attr:`saturated`."""
+        return self.saturated
+
 
 class OneStepController:
     """A pretrained policy plus a residual on the incremental error model.

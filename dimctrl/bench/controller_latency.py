@@ -221,11 +221,11 @@ def _has_part(env_id: str, part: str) -> bool:
 def time_horizon(env_id: str, name: str, cfg: LatencyConfig) -> dict[str, Any]:
     """Closed loop of the horizon residual (shipped DIM-SAC policy) on the perturbed task."""
     from dimctrl.controllers.horizon import ResidualController
-    from dimctrl.finetune import horizon_config
+    from dimctrl.settings import get_setting
 
-    words = name.split()  # "horizon mpc learned": the mode, then the variant as dimctrl finetune names it
-    config = horizon_config(words[2:])
-    ctrl = ResidualController.from_artifact(f"dim-sac-{env_id}", mode=words[1], env_id=env_id, config=config)
+    words = name.split()  # "horizon mpc learned": the setting h-mpc-learned of dimctrl finetune
+    config = get_setting("-".join(["h", *words[1:]])).residual_config()
+    ctrl = ResidualController.from_artifact(f"dim-sac-{env_id}", env_id=env_id, config=config)
     env = make_env(env_id, scenario=SCENARIOS.get(env_id), seed=cfg.seed)
     compute: list[float] = []
     parts: list[dict[str, float]] = []

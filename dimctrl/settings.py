@@ -1,0 +1,135 @@
+"""The named controller settings of ``dimctrl finetune`` and ``dimctrl evaluate``: one registry.
+
+Each :class:`Setting` says which controller it builds, with which configuration, and which
+artifact parts it needs; nothing else parses a setting's name. :data:`DEFAULTS` are the
+settings run when none are named.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import Any, Literal
+
+from dimctrl.baselines.identification import IdentificationConfig
+from dimctrl.baselines.one_step import OneStepConfig
+from dimctrl.controllers.config import ResidualConfig
+from dimctrl.errors import UnknownNameError
+from dimctrl.estimators.adaptation import AdaptationConfig
+from dimctrl.estimators.correction import CorrectionConfig
+from dimctrl.estimators.physics_id import PhysicsConfig
+
+VALUE_WEIGHT = 1.0
+"""``ResidualConfig.terminal_value`` of the ``-value`` settings."""
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One named controller setting."""
+
+    name: str
+    kind: Literal["one-step", "mfac", "horizon"]
+    """The paper's one-step controller, MFAC, or the horizon residual (``ResidualController``)."""
+    description: str
+    one_step: Callable[[OneStepConfig], OneStepConfig] | None = None
+    """The one-step configuration from the run's base one (``kind == "one-step"``)."""
+    residual: Callable[[], ResidualConfig] | None = None
+    """The horizon residual's configuration (``kind == "horizon"``)."""
+    ceiling: bool = False
+    """Predict with the true robot's model (evaluation only)."""
+    parts: tuple[str, ...] = ()
+    """Artifact parts it needs beside the policy: ``model``, ``state_twin``, ``value``."""
+    default: bool = False
+    """Among the settings run when none are named."""
+
+    def residual_config(self) -> ResidualConfig:
+        """The horizon residual's configuration (the defaults where the setting has none)."""
+        return self.residual() if self.residual is not None else ResidualConfig()
+
+
+def _one_step(name: str, description: str, change: Callable[[OneStepConfig], OneStepConfig], default: bool) -> Setting:
+    return Setting(name, "one-step", description, one_step=change, parts=("model",), default=default)
+
+
+def _horizon(
+    name: str, description: str, residual: Callable[[], ResidualConfig] | None = None, ceiling: bool = False,
+    parts: tuple[str, ...] = (), default: bool = False,
+) -> Setting:  # fmt: skip
+    return Setting(name, "horizon", description, residual=residual, ceiling=ceiling, parts=parts, default=default)
+
+
+def _learned() -> ResidualConfig:  # the learned twin: its gains and the linear correction identified
+    return ResidualConfig(twin="learned", correction=CorrectionConfig(enabled=True))
+
+
+def _adapted() -> ResidualConfig:  # the learned twin, its network adapted (no structured identification)
+    return ResidualConfig(
+        twin="learned", physics=PhysicsConfig(enabled=False), adaptation=AdaptationConfig(enabled=True)
+    )
+
+
+def _valued(mode: Any) -> Callable[[], ResidualConfig]:  # the policy's value at the horizon's end in the objective
+    return lambda: ResidualConfig(mode=mode, terminal_value=VALUE_WEIGHT)
+
+
+_ALL = [
+    _one_step(
+        "none",
+        "the pretrained policy alone",
+        lambda b: replace(b, mode="none", identification=IdentificationConfig(mode="off")),
+        True,
+    ),
+    _one_step(
+        "gain", "the pretrained action corrected by the identified input gain", lambda b: replace(b, mode="none"), True
+    ),
+    _one_step("lqr", "the paper's one-step LQR residual", lambda b: replace(b, mode="lqr"), False),
+    _one_step("mpc", "the paper's one-step MPC residual", lambda b: replace(b, mode="mpc"), False),
+    _one_step(
+        "lqr-drift",
+        "the one-step LQR also cancelling the model's drift",
+        lambda b: replace(b, mode="lqr", cancel_drift=True),
+        True,
+    ),
+    Setting("mfac", "mfac", "model-free adaptive control around the pretrained policy", parts=("model",), default=True),
+    _horizon("h-lqr", "the horizon residual, Riccati", lambda: ResidualConfig(mode="lqr"), default=True),
+    _horizon("h-mpc", "the horizon residual, OSQP MPC", default=True),
+    _horizon("h-oracle", "the MPC predicting with the true robot (the ceiling)", ceiling=True, default=True),
+    _horizon(
+        "h-lqr-learned",
+        "h-lqr on the learned state twin",
+        lambda: replace(_learned(), mode="lqr"),
+        parts=("state_twin",),
+    ),
+    _horizon("h-mpc-learned", "h-mpc on the learned state twin", _learned, parts=("state_twin",)),
+    _horizon(
+        "h-lqr-adapted",
+        "h-lqr, the learned twin's network adapted",
+        lambda: replace(_adapted(), mode="lqr"),
+        parts=("state_twin",),
+    ),
+    _horizon("h-mpc-adapted", "h-mpc, the learned twin's network adapted", _adapted, parts=("state_twin",)),
+    _horizon("h-lqr-value", "h-lqr with the policy's value as the objective", _valued("lqr"), parts=("value",)),
+    _horizon("h-mpc-value", "h-mpc with the policy's value as the objective", _valued("mpc"), parts=("value",)),
+    _horizon("h-oracle-value", "h-oracle with the policy's value", _valued("mpc"), ceiling=True, parts=("value",)),
+]
+SETTINGS: dict[str, Setting] = {s.name: s for s in _ALL}
+"""Every setting by name."""
+DEFAULTS = tuple(s.name for s in _ALL if s.default)
+"""The settings run when none are named (not the one-step ``lqr`` and ``mpc``: under their
+defaults they return what ``gain`` returns)."""
+HORIZON = tuple(s.name for s in _ALL if s.kind == "horizon")
+"""The horizon residual's settings."""
+
+
+def get_setting(name: str) -> Setting:
+    """The setting of that name.
+
+    Raises
+    ------
+    UnknownNameError
+        Listing the known ones.
+    """
+    try:
+        return SETTINGS[name]
+    except KeyError:
+        raise UnknownNameError(f"unknown controller setting {name!r}; one of: {', '.join(SETTINGS)}") from None
