@@ -906,7 +906,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--max-steps", type=int, default=1000, help="step limit per episode")
     p.add_argument("--seed", type=int, default=0, help="episode i starts from seed + i")
-    p.add_argument("--twin", default="model", choices=["model", "simulator"], help="what gives the reference")
+    p.add_argument(
+        "--twin", default="learned", choices=["learned", "simulator"],
+        help="the one-step baselines' reference: the learned model or the simulator (h-*: the setting says)",
+    )  # fmt: skip
     p.add_argument(
         "--horizon", type=int, default=10, help="steps of both residuals' horizon (h-* and the one-step MPC)"
     )
@@ -932,7 +935,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--max-steps", type=int, default=1000, help="step limit per episode")
     p.add_argument("--seed", type=int, default=0, help="episode i starts from seed + i")
-    p.add_argument("--twin", default="model", choices=["model", "simulator"], help="what gives the reference")
+    p.add_argument(
+        "--twin", default="learned", choices=["learned", "simulator"],
+        help="the one-step baselines' reference: the learned model or the simulator (h-*: the setting says)",
+    )  # fmt: skip
     p.add_argument(
         "--horizon", type=int, default=10, help="steps of both residuals' horizon (h-* and the one-step MPC)"
     )

@@ -75,7 +75,10 @@ class FinetuneConfig:
     """Episode i is reset with seed + i (the same starts for every controller)."""
     model: str | None = None
     """Take the dynamics model from this artifact instead of the policy's (None: the policy's own)."""
-    twin: str = "model"
+    twin: str = "learned"
+    """What the one-step baselines' reference comes from: learned (the deep incremental model)
+    or simulator; the horizon settings name theirs (``h-mpc`` the simulator, ``h-mpc-learned``
+    the learned state twin)."""
     horizon: int = 10
     """Steps of the horizon residual's reference and prediction (the ``h-*`` settings)."""
     residual: OneStepConfig = field(default_factory=OneStepConfig)
@@ -97,6 +100,8 @@ class FinetuneConfig:
         unknown = [c for c in self.controllers if c not in known]
         if unknown or not self.controllers:
             raise ValueError(f"controllers must be among {', '.join(known)}, got {self.controllers}")
+        if self.twin not in ("learned", "simulator"):
+            raise ValueError(f"twin must be learned or simulator, got {self.twin!r}")
         if self.episodes < 1 or self.max_steps < 1 or self.horizon < 1:
             raise ValueError("episodes, max_steps and horizon must be >= 1")
         if self.warmup_steps is not None and self.warmup_steps < 0:
@@ -145,7 +150,7 @@ def make_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[], t
 
         policy = load_policy(cfg.policy)
         model_twin = ModelTwin(load_model(cfg.model or cfg.policy, policy.env_id))
-        twin = model_twin if cfg.twin == "model" else SimulatorTwin(policy.env_id, scale=model_twin.scale())
+        twin = model_twin if cfg.twin == "learned" else SimulatorTwin(policy.env_id, scale=model_twin.scale())
         spec = policy.action_spec
         mfac = MFACController(FrozenPolicy(policy), twin, spec.low, spec.high)
         return mfac, reader(mfac)

@@ -265,7 +265,7 @@ class OneStepController:
         path: Any,
         mode: str | None = None,
         env_id: str | None = None,
-        twin: str = "model",
+        twin: str = "learned",
         config: OneStepConfig | None = None,
         model_path: Any | None = None,
     ) -> OneStepController:
@@ -280,8 +280,9 @@ class OneStepController:
         env_id : str, optional
             The environment the controller will run on; must match the artifact's.
         twin : str
-            model (the learned model) or simulator (the nominal MuJoCo simulator as the
-            reference; the learned model still gives A where the simulator cannot).
+            learned (the deep incremental model) or simulator (the nominal MuJoCo simulator as
+            the reference; the learned model still gives A where the simulator cannot): the
+            vocabulary of ``ResidualConfig.twin``.
         config : OneStepConfig, optional
             Everything else.
         model_path : path, optional
@@ -300,12 +301,12 @@ class OneStepController:
         model_twin = ModelTwin(model)
         if model_twin.obs_dim != policy.obs_dim or model_twin.action_dim != policy.action_dim:
             raise ControllerError("the artifact's model and policy have different observation or action widths")
-        if twin == "model":
+        if twin == "learned":
             reference: Twin = model_twin
         elif twin == "simulator":
             reference = SimulatorTwin(policy.env_id, scale=model_twin.scale())
         else:
-            raise ControllerError(f"twin must be 'model' or 'simulator', got {twin!r}")
+            raise ControllerError(f"twin must be 'learned' or 'simulator', got {twin!r}")
         linearizer = model_twin if config.error_model == "linearized" else None
         spec = policy.action_spec
         check_range(spec.low, spec.high, policy.action_dim, robot_range(policy.env_id), "policy's action range")

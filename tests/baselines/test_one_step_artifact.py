@@ -14,7 +14,7 @@ from tests.conftest import IP_POLICY
 
 @pytest.mark.parametrize(
     ("mode", "twin", "error_model"),
-    [("lqr", "model", "linearized"), ("mpc", "model", "linearized"), ("lqr", "simulator", "paper")],
+    [("lqr", "learned", "linearized"), ("mpc", "learned", "linearized"), ("lqr", "simulator", "paper")],
 )
 @pytest.mark.parametrize("scenario", [None, "ip-weak-actuator"])
 def test_controller_balances_the_pendulum_and_identifies_the_gain(ip_artifact, mode, twin, error_model, scenario):
