@@ -1,4 +1,4 @@
-r"""The residual controller: fine-tune a pretrained policy at run time (seed paper, section 6).
+r"""The paper's one-step residual controller, the baseline (seed paper, section 6).
 
 Each step, with the measured observation :math:`s_k` and the action applied last
 :math:`a_{k-1}`, the applied action is
