@@ -124,6 +124,14 @@ def _flag_type(annotation: Any) -> tuple[Any, dict[str, Any]]:
     return hints, {}
 
 
+_FINETUNE_FLAGS = {
+    "episodes": "episodes", "max_steps": "max-steps", "seed": "seed", "model": "model", "twin": "twin",
+    "horizon": "horizon", "solve_iterations": "solve-iterations",
+}  # fmt: skip
+"""The flags finetune and evaluate share, generated from :class:`~dimctrl.finetune.FinetuneConfig`
+(its field docs as help, its defaults)."""
+
+
 def _add_fields(parser: argparse.ArgumentParser, cls: type, names: dict[str, str], defaults: Any = None) -> None:
     docs = field_docs(cls)
     hints = typing.get_type_hints(cls)
@@ -247,24 +255,19 @@ def _finetune_config(args: argparse.Namespace, controllers: str, **extra: Any) -
     from dimctrl.baselines.mpc import MPCConfig
     from dimctrl.baselines.one_step import OneStepConfig
 
+    horizon = getattr(args, "FinetuneConfig.horizon", None) or finetune.FinetuneConfig().horizon
     try:
-        residual = OneStepConfig(mpc=MPCConfig(horizon=args.horizon))
+        residual = OneStepConfig(mpc=MPCConfig(horizon=horizon))
     except ValueError as exc:
-        raise DimctrlError(f"--horizon {args.horizon}: {exc}") from exc
+        raise DimctrlError(f"--horizon {horizon}: {exc}") from exc
     try:
-        return finetune.FinetuneConfig(
-            horizon=args.horizon,
+        base = finetune.FinetuneConfig(
             residual=residual,
             policy=args.policy or str(finetune.DEFAULT_POLICY),
             controllers=tuple(c.strip() for c in controllers.split(",") if c.strip()),
-            episodes=args.episodes,
-            max_steps=args.max_steps,
-            seed=args.seed,
-            model=args.model,
-            twin=args.twin,
-            solve_iterations=args.solve_iterations,
             **extra,
         )
+        return _build(base, args)  # the flags generated from FinetuneConfig (_FINETUNE_FLAGS)
     except ValueError as exc:
         raise DimctrlError(str(exc)) from exc
 
@@ -887,7 +890,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_pretrain)
 
-    from dimctrl.finetune import CONTROLLERS, DEFAULT_SCENARIO, HORIZON
+    from dimctrl.finetune import CONTROLLERS, DEFAULT_SCENARIO, HORIZON, FinetuneConfig
 
     p = sub.add_parser(
         "finetune",
@@ -896,61 +899,25 @@ def build_parser() -> argparse.ArgumentParser:
         "cart motor: pretrained alone vs. gain identification vs. LQR vs. MPC residual.",
     )
     p.add_argument("--policy", default=None, help="policy artifact or run folder (default: the shipped IDP one)")
-    p.add_argument("--model", default=None, help="take the dynamics model from this artifact instead")
     p.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario name or TOML path; 'nominal' for none")
     p.add_argument(
         "--controller",
         default=",".join(CONTROLLERS),
         help=f"comma-separated: {', '.join(CONTROLLERS)} (also {', '.join(h for h in HORIZON if h not in CONTROLLERS)})",  # noqa: E501
     )
-    p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--max-steps", type=int, default=1000, help="step limit per episode")
-    p.add_argument("--seed", type=int, default=0, help="episode i starts from seed + i")
-    p.add_argument(
-        "--twin", default="learned", choices=["learned", "simulator"],
-        help="the one-step baselines' reference: the learned model or the simulator (h-*: the setting says)",
-    )  # fmt: skip
-    p.add_argument(
-        "--horizon", type=int, default=10, help="steps of both residuals' horizon (h-* and the one-step MPC)"
-    )
-    p.add_argument(
-        "--solve-iterations",
-        type=int,
-        default=None,
-        metavar="N",
-        help="horizon MPC: no time limit per OSQP solve, at most N iterations instead, so results repeat "
-        "on any machine (default: the 5 ms real-time limit)",
-    )
+    _add_fields(p, FinetuneConfig, _FINETUNE_FLAGS)
     p.add_argument("--plot", metavar="PNG", help="write the plot here (default: beside --json, or finetune.png)")
     p.add_argument("--json", metavar="PATH", help="write the result as JSON")
     p.set_defaults(func=cmd_finetune, plot_default="finetune.png")
 
     p = sub.add_parser("evaluate", help="the scenario x controller matrix with recovery ratios")
     p.add_argument("--policy", default=None, help="policy artifact or run folder (default: the shipped IDP one)")
-    p.add_argument("--model", default=None, help="take the dynamics model from this artifact instead")
     p.add_argument(
         "--scenarios", default="*", help="comma-separated globs over the env's scenario names, or scenario file paths"
     )
     p.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated settings (see finetune)")
-    p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--max-steps", type=int, default=1000, help="step limit per episode")
-    p.add_argument("--seed", type=int, default=0, help="episode i starts from seed + i")
-    p.add_argument(
-        "--twin", default="learned", choices=["learned", "simulator"],
-        help="the one-step baselines' reference: the learned model or the simulator (h-*: the setting says)",
-    )  # fmt: skip
-    p.add_argument(
-        "--horizon", type=int, default=10, help="steps of both residuals' horizon (h-* and the one-step MPC)"
-    )
+    _add_fields(p, FinetuneConfig, _FINETUNE_FLAGS)
     p.add_argument("--plot", metavar="PNG", help="write the heatmap here (default: beside --json, or evaluate.png)")
-    p.add_argument(
-        "--solve-iterations",
-        type=int,
-        default=None,
-        metavar="N",
-        help="horizon MPC: no time limit per OSQP solve, at most N iterations instead, so results repeat "
-        "on any machine (default: the 5 ms real-time limit)",
-    )
     p.add_argument("--markdown", metavar="PATH", help="write the markdown table here")
     p.add_argument(
         "--baseline",

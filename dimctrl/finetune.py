@@ -69,18 +69,20 @@ class FinetuneConfig:
     """Scenario name or TOML path (None: the nominal robot)."""
     controllers: tuple[str, ...] = CONTROLLERS
     episodes: int = 10
+    """Episodes per controller setting (and per cell of evaluate's matrix)."""
     max_steps: int = 1000
     """Step limit per episode (the environment's own limit applies too)."""
     seed: int = 0
     """Episode i is reset with seed + i (the same starts for every controller)."""
     model: str | None = None
-    """Take the dynamics model from this artifact instead of the policy's (None: the policy's own)."""
+    """Take the one-step baselines' dynamics model from this artifact (None: the policy's own)."""
     twin: str = "learned"
     """What the one-step baselines' reference comes from: learned (the deep incremental model)
     or simulator; the horizon settings name theirs (``h-mpc`` the simulator, ``h-mpc-learned``
     the learned state twin)."""
     horizon: int = 10
-    """Steps of the horizon residual's reference and prediction (the ``h-*`` settings)."""
+    """Steps of the horizon residual's reference and prediction (the ``h-*`` settings); on the
+    command line also the one-step MPC's horizon."""
     residual: OneStepConfig = field(default_factory=OneStepConfig)
     """Settings of the one-step controller (its mode is set per controller)."""
     warmup_steps: int | None = None

@@ -48,7 +48,9 @@ class Setting:
 
 
 def _one_step(name: str, description: str, change: Callable[[OneStepConfig], OneStepConfig], default: bool) -> Setting:
-    return Setting(name, "one-step", description, one_step=change, parts=("model",), default=default)
+    # The one-step baselines linearise the deep incremental model; "none" (the policy alone) needs nothing.
+    parts = () if name == "none" else ("model",)
+    return Setting(name, "one-step", description, one_step=change, parts=parts, default=default)
 
 
 def _horizon(
