@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -33,6 +34,34 @@ class ResidualState:
     """``last_state`` is the prediction put in the place of a measurement the innovation gate
     refused (nothing learns from the step out of it)."""
     steps: int = 0
+
+    def saved(self) -> dict[str, Any]:
+        """The actions in flight and the last one sent (:meth:`restore` takes them back)."""
+        last = None if self.last_action is None else self.last_action.tolist()
+        return {"pending": [a.tolist() for a in self.pending], "last_action": last}
+
+    def restore(self, saved: Any, m: int, within: tuple[np.ndarray, np.ndarray], delay: int) -> None:
+        """The actions in flight and the last one sent from a saved state (as many as ``delay``).
+
+        Raises
+        ------
+        ControllerError
+            For actions of the wrong size, non-finite or outside ``within``.
+        """
+        from dimctrl.errors import ControllerError
+
+        pending, last = saved.get("pending"), saved.get("last_action")
+        actions = [np.asarray(a, float) for a in (pending or [])] + ([] if last is None else [np.asarray(last, float)])
+        for a in actions:
+            if a.shape != (m,) or not np.all(np.isfinite(a)) or np.any(a < within[0]) or np.any(a > within[1]):
+                raise ControllerError(
+                    f"identification state refused: an action in flight {a!r} is not {m} numbers in range"
+                )
+        if pending is not None:
+            self.pending = [np.asarray(a, float) for a in pending]
+            self.hold(delay, np.clip(np.zeros(m), *within))
+        if last is not None:
+            self.last_action = np.asarray(last, float)
 
     def hold(self, delay: int, rest: np.ndarray) -> None:
         """As many actions in flight as ``delay``: the newest kept, ``rest`` added in front."""

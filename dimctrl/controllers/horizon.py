@@ -204,12 +204,13 @@ class ResidualController:
         return not self.nominal.has_layout
 
     def identification_state(self) -> dict[str, Any]:
-        """What the controller learned of the robot (:meth:`load_identification` restores it)."""
-        return self._ready().state_dict()
+        """What the controller learned of the robot and the actions in flight, as one state."""
+        return {**self._ready().state_dict(), **self.state.saved()}
 
     def load_identification(self, state: dict[str, Any]) -> None:
         """Restore an :meth:`identification_state` (of a controller for the same robot)."""
         self._ready().load_state_dict(state)
+        self.state.restore(state, self.m, (self.low, self.high), self.delay)
 
     @property
     def model(self) -> RobotModel:

@@ -181,6 +181,7 @@ class RobotModel:
             **self.identifier.state_dict(),
             "correction": self.correction.state_dict(),
             "adaptation": None if self.adaptation is None else self.adaptation.state_dict(),
+            "filter": self.filter.state_dict(),
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
@@ -198,7 +199,7 @@ class RobotModel:
             raise ControllerError(
                 f"identification state for parameters {state.get('parameters')}; this one has {names}"
             )
-        parts = ("parameters", "correction", "adaptation")
+        parts = ("parameters", "correction", "adaptation", "filter", "pending", "last_action")
         try:
             self.identifier.load_state_dict({k: v for k, v in state.items() if k not in parts})
         except (KeyError, TypeError, ValueError) as exc:
@@ -214,3 +215,8 @@ class RobotModel:
         else:  # a state without one: the correction had learned nothing
             self.correction.reset(basis=self.identifier.used_scales)
         self.physical.apply(self.identifier.used_scales)
+        if state.get("filter") is not None:
+            try:
+                self.filter.load_state_dict(state["filter"])
+            except (KeyError, TypeError, ValueError) as exc:
+                raise ControllerError(f"identification state refused: {exc}") from exc

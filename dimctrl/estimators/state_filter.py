@@ -28,6 +28,8 @@ of :math:`\nu^2` (memory ``1 / (1 - forgetting)`` steps), floored at
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 
@@ -56,6 +58,24 @@ class StateFilter:
     def reset(self) -> None:
         """Forget the estimate (the next measurement starts it); the learned model error is kept."""
         self.P = None
+
+    def state_dict(self) -> dict[str, list[float]]:
+        """The model error learned from the innovations (what carries over between episodes)."""
+        return {"excess": self._excess.tolist()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a :meth:`state_dict`.
+
+        Raises
+        ------
+        ValueError
+            For an estimate of another size or with non-finite entries.
+        """
+        excess = np.asarray(state["excess"], float)
+        if excess.shape != self.floor.shape or not np.all(np.isfinite(excess)):
+            raise ValueError(f"filter state 'excess' must be {self.floor.shape[0]} finite numbers, got {excess!r}")
+        self._excess = excess.copy()
+        self.Q = np.diag(np.maximum(self._excess, self.floor))
 
     def update(self, measured: np.ndarray, R: np.ndarray, prior: np.ndarray | None, A: np.ndarray | None) -> np.ndarray:
         """The filtered state from a measurement ``(nx,)`` with noise covariance ``R`` ``(nx, nx)``,

@@ -58,3 +58,23 @@ def test_sensor_noise_needs_a_layout_to_filter_by():
     env = gym.make("Walker2d-v5")
     with pytest.raises(ControllerError, match="layout"):
         ResidualController.from_env(env, lambda o: np.zeros(6), facts=RobotFacts(sensor_noise=0.1))
+
+
+def test_the_controllers_state_carries_the_filter_and_the_actions_in_flight():
+    ctrl = ResidualController.from_artifact("dim-sac-InvertedPendulum-v5", facts=RobotFacts(action_delay=2))
+    obs = np.array([0.0, 0.02, 0.0, 0.0])
+    ctrl.reset(obs)
+    for _ in range(3):
+        ctrl.compute(obs)
+    ctrl.model.filter._excess[:] = 0.5  # as if learned from innovations
+    saved = ctrl.identification_state()
+    assert len(saved["pending"]) == 2 and saved["filter"]["excess"] == [0.5] * 4
+    other = ResidualController.from_artifact("dim-sac-InvertedPendulum-v5", facts=RobotFacts(action_delay=2))
+    other.reset(obs)
+    other.load_identification(saved)
+    np.testing.assert_array_equal(other.state.pending, ctrl.state.pending)
+    np.testing.assert_array_equal(other.state.last_action, ctrl.state.last_action)
+    np.testing.assert_array_equal(other.model.filter._excess, 0.5)
+    saved["pending"] = [[np.nan]]
+    with pytest.raises(ControllerError, match="in flight"):
+        other.load_identification(saved)
