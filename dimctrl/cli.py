@@ -255,7 +255,8 @@ def _finetune_config(args: argparse.Namespace, controllers: str, **extra: Any) -
     from dimctrl.baselines.mpc import MPCConfig
     from dimctrl.baselines.one_step import OneStepConfig
 
-    horizon = getattr(args, "FinetuneConfig.horizon", None) or finetune.FinetuneConfig().horizon
+    given = getattr(args, "FinetuneConfig.horizon", None)
+    horizon = finetune.FinetuneConfig().horizon if given is None else given
     try:
         residual = OneStepConfig(mpc=MPCConfig(horizon=horizon))
     except ValueError as exc:
