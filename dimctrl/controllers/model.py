@@ -157,9 +157,7 @@ class RobotModel:
         """Predict with a copy of ``model`` from now on (the ceiling only)."""
         if not self.exact or not isinstance(self.predictor, BatchSimulator):
             raise ControllerError("set_true_model is for the ceiling: build the controller with true_model=...")
-        self.predictor = BatchSimulator(self.robot, model=model)
-        if self.ready:
-            self.physical = PhysicalModel(self.predictor.model, [])
+        self.predictor.load_model(model)
 
     # -- what it learned, as one state ----------------------------------------------------
 

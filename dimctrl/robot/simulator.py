@@ -79,6 +79,28 @@ class BatchSimulator:
         self._data = self._observer.data
         self._ctrl = self._data.ctrl  # a view fetched once: each attribute access builds an array
 
+    def load_model(self, model: mujoco.MjModel) -> None:
+        """Step ``model``'s parameters from now on: its arrays copied into the private model,
+        which keeps its own options and ``MjData`` (the constraint solver's warm start carries
+        on, as it does from one step to the next; a new ``MjData`` each episode changed Hopper's
+        steps at the solver's tolerance, and its contacts made that a different episode).
+
+        Raises
+        ------
+        ControllerError
+            For a model whose sizes are not the robot's.
+        """
+        sizes = (model.nq, model.nv, model.na, model.nu)
+        robot = self.robot
+        if sizes != (robot.nq, robot.nv, robot.na, robot.nu) or model.nbody != self.model.nbody:
+            raise ControllerError(f"the model has sizes (nq, nv, na, nu) = {sizes}; {robot.name}'s differ")
+        for name in dir(model):
+            target = getattr(self.model, name, None) if not name.startswith("_") else None
+            if isinstance(target, np.ndarray) and target.flags.writeable:
+                source = getattr(model, name)
+                if isinstance(source, np.ndarray) and source.shape == target.shape:
+                    target[...] = source
+
     # -- observations and states ------------------------------------------------------------
 
     @property
