@@ -5,13 +5,16 @@ robot under the policy, measured once per robot and policy and kept on the robot
 from __future__ import annotations
 
 import hashlib
+import itertools
 from typing import Any
 
 import numpy as np
 
+from dimctrl.envs import mujoco_handles
 from dimctrl.robot.description import CONSTANT_SCALE
 from dimctrl.robot.learned_simulator import LearnedSimulator
 from dimctrl.robot.simulator import BatchSimulator
+from dimctrl.rollout import transitions, with_noise
 
 
 def tracking_weights(
@@ -51,25 +54,20 @@ def state_scale(
     start = robot.reference_state()
     if robot.make_env is not None:
         env = robot.make_env()
-        obs, _ = env.reset(seed=seed)
+        last = {"prev": np.asarray(policy.rest) if incremental else None}
 
-        def measure() -> np.ndarray:
-            return mapper.state_of(obs)[0] if mapper.has_layout else robot.state_of_data(env.unwrapped.data)
+        def policy_alone(obs: np.ndarray) -> np.ndarray:
+            pi = act(obs, last["prev"])
+            if incremental:
+                last["prev"] = pi  # the policy's own output, as the controller feeds it
+            return pi
 
-        prev = np.asarray(policy.rest) if incremental else None
-        for _ in range(steps):
-            x = measure()
-            pi = act(obs, prev)
-            a = np.clip(pi + 0.05 * rng.normal(size=m), -1e9, 1e9)
-            obs, _, terminated, truncated, _ = env.step(a.astype(np.float32))
-            changes.append(measure() - x)
-            contacts = contacts or int(env.unwrapped.data.ncon) > 0
-            if prev is not None:
-                prev = pi  # the policy's own output, as the controller feeds it
-            if terminated or truncated:
-                obs, _ = env.reset()
-                prev = np.asarray(policy.rest) if incremental else None
-        start = measure()
+        policy_alone.reset = lambda: last.update(prev=np.asarray(policy.rest) if incremental else None)  # type: ignore[attr-defined]
+        actor = with_noise(policy_alone, robot.low, robot.high, rng, std=0.05, batched=False, dtype=float)
+        for step in itertools.islice(transitions(env, actor, seed, measure=robot.measure), steps):
+            changes.append(step.next_state - step.state)
+            contacts = contacts or int(mujoco_handles(env)[1].ncon) > 0
+        start = step.next_state
         env.close()
     else:
         x, prev = start.copy(), (np.asarray(policy.rest) if incremental else None)

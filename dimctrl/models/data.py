@@ -7,6 +7,7 @@ episode and time index so that whole trajectories can be held out and rolled for
 
 from __future__ import annotations
 
+import itertools
 import os
 from collections.abc import Callable
 from dataclasses import dataclass, fields
@@ -17,6 +18,7 @@ import numpy as np
 
 from dimctrl import atomic
 from dimctrl.errors import ArtifactError
+from dimctrl.rollout import transitions, with_noise
 
 _FLOAT = ("obs", "action", "prev_action", "next_obs", "reward")
 
@@ -248,36 +250,19 @@ def collect(
         raise ValueError(f"action_noise must be a finite share of the action range >= 0, got {action_noise}")
     rng = rng or np.random.default_rng(seed)
     low, high = env.action_space.low, env.action_space.high
+
+    def as_sent(obs: np.ndarray) -> np.ndarray:
+        return np.asarray(act(obs), dtype=np.float32)
+
+    as_sent.reset = getattr(act, "reset", None)  # type: ignore[attr-defined]
+    std = action_noise * (high - low) / 2 if action_noise else None
+    actor = with_noise(as_sent, low, high, rng, std=std, batched=False) if std is not None else as_sent
     rows: dict[str, list[Any]] = {f.name: [] for f in fields(TransitionData)}
-    obs, _ = env.reset(seed=seed)
     prev = np.zeros(env.action_space.shape, dtype=np.float32)
-    episode, t = 0, 0
-    reset = getattr(act, "reset", None)
-    if reset:
-        reset()
-    for _ in range(steps):
-        a = np.asarray(act(obs), dtype=np.float32)
-        if action_noise:
-            a = np.clip(a + rng.normal(0.0, action_noise * (high - low) / 2), low, high).astype(np.float32)
-        next_obs, reward, terminated, truncated, _ = env.step(a)
-        for name, value in (
-            ("obs", obs),
-            ("action", a),
-            ("prev_action", prev),
-            ("next_obs", next_obs),
-            ("reward", reward),
-            ("terminated", terminated),
-            ("episode", episode),
-            ("t", t),
-        ):
-            rows[name].append(value)
-        if terminated or truncated:
-            obs, _ = env.reset()
-            prev = np.zeros_like(prev)
-            episode, t = episode + 1, 0
-            if reset:
-                reset()
-        else:
-            obs, prev, t = next_obs, a, t + 1
+    for step in itertools.islice(transitions(env, actor, seed), steps):
+        for name in ("obs", "action", "next_obs", "reward", "terminated", "episode", "t"):
+            rows[name].append(getattr(step, name))
+        rows["prev_action"].append(prev if step.t else np.zeros_like(prev))
+        prev = step.action
     dtypes = {"terminated": bool, "episode": np.int64, "t": np.int64}
     return TransitionData(**{k: np.asarray(v, dtype=dtypes.get(k, np.float32)) for k, v in rows.items()})

@@ -12,6 +12,7 @@ from ``mjd_transitionFD`` chained over the frame skip (a test checks it).
 
 from __future__ import annotations
 
+import itertools
 from typing import Any
 
 import mujoco
@@ -19,6 +20,7 @@ import numpy as np
 
 from dimctrl.envs import make_env
 from dimctrl.errors import DimctrlError
+from dimctrl.rollout import transitions
 
 
 def _step_from(env: Any, state: np.ndarray, action: np.ndarray) -> np.ndarray:
@@ -62,17 +64,18 @@ def simulator_prior(env_id: str, samples: int = 32, seed: int = 0, eps: float = 
         raise DimctrlError(f"a simulator prior needs a Gymnasium MuJoCo task; {env_id} is not one")
     rng = np.random.default_rng(seed)
     size = mujoco.mj_stateSize(inner.model, mujoco.mjtState.mjSTATE_FULLPHYSICS)
-    low, high = box.low, box.high
     mats: list[np.ndarray] = []
-    env.reset(seed=seed)
-    while len(mats) < samples:
-        action = rng.uniform(low, high).astype(np.float64)
+
+    def act_and_record(obs: np.ndarray) -> np.ndarray:
+        """A random action, recording the input matrix at the state it is sent in."""
+        action = rng.uniform(box.low, box.high).astype(np.float64)
         state = np.empty(size)
         mujoco.mj_getState(inner.model, inner.data, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
         mats.append(input_matrix_at(inner, state, action, eps))
         mujoco.mj_setState(inner.model, inner.data, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
-        _, _, terminated, truncated, _ = env.step(action.astype(np.float32))
-        if terminated or truncated:
-            env.reset()
+        return action
+
+    for _ in itertools.islice(transitions(env, act_and_record, seed), samples):
+        pass
     env.close()
     return np.mean(mats, axis=0)

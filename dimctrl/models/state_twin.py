@@ -28,6 +28,7 @@ prediction of an unstable robot. This twin is trained for that use.
 
 from __future__ import annotations
 
+import itertools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -40,6 +41,7 @@ from torch import Tensor, nn
 from dimctrl.config import check_types
 from dimctrl.networks import mlp
 from dimctrl.robot.description import CONSTANT_SCALE
+from dimctrl.rollout import transitions, with_noise
 
 
 @dataclass(frozen=True)
@@ -149,26 +151,18 @@ def collect_transitions(
     ``jacobians``, ``jacobian`` ``(N, nx, nx + m)``: central differences of the step in the
     state and the action.
     """
-    import gymnasium as gym
-
     from dimctrl.robot.simulator import BatchSimulator
 
     sim = BatchSimulator(env_id)
-    env = gym.make(env_id)
+    env = sim.robot.nominal_env()
     rng = np.random.default_rng(seed)
-    low, high = env.action_space.low.astype(float), env.action_space.high.astype(float)  # type: ignore[attr-defined]
-    nx, m = sim.state_dim, sim.action_dim
-    X, A = np.empty((steps, nx)), np.empty((steps, m))
-    obs, _ = env.reset(seed=seed)
-    sigma = float(rng.choice(noise)) if noise else 0.0
-    for k in range(steps):
-        X[k] = sim.state_of(obs)[0]
-        A[k] = np.clip(policy(obs[None])[0] + sigma * 0.5 * (high - low) * rng.normal(size=m), low, high)
-        obs, _, terminated, truncated, _ = env.step(A[k].astype(np.float32))
-        if terminated or truncated:
-            obs, _ = env.reset(seed=int(rng.integers(2**31)))
-            sigma = float(rng.choice(noise)) if noise else 0.0
+    low, high = env.action_space.low.astype(float), env.action_space.high.astype(float)
+    actor = with_noise(policy, low, high, rng, shares=noise, dtype=float)
+    steps_taken = list(itertools.islice(transitions(env, actor, seed, rng, measure=sim.robot.measure), steps))
     env.close()
+    X = np.array([step.state for step in steps_taken])
+    A = np.array([step.action for step in steps_taken])
+    nx, m = sim.state_dim, sim.action_dim
     out = {"x": X, "a": A, "x_next": sim.step(X, A)}
     if jacobians:
         J = np.empty((steps, nx, nx + m))

@@ -39,6 +39,7 @@ from torch import Tensor, nn
 
 from dimctrl.config import check_types
 from dimctrl.networks import mlp
+from dimctrl.rollout import transitions, with_noise
 
 
 @dataclass(frozen=True)
@@ -134,25 +135,23 @@ def collect_returns(
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Observations of the policy's noisy closed loop on the nominal simulator and their
     discounted returns (see the module docstring); also the number of episodes."""
-    import gymnasium as gym
+    from dimctrl.robot.description import Robot
 
-    env = gym.make(env_id)
+    env = Robot.from_env_id(env_id).nominal_env()
     rng = np.random.default_rng(seed)
-    low, high = env.action_space.low.astype(float), env.action_space.high.astype(float)  # type: ignore[attr-defined]
+    low, high = env.action_space.low.astype(float), env.action_space.high.astype(float)
+    actor = with_noise(policy, low, high, rng, shares=cfg.noise)
     observations: list[np.ndarray] = []
     returns: list[np.ndarray] = []
     collected, episodes = 0, 0
-    while collected < cfg.steps:
-        obs, _ = env.reset(seed=int(rng.integers(2**31)))
-        sigma = float(rng.choice(cfg.noise)) if cfg.noise else 0.0
-        seen, rewards = [], []
-        while True:
-            a = policy(obs[None])[0] + sigma * 0.5 * (high - low) * rng.normal(size=low.shape)
-            seen.append(obs)
-            obs, reward, terminated, truncated, _ = env.step(np.clip(a, low, high).astype(np.float32))
-            rewards.append(float(reward))
-            if terminated or truncated:
-                break
+    seen: list[np.ndarray] = []
+    rewards: list[float] = []
+    for step in transitions(env, actor, None, rng):
+        seen.append(step.obs)
+        rewards.append(step.reward)
+        if not step.done:
+            continue
+        terminated = step.terminated
         episodes += 1
         collected += len(rewards)
         ret = np.empty(len(rewards))
@@ -163,6 +162,9 @@ def collect_returns(
         keep = len(rewards) if terminated else max(0, len(rewards) - cfg.truncation_margin)
         observations.append(np.asarray(seen[:keep], float).reshape(keep, -1))
         returns.append(ret[:keep])
+        seen, rewards = [], []
+        if collected >= cfg.steps:
+            break
     env.close()
     return np.concatenate(observations), np.concatenate(returns), episodes
 

@@ -233,6 +233,28 @@ class Robot:
         """The state ``[qpos, qvel, act]`` of a robot's ``MjData``."""
         return np.concatenate([data.qpos, data.qvel, data.act]).astype(float)
 
+    def nominal_env(self) -> Any:
+        """A fresh environment of the nominal robot (for collecting its closed loop's data).
+
+        Raises
+        ------
+        ControllerError
+            Where the robot was built without one (from an MJCF file).
+        """
+        if self.make_env is None:
+            raise ControllerError(f"{self.name} was built without an environment; this needs one (Robot.from_env)")
+        return self.make_env()
+
+    def measure(self, env: Any, obs: np.ndarray) -> np.ndarray:
+        """The state ``(nx,)`` of a simulated robot ``env`` showing ``obs``: the layout's state
+        of the observation where the robot has a layout, else the state of the env's ``MjData``
+        (the measure of :func:`dimctrl.rollout.transitions`)."""
+        if self.layout is not None:
+            return self.state_of_obs(obs)[0]
+        from dimctrl.envs import mujoco_handles
+
+        return self.state_of_data(mujoco_handles(env)[1])
+
     def as_state(self, state: Any) -> np.ndarray:
         """A state ``(nx,)`` from what a robot gives: an array ``[qpos, qvel, act]`` (``act``
         may be left out: its nominal start, 0), an ``MjData``, a ``(model, data)`` pair
