@@ -340,6 +340,30 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_matrix(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from dimctrl import atomic, matrix
+    from dimctrl.evaluate import matching_scenarios
+    from dimctrl.policies import load_any
+
+    policy, env_id = load_any(args.policy, args.env)
+    settings = tuple(s.strip() for s in args.settings.split(",") if s.strip())
+    scenarios = list(matching_scenarios(env_id, args.scenarios).values())
+    with Console(stderr=True).status("matrix") as status:
+        result = matrix.run(
+            env_id, policy, scenarios, settings, args.episodes, args.seed, args.solve_iterations, args.horizon,
+            args.max_steps, progress=lambda m: status.update(f"matrix: {m}"),
+        )  # fmt: skip
+    result["policy"] = args.policy
+    _write_json(args.json, result)  # results first: nothing after this can lose them
+    table = matrix.markdown(result, f"{env_id}, policy {args.policy}, horizon {args.horizon}")
+    if args.markdown:
+        atomic.write_text(args.markdown, table)
+    print(table)
+    return 0
+
+
 def cmd_scenarios(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.markup import escape
@@ -937,6 +961,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="PATH", help="write the result as JSON")
     _add_sweep_flags(p, None, "each finished cell's record (default: none kept)", default_workers="1")
     p.set_defaults(func=cmd_evaluate, plot_default="evaluate.png")
+
+    p = sub.add_parser(
+        "matrix",
+        help="your policy on your robot's scenarios: pretrained, gain, LQR, MPC and the oracle",
+        description="The scenario x setting matrix for any policy on any MuJoCo robot: a dimctrl artifact, a "
+        "Stable-Baselines3 .zip or module:function (obs -> action). Every residual is the default "
+        "ResidualController (the simulator as twin, physical identification); the oracle predicts with each "
+        "episode's true robot. 10 episodes per cell from the same seeded starts.",
+    )
+    p.add_argument("--policy", required=True, help="dimctrl artifact, Stable-Baselines3 .zip, or module:function")
+    p.add_argument("--env", default=None, help="the robot's environment id (required unless the policy names it)")
+    p.add_argument("--scenarios", default="*", help="comma-separated globs over the env's scenario names, or files")
+    p.add_argument("--settings", default="pretrained,gain,lqr,mpc,oracle", help="comma-separated subset")
+    p.add_argument("--episodes", type=int, default=10, help="episodes per cell (default: 10)")
+    p.add_argument("--seed", type=int, default=0, help="episode i starts from seed + i (default: 0)")
+    p.add_argument("--horizon", type=int, default=10, help="the residual's horizon in steps (default: 10)")
+    p.add_argument(
+        "--solve-iterations", type=int, default=1000, help="OSQP iterations per solve, no time limit (default: 1000)"
+    )
+    p.add_argument("--max-steps", type=int, default=None, help="step limit per episode (default: the env's)")
+    p.add_argument("--markdown", metavar="PATH", help="write the markdown table here")
+    p.add_argument("--json", metavar="PATH", help="write the result as JSON")
+    p.set_defaults(func=cmd_matrix)
 
     p = sub.add_parser("scenarios", help="list or show perturbation scenarios")
     ssub = p.add_subparsers(dest="action", required=True)

@@ -87,8 +87,15 @@ def run(
     Returns a JSON-ready dict: ``nominal`` (returns), ``cells[scenario][setting]`` (returns,
     median latency) and the settings used.
     """
+    from dimctrl.errors import DimctrlError, UnknownNameError
     from dimctrl.robot import Robot
 
+    unknown = [s for s in settings if s not in SETTINGS]
+    if unknown or not settings:
+        raise UnknownNameError(f"unknown settings {unknown or 'none given'}; choose from {', '.join(SETTINGS)}")
+    if episodes < 1 or horizon < 1 or (solve_iterations is not None and solve_iterations < 1):
+        raise DimctrlError(f"episodes, horizon and solve_iterations must be >= 1, got {episodes}, {horizon}, "
+                           f"{solve_iterations}")  # fmt: skip
     say = progress or (lambda _m: None)
     robot = Robot.from_env_id(env_id)
     start = time.perf_counter()

@@ -219,3 +219,49 @@ def load_sb3(path: str | os.PathLike[str]) -> Any:
     import stable_baselines3
 
     return getattr(stable_baselines3, algorithm).load(file, device="cpu")
+
+
+def load_any(spec: str, env_id: str | None = None) -> tuple[Any, str]:
+    """A policy from what a user names on the command line, and its environment id.
+
+    Parameters
+    ----------
+    spec : str
+        A dimctrl policy artifact (a folder, a run folder or a shipped policy's name), a
+        Stable-Baselines3 ``.zip`` (a path or a shipped one's name, ``sb3-sac-HalfCheetah-v5``)
+        or ``module:function`` (the user's own ``obs -> action`` function, or an object
+        :func:`as_policy` takes, importable from the working directory).
+    env_id : str, optional
+        The robot: required for a policy that does not name its own (Stable-Baselines3, a
+        function); for a dimctrl artifact, checked against the one it was trained on.
+
+    Raises
+    ------
+    DimctrlError
+        Where the policy cannot be loaded, or its robot is not known or not ``env_id``.
+    """
+    from dimctrl.artifacts import load_policy
+    from dimctrl.errors import ArtifactError, DimctrlError
+    from dimctrl.imports import import_object, is_reference
+    from dimctrl.resources import shipped_policies_dir
+
+    shipped = shipped_policies_dir()
+    if is_reference(spec) and not Path(spec).exists():
+        policy: Any = import_object(spec, "the policy")
+    elif spec.endswith(".zip") or (shipped is not None and (shipped / f"{spec}.zip").is_file()):
+        policy = load_sb3(spec)
+    else:
+        try:
+            policy = load_policy(spec, env_id=env_id)
+        except ArtifactError as exc:
+            if Path(spec).exists():  # an artifact that is there but wrong: its own message says what
+                raise
+            sb3 = ", ".join(sorted(f.stem for f in shipped.glob("*.zip"))) if shipped is not None else "none"
+            raise DimctrlError(
+                f"policy {spec!r}: not a dimctrl artifact, a Stable-Baselines3 .zip or module:function ({exc}; "
+                f"shipped Stable-Baselines3 policies: {sb3})"
+            ) from exc
+        return policy, policy.env_id
+    if env_id is None:
+        raise DimctrlError(f"policy {spec!r} does not say which robot it drives: give --env")
+    return policy, env_id

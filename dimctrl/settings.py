@@ -14,6 +14,7 @@ from typing import Any, Literal
 from dimctrl.baselines.identification import IdentificationConfig
 from dimctrl.baselines.one_step import OneStepConfig
 from dimctrl.controllers.config import ResidualConfig
+from dimctrl.controllers.supervisor import SupervisorConfig
 from dimctrl.errors import UnknownNameError
 from dimctrl.estimators.adaptation import AdaptationConfig
 from dimctrl.estimators.correction import CorrectionConfig
@@ -96,6 +97,11 @@ _ALL = [
     _horizon("h-lqr", "the horizon residual, Riccati", lambda: ResidualConfig(mode="lqr"), default=True),
     _horizon("h-mpc", "the horizon residual, OSQP MPC", default=True),
     _horizon("h-oracle", "the MPC predicting with the true robot (the ceiling)", ceiling=True, default=True),
+    _horizon(
+        "h-mpc-supervised",
+        "h-mpc with the supervisor: faded to the gain correction where it drifts from the reference",
+        lambda: ResidualConfig(supervisor=SupervisorConfig()),
+    ),
     _horizon(
         "h-lqr-learned",
         "h-lqr on the learned state twin",

@@ -66,6 +66,8 @@ def test_python_examples_run_as_written(where, code, tmp_path, monkeypatch):
 def test_command_lines_parse_and_name_what_exists(where, argv):
     from dimctrl.artifacts import artifact_dir, read_metadata
     from dimctrl.cli import build_parser
+    from dimctrl.imports import is_reference
+    from dimctrl.resources import shipped_policies_dir
     from dimctrl.scenarios import get_scenario
 
     try:
@@ -74,8 +76,9 @@ def test_command_lines_parse_and_name_what_exists(where, argv):
         assert exc.code == 0 and "--help" in argv, f"{where}: dimctrl {' '.join(argv)} does not parse"
         return
     policy = getattr(args, "policy", None)
-    if isinstance(policy, str) and not policy.startswith(("runs/", "models/")):
-        read_metadata(artifact_dir(policy))  # a shipped policy by name
+    sb3 = shipped_policies_dir() / f"{policy}.zip"
+    if isinstance(policy, str) and not policy.startswith(("runs/", "models/")) and not is_reference(policy):
+        assert sb3.is_file() or read_metadata(artifact_dir(policy))  # a shipped policy by name
     scenario = getattr(args, "scenario", None)
     if scenario and scenario != "nominal" and "{" not in scenario and not scenario.startswith("runs/"):
         get_scenario(scenario)

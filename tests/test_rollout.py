@@ -63,7 +63,7 @@ def test_transitions_restart_episodes_and_reseed_from_the_rng():
     assert len(starts) == 1 + sum(s.done for s in steps[:-1])  # the actor's reset at every episode's start
     assert [s.episode for s in steps[: ends[0] + 1]] == [0] * (ends[0] + 1)
     assert steps[ends[0] + 1].episode == 1 and steps[ends[0] + 1].t == 0
-    for a, b in zip(steps, steps[1:]):
+    for a, b in itertools.pairwise(steps):
         if not a.done:
             np.testing.assert_array_equal(a.next_obs, b.obs)  # one continuous trajectory within an episode
     first, _ = env.reset(seed=4)

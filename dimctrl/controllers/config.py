@@ -8,6 +8,7 @@ from typing import Literal
 import numpy as np
 
 from dimctrl.config import check_types
+from dimctrl.controllers.supervisor import SupervisorConfig
 from dimctrl.estimators.adaptation import AdaptationConfig
 from dimctrl.estimators.correction import CorrectionConfig
 from dimctrl.estimators.physics_id import PhysicsConfig
@@ -77,6 +78,17 @@ class ResidualConfig:
     correction_reset: float = 0.05
     """Restart the correction when an identified scale in use moves by more than this share
     (the correction fitted on top of the old parameters would count the change twice)."""
+    supervisor: SupervisorConfig = field(default_factory=lambda: SupervisorConfig(enabled=False))
+    """Fade the residual out, to the plain gain correction, where the robot's distance from the
+    nominal closed loop grows while it acts or it stays clipped
+    (:class:`~dimctrl.controllers.supervisor.Supervisor`; its prediction monitor is the
+    identification's own trust test here). Off by default: measured with its defaults on
+    InvertedDoublePendulum (MPC, seeds 0-9, 1000 OSQP iterations, mean return), it took the
+    stronger motor from 1188 to 4343 (the gain correction 9357; it switches to the gain
+    correction while the MPC's loop oscillates and back after the cooldown) but the damped
+    robot from 8440 to 5909 (it trips in the first tens of steps, while the identification
+    is still converging, and the gain correction does nothing against damping); the weak
+    motor 8431 and Hopper's stronger motors 597/599 were unchanged."""
     terminal_value: float = 0.0
     """A task-aware objective beside the tracking: this weight times the pretrained policy's
     value (:class:`~dimctrl.models.value.ValueFunction`, its return on the nominal robot;

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -96,3 +97,18 @@ class ResidualDiagnostics:
     """True when the identification's innovation gate refused the measurement (a sensor
     glitch, :attr:`PhysicsConfig.gate`): the controller acted on the state predicted from the
     last step instead, and nothing learned from it."""
+    weight: float = 1.0
+    """The supervisor's weight of the residual (1: full; 0: the plain gain correction)."""
+    supervisor_reason: str = ""
+    """Why the supervisor faded the residual out (empty while it acts)."""
+
+
+def timings_us(times: list[float]) -> dict[str, float]:
+    """Microseconds of each part of one step from its ``perf_counter`` marks (start, then the
+    end of identification, rollouts, jacobians and solve; a step without a horizon has only
+    the first two), and in total until now."""
+    times = times + [times[-1]] * (5 - len(times))
+    names = ("identification", "rollouts", "jacobians", "solve")
+    timings = {k: (times[i + 1] - times[i]) * 1e6 for i, k in enumerate(names)}
+    timings["total"] = (time.perf_counter() - times[0]) * 1e6
+    return timings

@@ -65,10 +65,11 @@ import numpy as np
 
 from dimctrl.controllers.closed_loop import ClosedLoop
 from dimctrl.controllers.config import ResidualConfig
-from dimctrl.controllers.diagnostics import ResidualDiagnostics, ResidualState
+from dimctrl.controllers.diagnostics import ResidualDiagnostics, ResidualState, timings_us
 from dimctrl.controllers.facts import RobotFacts
 from dimctrl.controllers.limits import check_range
 from dimctrl.controllers.model import RobotModel
+from dimctrl.controllers.supervisor import Supervisor
 from dimctrl.controllers.tracking import state_scale, tracking_weights
 from dimctrl.errors import ControllerError, refuse_copy
 from dimctrl.frozen import FrozenMLP
@@ -133,7 +134,7 @@ class ResidualController:
         # The policy's range must lie within the robot's (an artifact's bounds checked against the task's).
         spec = getattr(self.policy, "_low", self.robot.low), getattr(self.policy, "_high", self.robot.high)
         self.policy_low, self.policy_high = check_range(*spec, self.m, (robot.low, robot.high), "policy's action range")
-        self.state = ResidualState()
+        self.state, self.supervisor = ResidualState(), Supervisor(cfg.supervisor)
         self.set_facts(facts or RobotFacts())
         self.diagnostics: ResidualDiagnostics | None = None
 
@@ -237,6 +238,7 @@ class ResidualController:
         self.state = ResidualState()
         self.state.hold(self.delay, np.clip(np.zeros(self.m), self.low, self.high))
         self.loop.mpc.reset()
+        self.supervisor.reset()
 
     def compute(self, obs: Any, state: Any = None) -> np.ndarray:
         """The action for observation ``obs``: the pretrained one plus the horizon residual.
@@ -254,23 +256,28 @@ class ResidualController:
         model, loop, cfg, st = self._ready(), self.loop, self.config, self.state
         start = time.perf_counter()
         measured, s, gated = self._measure(s, state)
-        x = measured
+        x = self._measured = measured
         for a in st.pending:  # where the robot will be when this action reaches it
             x = model.step(x, a)
         if st.pending:
             s = self.nominal.obs_of(x)[0]
         t_id = time.perf_counter()
-        if cfg.mode == "gain":  # the plain gain correction
+        err = 0.0 if st.expected is None else float(np.sqrt(np.mean((model.weight * (measured - st.expected)) ** 2)))
+        clipped = self.diagnostics is not None and self.diagnostics.clipped
+        weight = self.supervisor.update(err, None, None, clipped) if cfg.mode in ("lqr", "mpc") else 1.0
+        if cfg.mode == "gain" or weight <= 0.0:  # the plain gain correction
             prev = loop.previous(st)[None] if self.incremental else None
             pretrained = loop.policy_actions(s[None], prev)[0]
             st.policy_output = pretrained if self.incremental else None
-            return self._send(pretrained, pretrained / model.gain, measured, None, "gain", False, gated, [start, t_id])
+            status = "gain" if cfg.mode == "gain" else "supervised"
+            return self._send(pretrained, pretrained / model.gain, err, None, status, False, gated, [start, t_id])
         pretrained, u0, ref1, status, fallback, times = loop.plan(st, self.actuators, x, s,
                                                                  filtered=self._sensor_var is not None)  # fmt: skip
         expected = ref1 if len(st.pending) == 0 else None
-        return self._send(
-            pretrained, pretrained + u0, measured, expected, status, fallback, gated, [start, t_id, *times]
+        command = (
+            pretrained + u0 if weight >= 1.0 else weight * (pretrained + u0) + (1 - weight) * pretrained / model.gain
         )
+        return self._send(pretrained, command, err, expected, status, fallback, gated, [start, t_id, *times])
 
     act = compute
 
@@ -297,31 +304,26 @@ class ResidualController:
         return measured, s, gated
 
     def _send(
-        self, pretrained: np.ndarray, command: np.ndarray, measured: np.ndarray, expected: np.ndarray | None,
+        self, pretrained: np.ndarray, command: np.ndarray, err: float, expected: np.ndarray | None,
         status: str, fallback: bool, gated: bool, times: list[float],
     ) -> np.ndarray:  # fmt: skip
         """Apply the actuators to ``command`` (a finite action in any case), keep the step's
-        state for the next and record the diagnostics."""
+        state (``measured``: the one it acted on) for the next and record the diagnostics."""
         st = self.state
         action = self.actuators(command[None], st.last_action)[0]
         clipped = bool(np.any(np.abs(action - command) > 1e-12))
         if not np.all(np.isfinite(action)):  # never emit NaN: the pretrained action, else the last one sent
             action = self.actuators.safe((pretrained, st.last_action), st.last_action)
             status, fallback = "non-finite", True
-        weight = self.model.weight
-        err = 0.0 if st.expected is None else float(np.sqrt(np.mean((weight * (measured - st.expected)) ** 2)))
         st.pending.append(action)
         st.applied = st.pending.pop(0)
-        st.last_state, st.last_action, st.expected = measured, action, expected
+        st.last_state, st.last_action, st.expected = self._measured, action, expected
         st.steps += 1
-        times += [times[-1]] * (5 - len(times))  # the plain gain correction: no rollouts, no solve
-        names = ("identification", "rollouts", "jacobians", "solve")
-        timings = {k: (times[i + 1] - times[i]) * 1e6 for i, k in enumerate(names)}
-        timings["total"] = (time.perf_counter() - times[0]) * 1e6
-        gains, mode = self.model.gain, self.config.mode
+        gains, mode, sup = self.model.gain, self.config.mode, self.supervisor
         self.diagnostics = ResidualDiagnostics(
-            action - pretrained, gains, err, mode, status, fallback, clipped, timings, gated
-        )
+            action - pretrained, gains, err, mode, status, fallback, clipped, timings_us(times), gated, sup.weight,
+            sup.reason,
+        )  # fmt: skip
         return action
 
     def __reduce_ex__(self, protocol: Any) -> Any:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -769,3 +771,34 @@ def test_a_step_from_a_predicted_state_is_judged_by_the_gate_but_not_learned_fro
     after = ident.state_dict()
     assert after["updates"] == before["updates"] and after["window"] == before["window"]
     np.testing.assert_array_equal(after["log_scale"], before["log_scale"])
+
+
+def test_the_supervisor_fades_to_the_gain_correction_and_back_in_after_its_cooldown():
+    from dimctrl.controllers.supervisor import SupervisorConfig
+
+    # A hair trigger: any growth of the tracking error over 2 steps trips it.
+    touchy = SupervisorConfig(window=2, growth_ratio=1.01, error_floor=0.0, fade_steps=2, cooldown=5)
+    seen = {}
+    for enabled in (True, False):
+        config = ResidualConfig(supervisor=replace(touchy, enabled=enabled))
+        ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", config=config)
+        env = make_env("InvertedDoublePendulum-v5", seed=0)
+        obs, _ = env.reset(seed=0)
+        ctrl.reset(obs)
+        trace = []
+        for _ in range(60):
+            a = ctrl.compute(obs)
+            d = ctrl.diagnostics
+            trace.append((d.weight, d.status, d.supervisor_reason, a.copy(), obs.copy()))
+            obs, _, terminated, _, _ = env.step(a)
+            if terminated:
+                break
+        seen[enabled] = trace
+    assert {w for w, *_ in seen[False]} == {1.0}  # off: the residual always at full weight
+    weights = [w for w, *_ in seen[True]]
+    off = weights.index(0.0)
+    assert weights[off - 1] == 0.5  # faded out over 2 steps
+    _, status, reason, action, _ = seen[True][off]
+    assert status == "supervised" and "error grew" in reason
+    assert 1.0 in weights[off:]  # back in after the cooldown
+    assert np.all(np.abs(action) <= 1.0)
