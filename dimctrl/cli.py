@@ -279,6 +279,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     from dimctrl import finetune
 
     cfg = _finetune_config(args, args.controller, scenario=None if args.scenario == "nominal" else args.scenario)
+    cfg = dataclasses.replace(cfg, fresh=args.fresh)
     if cfg.scenario is not None:
         from dimctrl.scenarios import get_scenario
 
@@ -321,7 +322,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         raise DimctrlError(f"--warmup-steps takes comma-separated step counts, got {args.warmup_steps!r}") from exc
     if any(w < 0 for w in warmups):
         raise DimctrlError(f"--warmup-steps must be >= 0, got {args.warmup_steps!r}")
-    cfg = evaluate.EvaluateConfig(base=base, scenarios=args.scenarios, baselines=tuple(baselines), warmups=warmups)
+    cfg = evaluate.EvaluateConfig(
+        base=base, scenarios=args.scenarios, baselines=tuple(baselines), warmups=warmups, fresh=args.fresh
+    )
     sweep = evaluate.cells(cfg)
     if args.out:
         atomic.prepare_folder(args.out)
@@ -931,6 +934,7 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"comma-separated: {', '.join(CONTROLLERS)} (also {', '.join(h for h in HORIZON if h not in CONTROLLERS)})",  # noqa: E501
     )
     _add_fields(p, FinetuneConfig, _FINETUNE_FLAGS)
+    p.add_argument("--fresh", action="store_true", help="a new horizon controller every episode (a robot's first run)")
     p.add_argument("--plot", metavar="PNG", help="write the plot here (default: beside --json, or finetune.png)")
     p.add_argument("--json", metavar="PATH", help="write the result as JSON")
     p.set_defaults(func=cmd_finetune, plot_default="finetune.png")
@@ -950,6 +954,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=[],
         metavar="NAME=POLICY",
         help="another policy run alone on every scenario (repeatable), e.g. dr-sac=runs/idp-dr",
+    )
+    p.add_argument(
+        "--fresh",
+        action="store_true",
+        help="also the horizon settings with a new controller every episode (a robot's first run), as columns "
+        "NAME@fresh beside those kept over the episodes",
     )
     p.add_argument(
         "--warmup-steps",

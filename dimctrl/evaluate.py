@@ -48,6 +48,9 @@ class EvaluateConfig:
     warmups: tuple[int, ...] = ()
     """Real-step budgets: for each, the horizon settings run again after that many warm-up
     steps on the robot, as columns ``NAME@STEPS`` (see ``FinetuneConfig.warmup_steps``)."""
+    fresh: bool = False
+    """Also the horizon settings with a new controller every episode (a robot's first run), as
+    columns ``NAME@fresh`` beside those kept over the episodes."""
     min_loss: float = 0.05
     """Smallest loss of return (share of nominal) for which a recovery ratio is reported."""
     baselines: tuple[tuple[str, str], ...] = ()
@@ -117,6 +120,11 @@ def _columns(cfg: EvaluateConfig, env_id: str, scenarios: dict[str, str]) -> lis
         for steps in cfg.warmups if horizon else ():
             out += [
                 _Column(name, f"{c}@{steps}", replace(cfg.base, scenario=spec, controllers=(c,), warmup_steps=steps))
+                for c in horizon
+            ]
+        if cfg.fresh:
+            out += [
+                _Column(name, f"{c}@fresh", replace(cfg.base, scenario=spec, controllers=(c,), fresh=True))
                 for c in horizon
             ]
         for column, path in cfg.baselines:
@@ -238,9 +246,11 @@ def run(
         "controllers": [
             *controllers,
             *(f"{c}@{n}" for n in cfg.warmups for c in controllers if c in HORIZON),
+            *(f"{c}@fresh" for c in controllers if c in HORIZON and cfg.fresh),
             *(column for column, _ in cfg.baselines),
         ],
         "warmups": list(cfg.warmups),
+        "fresh": cfg.fresh,
         "baselines": {column: shown_path(path) for column, path in cfg.baselines},
         "nominal_return": nominal["return_mean"],
         "nominal_return_std": nominal["return_std"],

@@ -90,6 +90,9 @@ class FinetuneConfig:
     the next (a robot running many). A number: they first run this many real steps on the
     robot (their own episodes, seeds from 10000 on) and every measured episode starts from the
     identification those steps left, so each is measured after exactly that experience."""
+    fresh: bool = False
+    """A new horizon controller for every episode, nothing identified before it (a robot's
+    first run), instead of one controller kept over the episodes (a robot running many)."""
     solve_iterations: int | None = None
     """None: the horizon MPC stops each OSQP solve at its time limit (5 ms; the real-time
     default, whose results depend on how busy the machine is). A number: no time limit, at most
@@ -108,6 +111,8 @@ class FinetuneConfig:
             raise ValueError("episodes, max_steps and horizon must be >= 1")
         if self.warmup_steps is not None and self.warmup_steps < 0:
             raise ValueError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
+        if self.fresh and self.warmup_steps is not None:
+            raise ValueError("fresh (a new controller each episode) and warm-up steps exclude each other")
         if self.solve_iterations is not None and self.solve_iterations < 1:
             raise ValueError(f"solve_iterations must be >= 1, got {self.solve_iterations}")
         if not 0 <= self.seed < 2**32 - self.episodes:
@@ -292,7 +297,7 @@ def run(cfg: FinetuneConfig, progress: Callable[[str], None] | None = None) -> d
     traces: dict[str, list[list[float]]] = {}
     for name in cfg.controllers:
         episodes = []
-        kept = horizon_controller(cfg, name) if name in HORIZON else None
+        kept = horizon_controller(cfg, name) if name in HORIZON and not cfg.fresh else None
         learned = None
         if kept is not None and cfg.warmup_steps is not None:
             say(f"{name}: {cfg.warmup_steps} warm-up steps")
@@ -301,7 +306,8 @@ def run(cfg: FinetuneConfig, progress: Callable[[str], None] | None = None) -> d
             say(f"{name}: episode {i + 1}/{cfg.episodes}")
             if learned is not None and kept is not None:
                 kept[0].load_identification(learned)
-            episodes.append(run_episode(cfg, name, i, kept))
+            made = horizon_controller(cfg, name) if name in HORIZON and cfg.fresh else kept
+            episodes.append(run_episode(cfg, name, i, made))
         returns = np.array([e.ret for e in episodes])
         latency = np.concatenate([e.latency_us for e in episodes])
         traces[name] = [e.errors for e in episodes]
@@ -335,6 +341,7 @@ def run(cfg: FinetuneConfig, progress: Callable[[str], None] | None = None) -> d
         "episodes": cfg.episodes,
         "seed": cfg.seed,
         "warmup_steps": cfg.warmup_steps,
+        "fresh": cfg.fresh,
         "solve_iterations": cfg.solve_iterations,
         "trace_episode": shown,
         "controllers": rows,

@@ -25,6 +25,7 @@ MuJoCo model by MuJoCo names and can delay actions or add observation noise::
 
     [action]
     delay = 1                             # the robot applies the action of k steps ago
+    announced = false                     # and its datasheet does not say so (default: true)
     range = 0.6                           # its actuators reach 0.6x the simulator's range
     slew = 0.05                           # and change by at most 5% of the full range a step
 
@@ -129,6 +130,8 @@ class Scenario:
         Model changes, applied in order.
     action_delay : int
         Steps by which actions reach the robot late (0: none).
+    delay_announced : bool
+        Whether the robot's facts tell a controller the delay (False: it must find it).
     action_range : float
         Share of the simulator's actuator range the robot's actuators reach (1: all);
         commands beyond it are clipped, around the range's centre.
@@ -146,6 +149,7 @@ class Scenario:
     description: str = ""
     changes: tuple[Change, ...] = ()
     action_delay: int = 0
+    delay_announced: bool = True
     action_range: float = 1.0
     action_slew: float | None = None
     observation_noise: Value = 0.0
@@ -185,7 +189,8 @@ class Scenario:
         """Human-readable lines, one per effect."""
         lines = [c.describe() for c in self.changes]
         if self.action_delay:
-            lines.append(f"action delay {self.action_delay} step(s)")
+            told = "" if self.delay_announced else ", not announced"
+            lines.append(f"action delay {self.action_delay} step(s){told}")
         if self.action_range != 1.0:
             lines.append(f"actuator range x{self.action_range:g}")
         if self.action_slew is not None:
@@ -276,11 +281,14 @@ def parse_scenario(data: Mapping[str, Any], where: str, default_name: str) -> Sc
         for target, raw in entries.items():
             changes.append(_parse_change(where, table, target, raw))
     action = data.get("action", {})
-    if not isinstance(action, dict) or set(action) - {"delay", "range", "slew"}:
-        raise _fail(where, "[action]", "a table with the keys 'delay', 'range', 'slew'", action)
+    if not isinstance(action, dict) or set(action) - {"delay", "announced", "range", "slew"}:
+        raise _fail(where, "[action]", "a table with the keys 'delay', 'announced', 'range', 'slew'", action)
     delay = action.get("delay", 0)
     if not isinstance(delay, int) or isinstance(delay, bool) or not 0 <= delay <= MAX_DELAY:
         raise _fail(where, "[action].delay", f"an integer number of steps in [0, {MAX_DELAY}]", delay)
+    announced = action.get("announced", True)
+    if not isinstance(announced, bool):
+        raise _fail(where, "[action].announced", "true or false", announced)
     action_range = action.get("range", 1.0)
     if not _number(action_range) or not 0 < action_range <= 1:
         raise _fail(where, "[action].range", "a share of the actuator range in (0, 1]", action_range)
@@ -300,6 +308,7 @@ def parse_scenario(data: Mapping[str, Any], where: str, default_name: str) -> Sc
         description=data.get("description", ""),
         changes=tuple(changes),
         action_delay=delay,
+        delay_announced=announced,
         action_range=float(action_range),
         action_slew=None if slew is None else float(slew),
         observation_noise=noise,

@@ -308,3 +308,28 @@ def test_a_recorded_evaluation_cell_from_before_a_setting_existed_is_still_that_
     assert same_cell(older, today)
     bounded = {"config": to_dict(FinetuneConfig(controllers=("gain",), solve_iterations=200))}
     assert not same_cell(older, bounded) and not same_cell({"config": {"nope": 1}}, today)
+
+
+def test_the_fresh_protocol_builds_a_new_controller_for_every_episode(monkeypatch):
+    import dimctrl.finetune as finetune
+
+    controllers, starts = [], []
+    real_run_episode = finetune.run_episode
+
+    def spy(cfg, name, index, made=None):
+        controllers.append(made[0])  # kept alive, so no two share an id
+        starts.append(made[0].identification_state()["log_scale"].copy())
+        return real_run_episode(cfg, name, index, made)
+
+    monkeypatch.setattr(finetune, "run_episode", spy)
+    kept = dict(policy="dim-sac-InvertedPendulum-v5", scenario="ip-weak-actuator", controllers=("h-mpc",),
+                episodes=3, max_steps=40)  # fmt: skip
+    run(FinetuneConfig(**kept))
+    assert len({id(c) for c in controllers}) == 1 and np.any(starts[-1] != 0.0)  # one controller, its identification carried
+    controllers.clear()
+    starts.clear()
+    result = run(FinetuneConfig(**kept, fresh=True))
+    assert len({id(c) for c in controllers}) == 3 and all(np.all(s == 0.0) for s in starts)  # each episode from nothing
+    assert result["fresh"] is True
+    with pytest.raises(ValueError, match="exclude each other"):
+        FinetuneConfig(fresh=True, warmup_steps=10)

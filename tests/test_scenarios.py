@@ -105,6 +105,18 @@ def test_action_delay_shifts_actions(write_toml):
     assert applied == [0.0, 0.0, 1.0, 2.0]
 
 
+def test_an_unannounced_delay_acts_on_the_robot_but_is_not_in_its_facts(write_toml):
+    from dimctrl.controllers.facts import RobotFacts
+
+    hidden = load_scenario(write_toml("[action]\ndelay = 2\nannounced = false\n"))
+    told = load_scenario(write_toml("[action]\ndelay = 2\n", "told.toml"))
+    assert hidden.action_delay == told.action_delay == 2 and not hidden.delay_announced and told.delay_announced
+    low, high = np.array([-3.0]), np.array([3.0])
+    assert RobotFacts.of_scenario(hidden, low, high).action_delay == 0
+    assert RobotFacts.of_scenario(told, low, high).action_delay == 2
+    assert "not announced" in " ".join(hidden.describe())
+
+
 def test_observation_noise_changes_observations_not_state(write_toml):
     scenario = load_scenario(write_toml("[observation]\nnoise_std = 0.1\n"))
     env = make_env("InvertedPendulum-v5", scenario=scenario, seed=0)
@@ -161,7 +173,8 @@ BAD = [
     ("[body_mass]\npole = { scale = 2, add = 1 }", "exactly one of 'scale' or 'add'"),
     ("[body_mass]\npole = { scale = [0.5, 2], dist = 'normal' }", "dist = 'uniform' or 'loguniform'"),
     ("[action]\ndelay = 1.5", r"\[action\]\.delay: expected an integer"),
-    ("[action]\nlag = 1", r"\[action\]: expected a table with the keys 'delay', 'range', 'slew'"),
+    ("[action]\nlag = 1", r"\[action\]: expected a table with the keys 'delay', 'announced', 'range', 'slew'"),
+    ("[action]\ndelay = 1\nannounced = 'no'", r"\[action\]\.announced: expected true or false"),
     ("[action]\nrange = 1.5", r"\[action\]\.range: expected a share of the actuator range in \(0, 1\]"),
     ("[action]\nslew = 0", r"\[action\]\.slew: expected a share of the actuator range per step"),
     ("[observation]\nnoise_std = -0.1", r"\[observation\]\.noise_std"),

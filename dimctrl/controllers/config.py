@@ -11,6 +11,7 @@ from dimctrl.config import check_types
 from dimctrl.controllers.supervisor import SupervisorConfig
 from dimctrl.estimators.adaptation import AdaptationConfig
 from dimctrl.estimators.correction import CorrectionConfig
+from dimctrl.estimators.delay import DelayConfig
 from dimctrl.estimators.physics_id import PhysicsConfig
 
 
@@ -78,6 +79,9 @@ class ResidualConfig:
     correction_reset: float = 0.05
     """Restart the correction when an identified scale in use moves by more than this share
     (the correction fitted on top of the old parameters would count the change twice)."""
+    delay: DelayConfig = field(default_factory=DelayConfig)
+    """The action delay identified online from a bank of one-step predictors
+    (:mod:`~dimctrl.estimators.delay`); the delay in the robot's facts is where it starts."""
     supervisor: SupervisorConfig = field(default_factory=lambda: SupervisorConfig(enabled=False))
     """Fade the residual out, to the plain gain correction, where the robot's distance from the
     nominal closed loop grows while it acts or it stays clipped

@@ -31,6 +31,9 @@ class ResidualState:
     (None before one: 1)."""
     policy_output: np.ndarray | None = None
     """An incremental policy's last output, its previous action at this step (None: its rest)."""
+    sent: list[np.ndarray] = field(default_factory=list)
+    """The actions sent this episode, the latest last (as many as the delay identification
+    looks back)."""
     predicted_last: bool = False
     """``last_state`` is the prediction put in the place of a measurement the innovation gate
     refused (nothing learns from the step out of it)."""
@@ -63,6 +66,14 @@ class ResidualState:
             self.hold(delay, np.clip(np.zeros(m), *within))
         if last is not None:
             self.last_action = np.asarray(last, float)
+
+    def retime(self, delay: int, rest: np.ndarray) -> None:
+        """The actions in flight and the one applied during the last step as a robot with an
+        action delay of ``delay`` steps has them, from the actions sent (``rest`` before the
+        first)."""
+        padded = [rest] * max(delay + 1 - len(self.sent), 0) + self.sent
+        self.pending = padded[len(padded) - delay :] if delay else []
+        self.applied = padded[-1 - delay]
 
     def hold(self, delay: int, rest: np.ndarray) -> None:
         """As many actions in flight as ``delay``: the newest kept, ``rest`` added in front."""

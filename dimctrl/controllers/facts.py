@@ -42,8 +42,8 @@ class RobotFacts:
 
     @classmethod
     def of_scenario(cls, scenario: Any, low: np.ndarray, high: np.ndarray) -> RobotFacts:
-        """The facts a scenario's robot would list (a range of noise: its middle), for a
-        policy acting in ``[low, high]``."""
+        """The facts a scenario's robot would list (a range of noise: its middle; no delay
+        where the scenario does not announce it), for a policy acting in ``[low, high]``."""
         from dimctrl.scenarios import Range, get_scenario
 
         spec = get_scenario(scenario)
@@ -51,7 +51,7 @@ class RobotFacts:
         sd = float(noise) if not isinstance(noise, Range) else 0.5 * (noise.low + noise.high)
         narrow = spec.action_range != 1.0 or spec.action_slew is not None
         lo, hi, slew = spec.actuator_limits(low, high) if narrow else (None, None, None)
-        return cls(spec.action_delay, lo, hi, slew, sd)
+        return cls(spec.action_delay if spec.delay_announced else 0, lo, hi, slew, sd)
 
     def resolve(
         self, m: int, n: int, within: tuple[np.ndarray, np.ndarray], slew_share: float | None = None,
@@ -111,6 +111,11 @@ class Actuators:
     slew: np.ndarray | None
     limited: bool = False
     """Narrower than the policy's range or slew-limited (the prediction is not the reference)."""
+
+    @property
+    def rest(self) -> np.ndarray:
+        """What the robot applies before its first action arrives: zero, within the range."""
+        return np.clip(np.zeros_like(self.low), self.low, self.high)
 
     def safe(self, candidates: tuple[np.ndarray | None, ...], previous: np.ndarray | None) -> np.ndarray:
         """The first finite candidate (else the range's centre) through the range and slew."""

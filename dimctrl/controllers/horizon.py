@@ -181,7 +181,8 @@ class ResidualController:
         within = (self.policy_low, self.policy_high)
         act, delay, var = facts.resolve(self.m, self.n, within, self.config.slew, self.nominal.has_layout)
         self.facts, self.actuators, self.delay, self._sensor_var = facts, act, delay, var
-        self.state.hold(delay, np.clip(np.zeros(self.m), act.low, act.high))
+        self._model.delays.reset(prior=delay, keep=False)  # the told delay: where identification starts
+        self.state.hold(delay, act.rest)
         self.low, self.high, self.slew = act.low, act.high, act.slew
         self.loop.set_actuators(act)
 
@@ -211,6 +212,7 @@ class ResidualController:
     def load_identification(self, state: dict[str, Any]) -> None:
         """Restore an :meth:`identification_state` (of a controller for the same robot)."""
         self._ready().load_state_dict(state)
+        self.delay = self._model.delays.delay
         self.state.restore(state, self.m, (self.low, self.high), self.delay)
 
     @property
@@ -235,8 +237,9 @@ class ResidualController:
             self.robot.as_state(state)
         prepared = self._model.ready
         self._ready().reset(keep_identification or not prepared)
+        self.delay = self._model.delays.delay
         self.state = ResidualState()
-        self.state.hold(self.delay, np.clip(np.zeros(self.m), self.low, self.high))
+        self.state.hold(self.delay, self.actuators.rest)
         self.loop.mpc.reset()
         self.supervisor.reset()
 
@@ -294,14 +297,9 @@ class ResidualController:
             if self._sensor_var is not None:
                 measured = model.filtered(st, measured, s, self._sensor_var)
                 s = self.nominal.obs_of(measured)[0]
-        gated = model.learn(st, measured)
-        st.predicted_last = False
-        if gated and st.last_state is not None and st.applied is not None:
-            # A glitch: act on (and continue from) the predicted state instead of the measurement.
-            measured = model.step(st.last_state, st.applied)
-            s = self.nominal.obs_of(measured)[0]
-            st.predicted_last = True
-        return measured, s, gated
+        acted, gated = model.observe(st, measured, self.actuators.rest, noisy=self._sensor_var is not None)
+        self.delay = model.delays.delay
+        return acted, (s if acted is measured else self.nominal.obs_of(acted)[0]), gated
 
     def _send(
         self, pretrained: np.ndarray, command: np.ndarray, err: float, expected: np.ndarray | None,
@@ -317,6 +315,7 @@ class ResidualController:
             status, fallback = "non-finite", True
         st.pending.append(action)
         st.applied = st.pending.pop(0)
+        st.sent = [*st.sent[-self.config.delay.max_delay :], action]
         st.last_state, st.last_action, st.expected = self._measured, action, expected
         st.steps += 1
         gains, mode, sup = self.model.gain, self.config.mode, self.supervisor

@@ -21,6 +21,7 @@ from dimctrl.controllers.diagnostics import ResidualState
 from dimctrl.errors import ControllerError
 from dimctrl.estimators.adaptation import NetworkAdaptation
 from dimctrl.estimators.correction import TwinCorrection
+from dimctrl.estimators.delay import DelayEstimator
 from dimctrl.estimators.physics_id import PhysicsIdentifier
 from dimctrl.estimators.state_filter import StateFilter
 from dimctrl.robot.learned_simulator import InputGains, LearnedSimulator, gain_parameters
@@ -62,6 +63,7 @@ class RobotModel:
         self.exact = true_model is not None
         self.m, self.nx = robot.action_dim, robot.state_dim
         self.adaptation = NetworkAdaptation(state_twin, config.adaptation, seed) if config.adaptation.enabled else None
+        self.delays = DelayEstimator(config.delay)
         self.ready = False
 
     def prepare(self, scale: np.ndarray, weight: np.ndarray, contacts: bool) -> None:
@@ -110,6 +112,39 @@ class RobotModel:
         for k, i in enumerate(self._gears):
             gains[k] = used[i]
         return gains
+
+    def observe(
+        self, st: ResidualState, x: np.ndarray, rest: np.ndarray, noisy: bool = False
+    ) -> tuple[np.ndarray, bool]:
+        """Everything learns from the last step, ending at the measured ``x``: the delay first
+        (:meth:`identify_delay`; not where the sensors are ``noisy``: on Hopper with noise 0.2
+        the bank took a filtered robot for a delayed one), then the physics (:meth:`learn`).
+        Returns the state to act on (``x`` itself, or where the innovation gate refused it, a
+        glitch, the state predicted from the last step) and whether the gate refused it."""
+        if not noisy:
+            self.identify_delay(st, x, rest)
+        gated = self.learn(st, x)
+        st.predicted_last = False
+        if gated and st.last_state is not None and st.applied is not None:
+            st.predicted_last = True  # act on (and continue from) the prediction instead
+            return self.step(st.last_state, st.applied), True
+        return x, gated
+
+    def identify_delay(self, st: ResidualState, x: np.ndarray, rest: np.ndarray) -> bool:
+        """Judge the candidate action delays on the last step, ending at the measured ``x``
+        (before anything learns from it); where the delay in use moves, the actions in flight
+        and the one applied are retimed. The physical identification is kept: what it learned
+        under a wrong delay is outweighed within its window, and resetting it on a move was
+        measured worse (InvertedDoublePendulum, motor 0.3x, fresh controllers, seeds 700-709:
+        6 of 10 held with the reset, 7 of 10 without, as without the bank). Returns whether it
+        moved."""
+        if st.last_state is None or st.predicted_last or not st.sent:
+            return False
+        step = getattr(self.predictor, "step_apart", self.predictor.step)  # the simulator's warm start untouched
+        if not self.delays.observe(st.last_state, x, st.sent, rest, step, self.weight):
+            return False
+        st.retime(self.delays.delay, rest)
+        return True
 
     def learn(self, st: ResidualState, x: np.ndarray) -> bool:
         """Learn from the last step, ending at the measured state ``x``; returns whether the
@@ -164,13 +199,18 @@ class RobotModel:
     def reset(self, keep_identification: bool = True) -> None:
         """Start an episode: the filter anew, the identification kept unless asked otherwise."""
         if not keep_identification:
-            self.identifier.reset()
-            self.correction.reset(basis=self.identifier.used_scales)
-            self.physical.apply(self.identifier.used_scales)
+            self._forget()
             if self.adaptation is not None:
                 self.adaptation.reset()
                 self._adapted()
+        self.delays.reset(keep=keep_identification)
         self.filter.reset()
+
+    def _forget(self) -> None:
+        """The physical scales and the correction back to the nominal robot's."""
+        self.identifier.reset()
+        self.correction.reset(basis=self.identifier.used_scales)
+        self.physical.apply(self.identifier.used_scales)
 
     def state_dict(self) -> dict[str, Any]:
         """The physical scales' recursive estimate, the correction's and the adaptation's."""
@@ -180,6 +220,7 @@ class RobotModel:
             "correction": self.correction.state_dict(),
             "adaptation": None if self.adaptation is None else self.adaptation.state_dict(),
             "filter": self.filter.state_dict(),
+            "delay": self.delays.delay,
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
@@ -197,7 +238,13 @@ class RobotModel:
             raise ControllerError(
                 f"identification state for parameters {state.get('parameters')}; this one has {names}"
             )
-        parts = ("parameters", "correction", "adaptation", "filter", "pending", "last_action")
+        parts = ("parameters", "correction", "adaptation", "filter", "pending", "last_action", "delay")
+        delay = state.get("delay", self.delays.delay)
+        if isinstance(delay, bool) or not isinstance(delay, int) or not 0 <= delay <= self.delays.config.max_delay:
+            raise ControllerError(
+                f"identification state refused: delay {delay!r} is not a whole number in [0, "
+                f"{self.delays.config.max_delay}]"
+            )
         try:
             self.identifier.load_state_dict({k: v for k, v in state.items() if k not in parts})
         except (KeyError, TypeError, ValueError) as exc:
@@ -218,3 +265,4 @@ class RobotModel:
                 self.filter.load_state_dict(state["filter"])
             except (KeyError, TypeError, ValueError) as exc:
                 raise ControllerError(f"identification state refused: {exc}") from exc
+        self.delays.delay = delay

@@ -78,6 +78,7 @@ class BatchSimulator:
         self._observer = robot.observer(self.model)
         self._data = self._observer.data
         self._ctrl = self._data.ctrl  # a view fetched once: each attribute access builds an array
+        self._apart: mujoco.MjData | None = None
 
     def load_model(self, model: mujoco.MjModel) -> None:
         """Step ``model``'s parameters from now on: its arrays copied into the private model,
@@ -152,6 +153,23 @@ class BatchSimulator:
         out = np.empty_like(x)
         for i in range(x.shape[0]):
             out[i] = self.step_one(x[i], action[i])
+        return out
+
+    def step_apart(self, x: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """:meth:`step` on a second private ``MjData`` of the same model: a side computation (the
+        delay identification's candidates) that leaves the constraint solver's warm start of the
+        main stream as it was, so the controller's own predictions do not depend on it."""
+        if self._apart is None:
+            self._apart = mujoco.MjData(self.model)
+        x, action = np.atleast_2d(x), np.atleast_2d(action)
+        out = np.empty_like(x)
+        data, state = self._apart, np.empty(self.state_dim)
+        for i in range(x.shape[0]):
+            mujoco.mj_setState(self.model, data, np.ascontiguousarray(x[i], float), STATE_SPEC)
+            data.ctrl[:] = action[i]
+            mujoco.mj_step(self.model, data, self.frame_skip)
+            mujoco.mj_getState(self.model, data, state, STATE_SPEC)
+            out[i] = state
         return out
 
     def step_one(self, x: np.ndarray, action: np.ndarray) -> np.ndarray:

@@ -13,7 +13,7 @@ from dimctrl.controllers.facts import RobotFacts
 from dimctrl.controllers.horizon import ResidualConfig, ResidualController
 from dimctrl.controllers.solvers import HorizonMPC, condense, plan_clamped_lqr, plan_lqr
 from dimctrl.envs import make_env
-from dimctrl.errors import ObservationError
+from dimctrl.errors import ControllerError, ObservationError
 from dimctrl.estimators.correction import CorrectionConfig, TwinCorrection
 from dimctrl.estimators.physics_id import PhysicsConfig, PhysicsIdentifier
 from dimctrl.robot.physics import QUANTITIES, PhysicalModel, parameters_of
@@ -802,3 +802,25 @@ def test_the_supervisor_fades_to_the_gain_correction_and_back_in_after_its_coold
     assert status == "supervised" and "error grew" in reason
     assert 1.0 in weights[off:]  # back in after the cooldown
     assert np.all(np.abs(action) <= 1.0)
+
+
+@pytest.mark.parametrize(("scenario", "delay"), [("idp-hidden-delay-1", 1), ("idp-hidden-delay-2", 2)])
+def test_a_delay_nobody_told_is_identified_within_its_own_steps_and_the_pendulum_held(scenario, delay):
+    ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5")  # told nothing
+    assert ctrl.delay == 0
+    env = make_env("InvertedDoublePendulum-v5", scenario=scenario, seed=702)  # 8 of seeds 700-709 hold at delay 2
+    obs, _ = env.reset(seed=702)
+    ctrl.reset(obs)
+    found = []
+    for _ in range(100):
+        obs, _, terminated, _, _ = env.step(ctrl.compute(obs))
+        found.append(ctrl.delay)
+        assert not terminated
+    assert found[delay] == delay and set(found[delay:]) == {delay}  # the step after its first action lands
+    state = ctrl.identification_state()
+    assert state["delay"] == delay and len(state["pending"]) == delay
+    fresh = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
+    fresh.load_identification(state)
+    assert fresh.delay == delay and len(fresh.state.pending) == delay
+    with pytest.raises(ControllerError, match="delay 9"):
+        fresh.load_identification({**state, "delay": 9})

@@ -1,0 +1,156 @@
+r"""Online identification of the robot's action delay: a bank of one-step predictors.
+
+A robot that applies each action :math:`d` control steps after it was sent moves from
+:math:`x_{k-1}` to :math:`x_k` under the action sent at :math:`k-1-d` (the robot's rest before
+the first one arrives, as a delayed robot holds at an episode's start). Every candidate delay
+:math:`d \in \{0, \dots, D\}` predicts the action's effect
+:math:`\Delta_d = W (f(x_{k-1}, a_{k-1-d}) - f(x_{k-1}, a_\mathrm{rest}))` and is judged by how
+well that effect, times one gain :math:`g_d \ge 0` fitted over a window, explains the measured
+one :math:`r = W (x_k - f(x_{k-1}, a_\mathrm{rest}))`:
+
+.. math::
+
+    E_d = S^{rr} - \frac{(S^{r\Delta}_d)^2}{S^{\Delta\Delta}_d}, \quad
+    S \leftarrow \lambda S + (\text{this step's products}),
+
+the least-squares error left with the best gain (:math:`S^{rr}` where the best gain is 0). The
+delay in use moves to the best candidate once its error is clearly below the one in use's
+(``margin``).
+
+Why a free gain: a robot whose action arrives late looks, in its first steps, like a robot
+whose motor does nothing; judged by plain prediction error a weak motor (measured:
+InvertedDoublePendulum at 0.3x, a fresh controller) was taken for a delayed one within a step
+and the episode lost, while with the gain free a weak motor is explained by candidate 0 and
+only a delay by a later one. Candidates differ only where the actions sent differ from step to
+step, so a constant command never moves the estimate; a delay told by the robot's datasheet is
+the starting point (a prior), not a requirement.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from dimctrl.config import check_types
+
+
+@dataclass(frozen=True)
+class DelayConfig:
+    """Settings of the action delay's identification."""
+
+    enabled: bool = True
+    """Identify the delay online (False: the robot's facts alone say it)."""
+    max_delay: int = 4
+    """The largest delay considered, in control steps."""
+    memory: float = 0.9
+    """Forgetting of each candidate's windowed error per step (about ``1 / (1 - memory)`` steps)."""
+    margin: float = 0.5
+    """Move to a candidate whose windowed error is below this share of the one in use."""
+    min_steps: int = 1
+    """Steps of evidence before the first move (per episode)."""
+    gain_prior: float = 0.02
+    """Pull of each candidate's gain towards 1, as a share of its effect's weight: with none, a
+    robot whose action has not arrived yet looks like one whose motor does nothing, and a
+    delay shows only once two different actions have arrived; with this pull it shows at the
+    first step, and a motor weaker than about 0.2x is taken for a delay at first."""
+
+    def __post_init__(self) -> None:
+        check_types(self)
+        if self.max_delay < 0 or self.min_steps < 1 or not self.gain_prior >= 0:
+            raise ValueError("config fields need max_delay >= 0, min_steps >= 1 and gain_prior >= 0")
+        if not (0 < self.memory < 1 and 0 < self.margin < 1):
+            raise ValueError("config fields 'memory' and 'margin' must lie in (0, 1)")
+
+
+class DelayEstimator:
+    """The delay in use and the bank's evidence.
+
+    Parameters
+    ----------
+    config : DelayConfig
+        Settings.
+    prior : int
+        The delay to start from (the robot's facts).
+    """
+
+    def __init__(self, config: DelayConfig, prior: int = 0) -> None:
+        self.config = config
+        self.prior = int(prior)
+        self.delay = self.prior
+        self.moves = 0
+        self._clear()
+
+    def _clear(self) -> None:
+        k = self.config.max_delay + 1
+        self._s_rr, self._s_rd, self._s_dd = 0.0, np.zeros(k), np.zeros(k)
+        self.errors = np.zeros(k)
+        """Each candidate's windowed error with its best gain (this episode)."""
+        self.steps = 0
+
+    def reset(self, prior: int | None = None, keep: bool = True) -> None:
+        """A new episode: the evidence starts again; the delay in use stays where it was
+        identified (``keep``) or returns to the prior."""
+        if prior is not None:
+            self.prior = int(prior)
+        self.delay = self.delay if keep else self.prior
+        self._clear()
+
+    def candidates(self, sent: list[np.ndarray], rest: np.ndarray) -> np.ndarray:
+        """``(D + 1, m)``: the action each candidate delay says the robot applied during the last
+        step, from the actions ``sent`` so far (oldest first; the last is the one sent at the last
+        step)."""
+        return np.stack([sent[-1 - d] if d < len(sent) else rest for d in range(self.config.max_delay + 1)])
+
+    def observe(
+        self, last_state: np.ndarray, x: np.ndarray, sent: list[np.ndarray], rest: np.ndarray,
+        step: Callable[[np.ndarray, np.ndarray], np.ndarray], weight: np.ndarray,
+    ) -> bool:  # fmt: skip
+        """Judge every candidate on the step from ``last_state`` to the measured ``x``; returns
+        whether the delay in use moved.
+
+        Parameters
+        ----------
+        last_state, x : ndarray
+            ``(nx,)`` the states before and after the step.
+        sent : list of ndarray
+            The actions sent so far this episode (the last ``max_delay + 1`` suffice).
+        rest : ndarray
+            What the robot applies before the first action reaches it.
+        step : callable
+            ``step(states (K, nx), actions (K, m)) -> (K, nx)``: the predictor.
+        weight : ndarray
+            ``(nx,)`` weights of the error (inverse typical one-step changes).
+        """
+        cfg = self.config
+        if not cfg.enabled:
+            return False
+        actions = np.vstack([rest[None], self.candidates(sent, rest)])
+        predicted = step(np.repeat(last_state[None], len(actions), 0), actions)
+        effect = weight * (predicted[1:] - predicted[0])
+        measured = weight * (x - predicted[0])
+        if not (np.all(np.isfinite(effect)) and np.all(np.isfinite(measured))):
+            return False
+        lam = cfg.memory
+        self._s_rr = lam * self._s_rr + float(measured @ measured)
+        self._s_rd = lam * self._s_rd + effect @ measured
+        self._s_dd = lam * self._s_dd + np.sum(effect**2, axis=1)
+        # The gain's least squares with a pull to 1 of gain_prior times the effect's own weight:
+        # min_g S_rr - 2 g S_rd + g^2 S_dd + p S_dd (g - 1)^2, over g >= 0.
+        p, dd = cfg.gain_prior, self._s_dd
+        g = np.maximum((self._s_rd + p * dd) / np.maximum((1 + p) * dd, 1e-300), 0.0)
+        self.errors = np.maximum(self._s_rr - 2 * g * self._s_rd + g**2 * dd + p * dd * (g - 1) ** 2, 0.0)
+        self.steps += 1
+        best = int(np.argmin(self.errors))
+        if best == self.delay or self.steps < cfg.min_steps:
+            return False
+        if self.errors[best] < cfg.margin * self.errors[self.delay]:
+            self.delay = best
+            self.moves += 1
+            return True
+        return False
+
+    def state_dict(self) -> dict[str, int]:
+        """The delay identified (the evidence is per episode)."""
+        return {"delay": self.delay}

@@ -1,0 +1,63 @@
+"""The action delay's identification: a bank of one-step predictors with a free gain."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dimctrl.estimators.delay import DelayConfig, DelayEstimator
+
+
+def _linear_plant(delay: int, gain: float, steps: int, seed: int, prior: int = 0, m: int = 2):
+    """x' = x + gain B a_{k-delay} with random actions; returns the estimator's delay after each step."""
+    rng = np.random.default_rng(seed)
+    B = rng.normal(size=(4, m))
+
+    def model(states, actions):  # the nominal model: gain 1
+        return states + actions @ B.T
+
+    est = DelayEstimator(DelayConfig(), prior=prior)
+    x, sent, rest, found = np.zeros(4), [], np.zeros(m), []
+    for _ in range(steps):
+        a = rng.uniform(-1, 1, size=m)
+        sent.append(a)
+        applied = sent[-1 - delay] if delay < len(sent) else rest
+        x_next = x + gain * B @ applied
+        est.observe(x, x_next, sent, rest, model, np.ones(4))
+        found.append(est.delay)
+        x = x_next
+    return found
+
+
+@pytest.mark.parametrize("delay", [0, 1, 2, 3, 4])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_every_delay_up_to_four_is_found_on_a_linear_plant_within_its_own_steps_plus_one(delay, seed):
+    found = _linear_plant(delay, 1.0, 30, seed)
+    assert found[delay] == delay and set(found[delay:]) == {delay}  # found at the step its first action lands
+
+
+@pytest.mark.parametrize("gain", [0.3, 0.5, 2.0, 5.0])
+def test_a_weaker_or_stronger_motor_is_not_taken_for_a_delay(gain):
+    for seed in range(5):
+        assert set(_linear_plant(0, gain, 40, seed)) == {0}
+
+
+def test_a_told_delay_is_where_it_starts_and_a_wrong_one_is_left_within_steps():
+    assert set(_linear_plant(2, 1.0, 30, 0, prior=2)) == {2}
+    found = _linear_plant(0, 1.0, 30, 0, prior=3)
+    assert found[2] == 0 and set(found[2:]) == {0}
+
+
+def test_a_constant_command_never_moves_it():
+    est = DelayEstimator(DelayConfig(), prior=1)
+    a = np.array([0.5])
+    for _ in range(20):
+        est.observe(np.zeros(2), np.array([0.5, 0.0]), [a] * 5, a, lambda s, u: s + np.c_[u, 0 * u], np.ones(2))
+    assert est.delay == 1 and est.moves == 0
+
+
+def test_bad_settings_are_refused():
+    with pytest.raises(ValueError, match="memory"):
+        DelayConfig(memory=1.0)
+    with pytest.raises(ValueError, match="max_delay"):
+        DelayConfig(max_delay=-1)
