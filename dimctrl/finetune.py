@@ -225,7 +225,7 @@ def horizon_controller(cfg: FinetuneConfig, name: str) -> tuple[Any, Callable[[]
     if cfg.scenario is not None:  # the robot's delay, actuator limits and sensor noise are known (its datasheet)
         from dimctrl.controllers.facts import RobotFacts
 
-        ctrl.set_facts(RobotFacts.of_scenario(cfg.scenario, ctrl.policy_low, ctrl.policy_high))
+        ctrl.set_facts(RobotFacts.of_scenario(cfg.scenario, ctrl.policy_low, ctrl.policy_high, setting.ceiling))
 
     return ctrl, reader(ctrl)
 

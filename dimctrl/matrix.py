@@ -50,7 +50,7 @@ def build(setting: str, robot: Any, policy: Any, scenario: Any, solve_iterations
         cfg = replace(cfg, time_limit=3600.0, max_iter=solve_iterations)
     ctrl = ResidualController(robot, policy, cfg, true_model=robot.model if setting == "oracle" else None)
     if scenario is not None:  # what the robot's datasheet says (the sensors' noise needs a layout's filter)
-        facts = RobotFacts.of_scenario(scenario, ctrl.policy_low, ctrl.policy_high)
+        facts = RobotFacts.of_scenario(scenario, ctrl.policy_low, ctrl.policy_high, ceiling=setting == "oracle")
         ctrl.set_facts(replace(facts, sensor_noise=facts.sensor_noise if ctrl.nominal.has_layout else 0.0))
     return ctrl
 

@@ -98,6 +98,17 @@ _ALL = [
     _horizon("h-mpc", "the horizon residual, OSQP MPC", default=True),
     _horizon("h-oracle", "the MPC predicting with the true robot (the ceiling)", ceiling=True, default=True),
     _horizon(
+        "h-mpc-ff",
+        "h-mpc with the identified gears' feed-forward: the gain correction as the horizon's nominal",
+        lambda: ResidualConfig(feedforward="gears"),
+    ),
+    _horizon(
+        "h-oracle-ff",
+        "h-oracle with the true gears' feed-forward",
+        lambda: ResidualConfig(feedforward="gears"),
+        ceiling=True,
+    ),
+    _horizon(
         "h-mpc-supervised",
         "h-mpc with the supervisor: faded to the gain correction where it drifts from the reference",
         lambda: ResidualConfig(supervisor=SupervisorConfig()),

@@ -325,7 +325,9 @@ def test_the_fresh_protocol_builds_a_new_controller_for_every_episode(monkeypatc
     kept = dict(policy="dim-sac-InvertedPendulum-v5", scenario="ip-weak-actuator", controllers=("h-mpc",),
                 episodes=3, max_steps=40)  # fmt: skip
     run(FinetuneConfig(**kept))
-    assert len({id(c) for c in controllers}) == 1 and np.any(starts[-1] != 0.0)  # one controller, its identification carried
+    assert len({id(c) for c in controllers}) == 1 and np.any(
+        starts[-1] != 0.0
+    )  # one controller, its identification carried
     controllers.clear()
     starts.clear()
     result = run(FinetuneConfig(**kept, fresh=True))

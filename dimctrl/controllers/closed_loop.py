@@ -40,6 +40,7 @@ class ClosedLoop:
     def __init__(self, policy: Any, model: RobotModel, config: ResidualConfig, value: Any = None) -> None:
         self.policy, self.model, self.config, self.value = policy, model, config, value
         self.incremental = bool(getattr(policy, "incremental", False))
+        self.feedforward = config.feedforward != "none"
         self.n, self.m, self.nx = model.robot.obs_dim, model.robot.action_dim, model.robot.state_dim
 
     def prepare(self, weight: np.ndarray) -> None:
@@ -83,7 +84,10 @@ class ClosedLoop:
         return actions[0], u0, ref[1], status, fallback, [t_roll, t_jac, time.perf_counter()]
 
     def input_gain(self, st: ResidualState) -> np.ndarray:
-        """``feedforward``: the robot's input gain from the last linearisation (1 before one)."""
+        """``feedforward``: the robot's input gain per actuator (the identified gears, or the last
+        linearisation's; 1 before one, and without a feedforward)."""
+        if self.config.feedforward == "gears":
+            return self.model.gain
         return np.ones(self.m) if st.input_gain is None else st.input_gain
 
     def previous(self, st: ResidualState) -> np.ndarray:
@@ -118,7 +122,7 @@ class ClosedLoop:
         for j in range(H):
             seen = np.array([s, s]) if j == 0 else self.model.nominal.obs_of(np.array([ref[j], xb[j]]))
             both = prevs = outputs[:, j] = self.policy_actions(seen, prevs)
-            command = both[1] / self.input_gain(st) if self.config.feedforward else both[1]
+            command = both[1] / self.input_gain(st) if self.feedforward else both[1]
             actions[j] = previous = act(command[None], previous)[0]  # the robot's actuators
             ref.append(self.model.nominal.step_one(ref[j], both[0]))
             xb.append(self.model.step(xb[j], actions[j]))
@@ -143,7 +147,7 @@ class ClosedLoop:
             obs = np.concatenate([obs, np.repeat(obs[:1], m, 0)])
             prevs = np.concatenate([np.repeat(prev[None], nx + 1, 0), prev[None] + np.diag(hu)])
         seen = self.policy_actions(obs, prevs)
-        if self.config.feedforward:
+        if self.feedforward:
             seen = seen / self.input_gain(st)[None]
         pi, a_probes, p_probes = seen[0], seen[1 : nx + 1], seen[nx + 1 :]
         states = np.concatenate([probes, np.repeat(x[None], m + len(p_probes), 0)])
@@ -151,7 +155,9 @@ class ClosedLoop:
         uncorrected = x_next - self.model.correction(x[None], a[None])[0]
         A = (nxt[:nx] + self.model.correction(probes, a_probes) - x_next[None]).T / h
         B = (nxt[nx : nx + m] - uncorrected[None]).T / hu[None, :] + self.model.correction.action_jacobian
-        if self.config.feedforward:  # the robot's input gain: its input matrix against the nominal one
+        if (
+            self.config.feedforward == "input-matrix"
+        ):  # the robot's input gain: its input matrix against the nominal one
             pushed = self.model.nominal.step(
                 np.repeat(x[None], self.m + 1, 0), a[None] + np.vstack([np.zeros(self.m), np.diag(hu)])
             )
@@ -165,7 +171,7 @@ class ClosedLoop:
         A_prev = (nxt[nx + m :] + self.model.correction(at_x, p_probes) - x_next[None]).T / hu[None, :]
         F = np.hstack([F, (p_probes - pi[None]).T / hu[None, :]])
         # The policy's next output is its action before the feedforward's division.
-        output = F * self.input_gain(st)[:, None] if self.config.feedforward else F
+        output = F * self.input_gain(st)[:, None] if self.feedforward else F
         return np.block([[A, A_prev], [output]]), B, F
 
     def linearize(

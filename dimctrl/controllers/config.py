@@ -31,15 +31,20 @@ class ResidualConfig:
     """State Jacobian at the first predicted point, held over the horizon, or at every point."""
     fd_step: float = 1e-4
     """Finite-difference step of the state Jacobian (observation units)."""
-    feedforward: bool = False
+    feedforward: Literal["none", "gears", "input-matrix"] = "none"
     """Predict the real closed loop with the policy's actions divided by the robot's input gain
-    (per actuator, its input matrix projected on the nominal one, from the last step's
-    linearisation), so the residual corrects what is left. Measured on InvertedDoublePendulum
-    (MPC, seeds 0-5, identification kept): with the motor at 2x, where the predicted closed
-    loop without it oscillates away within the horizon, the oracle held 3 of 3 episodes with
-    it and none without (as with ``linearize="each"``; strides of 3 and 5 did not), the
-    identified predictor 3 of 4; with 20x damping, whose input response is not a gain, it
-    lost one more episode (4 of 6 held against 5)."""
+    per actuator, so that the plain gain correction is the nominal of the horizon and the
+    residual corrects what it leaves. ``gears``: the identified gear scales (the ceiling: the
+    true robot's gears over the nominal ones); ``input-matrix``: the input matrix of the last
+    step's linearisation projected on the nominal one; ``none``: the policy's actions as they
+    are. Measured (MPC, seeds 0-9, identification kept, 1000 OSQP iterations; mean return,
+    none / input-matrix / gears): InvertedDoublePendulum with the motor at 2x 1187 / 8435 /
+    9357 (the gain correction 9357), 20x damping 8440 / 7519 / 8441 (input-matrix divides by
+    the response of a damped joint, which is not a gain), motor 0.3x 8431 in all three, heavy
+    poles 9357 / 8432 / 9357. Not the default, because on Hopper (none / gears) stronger motors
+    gave 597 / 449 and the lighter torso 810 / 398: the identification takes a lighter torso
+    partly for stronger motors, and the feedforward then divides by gears the robot does not
+    have. With the true robot (the ceiling) gears helped there: 873 / 1028 and 1030 / 1030."""
     slew: float | None = None
     """MPC: largest change of the applied action per step, as a share of the actuator range."""
     time_limit: float = 0.005
@@ -113,6 +118,10 @@ class ResidualConfig:
             raise ValueError(f"config field 'terminal_value' must be >= 0, got {self.terminal_value}")
         if self.effort <= 0 or self.fd_step <= 0 or self.time_limit <= 0 or self.process_std <= 0:
             raise ValueError("config fields 'effort', 'fd_step', 'time_limit' and 'process_std' must be positive")
+        if self.feedforward not in ("gears", "input-matrix", "none"):
+            raise ValueError(
+                f"config field 'feedforward' must be gears, input-matrix or none, got {self.feedforward!r}"
+            )
         if self.linearize not in ("first", "each"):
             raise ValueError(f"config field 'linearize' must be first or each, got {self.linearize!r}")
         if self.slew is not None and not 0 < self.slew <= 2:

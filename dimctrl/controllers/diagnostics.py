@@ -27,7 +27,7 @@ class ResidualState:
     expected: np.ndarray | None = None
     """The nominal closed loop's next state planned at the last step (the reference's first)."""
     input_gain: np.ndarray | None = None
-    """``feedforward``: the robot's input gain per actuator from the last step's linearisation
+    """``feedforward="input-matrix"``: the robot's input gain per actuator from the last step's linearisation
     (None before one: 1)."""
     policy_output: np.ndarray | None = None
     """An incremental policy's last output, its previous action at this step (None: its rest)."""

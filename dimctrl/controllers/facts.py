@@ -41,9 +41,10 @@ class RobotFacts:
     the identified predictor as the model) before anything else sees it."""
 
     @classmethod
-    def of_scenario(cls, scenario: Any, low: np.ndarray, high: np.ndarray) -> RobotFacts:
+    def of_scenario(cls, scenario: Any, low: np.ndarray, high: np.ndarray, ceiling: bool = False) -> RobotFacts:
         """The facts a scenario's robot would list (a range of noise: its middle; no delay
-        where the scenario does not announce it), for a policy acting in ``[low, high]``."""
+        where the scenario does not announce it), for a policy acting in ``[low, high]``; for the
+        ``ceiling``, which knows the true robot, the delay in any case."""
         from dimctrl.scenarios import Range, get_scenario
 
         spec = get_scenario(scenario)
@@ -51,7 +52,7 @@ class RobotFacts:
         sd = float(noise) if not isinstance(noise, Range) else 0.5 * (noise.low + noise.high)
         narrow = spec.action_range != 1.0 or spec.action_slew is not None
         lo, hi, slew = spec.actuator_limits(low, high) if narrow else (None, None, None)
-        return cls(spec.action_delay if spec.delay_announced else 0, lo, hi, slew, sd)
+        return cls(spec.action_delay if spec.delay_announced or ceiling else 0, lo, hi, slew, sd)
 
     def resolve(
         self, m: int, n: int, within: tuple[np.ndarray, np.ndarray], slew_share: float | None = None,

@@ -106,7 +106,11 @@ class RobotModel:
 
     @property
     def gain(self) -> np.ndarray:
-        """The actuator gains the predictor uses (the identified gear scales, or 1)."""
+        """The actuator gains the predictor uses: the identified gear scales (1 where none is
+        identified); for the ceiling, the true robot's gears over the nominal ones."""
+        if self.exact and isinstance(self.predictor, BatchSimulator) and isinstance(self.nominal, BatchSimulator):
+            true, nominal = self.predictor.model.actuator_gear[:, 0], self.nominal.model.actuator_gear[:, 0]
+            return np.where(nominal != 0, true / np.where(nominal != 0, nominal, 1.0), 1.0)
         used = self.identifier.used_scales
         gains = np.ones(self.m)
         for k, i in enumerate(self._gears):

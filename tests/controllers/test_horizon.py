@@ -713,7 +713,8 @@ def _bounded(a, low, high):
 _CONFIGS = {
     "default": {},
     "each": {"linearize": "each", "horizon": 4},
-    "feedforward": {"feedforward": True},
+    "feedforward": {"feedforward": "input-matrix"},
+    "no-feedforward": {"feedforward": "none"},
     "effort": {"effort": 1.0},
     "no-physics": {"physics": PhysicsConfig(enabled=False), "correction": CorrectionConfig(enabled=True)},
 }
