@@ -825,3 +825,27 @@ def test_a_delay_nobody_told_is_identified_within_its_own_steps_and_the_pendulum
     assert fresh.delay == delay and len(fresh.state.pending) == delay
     with pytest.raises(ControllerError, match="delay 9"):
         fresh.load_identification({**state, "delay": 9})
+
+
+@settings(max_examples=12, deadline=None)
+@given(st.integers(0, 4), st.integers(0, 4), st.floats(0.3, 3.0), st.floats(0.3, 1.0), st.integers(0, 1000))
+def test_every_action_is_finite_and_in_range_whatever_delay_the_robot_has_and_is_told(true, told, gear, share, seed):
+    # An IP robot with any delay up to 4, told any (right or wrong), motors of any strength and
+    # actuators narrower than the policy's range: the bank moves the delay, every action stays
+    # finite and in range, and what it holds in flight is as many actions as the delay in use.
+    from dimctrl.scenarios import Scenario
+
+    scenario = Scenario("random", changes=(), action_delay=true, delay_announced=False)
+    env = make_env("InvertedPendulum-v5", scenario=scenario, seed=seed)
+    env.unwrapped.model.actuator_gear[:, 0] *= gear
+    ctrl = ResidualController.from_artifact("dim-sac-InvertedPendulum-v5")
+    low, high = np.array([-3.0 * share]), np.array([3.0 * share])
+    ctrl.set_facts(RobotFacts(action_delay=told, low=low, high=high))
+    obs, _ = env.reset(seed=seed)
+    ctrl.reset(obs)
+    for _ in range(25):
+        a = ctrl.compute(obs)
+        assert _bounded(a, low, high) and len(ctrl.state.pending) == ctrl.delay <= 4
+        obs, _, terminated, _, _ = env.step(a)
+        if terminated:
+            break
