@@ -49,6 +49,7 @@ from dimctrl.baselines.one_step import OneStepConfig, OneStepController
 from dimctrl.config import check_types
 from dimctrl.envs import make_env, mujoco_handles
 from dimctrl.resources import shown_path
+from dimctrl.scenarios import get_scenario
 from dimctrl.settings import DEFAULTS, HORIZON, SETTINGS, get_setting
 
 CONTROLLERS = DEFAULTS
@@ -245,8 +246,12 @@ def run_episode(cfg: FinetuneConfig, name: str, index: int, made: Any = None) ->
     counts = {"saturated": 0, "at_limit": 0}
     gain: Any = None
 
+    changes_at = get_scenario(cfg.scenario).at_step if cfg.scenario is not None else 0
+
     def record(step: int, obs: np.ndarray, action: np.ndarray, seconds: float) -> None:
         nonlocal gain
+        if changes_at and step == changes_at and get_setting(name).ceiling:  # the robot has just changed
+            ctrl.set_true_model(mujoco_handles(env)[0])
         error, clipped, gain = read()
         errors.append(error)
         counts["saturated"] += int(clipped)

@@ -61,16 +61,23 @@ def run_cell(
 ) -> dict[str, Any]:  # fmt: skip
     """One cell: the episode returns (and mean step latency) of a setting on a scenario."""
     from dimctrl.policies import as_policy
+    from dimctrl.scenarios import get_scenario
 
     ctrl = build(setting, robot, policy, scenario, solve_iterations, horizon)
     act = as_policy(policy, robot) if ctrl is None else ctrl
+    changes_at = get_scenario(scenario).at_step if scenario is not None else 0
     returns, latency = [], []
     for k in range(episodes):
         env = make_env(env_id, scenario=scenario, seed=seed + k)
         model = mujoco_handles(env)[0]
         if setting == "oracle":
             ctrl.set_true_model(model)  # this episode's robot (a randomised scenario draws anew)
-        episode = rollout.run_episode(env, act, seed + k, max_steps)  # a controller keeps its identification
+
+        def changed(step: int, *_: Any, live: Any = model) -> None:  # the oracle told when the robot changes
+            if setting == "oracle" and changes_at and step == changes_at:
+                ctrl.set_true_model(live)
+
+        episode = rollout.run_episode(env, act, seed + k, max_steps, changed)  # a controller keeps its identification
         returns.append(episode.ret)
         latency.append(float(np.median(episode.latency_us)))
         env.close()

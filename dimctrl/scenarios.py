@@ -32,6 +32,9 @@ MuJoCo model by MuJoCo names and can delay actions or add observation noise::
     [observation]
     noise_std = 0.01                      # Gaussian sensor noise; a number or [low, high]
 
+A top-level ``at_step = 300`` puts the model changes in force from that control step of each
+episode on (the nominal robot before it): a robot that changes while it runs.
+
 Scale factors and offsets act on nominal values stored once (:class:`ModelPerturber`), so
 repeated application never compounds. A range is drawn once per episode, shared by all
 elements its entry names.
@@ -67,7 +70,7 @@ MAX_DELAY = 100
 """The longest action delay, in control steps, a scenario (or a controller) takes."""
 """Model quantities a scenario can change, as TOML table names."""
 
-_TOP_KEYS = {"name", "env", "description", *FIELDS, "action", "observation"}
+_TOP_KEYS = {"name", "env", "description", "at_step", *FIELDS, "action", "observation"}
 Distribution = Literal["uniform", "loguniform"]
 
 
@@ -140,6 +143,10 @@ class Scenario:
         (None: no limit).
     observation_noise : float or Range
         Standard deviation of additive Gaussian observation noise.
+    at_step : int
+        The control step of each episode from which the model changes are in force (0: from
+        the start; later: the robot changes during the episode, a payload picked up, a motor
+        that weakens).
     source : Path or None
         The file it was loaded from.
     """
@@ -153,6 +160,7 @@ class Scenario:
     action_range: float = 1.0
     action_slew: float | None = None
     observation_noise: Value = 0.0
+    at_step: int = 0
     source: Path | None = field(default=None, compare=False)
 
     @property
@@ -188,6 +196,8 @@ class Scenario:
     def describe(self) -> list[str]:
         """Human-readable lines, one per effect."""
         lines = [c.describe() for c in self.changes]
+        if self.at_step and self.changes:
+            lines = [f"from step {self.at_step}: {line}" for line in lines]
         if self.action_delay:
             told = "" if self.delay_announced else ", not announced"
             lines.append(f"action delay {self.action_delay} step(s){told}")
@@ -280,6 +290,9 @@ def parse_scenario(data: Mapping[str, Any], where: str, default_name: str) -> Sc
             raise _fail(where, f"[{table}]", "a table of MuJoCo name = value", entries)
         for target, raw in entries.items():
             changes.append(_parse_change(where, table, target, raw))
+    at_step = data.get("at_step", 0)
+    if not isinstance(at_step, int) or isinstance(at_step, bool) or at_step < 0:
+        raise _fail(where, "at_step", "a whole number of control steps >= 0", at_step)
     action = data.get("action", {})
     if not isinstance(action, dict) or set(action) - {"delay", "announced", "range", "slew"}:
         raise _fail(where, "[action]", "a table with the keys 'delay', 'announced', 'range', 'slew'", action)
@@ -312,6 +325,7 @@ def parse_scenario(data: Mapping[str, Any], where: str, default_name: str) -> Sc
         action_range=float(action_range),
         action_slew=None if slew is None else float(slew),
         observation_noise=noise,
+        at_step=at_step,
     )
 
 

@@ -109,6 +109,11 @@ _ALL = [
         ceiling=True,
     ),
     _horizon(
+        "h-mpc-detect",
+        "h-mpc with change detection: the identification restarts where the robot changes",
+        lambda: ResidualConfig(physics=PhysicsConfig(change_ratio=10.0)),
+    ),
+    _horizon(
         "h-mpc-supervised",
         "h-mpc with the supervisor: faded to the gain correction where it drifts from the reference",
         lambda: ResidualConfig(supervisor=SupervisorConfig()),

@@ -1,3 +1,5 @@
+import dataclasses
+
 import mujoco
 import numpy as np
 import pytest
@@ -128,8 +130,9 @@ def test_observation_noise_changes_observations_not_state(write_toml):
 
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)
 def test_every_shipped_scenario_measurably_changes_what_the_robot_does(path):
-    """Same start, same actions: the perturbed robot's observations leave the nominal ones."""
-    scenario = load_scenario(path)
+    """Same start, same actions: the perturbed robot's observations leave the nominal ones (a
+    change timed for later in the episode, here from the start: its timing has a test of its own)."""
+    scenario = dataclasses.replace(load_scenario(path), at_step=0)
     runs = []
     for spec in (scenario, None):
         env = make_env(scenario.env, scenario=spec, seed=0)
@@ -321,3 +324,22 @@ def test_actuator_range_and_slew_limit_what_the_robot_applies(write_toml):
     np.testing.assert_allclose(applied, [0.5 * full, 0.5 * full, 0.5 * full - 0.6, 0.5 * full - 1.2], atol=1e-6)
     low, high, slew = env.actuator_limits()
     np.testing.assert_allclose([low[0], high[0], slew[0]], [-1.5, 1.5, 0.6])
+
+
+def test_a_change_at_a_step_holds_the_nominal_robot_until_then_and_keeps_the_state(write_toml):
+    scenario = load_scenario(write_toml("at_step = 3\n\n[actuator_gear]\nslider = 0.5\n"))
+    assert scenario.at_step == 3 and "from step 3" in scenario.describe()[0]
+    env = make_env("InvertedPendulum-v5", scenario=scenario, seed=0)
+    model, data = env.unwrapped.model, env.unwrapped.data
+    nominal = float(model.actuator_gear[0, 0])
+    for episode in range(2):  # every episode starts nominal again
+        env.reset(seed=episode)
+        gears = []
+        for _ in range(5):
+            qpos = data.qpos.copy()
+            env.step(np.array([1.0], dtype=np.float32))
+            gears.append(float(model.actuator_gear[0, 0]))
+            assert not np.array_equal(data.qpos, qpos)
+        assert gears == [nominal, nominal, 0.5 * nominal, 0.5 * nominal, 0.5 * nominal]
+    with pytest.raises(ScenarioError, match="at_step: expected a whole number"):
+        load_scenario(write_toml("at_step = -1\n", "bad.toml"))

@@ -6,6 +6,7 @@ from collections import deque
 from typing import Any
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 
 from dimctrl.scenarios import ModelPerturber, Range, Scenario
@@ -63,6 +64,7 @@ class ScenarioWrapper(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
         self.values = scenario.sample(self._rng)
         self.perturber.apply(self.values)  # in force from the start, not only after reset
         self._queue: deque[np.ndarray] = deque()
+        self._t = 0
 
     @staticmethod
     def _make_rng(seed: int | None) -> np.random.Generator:
@@ -78,7 +80,10 @@ class ScenarioWrapper(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
             self.perturber.apply(values)
         else:  # constant changes stay applied; only the noise level is (re)drawn
             self.values = {**self.values, "observation_noise": values["observation_noise"]}
+        if self.scenario.at_step and self.scenario.changes:  # the nominal robot until the change
+            self.perturber.restore()
         obs, info = self.env.reset(seed=seed, options=options)
+        self._t = 0
         self._queue = deque([self._zero_action] * self.scenario.action_delay)
         self._applied = None
         info["scenario"] = dict(self.values)
@@ -90,8 +95,22 @@ class ScenarioWrapper(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
             action = self._queue.popleft()
         action = self._actuate(np.asarray(action))
         obs, reward, terminated, truncated, info = self.env.step(action)
+        self._t += 1
+        if self._t == self.scenario.at_step and self.scenario.changes:  # in force from the next step on
+            self._change_now()
         info["scenario"] = dict(self.values)  # a copy: a caller's edit must not change the robot
         return self._noisy(obs), float(reward), terminated, truncated, info
+
+    def _change_now(self) -> None:
+        """The model changes in force from this step on, the robot's state kept (``mj_setConst``,
+        run where masses change, would move it)."""
+        model, data = self.env.unwrapped.model, self.env.unwrapped.data  # type: ignore[attr-defined]
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        state = np.empty(mujoco.mj_stateSize(model, spec))
+        mujoco.mj_getState(model, data, state, spec)
+        self.perturber.apply(self.values)
+        mujoco.mj_setState(model, data, state, spec)
+        mujoco.mj_forward(model, data)
 
     def _actuate(self, command: np.ndarray) -> np.ndarray:
         """What the robot's actuators do with a command: their range, then their slew rate."""

@@ -89,6 +89,28 @@ class PhysicsConfig:
     transitions: into the bad measurement and out of it); an error that persists is the robot,
     and is learned from."""
 
+    change_ratio: float = 0.0
+    """Change detection (0: off): where the estimate's mean error over the last
+    ``change_steps`` steps exceeds ``change_floor`` and this multiple of its median over the
+    ``window`` steps before, or this multiple of the nominal parameters' error over the same
+    steps, the robot has changed: the normal equations are scaled down to
+    ``change_keep`` (the estimate kept, new data weighing in at once), the trust test's window
+    starts again and the nominal parameters are used until the new estimate earns trust.
+    Measured with 10 (MPC, identification kept, seeds 0-5, 1000 OSQP iterations): on
+    InvertedDoublePendulum whose motor drops to 0.3x at step 300 of each episode it held 6 of
+    6 episodes against 4 of 6 (without it the estimate moves too slowly at the change, and the
+    next episode starts from the weak motor's estimate on a robot that is nominal again);
+    20x damping from step 300: 6 of 6 either way; the constant scenarios unchanged. Off by
+    default because on Hopper its contacts trip it again and again (light torso: 36 detections
+    in 3 episodes, mean return 1057 -> 789; weak motors 482 -> 466)."""
+    change_steps: int = 1
+    """Steps of the recent error the change test averages."""
+    change_floor: float = 0.01
+    """Least mean squared weighted error (typical one-step changes squared, summed over the
+    state) that counts as a change."""
+    change_keep: float = 0.01
+    """Share of the normal equations kept at a detected change."""
+
     def __post_init__(self) -> None:
         check_types(self)
         if not (self.gate > 0 and self.gate_spread > 0) or self.gate_run < 0:
@@ -96,6 +118,10 @@ class PhysicsConfig:
         unknown = set(self.quantities) - set(QUANTITIES)
         if unknown:
             raise ValueError(f"config field 'quantities': unknown {sorted(unknown)}; known: {', '.join(QUANTITIES)}")
+        if self.change_ratio < 0 or self.change_steps < 1 or self.change_floor < 0 or not 0 < self.change_keep <= 1:
+            raise ValueError(
+                "config fields need change_ratio >= 0, change_steps >= 1, change_floor >= 0, change_keep in (0, 1]"
+            )
         if not 0.0 < self.forgetting <= 1.0:
             raise ValueError("config field 'forgetting' must be in (0, 1]")
         if not 0.0 < self.bounds[0] < 1.0 < self.bounds[1]:
@@ -136,6 +162,9 @@ class PhysicsIdentifier:
         """Whether the last step was kept out."""
         self._run = 0  # consecutive steps beyond the gate
         self._recent: deque[float] = deque(maxlen=self.config.window)  # the learned steps' errors
+        self._history: deque[tuple[float, float]] = deque(maxlen=self.config.window + self.config.change_steps)
+        self.changes = 0
+        """Changes of the robot detected (``change_ratio``)."""
 
     @property
     def scales(self) -> np.ndarray:
@@ -200,6 +229,7 @@ class PhysicsIdentifier:
         if not learn:
             return
         self._recent.append(float(worst))
+        self._detect_change(float(residual @ residual), float(nominal_residual @ nominal_residual))
         J = jacobian
         self._window.append((float(residual @ residual), float(nominal_residual @ nominal_residual)))
         identified = sum(e for e, _ in self._window)
@@ -215,6 +245,31 @@ class PhysicsIdentifier:
         reg = cfg.prior_weight * np.diag(np.maximum(average, 1e-12))
         estimate = solve(self._info + reg, self._moment)
         self.log_scale = np.minimum(np.maximum(estimate, self._log_bounds[0]), self._log_bounds[1])
+
+    def _detect_change(self, identified: float, nominal: float) -> None:
+        """The change test (``change_ratio``) on this step's errors with the estimate and with
+        the nominal parameters."""
+        cfg = self.config
+        if cfg.change_ratio <= 0:
+            return
+        self._history.append((identified, nominal))
+        k = cfg.change_steps
+        if len(self._history) <= k:
+            return
+        recent = [e for e, _ in list(self._history)[-k:]]
+        now = sum(recent) / k
+        before = statistics.median(e for e, _ in list(self._history)[:-k])
+        near = sum(e for _, e in list(self._history)[-k:]) / k
+        grew = len(self._history) == self._history.maxlen and now > cfg.change_ratio * before
+        if now > cfg.change_floor and (grew or now > cfg.change_ratio * near):
+            keep = cfg.change_keep
+            self._info *= keep
+            self._moment *= keep
+            self._energy *= keep
+            self._window.clear()
+            self._history.clear()
+            self.trusted = False
+            self.changes += 1
 
     def state_dict(self) -> dict[str, Any]:
         """The identification state, to keep or save."""

@@ -849,3 +849,24 @@ def test_every_action_is_finite_and_in_range_whatever_delay_the_robot_has_and_is
         obs, _, terminated, _, _ = env.step(a)
         if terminated:
             break
+
+
+def test_a_change_within_an_episode_is_detected_and_the_nominal_robot_after_it_too():
+    config = ResidualConfig(physics=PhysicsConfig(change_ratio=10.0), time_limit=3600, max_iter=1000)
+    ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", config=config)
+    ident = ctrl.model.identifier
+    detected = []
+    for episode in range(2):  # the motor drops to 0.3x at step 300; the next episode starts nominal again
+        env = make_env("InvertedDoublePendulum-v5", scenario="idp-weakens-at-300", seed=2)
+        obs, _ = env.reset(seed=2)
+        ctrl.reset(obs)
+        for k in range(400 if episode == 0 else 30):
+            before = ident.changes
+            obs, _, terminated, _, _ = env.step(ctrl.compute(obs))
+            assert not terminated
+            if ident.changes > before:
+                detected.append((episode, k))
+    first = [k for e, k in detected if e == 0]
+    assert first and 300 <= first[0] <= 320  # none before the change, found within 20 steps of it
+    assert any(e == 1 and k <= 5 for e, k in detected)  # the nominal robot again, found at once
+    assert abs(ctrl.gain[0] - 1.0) < 0.1  # the motor at full strength again, not the 0.3 it had learned
