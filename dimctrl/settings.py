@@ -114,6 +114,11 @@ _ALL = [
         lambda: ResidualConfig(physics=PhysicsConfig(change_ratio=10.0)),
     ),
     _horizon(
+        "h-mpc-additive",
+        "h-mpc also identifying damping and armature where the nominal model has none",
+        lambda: ResidualConfig(physics=PhysicsConfig(additive=("joint_damping", "joint_armature"))),
+    ),
+    _horizon(
         "h-mpc-supervised",
         "h-mpc with the supervisor: faded to the gain correction where it drifts from the reference",
         lambda: ResidualConfig(supervisor=SupervisorConfig()),

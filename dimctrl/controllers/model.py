@@ -78,7 +78,8 @@ class RobotModel:
             params = gain_parameters(self.m) if identify and "actuator_gear" in quantities else []
             self.physical = InputGains(self.predictor, params)
         else:
-            params = parameters_of(self.predictor.model, quantities, cfg.physics.grouped) if identify else []
+            additive = cfg.physics.additive
+            params = parameters_of(self.predictor.model, quantities, cfg.physics.grouped, additive) if identify else []
             self.physical = PhysicalModel(self.predictor.model, params)
         self.identifier = PhysicsIdentifier(params, cfg.physics)
         self._gears = [i for i, p in enumerate(params) if p.quantity == "actuator_gear"]

@@ -41,6 +41,13 @@ class PhysicsConfig:
     enabled: bool = True
     """Identify (False: the nominal simulator predicts the robot)."""
     quantities: tuple[str, ...] = QUANTITIES
+    additive: tuple[str, ...] = ()
+    """Quantities (``joint_damping``, ``joint_armature``) also identified where the nominal
+    model has none of them, as an amount added (:func:`~dimctrl.robot.physics.parameters_of`).
+    Measured on InvertedDoublePendulum (MPC, seeds 0-9, identification kept, 1000 OSQP
+    iterations; mean return without / with both): armature 0.05 added to the pole joints
+    (``idp-added-armature``) 3889 / 8430 (the oracle 9357), 20x damping 8440 / 8441, the motor
+    at 0.3x 8431 / 8431, at 2x 1187 / 1484."""
     """Which scales are identified (those a model does not have are skipped)."""
     forgetting: float = 0.999
     """Exponential forgetting of the normal equations per step. Measured on
@@ -102,7 +109,8 @@ class PhysicsConfig:
     next episode starts from the weak motor's estimate on a robot that is nominal again);
     20x damping from step 300: 6 of 6 either way; the constant scenarios unchanged. Off by
     default because on Hopper its contacts trip it again and again (light torso: 36 detections
-    in 3 episodes, mean return 1057 -> 789; weak motors 482 -> 466)."""
+    in 3 episodes, mean return 1057 -> 789; weak motors 482 -> 466; against the window's largest
+    error instead of its median, 17 detections and 805, and IDP's first episode lost)."""
     change_steps: int = 1
     """Steps of the recent error the change test averages."""
     change_floor: float = 0.01
@@ -115,6 +123,8 @@ class PhysicsConfig:
         check_types(self)
         if not (self.gate > 0 and self.gate_spread > 0) or self.gate_run < 0:
             raise ValueError("config fields need gate > 0, gate_spread > 0 and gate_run >= 0")
+        if set(self.additive) - {"joint_damping", "joint_armature"}:
+            raise ValueError(f"config field 'additive' takes joint_damping and joint_armature, got {self.additive}")
         unknown = set(self.quantities) - set(QUANTITIES)
         if unknown:
             raise ValueError(f"config field 'quantities': unknown {sorted(unknown)}; known: {', '.join(QUANTITIES)}")

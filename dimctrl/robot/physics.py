@@ -26,15 +26,27 @@ class Parameter:
     quantity: str
     rows: tuple[int, ...]
     """Rows of the ``MjModel`` array it scales."""
+    reference: tuple[float, ...] | None = None
+    """An additive parameter (a quantity that is zero in the nominal model, which no scale can
+    move): per row, the amount its scale ``s`` adds as ``reference * (s - 1)`` for ``s > 1``
+    (nothing below). None: the nominal value times the scale."""
 
 
-def parameters_of(model: mujoco.MjModel, quantities: tuple[str, ...], grouped: bool = False) -> list[Parameter]:
+def parameters_of(
+    model: mujoco.MjModel, quantities: tuple[str, ...], grouped: bool = False, additive: tuple[str, ...] = ()
+) -> list[Parameter]:
     """The scales a model has among ``quantities``: elements whose nominal value is not zero
     (a scale of zero changes nothing), and the masses of the bodies the actuators move whose
     doubling changes the joint-space inertia by at least 1% (Reacher's links weigh 36 g beside
     a reflected inertia that is nearly all of the arm's: their masses cannot be identified,
-    and an estimate driven to its bound made the predictor stiff)."""
+    and an estimate driven to its bound made the predictor stiff). For the quantities in
+    ``additive`` (``joint_damping``, ``joint_armature``), the hinge and slide joints where they are
+    zero get an additive parameter (:attr:`Parameter.reference`): the joint's own inertia (the
+    diagonal of the joint-space inertia at the reference pose) for armature, so that a scale of 2
+    doubles it; that inertia per 100 physics steps for damping, so that a scale of 2 damps the
+    joint alone with a time constant of 100 steps."""
     out: list[Parameter] = []
+    diagonal = _inertia_diagonal(model) if additive else np.zeros(model.nv)
 
     def name(obj: mujoco.mjtObj, i: int) -> str:
         return mujoco.mj_id2name(model, obj, i) or f"#{i}"
@@ -52,6 +64,10 @@ def parameters_of(model: mujoco.MjModel, quantities: tuple[str, ...], grouped: b
             rows = tuple(range(start, start + width))
             if np.any(array[list(rows)] != 0):
                 out.append(Parameter(f"{quantity}[{name(mujoco.mjtObj.mjOBJ_JOINT, j)}]", quantity, rows))
+            elif quantity in additive and width == 1 and diagonal[start] > 0:
+                per = diagonal[start] / (100 * model.opt.timestep if quantity == "joint_damping" else 1.0)
+                label = f"{quantity}+[{name(mujoco.mjtObj.mjOBJ_JOINT, j)}]"
+                out.append(Parameter(label, quantity, rows, (float(per),)))
     if "body_mass" in quantities:
         bodies = _massive(model)
         out += [Parameter(f"body_mass[{name(mujoco.mjtObj.mjOBJ_BODY, b)}]", "body_mass", (b,)) for b in bodies]
@@ -60,15 +76,29 @@ def parameters_of(model: mujoco.MjModel, quantities: tuple[str, ...], grouped: b
     if grouped:  # one scale per quantity (the gears stay per actuator)
         merged: dict[str, Parameter] = {}
         for p in out:
+            key = p.quantity + ("+" if p.reference is not None else "")  # additive ones in groups of their own
             if p.quantity == "actuator_gear":
                 merged[p.name] = p
-            elif p.quantity in merged:
-                q = merged[p.quantity]
-                merged[p.quantity] = Parameter(f"{p.quantity}[*]", p.quantity, q.rows + p.rows)
+            elif key in merged:
+                q = merged[key]
+                ref = None if p.reference is None else (*(q.reference or ()), *p.reference)
+                merged[key] = Parameter(f"{key}[*]", p.quantity, q.rows + p.rows, ref)
             else:
-                merged[p.quantity] = Parameter(f"{p.quantity}[*]", p.quantity, p.rows)
+                merged[key] = Parameter(f"{key}[*]", p.quantity, p.rows, p.reference)
         out = list(merged.values())
     return out
+
+
+def _inertia_diagonal(model: mujoco.MjModel) -> np.ndarray:
+    """The diagonal of the joint-space inertia matrix at the model's reference pose."""
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    M = np.zeros((model.nv, model.nv))
+    try:
+        mujoco.mj_fullM(model, data, M)
+    except TypeError:  # MuJoCo before 3.3: (model, dst, qM)
+        mujoco.mj_fullM(model, M, data.qM)
+    return np.diag(M).copy()
 
 
 def _massive(model: mujoco.MjModel, share: float = 0.01) -> list[int]:
@@ -124,6 +154,7 @@ class PhysicalModel:
                   "joint_armature": model.dof_armature, "body_mass": model.body_mass,
                   "geom_friction": model.geom_friction[:, 0]}  # fmt: skip
         self._writes: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]] = []
+        self._additive: list[np.ndarray | None] = []
         for p in parameters:
             rows = np.array(p.rows)
             inertia = p.quantity == "body_mass"
@@ -131,6 +162,7 @@ class PhysicalModel:
                 arrays[p.quantity], self._nominal[p.quantity][rows], rows,
                 model.body_inertia if inertia else None, self._nominal["body_inertia"][rows] if inertia else None,
             ))  # fmt: skip
+            self._additive.append(None if p.reference is None else np.asarray(p.reference, float))
 
     def apply(self, scales: np.ndarray) -> None:
         """Nominal values times ``scales`` (one per parameter; 1 everywhere is the nominal robot).
@@ -140,7 +172,12 @@ class PhysicalModel:
         is not run: the quantities it derives (subtree masses, solver scalings) do not enter
         the smooth dynamics of a step.
         """
-        for (target, nominal, rows, twin, twin_nominal), scale in zip(self._writes, scales, strict=True):
+        for (target, nominal, rows, twin, twin_nominal), added, scale in zip(
+            self._writes, self._additive, scales, strict=True
+        ):
+            if added is not None:  # zero in the nominal model: an amount added above scale 1
+                target[rows] = nominal + added * max(float(scale) - 1.0, 0.0)
+                continue
             target[rows] = nominal * scale
             if twin is not None:
                 twin[rows] = twin_nominal * scale

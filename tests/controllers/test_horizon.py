@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import mujoco
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -870,3 +871,38 @@ def test_a_change_within_an_episode_is_detected_and_the_nominal_robot_after_it_t
     assert first and 300 <= first[0] <= 320  # none before the change, found within 20 steps of it
     assert any(e == 1 and k <= 5 for e, k in detected)  # the nominal robot again, found at once
     assert abs(ctrl.gain[0] - 1.0) < 0.1  # the motor at full strength again, not the 0.3 it had learned
+
+
+def test_a_quantity_the_nominal_model_lacks_is_identified_from_zero():
+    # IDP's pole joints have no armature: no scale can give them one. The additive parameter
+    # adds the joints' own inertia times (s - 1); from transitions of a robot with armature 0.05
+    # on both hinges it moves off zero and predicts far better than the nominal parameters.
+    env_id = "InvertedDoublePendulum-v5"
+    nominal, real, predictor = (BatchSimulator(env_id) for _ in range(3))
+    hinges = [j for j in range(real.model.njnt) if real.model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE]
+    real.model.dof_armature[[int(real.model.jnt_dofadr[j]) for j in hinges]] = 0.05
+    params = parameters_of(predictor.model, ("actuator_gear", "joint_armature"), True, ("joint_armature",))
+    added = [i for i, p in enumerate(params) if p.reference is not None]
+    assert [params[i].name for i in added] == ["joint_armature+[*]"]
+    physical = PhysicalModel(predictor.model, params)
+    physical.apply(np.full(len(params), 0.5))  # below 1 an additive parameter adds nothing, never less
+    assert np.all(predictor.model.dof_armature == 0.0)
+    ident = PhysicsIdentifier(params, PhysicsConfig(additive=("joint_armature",)))
+    rng = np.random.default_rng(0)
+    weight = np.ones(nominal.state_dim)
+
+    def transition():
+        x = np.concatenate([rng.normal(0, 0.3, 3), rng.normal(0, 1.0, 3)])
+        a = rng.uniform(-1, 1, (1, 1))
+        return x, a, real.step(x, a)[0]
+
+    for _ in range(300):
+        x, a, nxt = transition()
+        ident.observe(predictor, physical, x, a, nxt, weight, nominal.step(x, a)[0])
+    assert ident.trusted and ident.scales[added[0]] > 1.001
+    assert np.all(predictor.model.dof_armature[[int(real.model.jnt_dofadr[j]) for j in hinges]] > 0.0)
+    errors = np.zeros(2)
+    for _ in range(50):
+        x, a, nxt = transition()
+        errors += [np.sum((predictor.step(x, a)[0] - nxt) ** 2), np.sum((nominal.step(x, a)[0] - nxt) ** 2)]
+    assert errors[0] < 0.2 * errors[1]
