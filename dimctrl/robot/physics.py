@@ -89,16 +89,21 @@ def parameters_of(
     return out
 
 
-def _inertia_diagonal(model: mujoco.MjModel) -> np.ndarray:
-    """The diagonal of the joint-space inertia matrix at the model's reference pose."""
-    data = mujoco.MjData(model)
+def _joint_inertia(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+    """The joint-space inertia matrix ``(nv, nv)`` at ``data``'s pose (the model's reference pose
+    for a fresh ``MjData``)."""
     mujoco.mj_forward(model, data)
     M = np.zeros((model.nv, model.nv))
     try:
         mujoco.mj_fullM(model, data, M)
     except TypeError:  # MuJoCo before 3.3: (model, dst, qM)
         mujoco.mj_fullM(model, M, data.qM)
-    return np.diag(M).copy()
+    return M
+
+
+def _inertia_diagonal(model: mujoco.MjModel) -> np.ndarray:
+    """The diagonal of the joint-space inertia matrix at the model's reference pose."""
+    return np.diag(_joint_inertia(model, mujoco.MjData(model))).copy()
 
 
 def _massive(model: mujoco.MjModel, share: float = 0.01) -> list[int]:
@@ -116,13 +121,7 @@ def _massive(model: mujoco.MjModel, share: float = 0.01) -> list[int]:
     data = mujoco.MjData(model)
 
     def inertia() -> np.ndarray:
-        mujoco.mj_forward(model, data)
-        M = np.zeros((model.nv, model.nv))
-        try:
-            mujoco.mj_fullM(model, data, M)
-        except TypeError:  # MuJoCo before 3.3: (model, dst, qM)
-            mujoco.mj_fullM(model, M, data.qM)
-        return M[np.ix_(dofs, dofs)]
+        return _joint_inertia(model, data)[np.ix_(dofs, dofs)]
 
     base = inertia()
     scale = float(np.max(np.abs(np.diag(base)))) if dofs else 0.0
