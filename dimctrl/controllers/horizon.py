@@ -259,28 +259,26 @@ class ResidualController:
         model, loop, cfg, st = self._ready(), self.loop, self.config, self.state
         start = time.perf_counter()
         measured, s, gated = self._measure(s, state)
-        x = self._measured = measured
+        x = measured
         for a in st.pending:  # where the robot will be when this action reaches it
             x = model.step(x, a)
         if st.pending:
             s = self.nominal.obs_of(x)[0]
         t_id = time.perf_counter()
         err = 0.0 if st.expected is None else float(np.sqrt(np.mean((model.weight * (measured - st.expected)) ** 2)))
-        clipped = self.diagnostics is not None and self.diagnostics.clipped
+        clipped, acted = self.diagnostics is not None and self.diagnostics.clipped, (measured, err)
         weight = self.supervisor.update(err, None, None, clipped) if cfg.mode in ("lqr", "mpc") else 1.0
         if cfg.mode == "gain" or weight <= 0.0:  # the plain gain correction
             prev = loop.previous(st)[None] if self.incremental else None
             pretrained = loop.policy_actions(s[None], prev)[0]
             st.policy_output = pretrained if self.incremental else None
             status = "gain" if cfg.mode == "gain" else "supervised"
-            return self._send(pretrained, pretrained / model.gain, err, None, status, False, gated, [start, t_id])
+            return self._send(pretrained, pretrained / model.gain, acted, None, status, False, gated, [start, t_id])
         pretrained, u0, ref1, status, fallback, times = loop.plan(st, self.actuators, x, s,
                                                                  filtered=self._sensor_var is not None)  # fmt: skip
         expected = ref1 if len(st.pending) == 0 else None
-        command = (
-            pretrained + u0 if weight >= 1.0 else weight * (pretrained + u0) + (1 - weight) * pretrained / model.gain
-        )
-        return self._send(pretrained, command, err, expected, status, fallback, gated, [start, t_id, *times])
+        command = self.supervisor.blend(pretrained + u0, pretrained / model.gain)  # the gain correction to fall back to
+        return self._send(pretrained, command, acted, expected, status, fallback, gated, [start, t_id, *times])
 
     act = compute
 
@@ -302,12 +300,13 @@ class ResidualController:
         return acted, (s if acted is measured else self.nominal.obs_of(acted)[0]), gated
 
     def _send(
-        self, pretrained: np.ndarray, command: np.ndarray, err: float, expected: np.ndarray | None,
-        status: str, fallback: bool, gated: bool, times: list[float],
+        self, pretrained: np.ndarray, command: np.ndarray, acted: tuple[np.ndarray, float],
+        expected: np.ndarray | None, status: str, fallback: bool, gated: bool, times: list[float],
     ) -> np.ndarray:  # fmt: skip
         """Apply the actuators to ``command`` (a finite action in any case), keep the step's
-        state (``measured``: the one it acted on) for the next and record the diagnostics."""
-        st = self.state
+        state for the next and record the diagnostics; ``acted``: the state acted on and its
+        tracking error."""
+        st, (measured, err) = self.state, acted
         action = self.actuators(command[None], st.last_action)[0]
         clipped = bool(np.any(np.abs(action - command) > 1e-12))
         if not np.all(np.isfinite(action)):  # never emit NaN: the pretrained action, else the last one sent
@@ -316,7 +315,7 @@ class ResidualController:
         st.pending.append(action)
         st.applied = st.pending.pop(0)
         st.sent = [*st.sent[-self.config.delay.max_delay :], action]
-        st.last_state, st.last_action, st.expected = self._measured, action, expected
+        st.last_state, st.last_action, st.expected = measured, action, expected
         st.steps += 1
         gains, mode, sup = self.model.gain, self.config.mode, self.supervisor
         self.diagnostics = ResidualDiagnostics(

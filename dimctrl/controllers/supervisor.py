@@ -21,6 +21,8 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass
 
+import numpy as np
+
 from dimctrl.config import check_types
 
 
@@ -109,6 +111,11 @@ class Supervisor:
         elif self._target < self.weight:
             self.weight = max(self.weight - step, 0.0)
         return self.weight
+
+    def blend(self, full: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+        """The command at the current weight: ``full`` at 1, ``fallback`` at 0, between them while
+        fading."""
+        return full if self.weight >= 1.0 else self.weight * full + (1.0 - self.weight) * fallback
 
     def _push(self, error: float, model_err: float | None, naive_err: float | None) -> None:
         """Slide the windows, keeping running sums (no pass over the windows per step)."""

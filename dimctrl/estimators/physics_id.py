@@ -47,7 +47,9 @@ class PhysicsConfig:
     Measured on InvertedDoublePendulum (MPC, seeds 0-9, identification kept, 1000 OSQP
     iterations; mean return without / with both): armature 0.05 added to the pole joints
     (``idp-added-armature``) 3889 / 8430 (the oracle 9357), 20x damping 8440 / 8441, the motor
-    at 0.3x 8431 / 8431, at 2x 1187 / 1484."""
+    at 0.3x 8431 / 8431, at 2x 1187 / 1484; Hopper (its root joints' damping and armature added)
+    light torso 810 / 711 (std 385 / 276), weak motors 477 / 474, damped 576 / 580. Off by default
+    until measured on every task."""
     """Which scales are identified (those a model does not have are skipped)."""
     forgetting: float = 0.999
     """Exponential forgetting of the normal equations per step. Measured on
