@@ -143,7 +143,7 @@ class RobotModel:
         measured worse (InvertedDoublePendulum, motor 0.3x, fresh controllers, seeds 700-709:
         6 of 10 held with the reset, 7 of 10 without, as without the bank). Returns whether it
         moved."""
-        if st.last_state is None or st.predicted_last or not st.sent:
+        if st.last_state is None or st.predicted_last or not st.sent or not self.delays.due(st.steps):
             return False
         step = getattr(self.predictor, "step_apart", self.predictor.step)  # the simulator's warm start untouched
         if not self.delays.observe(st.last_state, x, st.sent, rest, step, self.weight):

@@ -50,14 +50,27 @@ class DelayConfig:
     """Move to a candidate whose windowed error is below this share of the one in use."""
     min_steps: int = 1
     """Steps of evidence before the first move (per episode)."""
-    gain_prior: float = 0.02
+    gain_prior: float = 0.001
     """Pull of each candidate's gain towards 1, as a share of its effect's weight: with none, a
     robot whose action has not arrived yet looks like one whose motor does nothing, and a
-    delay shows only once two different actions have arrived; with this pull it shows at the
-    first step, and a motor weaker than about 0.2x is taken for a delay at first."""
+    delay shows only once two different actions have arrived (one step later: on IDP at delay 1
+    that step lost 2 of 3 episodes); with the pull it shows at the first step. A motor weaker
+    than about 0.05x of nominal would be taken for a delay at its first step. Measured on IDP
+    with the motor at 0.3x (fresh controllers, seeds 1100-1109): 0.02 moved the delay falsely on
+    2 starts and lost one of them (4 of 10 held, 5 without the bank); 0.001 moved on the same 2
+    for a step and held 5 of 10, as without the bank; unannounced delays were found alike."""
+
+    settle: int = 50
+    """Steps of each episode in which every step is judged; after them only every ``every``-th
+    (a delay that changes later is still followed, within tens of steps, at a sixth of the cost:
+    the bank steps the simulator ``max_delay + 2`` times a call)."""
+    every: int = 10
+    """After ``settle`` steps, judge one step in this many."""
 
     def __post_init__(self) -> None:
         check_types(self)
+        if self.settle < 0 or self.every < 1:
+            raise ValueError("config fields need settle >= 0 and every >= 1")
         if self.max_delay < 0 or self.min_steps < 1 or not self.gain_prior >= 0:
             raise ValueError("config fields need max_delay >= 0, min_steps >= 1 and gain_prior >= 0")
         if not (0 < self.memory < 1 and 0 < self.margin < 1):
@@ -96,6 +109,12 @@ class DelayEstimator:
             self.prior = int(prior)
         self.delay = self.delay if keep else self.prior
         self._clear()
+
+    def due(self, step: int) -> bool:
+        """Whether the bank judges the episode's step ``step`` (every one of the first
+        ``settle``, then one in ``every``)."""
+        cfg = self.config
+        return cfg.enabled and (step < cfg.settle or step % cfg.every == 0)
 
     def candidates(self, sent: list[np.ndarray], rest: np.ndarray) -> np.ndarray:
         """``(D + 1, m)``: the action each candidate delay says the robot applied during the last
