@@ -225,7 +225,7 @@ class RobotModel:
             "correction": self.correction.state_dict(),
             "adaptation": None if self.adaptation is None else self.adaptation.state_dict(),
             "filter": self.filter.state_dict(),
-            "delay": self.delays.delay,
+            **self.delays.state_dict(),
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:

@@ -10,11 +10,12 @@ one :math:`r = W (x_k - f(x_{k-1}, a_\mathrm{rest}))`:
 
 .. math::
 
-    E_d = S^{rr} - \frac{(S^{r\Delta}_d)^2}{S^{\Delta\Delta}_d}, \quad
+    E_d = \min_{g \ge 0} \; S^{rr} - 2 g S^{r\Delta}_d + g^2 S^{\Delta\Delta}_d
+          + p\, S^{\Delta\Delta}_d (g - 1)^2, \quad
     S \leftarrow \lambda S + (\text{this step's products}),
 
-the least-squares error left with the best gain (:math:`S^{rr}` where the best gain is 0). The
-delay in use moves to the best candidate once its error is clearly below the one in use's
+the least-squares error left with the best gain, pulled towards 1 by ``gain_prior`` :math:`p`
+(see its doc for why). The delay in use moves to the best candidate once its error is clearly below the one in use's
 (``margin``).
 
 Why a free gain: a robot whose action arrives late looks, in its first steps, like a robot

@@ -161,22 +161,19 @@ class BatchSimulator:
         main stream as it was, so the controller's own predictions do not depend on it."""
         if self._apart is None:
             self._apart = mujoco.MjData(self.model)
+        data = self._apart
         x, action = np.atleast_2d(x), np.atleast_2d(action)
-        out = np.empty_like(x)
-        data, state = self._apart, np.empty(self.state_dim)
-        for i in range(x.shape[0]):
-            mujoco.mj_setState(self.model, data, np.ascontiguousarray(x[i], float), STATE_SPEC)
-            data.ctrl[:] = action[i]
-            mujoco.mj_step(self.model, data, self.frame_skip)
-            mujoco.mj_getState(self.model, data, state, STATE_SPEC)
-            out[i] = state
-        return out
+        return np.stack([self._advance(data, data.ctrl, x[i], action[i]) for i in range(x.shape[0])])
 
     def step_one(self, x: np.ndarray, action: np.ndarray) -> np.ndarray:
         """The next state ``(nx,)`` of one state ``(nx,)`` under one action ``(m,)``."""
-        mujoco.mj_setState(self.model, self._data, np.ascontiguousarray(x, float), STATE_SPEC)
-        self._ctrl[:] = action
-        mujoco.mj_step(self.model, self._data, self.frame_skip)
+        return self._advance(self._data, self._ctrl, x, action)
+
+    def _advance(self, data: mujoco.MjData, ctrl: np.ndarray, x: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """One control step of ``data`` (``ctrl`` its control view) from ``x`` under ``action``."""
+        mujoco.mj_setState(self.model, data, np.ascontiguousarray(x, float), STATE_SPEC)
+        ctrl[:] = action
+        mujoco.mj_step(self.model, data, self.frame_skip)
         out = np.empty(self.state_dim)
-        mujoco.mj_getState(self.model, self._data, out, STATE_SPEC)  # [qpos, qvel, act]
+        mujoco.mj_getState(self.model, data, out, STATE_SPEC)  # [qpos, qvel, act]
         return out
