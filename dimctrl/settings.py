@@ -109,6 +109,44 @@ _ALL = [
         ceiling=True,
     ),
     _horizon(
+        "h-mpc-euler",
+        "h-mpc on simulator copies integrated by semi-implicit Euler (3x faster than RK4)",
+        lambda: ResidualConfig(integrator="euler"),
+    ),
+    _horizon(
+        "h-oracle-euler",
+        "h-oracle on a true-robot copy integrated by semi-implicit Euler",
+        lambda: ResidualConfig(integrator="euler"),
+        ceiling=True,
+    ),
+    _horizon(
+        "h-mpc-own-integrator",
+        "h-mpc on simulator copies integrated as the robot's model says (RK4 on the shipped tasks)",
+        lambda: ResidualConfig(integrator="model"),
+    ),
+    _horizon(
+        "h-oracle-own-integrator",
+        "h-oracle integrated as the robot's model says",
+        lambda: ResidualConfig(integrator="model"),
+        ceiling=True,
+    ),
+    _horizon(
+        "h-mpc-exact-probes",
+        "h-mpc with every finite-difference probe integrated as the predictions are (RK4 on Hopper)",
+        lambda: ResidualConfig(fast_probes=()),
+    ),
+    _horizon(
+        "h-mpc-fast-probes",
+        "h-mpc with the Jacobians' probes by semi-implicit Euler too (where the predictions use RK4)",
+        lambda: ResidualConfig(fast_probes=("identification", "jacobians")),
+    ),
+    _horizon(
+        "h-oracle-fast-probes",
+        "h-oracle with the Jacobians' probes by semi-implicit Euler",
+        lambda: ResidualConfig(fast_probes=("jacobians",)),
+        ceiling=True,
+    ),
+    _horizon(
         "h-mpc-detect",
         "h-mpc with change detection: the identification restarts where the robot changes",
         lambda: ResidualConfig(physics=PhysicsConfig(change_ratio=10.0)),

@@ -20,6 +20,7 @@ from dimctrl.controllers.diagnostics import ResidualState
 from dimctrl.controllers.facts import Actuators
 from dimctrl.controllers.model import RobotModel
 from dimctrl.controllers.solvers import HorizonMPC, plan_clamped_lqr
+from dimctrl.robot.simulator import BatchSimulator
 
 
 class ClosedLoop:
@@ -151,8 +152,15 @@ class ClosedLoop:
             seen = seen / self.input_gain(st)[None]
         pi, a_probes, p_probes = seen[0], seen[1 : nx + 1], seen[nx + 1 :]
         states = np.concatenate([probes, np.repeat(x[None], m + len(p_probes), 0)])
-        nxt = self.model.predictor.step(states, np.concatenate([a_probes, a[None] + np.diag(hu), p_probes]))
-        uncorrected = x_next - self.model.correction(x[None], a[None])[0]
+        pushes = np.concatenate([a_probes, a[None] + np.diag(hu), p_probes])
+        predictor, at = self.model.predictor, self.model.correction(x[None], a[None])[0]
+        if "jacobians" in self.config.fast_probes and isinstance(predictor, BatchSimulator) and predictor.fast_probes:
+            # The probes and their base by semi-implicit Euler (Hopper's RK4: 87 -> 25 µs a step).
+            stepped = predictor.step(np.concatenate([x[None], states]), np.concatenate([a[None], pushes]), fast=True)
+            uncorrected, nxt = stepped[0], stepped[1:]
+            x_next = uncorrected + at
+        else:
+            nxt, uncorrected = predictor.step(states, pushes), x_next - at
         A = (nxt[:nx] + self.model.correction(probes, a_probes) - x_next[None]).T / h
         B = (nxt[nx : nx + m] - uncorrected[None]).T / hu[None, :] + self.model.correction.action_jacobian
         if (

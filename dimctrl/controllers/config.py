@@ -31,6 +31,29 @@ class ResidualConfig:
     """State Jacobian at the first predicted point, held over the horizon, or at every point."""
     fd_step: float = 1e-4
     """Finite-difference step of the state Jacobian (observation units)."""
+    fast_probes: tuple[str, ...] = ()
+    """Which finite-difference probes step by semi-implicit Euler where the simulator copies
+    integrate by RK4 (with ``integrator="auto"``: the robots where a contact can occur, Hopper),
+    a quarter of the work each, against a base stepped alike: ``identification`` (its
+    sensitivities to the parameters; its error at the estimate stays the copies' own) and
+    ``jacobians`` (the closed loop's). On Hopper they take the identification from about 1.1
+    to 0.5 ms and the Jacobians from 1.1 to 0.4 ms, but measured there (MPC, seeds 0-9,
+    identification kept, 1000 OSQP iterations; mean return, RK4 probes / Euler) the Euler
+    Jacobians cost the oracle 1030 / 906 on the lighter torso and 873 / 674 on the stronger
+    motors, and the identification's Euler sensitivities cost the MPC 810 / 659 and 597 / 457
+    (the weak motors, damping, heavy torso and nominal robot within 7 either way). Hopper's
+    cells move by up to 240 from a change of rounding alone, but four of four lost: off by
+    default."""
+    integrator: Literal["auto", "model", "euler", "implicitfast"] = "auto"
+    """How the simulator copies (the reference's and the predictor's) integrate: with the
+    robot model's own integrator, with one of MuJoCo's one-evaluation integrators (3-3.5x
+    faster than the RK4 of the shipped tasks), or ``auto``: semi-implicit Euler where no
+    contact can occur, the model's own where one can
+    (:class:`~dimctrl.robot.simulator.BatchSimulator`). Measured (MPC, seeds 0-9, identification
+    kept, 1000 OSQP iterations; mean return, model's RK4 / Euler):
+    InvertedDoublePendulum damped 8440 / 8439, motor 0.3x 8431 / 8431, motor 2x 1187 / 8474,
+    heavy poles 9357 / 9357; but Hopper's lighter torso 810 / 400 and stronger motors 597 / 425
+    (its oracle 1030 / 899 and 873 / 778): through a contact the integrators part."""
     feedforward: Literal["none", "gears", "input-matrix"] = "none"
     """Predict the real closed loop with the policy's actions divided by the robot's input gain
     per actuator, so that the plain gain correction is the nominal of the horizon and the
@@ -122,6 +145,12 @@ class ResidualConfig:
             raise ValueError(
                 f"config field 'feedforward' must be gears, input-matrix or none, got {self.feedforward!r}"
             )
+        if self.integrator not in ("auto", "model", "euler", "implicitfast"):
+            raise ValueError(
+                f"config field 'integrator' must be auto, model, euler or implicitfast, got {self.integrator!r}"
+            )
+        if set(self.fast_probes) - {"identification", "jacobians"}:
+            raise ValueError(f"config field 'fast_probes' takes identification and jacobians, got {self.fast_probes}")
         if self.linearize not in ("first", "each"):
             raise ValueError(f"config field 'linearize' must be first or each, got {self.linearize!r}")
         if self.slew is not None and not 0 < self.slew <= 2:

@@ -59,7 +59,9 @@ class RobotModel:
                 raise ControllerError("the ceiling predicts with the true robot's simulator: it needs twin='simulator'")
             self.nominal, self.predictor = LearnedSimulator(state_twin), LearnedSimulator(state_twin)
         else:
-            self.nominal, self.predictor = BatchSimulator(robot), BatchSimulator(robot, model=true_model)
+            integrator = config.integrator
+            self.nominal = BatchSimulator(robot, integrator=integrator)
+            self.predictor = BatchSimulator(robot, model=true_model, integrator=integrator)
         self.exact = true_model is not None
         self.m, self.nx = robot.action_dim, robot.state_dim
         self.adaptation = NetworkAdaptation(state_twin, config.adaptation, seed) if config.adaptation.enabled else None
@@ -81,7 +83,7 @@ class RobotModel:
             additive = cfg.physics.additive
             params = parameters_of(self.predictor.model, quantities, cfg.physics.grouped, additive) if identify else []
             self.physical = PhysicalModel(self.predictor.model, params)
-        self.identifier = PhysicsIdentifier(params, cfg.physics)
+        self.identifier = PhysicsIdentifier(params, cfg.physics, fast_probes="identification" in cfg.fast_probes)
         self._gears = [i for i, p in enumerate(params) if p.quantity == "actuator_gear"]
         correction = cfg.correction if not self.exact else replace(cfg.correction, enabled=False)
         self.correction = TwinCorrection(self.nx, self.m, scale, correction)

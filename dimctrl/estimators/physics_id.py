@@ -151,10 +151,13 @@ class PhysicsIdentifier:
         What is identified.
     config : PhysicsConfig
         Forgetting, prior, bounds, trust rule.
+    fast_probes : bool
+        Step the sensitivities' probes by semi-implicit Euler where the simulator integrates by
+        RK4 (``BatchSimulator.step(..., fast=True)``); the error at the estimate stays exact.
     """
 
-    def __init__(self, parameters: list[Parameter], config: PhysicsConfig) -> None:
-        self.parameters, self.config = parameters, config
+    def __init__(self, parameters: list[Parameter], config: PhysicsConfig, fast_probes: bool = False) -> None:
+        self.parameters, self.config, self.fast_probes = parameters, config, fast_probes
         self.p = len(parameters)
         self._log_bounds = np.log(np.asarray(config.bounds, float))
         self.reset()
@@ -203,14 +206,19 @@ class PhysicsIdentifier:
         """
         if self.p:
             h = self.config.fd_step
-            probes = self.p + 1 if learn else 1  # at the estimate, and one step up per parameter
-            stepped = np.empty((probes, len(x)))
-            up = h * np.eye(self.p)
-            for i in range(probes):
-                physical.apply(np.exp(self.log_scale + (up[i - 1] if i else 0.0)))
-                stepped[i] = sim.step_one(x, a)
-            J = weight[:, None] * (stepped[1:] - stepped[:1]).T / h if learn else np.zeros((len(x), self.p))
-            self.update(weight * (x_next - stepped[0]), J, weight * (x_next - nominal_next), learn)
+            physical.apply(self.scales)
+            at_estimate = sim.step_one(x, a)
+            J = np.zeros((len(x), self.p))
+            if learn:  # the sensitivities: one step up per parameter, from a base stepped alike
+                fast = self.fast_probes and getattr(sim, "fast_probes", False)
+                stepped = np.empty((self.p + 1, len(x)))
+                stepped[0] = sim.step(x[None], a[None], fast=True)[0] if fast else at_estimate
+                up = h * np.eye(self.p)
+                for i in range(self.p):
+                    physical.apply(np.exp(self.log_scale + up[i]))
+                    stepped[i + 1] = sim.step(x[None], a[None], fast=True)[0] if fast else sim.step_one(x, a)
+                J = weight[:, None] * (stepped[1:] - stepped[:1]).T / h
+            self.update(weight * (x_next - at_estimate), J, weight * (x_next - nominal_next), learn)
         physical.apply(self.used_scales)
 
     def update(

@@ -37,6 +37,14 @@ def can_collide(model: mujoco.MjModel) -> bool:
     return bool(np.any((passes != 0) & (body[:, None] != body[None, :])))
 
 
+INTEGRATORS: dict[str, mujoco.mjtIntegrator | None] = {
+    "model": None,
+    "euler": mujoco.mjtIntegrator.mjINT_EULER,
+    "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
+}
+"""The integrators a simulator copy can step with (``model``: the model's own)."""
+
+
 class BatchSimulator:
     """Steps batches of states through a private copy of a robot's model.
 
@@ -47,6 +55,14 @@ class BatchSimulator:
     model : mujoco.MjModel, optional
         Step this model instead of the robot's nominal one (copied): the true robot's, for the
         ceiling. It must have the nominal model's sizes.
+    integrator : {"model", "auto", "euler", "implicitfast"}
+        The numerical integrator of the private copy: the model's own, one of MuJoCo's two
+        one-evaluation integrators (:data:`INTEGRATORS`), or ``auto``: semi-implicit Euler
+        where no contact can occur, else the model's own. The four shipped tasks integrate with
+        RK4, four evaluations of the dynamics per physics step; a one-evaluation integrator
+        steps them 3-3.5x faster, for a one-step error of 1-6% of what a shipped scenario's
+        perturbation changes. Through Hopper's contacts that error cost the controller (see
+        ``docs/controller.md``), hence ``auto``.
 
     Raises
     ------
@@ -54,7 +70,7 @@ class BatchSimulator:
         For a model whose sizes are not the robot's.
     """
 
-    def __init__(self, robot: Robot | str, model: mujoco.MjModel | None = None) -> None:
+    def __init__(self, robot: Robot | str, model: mujoco.MjModel | None = None, integrator: str = "model") -> None:
         self.robot = robot = Robot.from_env_id(robot) if isinstance(robot, str) else robot
         self.env_id = robot.name
         if model is not None:
@@ -65,6 +81,8 @@ class BatchSimulator:
                     f"{(robot.nq, robot.nv, robot.na, robot.nu)}"
                 )
         self.model = copy.deepcopy(model if model is not None else robot.model)
+        if integrator not in (*INTEGRATORS, "auto"):
+            raise ControllerError(f"integrator must be one of {sorted([*INTEGRATORS, 'auto'])}, got {integrator!r}")
         self.frame_skip = robot.frame_skip
         self.obs_dim, self.action_dim = robot.obs_dim, robot.action_dim
         self.nq, self.nv, self.na = robot.nq, robot.nv, robot.na
@@ -75,6 +93,15 @@ class BatchSimulator:
             # No contact can ever occur, so collision detection is skipped: the same physics,
             # about 30% less time per step (InvertedDoublePendulum, Reacher, InvertedPendulum).
             self.model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+        if integrator == "auto":
+            integrator = "model" if self.contacts_possible else "euler"
+        chosen = INTEGRATORS[integrator]
+        if chosen is not None:
+            self.model.opt.integrator = int(chosen)
+        self.integrator = integrator
+        """The integrator stepped (``auto`` resolved)."""
+        rk4 = self.model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
+        self._probe_integrator = int(mujoco.mjtIntegrator.mjINT_EULER) if rk4 else None
         self._observer = robot.observer(self.model)
         self._data = self._observer.data
         self._ctrl = self._data.ctrl  # a view fetched once: each attribute access builds an array
@@ -146,13 +173,29 @@ class BatchSimulator:
 
     # -- stepping --------------------------------------------------------------------------
 
-    def step(self, x: np.ndarray, action: np.ndarray) -> np.ndarray:
-        """Next states of a batch: ``(B, nx)`` states, ``(B, m)`` actions -> ``(B, nx)``."""
+    @property
+    def fast_probes(self) -> bool:
+        """Whether ``fast=True`` steps differently: this copy integrates by RK4, and its
+        probes can step by semi-implicit Euler, a quarter of the work."""
+        return self._probe_integrator is not None
+
+    def step(self, x: np.ndarray, action: np.ndarray, fast: bool = False) -> np.ndarray:
+        """Next states of a batch: ``(B, nx)`` states, ``(B, m)`` actions -> ``(B, nx)``.
+
+        ``fast``: by semi-implicit Euler where this copy integrates by RK4
+        (:attr:`fast_probes`), for finite-difference probes, whose differences need the
+        response, not the step's last digits (compare them with a base stepped alike)."""
         x = np.atleast_2d(x)
         action = np.atleast_2d(action)
         out = np.empty_like(x)
-        for i in range(x.shape[0]):
-            out[i] = self.step_one(x[i], action[i])
+        own = self.model.opt.integrator
+        if fast and self._probe_integrator is not None:
+            self.model.opt.integrator = self._probe_integrator
+        try:
+            for i in range(x.shape[0]):
+                out[i] = self._advance(self._data, self._ctrl, x[i], action[i])
+        finally:
+            self.model.opt.integrator = own
         return out
 
     def step_apart(self, x: np.ndarray, action: np.ndarray) -> np.ndarray:

@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dimctrl import ResidualController
+from dimctrl import ResidualConfig, ResidualController
 from dimctrl.controllers.facts import RobotFacts
 from dimctrl.errors import ControllerError
+from dimctrl.estimators.delay import DelayConfig
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +62,9 @@ def test_sensor_noise_needs_a_layout_to_filter_by():
 
 
 def test_the_controllers_state_carries_the_filter_and_the_actions_in_flight():
-    ctrl = ResidualController.from_artifact("dim-sac-InvertedPendulum-v5", facts=RobotFacts(action_delay=2))
+    # A still observation is no robot: the delay bank would take it for one without delay.
+    cfg = ResidualConfig(delay=DelayConfig(enabled=False))
+    ctrl = ResidualController.from_artifact("dim-sac-InvertedPendulum-v5", config=cfg, facts=RobotFacts(action_delay=2))
     obs = np.array([0.0, 0.02, 0.0, 0.0])
     ctrl.reset(obs)
     for _ in range(3):
@@ -69,7 +72,8 @@ def test_the_controllers_state_carries_the_filter_and_the_actions_in_flight():
     ctrl.model.filter._excess[:] = 0.5  # as if learned from innovations
     saved = ctrl.identification_state()
     assert len(saved["pending"]) == 2 and saved["filter"]["excess"] == [0.5] * 4
-    other = ResidualController.from_artifact("dim-sac-InvertedPendulum-v5", facts=RobotFacts(action_delay=2))
+    facts = RobotFacts(action_delay=2)
+    other = ResidualController.from_artifact("dim-sac-InvertedPendulum-v5", config=cfg, facts=facts)
     other.reset(obs)
     other.load_identification(saved)
     np.testing.assert_array_equal(other.state.pending, ctrl.state.pending)

@@ -43,6 +43,35 @@ def test_the_batch_simulator_steps_like_the_environment(env_id):
     assert worst < (3e-3 if env_id == "Reacher-v5" else 1e-9)
 
 
+@pytest.mark.parametrize("env_id", TASKS)
+def test_a_one_evaluation_integrator_steps_close_to_the_models_own(env_id):
+    exact, fast = BatchSimulator(env_id), BatchSimulator(env_id, integrator="euler")
+    assert exact.model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4  # the shipped tasks' own
+    assert fast.model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
+    env = make_env(env_id, seed=0)
+    obs, _ = env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    gaps, moves = [], []
+    for _ in range(40):
+        a = rng.uniform(env.action_space.low, env.action_space.high)
+        x = exact.state_of(obs[None])[0]
+        truth = exact.step_one(x, a)
+        gaps.append(np.linalg.norm(fast.step_one(x, a) - truth))
+        moves.append(np.linalg.norm(truth - x))
+        obs, _, terminated, truncated, _ = env.step(a)
+        if terminated or truncated:
+            obs, _ = env.reset()
+    assert BatchSimulator(env_id, integrator="auto").integrator == ("model" if env_id == "Hopper-v5" else "euler")
+    assert 0 < np.median(gaps) < 0.1 * np.median(moves)  # another integrator, a small share of a step
+
+
+def test_an_unknown_integrator_is_refused_by_name():
+    with pytest.raises(ControllerError, match="integrator must be one of"):
+        BatchSimulator("InvertedPendulum-v5", integrator="rk5")
+    with pytest.raises(ValueError, match="'integrator'"):
+        ResidualConfig(integrator="rk5")
+
+
 def test_gear_scaling_is_the_actuator_strength():
     sim = BatchSimulator("InvertedPendulum-v5")
     physical = PhysicalModel(sim.model, parameters_of(sim.model, ("actuator_gear",)))
