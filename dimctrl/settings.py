@@ -147,6 +147,11 @@ _ALL = [
         ceiling=True,
     ),
     _horizon(
+        "h-mpc-full-model",
+        "h-mpc identifying the full physical model from the first step (no simpler gears-only model beside it)",
+        lambda: ResidualConfig(physics=PhysicsConfig(simpler=())),
+    ),
+    _horizon(
         "h-mpc-detect",
         "h-mpc with change detection: the identification restarts where the robot changes",
         lambda: ResidualConfig(physics=PhysicsConfig(change_ratio=10.0)),

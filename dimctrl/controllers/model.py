@@ -22,7 +22,7 @@ from dimctrl.errors import ControllerError
 from dimctrl.estimators.adaptation import NetworkAdaptation
 from dimctrl.estimators.correction import TwinCorrection
 from dimctrl.estimators.delay import DelayEstimator
-from dimctrl.estimators.physics_id import PhysicsIdentifier
+from dimctrl.estimators.model_selection import SelectedIdentifier
 from dimctrl.estimators.state_filter import StateFilter
 from dimctrl.robot.learned_simulator import InputGains, LearnedSimulator, gain_parameters
 from dimctrl.robot.physics import PhysicalModel, parameters_of
@@ -83,7 +83,7 @@ class RobotModel:
             additive = cfg.physics.additive
             params = parameters_of(self.predictor.model, quantities, cfg.physics.grouped, additive) if identify else []
             self.physical = PhysicalModel(self.predictor.model, params)
-        self.identifier = PhysicsIdentifier(params, cfg.physics, fast_probes="identification" in cfg.fast_probes)
+        self.identifier = SelectedIdentifier(params, cfg.physics, fast_probes="identification" in cfg.fast_probes)
         self._gears = [i for i, p in enumerate(params) if p.quantity == "actuator_gear"]
         correction = cfg.correction if not self.exact else replace(cfg.correction, enabled=False)
         self.correction = TwinCorrection(self.nx, self.m, scale, correction)

@@ -113,6 +113,15 @@ class PhysicsConfig:
     default because on Hopper its contacts trip it again and again (light torso: 36 detections
     in 3 episodes, mean return 1057 -> 789; weak motors 482 -> 466; against the window's largest
     error instead of its median, 17 detections and 805, and IDP's first episode lost)."""
+    simpler: tuple[str, ...] = ("actuator_gear",)
+    """A simpler model identified beside the full one while the full one is young: these
+    quantities alone, the others nominal; the predictor uses it unless the full model's errors
+    over the trust window are below ``simpler_ratio`` times its own
+    (:class:`~dimctrl.estimators.model_selection.SelectedIdentifier`). Empty: no selection."""
+    simpler_ratio: float = 0.8
+    """How much better (in windowed squared error) the full model must predict to be used."""
+    simpler_steps: int = 100
+    """The selection runs over the full model's first this many updates."""
     change_steps: int = 1
     """Steps of the recent error the change test averages."""
     change_floor: float = 0.01
@@ -133,6 +142,10 @@ class PhysicsConfig:
         if self.change_ratio < 0 or self.change_steps < 1 or self.change_floor < 0 or not 0 < self.change_keep <= 1:
             raise ValueError(
                 "config fields need change_ratio >= 0, change_steps >= 1, change_floor >= 0, change_keep in (0, 1]"
+            )
+        if set(self.simpler) - set(QUANTITIES) or not 0 < self.simpler_ratio <= 1 or self.simpler_steps < 0:
+            raise ValueError(
+                "config fields need simpler among the quantities, simpler_ratio in (0, 1], simpler_steps >= 0"
             )
         if not 0.0 < self.forgetting <= 1.0:
             raise ValueError("config field 'forgetting' must be in (0, 1]")
@@ -156,15 +169,19 @@ class PhysicsIdentifier:
         RK4 (``BatchSimulator.step(..., fast=True)``); the error at the estimate stays exact.
     """
 
-    def __init__(self, parameters: list[Parameter], config: PhysicsConfig, fast_probes: bool = False) -> None:
-        self.parameters, self.config, self.fast_probes = parameters, config, fast_probes
+    def __init__(
+        self, parameters: list[Parameter], config: PhysicsConfig, fast_probes: bool = False, linear: bool = False
+    ) -> None:
+        self.parameters, self.config, self.fast_probes, self.linear = parameters, config, fast_probes, linear
         self.p = len(parameters)
-        self._log_bounds = np.log(np.asarray(config.bounds, float))
+        bounds = np.asarray(config.bounds, float)
+        self._bounds = bounds if linear else np.log(bounds)  # of the coordinates theta
         self.reset()
 
     def reset(self) -> None:
         """Back to the nominal robot; no data."""
-        self.log_scale = np.zeros(self.p)
+        self.theta = np.ones(self.p) if self.linear else np.zeros(self.p)
+        """The estimate's coordinates: the log-scales (``linear``: the scales themselves)."""
         self._info = np.zeros((self.p, self.p))
         self._moment = np.zeros(self.p)
         self._energy = np.zeros(self.p)
@@ -184,7 +201,22 @@ class PhysicsIdentifier:
     @property
     def scales(self) -> np.ndarray:
         """The estimate's scale factors."""
-        return np.exp(self.log_scale)
+        return self.theta.copy() if self.linear else np.exp(self.theta)
+
+    @property
+    def log_scale(self) -> np.ndarray:
+        """The estimate's log-scales."""
+        return np.log(self.theta) if self.linear else self.theta
+
+    def _at(self, theta: np.ndarray) -> np.ndarray:
+        """The scales at coordinates ``theta``."""
+        return theta if self.linear else np.exp(theta)
+
+    @property
+    def window(self) -> list[tuple[float, float]]:
+        """The trust test's window: per step, the squared weighted error at the estimate and
+        with the nominal parameters, each judged before learning from the step."""
+        return list(self._window)
 
     @property
     def used_scales(self) -> np.ndarray:
@@ -215,7 +247,7 @@ class PhysicsIdentifier:
                 stepped[0] = sim.step(x[None], a[None], fast=True)[0] if fast else at_estimate
                 up = h * np.eye(self.p)
                 for i in range(self.p):
-                    physical.apply(np.exp(self.log_scale + up[i]))
+                    physical.apply(self._at(self.theta + up[i]))
                     stepped[i + 1] = sim.step(x[None], a[None], fast=True)[0] if fast else sim.step_one(x, a)
                 J = weight[:, None] * (stepped[1:] - stepped[:1]).T / h
             self.update(weight * (x_next - at_estimate), J, weight * (x_next - nominal_next), learn)
@@ -256,15 +288,23 @@ class PhysicsIdentifier:
         nominal = sum(e for _, e in self._window)
         self.trusted = self.updates > 0 and identified < cfg.trust_ratio * nominal
         lam = cfg.forgetting
-        target = residual + J @ self.log_scale  # the data's log-scales, linearised
+        target = residual + J @ self.theta  # the data's coordinates, linearised
         self._info = lam * self._info + J.T @ J
         self._moment = lam * self._moment + J.T @ target
         self._energy = lam * self._energy + np.sum(J * J, axis=0)
         self.updates += 1
         average = self._energy * (1.0 - lam) if lam < 1.0 else self._energy / self.updates
         reg = cfg.prior_weight * np.diag(np.maximum(average, 1e-12))
-        estimate = solve(self._info + reg, self._moment)
-        self.log_scale = np.minimum(np.maximum(estimate, self._log_bounds[0]), self._log_bounds[1])
+        # The prior: the nominal robot (log-scale 0, or scale 1 where linear).
+        estimate = solve(self._info + reg, self._moment + reg @ np.ones(self.p) if self.linear else self._moment)
+        before, self.theta = self.theta, np.minimum(np.maximum(estimate, self._bounds[0]), self._bounds[1])
+        if self.linear and self.updates == 1:
+            # A fast start for a model linear in its coordinates (the gears): trusted after its
+            # first step where what it now predicts for that step (to first order, which is
+            # exact for a gear) beats the nominal parameters by the trust ratio; from the next
+            # step on the window decides.
+            fitted = residual - J @ (self.theta - before)
+            self.trusted = float(fitted @ fitted) < cfg.trust_ratio * float(nominal_residual @ nominal_residual)
 
     def _detect_change(self, identified: float, nominal: float) -> None:
         """The change test (``change_ratio``) on this step's errors with the estimate and with
@@ -317,7 +357,7 @@ class PhysicsIdentifier:
             return value
 
         log_scale = array("log_scale", (p,))
-        low, high = self._log_bounds
+        low, high = np.log(np.asarray(self.config.bounds, float))
         if np.any(log_scale < low - 1e-9) or np.any(log_scale > high + 1e-9):
             raise ValueError(f"'log_scale' {log_scale} leaves the bounds of the scales {self.config.bounds} (in log)")
         info, moment, energy = array("info", (p, p)), array("moment", (p,)), array("energy", (p,))
@@ -327,7 +367,8 @@ class PhysicsIdentifier:
         window = np.array(state.get("window", []), dtype=float).reshape(-1, 2)
         if not (np.all(np.isfinite(window)) and np.all(window >= 0)):
             raise ValueError("'window' must hold pairs of finite errors >= 0")
-        self.log_scale, self._info, self._moment, self._energy = log_scale, info, moment, energy
+        self.theta = np.exp(log_scale) if self.linear else log_scale
+        self._info, self._moment, self._energy = info, moment, energy
         self.updates, self.trusted = int(updates), bool(state["trusted"])
         self._window.clear()
         self._window.extend((float(e), float(n)) for e, n in window)

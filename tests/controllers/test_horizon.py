@@ -881,6 +881,32 @@ def test_every_action_is_finite_and_in_range_whatever_delay_the_robot_has_and_is
             break
 
 
+@settings(max_examples=10, deadline=None)
+@given(st.integers(0, 20), st.floats(0.2, 4.0), st.floats(0.3, 30.0), st.floats(0.3, 1.0), st.integers(0, 1000))
+def test_every_action_is_finite_and_in_range_whatever_changes_within_the_episode(at, gear, damping, share, seed):
+    # The robot changes at a random step (motor and damping of any size), the actuators are
+    # narrower than the policy's range and change detection is on: every action stays finite
+    # and in range through the change and whatever the detection does.
+    from dimctrl.scenarios import Change, Scenario
+
+    changes = (Change("actuator_gear", "*", "scale", gear), Change("joint_damping", "*", "scale", damping))
+    scenario = Scenario("random", changes=changes, at_step=at)
+    env = make_env("InvertedDoublePendulum-v5", scenario=scenario, seed=seed)
+    ctrl = ResidualController.from_artifact(
+        "dim-sac-InvertedDoublePendulum-v5", config=ResidualConfig(physics=PhysicsConfig(change_ratio=10.0))
+    )
+    low, high = np.array([-share]), np.array([share])
+    ctrl.set_facts(RobotFacts(low=low, high=high))
+    obs, _ = env.reset(seed=seed)
+    ctrl.reset(obs)
+    for _ in range(at + 15):
+        a = ctrl.compute(obs)
+        assert _bounded(a, low, high)
+        obs, _, terminated, _, _ = env.step(a)
+        if terminated:
+            break
+
+
 def test_a_change_within_an_episode_is_detected_and_the_nominal_robot_after_it_too():
     config = ResidualConfig(physics=PhysicsConfig(change_ratio=10.0), time_limit=3600, max_iter=1000)
     ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", config=config)

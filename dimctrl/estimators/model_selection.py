@@ -1,0 +1,190 @@
+r"""Two physical models of a young robot side by side: :class:`SelectedIdentifier`.
+
+In its first steps the full identification (gears, damping, armature, masses, friction) has
+more parameters than the data can tell apart: on InvertedDoublePendulum a uniform scale of
+the masses leaves the poles' swinging as it is (gravity and inertia scale alike) and changes
+the cart only through force over mass, so a cart motor at 0.3x was identified as a motor at
+0.6x with masses 1.6x heavier and a damping that jumped between its bounds, and a fresh
+controller lost the pendulum within 12-16 steps on 3 of 10 starts (seeds 1100-1109).
+
+A simpler model, the gears alone (:attr:`PhysicsConfig.simpler`, the other parameters at
+their nominal values), is identified beside it from the same steps, and the predictor uses
+the one whose errors over the trust window, each step judged before learning from it, are
+smaller: the simpler one unless the full one's are below ``simpler_ratio`` times its own. A
+prequential model selection: a model with parameters the data cannot pin predicts its next
+step worse, so the data must earn the full model its place. After the full model's first
+``simpler_steps`` updates the selection ends and the full model is used alone.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from dimctrl.estimators.physics_id import PhysicsConfig, PhysicsIdentifier
+from dimctrl.robot.physics import Parameter
+
+
+def _expand(scales: np.ndarray, index: list[int], p: int) -> np.ndarray:
+    """Scales of ``p`` parameters: ``scales`` at ``index``, nominal (1) elsewhere."""
+    full = np.ones(p)
+    full[index] = scales
+    return full
+
+
+class _Subset:
+    """A physical model that writes the scales of some parameters, the others nominal."""
+
+    def __init__(self, physical: Any, index: list[int], p: int) -> None:
+        self.physical, self.index, self.p = physical, index, p
+
+    def apply(self, scales: np.ndarray) -> None:
+        self.physical.apply(_expand(scales, self.index, self.p))
+
+
+class SelectedIdentifier:
+    """The full identification and, while it is young, a simpler one beside it.
+
+    Parameters
+    ----------
+    parameters : list of Parameter
+        The full model's parameters.
+    config : PhysicsConfig
+        Both identifications' settings and the selection's (``simpler``, ``simpler_ratio``,
+        ``simpler_steps``).
+    fast_probes : bool
+        As for :class:`~dimctrl.estimators.physics_id.PhysicsIdentifier`.
+    """
+
+    def __init__(self, parameters: list[Parameter], config: PhysicsConfig, fast_probes: bool = False) -> None:
+        self.config = config
+        self.full = PhysicsIdentifier(parameters, config, fast_probes)
+        index = [i for i, p in enumerate(parameters) if p.quantity in config.simpler]
+        useful = 0 < len(index) < len(parameters)  # a simpler model that is another model
+        self.index = index if useful else []
+        # The gears in linear scale: the step is affine in a gear, so one transition places
+        # it; a log-scale's linearisation falls short (0.3 read as 0.5 from the nominal 1),
+        # and the normal equations keep that short first reading for a hundred steps and more.
+        simpler = [parameters[i] for i in index]
+        self.simpler = PhysicsIdentifier(simpler, config, fast_probes, linear=True) if useful else None
+        self.selected = "simpler" if useful else "full"
+        """Which model the predictor uses: ``simpler`` or ``full``."""
+
+    # -- the full model's face ---------------------------------------------------------------
+
+    @property
+    def parameters(self) -> list[Parameter]:
+        return self.full.parameters
+
+    @property
+    def p(self) -> int:
+        return self.full.p
+
+    @property
+    def last_rejected(self) -> bool:
+        return self.full.last_rejected
+
+    @property
+    def rejected(self) -> int:
+        return self.full.rejected
+
+    @property
+    def changes(self) -> int:
+        return self.full.changes
+
+    @property
+    def updates(self) -> int:
+        return self.full.updates
+
+    @property
+    def log_scale(self) -> np.ndarray:
+        return self.full.log_scale
+
+    @property
+    def active(self) -> bool:
+        """Whether the simpler model still competes."""
+        return self.simpler is not None and self.full.updates < self.config.simpler_steps
+
+    def _chosen(self) -> tuple[PhysicsIdentifier, bool]:
+        if self.selected == "simpler" and self.simpler is not None:
+            return self.simpler, True
+        return self.full, False
+
+    def _as_full(self, scales: np.ndarray, simpler: bool) -> np.ndarray:
+        return _expand(scales, self.index, self.p) if simpler else scales
+
+    @property
+    def scales(self) -> np.ndarray:
+        """The selected model's estimate, as scales of every parameter."""
+        chosen, simpler = self._chosen()
+        return self._as_full(chosen.scales, simpler)
+
+    @property
+    def used_scales(self) -> np.ndarray:
+        """What the predictor uses: the selected model's estimate while trusted, else nominal."""
+        chosen, simpler = self._chosen()
+        return self._as_full(chosen.used_scales, simpler)
+
+    @property
+    def trusted(self) -> bool:
+        return self._chosen()[0].trusted
+
+    # -- learning --------------------------------------------------------------------------
+
+    def observe(
+        self, sim: Any, physical: Any, x: np.ndarray, a: np.ndarray, x_next: np.ndarray,
+        weight: np.ndarray, nominal_next: np.ndarray, learn: bool = True,
+    ) -> None:  # fmt: skip
+        """Both models learn from one real transition (see :meth:`PhysicsIdentifier.observe`);
+        then the selection, and ``physical`` is left at :attr:`used_scales`."""
+        active = self.active
+        if active and self.simpler is not None:
+            subset = _Subset(physical, self.index, self.p)
+            self.simpler.observe(sim, subset, x, a, x_next, weight, nominal_next, learn)
+        self.full.observe(sim, physical, x, a, x_next, weight, nominal_next, learn)
+        if active and self.simpler is not None:
+            full, simple = _windowed(self.full), _windowed(self.simpler)
+            self.selected = "full" if full < self.config.simpler_ratio * simple else "simpler"
+        else:
+            self.selected = "full"
+        physical.apply(self.used_scales)
+
+    def reset(self) -> None:
+        """Back to the nominal robot; no data (the simpler model selected again)."""
+        self.full.reset()
+        if self.simpler is not None:
+            self.simpler.reset()
+        self.selected = "simpler" if self.simpler is not None else "full"
+
+    def state_dict(self) -> dict[str, Any]:
+        """The full model's state, the simpler one's (``simpler``) and the selection."""
+        simpler = None if self.simpler is None else self.simpler.state_dict()
+        return {**self.full.state_dict(), "simpler": simpler, "selected": self.selected}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a :meth:`state_dict` (one without the simpler model's starts it afresh and
+        selects the full model).
+
+        Raises
+        ------
+        ValueError
+            As :meth:`PhysicsIdentifier.load_state_dict`, or for an unknown selection.
+        """
+        selected = state.get("selected", "full")
+        if selected not in ("full", "simpler"):
+            raise ValueError(f"'selected' must be full or simpler, got {selected!r}")
+        self.full.load_state_dict({k: v for k, v in state.items() if k not in ("simpler", "selected")})
+        if self.simpler is not None:
+            if state.get("simpler") is not None:
+                self.simpler.load_state_dict(state["simpler"])
+            else:
+                self.simpler.reset()
+                selected = "full"
+        self.selected = selected if self.simpler is not None else "full"
+
+
+def _windowed(ident: PhysicsIdentifier) -> float:
+    """What the predictor would have erred with this model over the trust window: its
+    estimate's errors while trusted, else the nominal parameters'."""
+    return float(sum(e if ident.trusted else n for e, n in ident.window))

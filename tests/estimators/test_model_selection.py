@@ -1,0 +1,92 @@
+"""The gears-only model beside the full identification while it is young."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dimctrl.estimators.model_selection import SelectedIdentifier
+from dimctrl.estimators.physics_id import PhysicsConfig, PhysicsIdentifier
+from dimctrl.robot.physics import PhysicalModel, parameters_of
+from dimctrl.robot.simulator import BatchSimulator
+
+ENV = "InvertedDoublePendulum-v5"
+QUANTITIES = ("actuator_gear", "joint_damping", "body_mass")
+
+
+def _setup(change):
+    """A fresh identifier for IDP, its predictor, and transitions of a real robot changed by ``change``."""
+    nominal, real, predictor = (BatchSimulator(ENV) for _ in range(3))
+    change(real.model)
+    params = parameters_of(predictor.model, QUANTITIES, grouped=True)
+    physical = PhysicalModel(predictor.model, params)
+    rng = np.random.default_rng(0)
+    weight = np.ones(nominal.state_dim)
+
+    def learn(ident):
+        x = np.concatenate([rng.normal(0, 0.1, 3), rng.normal(0, 0.5, 3)])
+        a = rng.uniform(-1, 1, (1, 1))
+        ident.observe(predictor, physical, x, a, real.step(x, a)[0], weight, nominal.step(x, a)[0])
+
+    return params, learn
+
+
+def _weak(model):
+    model.actuator_gear[:, 0] *= 0.3
+
+
+def test_a_weak_motor_is_placed_within_two_steps_by_the_gears_alone():
+    params, learn = _setup(_weak)
+    ident = SelectedIdentifier(params, PhysicsConfig())
+    learn(ident)
+    assert ident.selected == "simpler" and ident.trusted  # a gear is placed by one transition
+    learn(ident)
+    assert ident.selected == "simpler" and ident.trusted
+    gear = [i for i, p in enumerate(params) if p.quantity == "actuator_gear"]
+    assert abs(ident.used_scales[gear[0]] - 0.3) < 0.03
+    assert np.all(np.delete(ident.used_scales, gear) == 1.0)  # the others nominal
+    full = PhysicsIdentifier(params, PhysicsConfig())  # the full model alone, for comparison
+    _, learn_full = _setup(_weak)
+    for _ in range(2):
+        learn_full(full)
+    assert abs(full.scales[gear[0]] - 0.3) > 0.1  # its log-scale linearisation falls short
+
+
+def test_damping_the_gears_cannot_explain_selects_the_full_model():
+    def damped(model):
+        model.dof_damping[:] *= 20.0
+
+    params, learn = _setup(damped)
+    ident = SelectedIdentifier(params, PhysicsConfig())
+    for _ in range(8):
+        learn(ident)
+    damping = [i for i, p in enumerate(params) if p.quantity == "joint_damping"]
+    assert ident.selected == "full" and ident.used_scales[damping[0]] > 5.0
+
+
+def test_the_selection_ends_after_its_steps_and_its_state_round_trips():
+    params, learn = _setup(_weak)
+    ident = SelectedIdentifier(params, PhysicsConfig(simpler_steps=5))
+    for _ in range(5):
+        learn(ident)
+    assert ident.active is False
+    learn(ident)
+    assert ident.selected == "full"
+    saved = ident.state_dict()
+    other = SelectedIdentifier(params, PhysicsConfig(simpler_steps=5))
+    other.load_state_dict(saved)
+    np.testing.assert_array_equal(other.used_scales, ident.used_scales)
+    assert other.selected == "full" and other.simpler.updates == ident.simpler.updates
+    with pytest.raises(ValueError, match="selected"):
+        other.load_state_dict({**saved, "selected": "both"})
+    older = {k: v for k, v in saved.items() if k not in ("simpler", "selected")}  # a state from before
+    other.load_state_dict(older)
+    assert other.selected == "full" and other.simpler.updates == 0
+
+
+def test_no_simpler_model_where_it_would_be_the_full_one():
+    params = parameters_of(BatchSimulator(ENV).model, ("actuator_gear",))
+    ident = SelectedIdentifier(params, PhysicsConfig())
+    assert ident.simpler is None and ident.selected == "full"
+    with pytest.raises(ValueError, match="simpler"):
+        PhysicsConfig(simpler=("motor",))
