@@ -147,9 +147,9 @@ _ALL = [
         ceiling=True,
     ),
     _horizon(
-        "h-mpc-full-model",
-        "h-mpc identifying the full physical model from the first step (no simpler gears-only model beside it)",
-        lambda: ResidualConfig(physics=PhysicsConfig(simpler=())),
+        "h-mpc-simpler",
+        "h-mpc with a gears-only model beside the young full identification, the better predictor used",
+        lambda: ResidualConfig(physics=PhysicsConfig(simpler=("actuator_gear",))),
     ),
     _horizon(
         "h-mpc-detect",

@@ -176,7 +176,6 @@ def test_the_identification_state_round_trips_and_names_its_parameters():
     state = a.identification_state()
     state["log_scale"] = np.full_like(state["log_scale"], 0.1)
     state["trusted"] = True
-    state["selected"] = "full"  # a fresh state selects the gears-only model beside it
     b = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
     b.load_identification(json.loads(json.dumps(state, default=lambda v: v.tolist())))
     np.testing.assert_allclose(b.model.identifier.used_scales, np.exp(0.1))
@@ -203,7 +202,6 @@ def test_the_identification_state_carries_the_twin_correction_and_the_trust_wind
     np.testing.assert_allclose(b.model.correction.theta, a.model.correction.theta)
     np.testing.assert_allclose(b.model.correction.basis, a.model.correction.basis)
     assert b.model.identifier.full.window == a.model.identifier.full.window
-    assert b.model.identifier.simpler.window == a.model.identifier.simpler.window
     assert list(b.model.correction._window) == list(a.model.correction._window)
     del state["correction"]  # a state saved without one: the correction starts from its prior
     b.load_identification(state)

@@ -9,8 +9,10 @@ controller lost the pendulum within 12-16 steps on 3 of 10 starts (seeds 1100-11
 
 A simpler model, the gears alone (:attr:`PhysicsConfig.simpler`, the other parameters at
 their nominal values), is identified beside it from the same steps, and the predictor uses
-the one whose errors over the trust window, each step judged before learning from it, are
-smaller: the simpler one unless the full one's are below ``simpler_ratio`` times its own. A
+a trusted model over one that is not (whose prediction is the nominal robot's), and between
+two trusted ones the one whose errors over the trust window, each step judged before
+learning from it, are smaller: the simpler one unless the full one's are below
+``simpler_ratio`` times its own. A
 prequential model selection: a model with parameters the data cannot pin predicts its next
 step worse, so the data must earn the full model its place. After the full model's first
 ``simpler_steps`` updates the selection ends and the full model is used alone.
@@ -144,11 +146,19 @@ class SelectedIdentifier:
             self.simpler.observe(sim, subset, x, a, x_next, weight, nominal_next, learn)
         self.full.observe(sim, physical, x, a, x_next, weight, nominal_next, learn)
         if active and self.simpler is not None:
-            full, simple = _windowed(self.full), _windowed(self.simpler)
-            self.selected = "full" if full < self.config.simpler_ratio * simple else "simpler"
+            self.selected = self._select(self.simpler)
         else:
             self.selected = "full"
         physical.apply(self.used_scales)
+
+    def _select(self, simpler: PhysicsIdentifier) -> str:
+        """A trusted model over one that is not (the nominal parameters); between two trusted
+        ones, the simpler unless the full one's windowed error is below ``simpler_ratio``
+        times its own."""
+        if self.full.trusted != simpler.trusted:
+            return "full" if self.full.trusted else "simpler"
+        full, simple = _windowed(self.full), _windowed(simpler)
+        return "full" if full < self.config.simpler_ratio * simple else "simpler"
 
     def reset(self) -> None:
         """Back to the nominal robot; no data (the simpler model selected again)."""

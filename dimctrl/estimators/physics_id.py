@@ -113,11 +113,23 @@ class PhysicsConfig:
     default because on Hopper its contacts trip it again and again (light torso: 36 detections
     in 3 episodes, mean return 1057 -> 789; weak motors 482 -> 466; against the window's largest
     error instead of its median, 17 detections and 805, and IDP's first episode lost)."""
-    simpler: tuple[str, ...] = ("actuator_gear",)
+    simpler: tuple[str, ...] = ()
     """A simpler model identified beside the full one while the full one is young: these
-    quantities alone, the others nominal; the predictor uses it unless the full model's errors
-    over the trust window are below ``simpler_ratio`` times its own
-    (:class:`~dimctrl.estimators.model_selection.SelectedIdentifier`). Empty: no selection."""
+    quantities alone (``("actuator_gear",)``: the gears, in linear scale), the others nominal;
+    the predictor uses a trusted model over an untrusted one, and between two trusted ones the
+    simpler unless the full model's errors over the trust window are below ``simpler_ratio``
+    times its own (:class:`~dimctrl.estimators.model_selection.SelectedIdentifier`). Empty
+    (the default): the full model alone. Measured with the gears (MPC, seeds 0-9, 1000 OSQP
+    iterations, recovery without / with): a fresh controller per episode on
+    InvertedDoublePendulum's 0.3x motor 0.60 / 0.80, 2x motor 0.69 / 0.56, damped, combined
+    and randomised unchanged; Reacher's weak motors 0.68 / 0.89, damped 0.69 / 0.72 (by
+    distance); but with the identification kept over the episodes, 20x damping 0.90 / 0.00:
+    the first episode falls either way, and as it falls the full model's estimate runs along
+    the direction the data cannot tell (gears and masses together, to 17x and 19x) and starts
+    every later episode there. The prior that should hold that direction is, in the first
+    steps, a thousandth of a step's information per step learned (it averages the
+    information as if over the forgetting's full memory); until that is mended the selection
+    is off by default."""
     simpler_ratio: float = 0.8
     """How much better (in windowed squared error) the full model must predict to be used."""
     simpler_steps: int = 100

@@ -12,6 +12,7 @@ from dimctrl.robot.simulator import BatchSimulator
 
 ENV = "InvertedDoublePendulum-v5"
 QUANTITIES = ("actuator_gear", "joint_damping", "body_mass")
+GEARS = PhysicsConfig(simpler=("actuator_gear",))
 
 
 def _setup(change):
@@ -37,7 +38,7 @@ def _weak(model):
 
 def test_a_weak_motor_is_placed_within_two_steps_by_the_gears_alone():
     params, learn = _setup(_weak)
-    ident = SelectedIdentifier(params, PhysicsConfig())
+    ident = SelectedIdentifier(params, GEARS)
     learn(ident)
     assert ident.selected == "simpler" and ident.trusted  # a gear is placed by one transition
     learn(ident)
@@ -57,7 +58,7 @@ def test_damping_the_gears_cannot_explain_selects_the_full_model():
         model.dof_damping[:] *= 20.0
 
     params, learn = _setup(damped)
-    ident = SelectedIdentifier(params, PhysicsConfig())
+    ident = SelectedIdentifier(params, GEARS)
     for _ in range(8):
         learn(ident)
     damping = [i for i, p in enumerate(params) if p.quantity == "joint_damping"]
@@ -66,14 +67,14 @@ def test_damping_the_gears_cannot_explain_selects_the_full_model():
 
 def test_the_selection_ends_after_its_steps_and_its_state_round_trips():
     params, learn = _setup(_weak)
-    ident = SelectedIdentifier(params, PhysicsConfig(simpler_steps=5))
+    ident = SelectedIdentifier(params, PhysicsConfig(simpler=("actuator_gear",), simpler_steps=5))
     for _ in range(5):
         learn(ident)
     assert ident.active is False
     learn(ident)
     assert ident.selected == "full"
     saved = ident.state_dict()
-    other = SelectedIdentifier(params, PhysicsConfig(simpler_steps=5))
+    other = SelectedIdentifier(params, PhysicsConfig(simpler=("actuator_gear",), simpler_steps=5))
     other.load_state_dict(saved)
     np.testing.assert_array_equal(other.used_scales, ident.used_scales)
     assert other.selected == "full" and other.simpler.updates == ident.simpler.updates
@@ -86,7 +87,9 @@ def test_the_selection_ends_after_its_steps_and_its_state_round_trips():
 
 def test_no_simpler_model_where_it_would_be_the_full_one():
     params = parameters_of(BatchSimulator(ENV).model, ("actuator_gear",))
-    ident = SelectedIdentifier(params, PhysicsConfig())
+    ident = SelectedIdentifier(params, GEARS)
     assert ident.simpler is None and ident.selected == "full"
+    full = parameters_of(BatchSimulator(ENV).model, QUANTITIES, grouped=True)
+    assert SelectedIdentifier(full, PhysicsConfig()).simpler is None  # off by default
     with pytest.raises(ValueError, match="simpler"):
         PhysicsConfig(simpler=("motor",))
