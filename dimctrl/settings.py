@@ -120,6 +120,11 @@ _ALL = [
         ceiling=True,
     ),
     _horizon(
+        "h-mpc-exact-identified",
+        "h-mpc whose identification steps with the model's own integrator while its copies plan in Euler",
+        lambda: ResidualConfig(identify_integrator="model"),
+    ),
+    _horizon(
         "h-mpc-own-integrator",
         "h-mpc on simulator copies integrated as the robot's model says (RK4 on the shipped tasks)",
         lambda: ResidualConfig(integrator="model"),

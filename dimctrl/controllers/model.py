@@ -10,6 +10,7 @@ restores what it learned as one state (:meth:`RobotModel.state_dict`).
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Mapping
 from dataclasses import replace
 from typing import Any
@@ -128,14 +129,26 @@ class RobotModel:
         the bank took a filtered robot for a delayed one), then the physics (:meth:`learn`).
         Returns the state to act on (``x`` itself, or where the innovation gate refused it, a
         glitch, the state predicted from the last step) and whether the gate refused it."""
-        if not noisy:
-            self.identify_delay(st, x, rest)
-        gated = self.learn(st, x)
+        with self._identifying():
+            if not noisy:
+                self.identify_delay(st, x, rest)
+            gated = self.learn(st, x)
         st.predicted_last = False
         if gated and st.last_state is not None and st.applied is not None:
             st.predicted_last = True  # act on (and continue from) the prediction instead
             return self.step(st.last_state, st.applied), True
         return x, gated
+
+    def _identifying(self) -> contextlib.AbstractContextManager[Any]:
+        """The simulator copies stepping with the model's own integrator, where
+        ``identify_integrator`` asks for it (the copies may plan with a cheaper one)."""
+        if self.config.identify_integrator != "model":
+            return contextlib.nullcontext()
+        stack = contextlib.ExitStack()
+        for sim in (self.nominal, self.predictor):
+            if isinstance(sim, BatchSimulator):
+                stack.enter_context(sim.exactly())
+        return stack
 
     def identify_delay(self, st: ResidualState, x: np.ndarray, rest: np.ndarray) -> bool:
         """Judge the candidate action delays on the last step, ending at the measured ``x``

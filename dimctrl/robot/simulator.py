@@ -18,7 +18,9 @@ predictor is the simulator of the true robot (``model=`` a perturbed copy).
 
 from __future__ import annotations
 
+import contextlib
 import copy
+from collections.abc import Iterator
 
 import mujoco
 import numpy as np
@@ -95,6 +97,7 @@ class BatchSimulator:
             self.model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
         if integrator == "auto":
             integrator = "model" if self.contacts_possible else "euler"
+        self._own_integrator = int(self.model.opt.integrator)
         chosen = INTEGRATORS[integrator]
         if chosen is not None:
             self.model.opt.integrator = int(chosen)
@@ -172,6 +175,17 @@ class BatchSimulator:
         return ((o[: self.state_dim] - o[self.state_dim :]) / (2 * h)).T
 
     # -- stepping --------------------------------------------------------------------------
+
+    @contextlib.contextmanager
+    def exactly(self) -> Iterator[None]:
+        """Within the block, step with the model's own integrator (the identification judges
+        the robot's steps against the model's physics, not against a cheaper integration)."""
+        planned = self.model.opt.integrator
+        self.model.opt.integrator = self._own_integrator
+        try:
+            yield
+        finally:
+            self.model.opt.integrator = planned
 
     @property
     def fast_probes(self) -> bool:

@@ -65,6 +65,20 @@ def test_a_one_evaluation_integrator_steps_close_to_the_models_own(env_id):
     assert 0 < np.median(gaps) < 0.1 * np.median(moves)  # another integrator, a small share of a step
 
 
+def test_a_euler_copy_steps_with_the_models_own_integrator_within_exactly():
+    exact, fast = (
+        BatchSimulator("InvertedDoublePendulum-v5"),
+        BatchSimulator("InvertedDoublePendulum-v5", integrator="euler"),
+    )
+    x, a = np.array([0.1, 0.05, -0.1, 0.3, -0.2, 0.4]), np.array([0.5])
+    with fast.exactly():
+        np.testing.assert_array_equal(fast.step_one(x, a), exact.step_one(x, a))
+    assert fast.model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER  # planning in Euler again
+    assert not np.array_equal(fast.step_one(x, a), exact.step_one(x, a))
+    with pytest.raises(ValueError, match="'identify_integrator'"):
+        ResidualConfig(identify_integrator="rk4")
+
+
 def test_an_unknown_integrator_is_refused_by_name():
     with pytest.raises(ControllerError, match="integrator must be one of"):
         BatchSimulator("InvertedPendulum-v5", integrator="rk5")
