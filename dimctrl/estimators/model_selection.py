@@ -149,7 +149,8 @@ class SelectedIdentifier:
             self.selected = self._select(self.simpler)
         else:
             self.selected = "full"
-        physical.apply(self.used_scales)
+        if self.simpler is not None:  # the full model's observe applied its own scales already
+            physical.apply(self.used_scales)
 
     def _select(self, simpler: PhysicsIdentifier) -> str:
         """A trusted model over one that is not (the nominal parameters); between two trusted
