@@ -177,15 +177,20 @@ class BatchSimulator:
     # -- stepping --------------------------------------------------------------------------
 
     @contextlib.contextmanager
-    def exactly(self) -> Iterator[None]:
-        """Within the block, step with the model's own integrator (the identification judges
-        the robot's steps against the model's physics, not against a cheaper integration)."""
+    def _integrating(self, integrator: int | None) -> Iterator[None]:
+        """Within the block, step with ``integrator`` (None: as the copy does)."""
         planned = self.model.opt.integrator
-        self.model.opt.integrator = self._own_integrator
+        if integrator is not None:
+            self.model.opt.integrator = integrator
         try:
             yield
         finally:
             self.model.opt.integrator = planned
+
+    def exactly(self) -> contextlib.AbstractContextManager[None]:
+        """Within the block, step with the model's own integrator (the identification judges
+        the robot's steps against the model's physics, not against a cheaper integration)."""
+        return self._integrating(self._own_integrator)
 
     @property
     def fast_probes(self) -> bool:
@@ -202,14 +207,9 @@ class BatchSimulator:
         x = np.atleast_2d(x)
         action = np.atleast_2d(action)
         out = np.empty_like(x)
-        own = self.model.opt.integrator
-        if fast and self._probe_integrator is not None:
-            self.model.opt.integrator = self._probe_integrator
-        try:
+        with self._integrating(self._probe_integrator if fast else None):
             for i in range(x.shape[0]):
                 out[i] = self._advance(self._data, self._ctrl, x[i], action[i])
-        finally:
-            self.model.opt.integrator = own
         return out
 
     def step_apart(self, x: np.ndarray, action: np.ndarray) -> np.ndarray:
