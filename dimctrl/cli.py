@@ -51,6 +51,8 @@ _TRAIN_FLAGS = {
     "scenario": "scenario",
     "policy": "policy",
     "increment_limit": "increment-limit",
+    "reward": "reward",
+    "termination": "termination",
 }
 
 

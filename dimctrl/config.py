@@ -331,6 +331,14 @@ class TrainConfig:
     """Model-based settings of algos mbpo and mnm."""
     mnm: MnMConfig = field(default_factory=MnMConfig)
     """MnM's classifier and bound (algo mnm only)."""
+    reward: str = "auto"
+    """Reward of imagined transitions (model-based algos): known (the task's function, four
+    tasks), learned (a model r(s, a, s') fitted on the real transitions), or auto (known where
+    dimctrl knows the task, else learned); see dimctrl.models.outcomes."""
+    termination: str = "auto"
+    """Termination of imagined transitions: known, learned (a classifier of the next state),
+    never, module:function (the user's, called with the (B, n) next observations, returning
+    (B,) booleans), or auto (known; never on dm_control tasks; else learned)."""
 
     def __post_init__(self) -> None:
         check_types(self)
@@ -347,6 +355,12 @@ class TrainConfig:
         _require(self.algo in ALGOS, "algo", f"one of {', '.join(ALGOS)}")
         _require(self.policy in POLICIES, "policy", f"one of {', '.join(POLICIES)}")
         _require(0.0 < self.increment_limit <= 1.0, "increment_limit", "a number in (0, 1]")
+        _require(self.reward in ("auto", "known", "learned"), "reward", "one of auto, known, learned")
+        _require(
+            self.termination in ("auto", "known", "learned", "never", "python") or ":" in self.termination,
+            "termination",
+            "one of auto, known, learned, never, or module:function",
+        )
 
 
 ALGOS = ("sac", "dim-sac", "mbpo", "mnm")

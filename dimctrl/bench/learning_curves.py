@@ -28,11 +28,17 @@ dim-sac-ens DIM-SAC with an ensemble of five incremental models fitted by their
             likelihood (``ModelConfig(loss="nll", members=5)``), imagining with their mean
 dim-sac-    DIM-SAC imagining with the nominal simulator (``DynaConfig.oracle``): its
 oracle      scheme with perfect predictions, what no model can improve on
+dim-sac-    DIM-SAC (MBPO) whose imagined rewards come from a reward model fitted on the
+learned     real transitions (``TrainConfig(reward="learned")``) instead of the task's
+(mbpo-      known function: on a task with a known reward it shows what learning it
+learned)    costs (dimctrl.models.outcomes)
 =========== =======================================================================
 
 Presets (:data:`PRESETS`): ``paper`` uses MBPO's published budgets and update ratios (a
 cluster's worth of compute); ``quick`` fits a 2-core machine (smaller budgets, and 5 updates
-per step on InvertedDoublePendulum and Hopper instead of MBPO's 20).
+per step on InvertedDoublePendulum and Hopper instead of MBPO's 20). A task neither preset
+names (the user's own, another Gymnasium or dm_control task) gets :data:`GENERIC` under
+``quick``; pass ``--threshold``, and ``--steps`` to fit its budget.
 
     dimctrl bench learning-curves --env InvertedPendulum-v5 --preset quick --json curves.json
 """
@@ -65,10 +71,12 @@ THRESHOLDS = {"InvertedPendulum-v5": 950.0, "InvertedDoublePendulum-v5": 9100.0,
 
 ALGOS = ("sac", "sac-utd", "mbpo", "mnm", "dim-sac")
 """The paper's comparison (the default)."""
-VARIANTS = ("dim-sac-inc", "sac-utd-inc", "dim-sac-nll", "dim-sac-ens", "dim-sac-oracle")
+VARIANTS = ("dim-sac-inc", "sac-utd-inc", "dim-sac-nll", "dim-sac-ens", "dim-sac-oracle", "dim-sac-learned",
+            "mbpo-learned")  # fmt: skip
 """``-inc``: with the paper's incremental policy (dimctrl.envs.incremental) instead of an
 absolute one; ``-nll``: DIM-SAC's model fitted by its Gaussian likelihood; ``-ens``: an
-ensemble of five such models; ``-oracle``: DIM-SAC imagining with the simulator itself."""
+ensemble of five such models; ``-oracle``: DIM-SAC imagining with the simulator itself;
+``-learned``: the reward of imagined transitions learned instead of the task's function."""
 MODEL_VARIANTS = {"-nll": ModelConfig(loss="nll"), "-ens": ModelConfig(loss="nll", members=5)}
 """DIM-SAC's model in the variants that change it."""
 
@@ -91,8 +99,9 @@ class EnvPreset:
     """MBPO's epoch: env steps between model refits (250 for the pendulums, 1000 for Hopper)."""
     rollout_schedule: tuple[int, int, int, int]
     """MBPO's rollout length schedule (first epoch, last epoch, length before, after)."""
-    target_entropy: float
-    """MBPO's per-task SAC entropy target (mbpo and mnm only; the others use -action_dim)."""
+    target_entropy: float | None
+    """MBPO's per-task SAC entropy target (mbpo and mnm only; the others, and None, use
+    -action_dim)."""
 
     def __post_init__(self) -> None:
         check_types(self)
@@ -122,6 +131,11 @@ PRESETS: dict[str, dict[str, EnvPreset]] = {
 }
 """Per preset and environment. ``paper``: MBPO's budgets and update ratios (its Figure 2 runs
 Hopper for 125k steps). ``quick``: what 3 seeds of five algorithms fit on 2 cores in hours."""
+
+GENERIC = EnvPreset(steps=10_000, sac_steps=20_000, utd=5, learning_starts=1_000, eval_every=1_000, epoch_length=250,
+                    rollout_schedule=(1, 1, 1, 1), target_entropy=None)  # fmt: skip
+"""The quick settings of a task no preset names: MBPO's epoch of 250 steps and one-step rollouts,
+5 updates per step, the entropy target ``-action_dim``."""
 
 
 @dataclass(frozen=True)
@@ -167,13 +181,17 @@ def curves_config(
     """
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
-    if env_id not in PRESETS[preset]:
-        raise ValueError(f"preset {preset!r} has no settings for {env_id}; it has {', '.join(PRESETS[preset])}")
+    if env_id not in PRESETS[preset] and preset != "quick":
+        raise ValueError(
+            f"preset {preset!r} has no settings for {env_id}; it has {', '.join(PRESETS[preset])} "
+            "(the quick preset takes any task)"
+        )
     known = (*ALGOS, *VARIANTS)
     unknown = [a for a in algos if a not in known]
     if unknown or not algos:
         raise ValueError(f"unknown algorithm(s) {', '.join(unknown) or '(none given)'}; choose from {', '.join(known)}")
-    settings = replace(PRESETS[preset][env_id], **{k: v for k, v in changes.items() if v is not None})
+    base = PRESETS[preset].get(env_id, GENERIC)
+    settings = replace(base, **{k: v for k, v in changes.items() if v is not None})
     return CurvesConfig(env_id=env_id, preset=preset, algos=algos, seeds=seeds, settings=settings)
 
 
@@ -188,7 +206,7 @@ def run_config(cfg: CurvesConfig, algo: str, seed: int) -> TrainConfig:
     if algo not in (*ALGOS, *VARIANTS):
         raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join((*ALGOS, *VARIANTS))}")
     s = cfg.settings
-    incremental, oracle = algo.endswith("-inc"), algo.endswith("-oracle")
+    incremental, oracle, learned = algo.endswith("-inc"), algo.endswith("-oracle"), algo.endswith("-learned")
     model = next((m for suffix, m in MODEL_VARIANTS.items() if algo.endswith(suffix)), ModelConfig())
     algo = base_algo(algo)
     mbpo = MBPOConfig(epoch_length=s.epoch_length, rollout_schedule=s.rollout_schedule)
@@ -207,12 +225,13 @@ def run_config(cfg: CurvesConfig, algo: str, seed: int) -> TrainConfig:
         sac=sac,
         dyna=DynaConfig(epoch_length=s.epoch_length, model=model, oracle=oracle),
         mbpo=mbpo,
+        reward="learned" if learned else "auto",
     )
 
 
 def base_algo(algo: str) -> str:
     """The algorithm a variant modifies (``dim-sac-inc`` -> ``dim-sac``)."""
-    for suffix in ("-inc", *MODEL_VARIANTS, "-oracle"):
+    for suffix in ("-inc", *MODEL_VARIANTS, "-oracle", "-learned"):
         algo = algo.removesuffix(suffix)
     return algo
 

@@ -30,6 +30,16 @@ MIN_ROWS = 50
 """Fewest transitions :meth:`TransitionData.check_fittable` accepts."""
 
 
+def input_scales(x: np.ndarray, floor: float = 1e-6, min_share: float = RARE_SHARE) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and standard deviation of the rows of ``x`` ``(N, n)`` for standardising inputs; the
+    deviation is infinite (the coordinate standardises to 0) where fewer than ``min_share`` of
+    the rows differ from the median, and floored at ``floor`` elsewhere (see
+    :meth:`TransitionData.scales`)."""
+    median = np.median(x, 0)
+    varies = np.mean(np.abs(x - median) > _SAME * (1.0 + np.abs(median)), 0) >= min_share
+    return x.mean(0), np.where(varies, np.maximum(x.std(0), floor), np.inf)
+
+
 @dataclass(frozen=True)
 class TransitionData:
     """Transitions as numpy arrays with a common leading dimension N.
@@ -135,12 +145,11 @@ class TransitionData:
         """
         actions = np.concatenate([self.action, self.prev_action]) if with_prev_action else self.action
         change = self.next_obs - self.obs
-        median = np.median(self.obs, 0)
-        varies = np.mean(np.abs(self.obs - median) > _SAME * (1.0 + np.abs(median)), 0) >= min_share
         moves = np.mean(np.abs(change) > _SAME * (1.0 + np.abs(self.obs)), 0) >= min_share
+        s_mean, s_std = input_scales(self.obs, floor, min_share)
         return {
-            "s_mean": self.obs.mean(0),
-            "s_std": np.where(varies, np.maximum(self.obs.std(0), floor), np.inf),
+            "s_mean": s_mean,
+            "s_std": s_std,
             "a_mean": actions.mean(0),
             "a_std": np.maximum(actions.std(0), floor),
             "d_std": np.where(moves, np.maximum(change.std(0), floor), 0.0),

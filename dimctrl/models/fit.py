@@ -13,6 +13,7 @@ from __future__ import annotations
 import copy
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -27,8 +28,14 @@ from dimctrl.models.data import TransitionData
 
 class Fittable(Protocol):
     def set_normalizer(self, data: TransitionData) -> None: ...
-    def loss(self, s: Tensor, a_prev: Tensor, a: Tensor, s_next: Tensor) -> Tensor: ...
-    def errors(self, s: Tensor, a_prev: Tensor, a: Tensor, s_next: Tensor) -> Tensor: ...
+
+    # Called with the rows of ``rows(data, device)`` where a model has that method, else with
+    # ``(s, a_prev, a, s_next)``.
+    @property
+    def loss(self) -> Callable[..., Tensor]: ...
+    @property
+    def errors(self) -> Callable[..., Tensor]: ...
+
     def parameters(self) -> Any: ...
     def state_dict(self) -> dict[str, Any]: ...
     def load_state_dict(self, state: dict[str, Any]) -> Any: ...
@@ -69,9 +76,11 @@ def fit_model(
 
     Parameters
     ----------
-    model : IncrementalModel or ProbabilisticEnsemble
+    model : IncrementalModel, ProbabilisticEnsemble, RewardModel or TerminationModel
         Anything with ``set_normalizer``, ``loss`` and ``errors``; a ``batch_shape``
-        attribute (ensembles) gives each member its own minibatches.
+        attribute (ensembles) gives each member its own minibatches; a ``rows(data, device)``
+        method gives the tensors ``loss`` and ``errors`` take (by default ``(s, a_prev, a,
+        s_next)``, :func:`tensors`).
     data : TransitionData
         Training rows (the held-out share is taken from them).
     config : FitConfig
@@ -93,7 +102,8 @@ def fit_model(
     if normalize:
         model.set_normalizer(train)
     device = next(iter(model.parameters())).device
-    tr, ho = tensors(train, device), tensors(hold, device)
+    rows = getattr(model, "rows", tensors)
+    tr, ho = rows(train, device), rows(hold, device)
     opt = optimizer or torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     lead: tuple[int, ...] = tuple(getattr(model, "batch_shape", ()))
     gen = torch.Generator(device=device).manual_seed(seed)

@@ -1,12 +1,12 @@
 """Dyna-style training on real and imagined transitions: DIM-SAC (paper, Alg. 1) and MBPO.
 
 Every ``epoch_length`` environment steps the dynamics model is refitted on the real replay
-buffer (warm start, early stopping). After each real step, ``rollouts_per_step`` model
-rollouts start from states drawn uniformly from the real buffer: the current policy picks
-``a_t``, the model predicts ``s_{t+1}``, and the task's reward and termination functions
-score it; a rollout goes on for the scheduled number of steps or until it terminates. The
-trainer then takes its SAC updates on batches that mix ``real_ratio`` real with model
-transitions.
+buffer (warm start, early stopping), and so are a learned reward and termination where the
+run learns them (:mod:`dimctrl.models.outcomes`). After each real step, ``rollouts_per_step``
+model rollouts start from states drawn uniformly from the real buffer: the current policy
+picks ``a_t``, the model predicts ``s_{t+1}``, and the run's reward and termination score
+it; a rollout goes on for the scheduled number of steps or until it terminates. The trainer
+then takes its SAC updates on batches that mix ``real_ratio`` real with model transitions.
 
 =========== ===================================== ============================================
 algorithm   model                                 rollouts
@@ -41,13 +41,12 @@ from dimctrl.agents.sac import SAC
 from dimctrl.batch import Batch
 from dimctrl.config import DynaConfig, MBPOConfig, rollout_length
 from dimctrl.envs.incremental import IncrementalMap
-from dimctrl.errors import DimctrlError
 from dimctrl.models.data import TransitionData
 from dimctrl.models.ensemble import ProbabilisticEnsemble
 from dimctrl.models.fit import FitReport, fit_model
 from dimctrl.models.incremental import IncrementalModel
+from dimctrl.models.outcomes import Outcomes, TerminationFn
 from dimctrl.models.prior import simulator_prior
-from dimctrl.models.tasks import TaskFunctions, known_tasks, task_functions
 from dimctrl.training.buffer import ReplayBuffer
 
 
@@ -75,7 +74,7 @@ class Dyna:
     Parameters
     ----------
     env_id : str
-        The task (its reward and termination functions score imagined steps).
+        The task.
     obs_dim, action_dim : int
         Sizes.
     config : DynaConfig or MBPOConfig
@@ -89,6 +88,11 @@ class Dyna:
         The agent has an incremental policy (:mod:`dimctrl.envs.incremental`): its
         transitions are ``((s, a_prev), u, (s', a))``; the model is fitted on and imagines
         the robot's ``(s, a_prev, a, s')``, and model transitions are stored in the agent's view.
+    reward, termination : str
+        Where imagined steps' rewards and terminations come from (``auto``, ``known``,
+        ``learned``, ``never``, ``module:function``; :mod:`dimctrl.models.outcomes`).
+    termination_fn : callable, optional
+        The user's termination function, already checked; it replaces ``termination``.
     """
 
     metric_keys = (
@@ -98,6 +102,8 @@ class Dyna:
         "model/buffer",
         "model/rollout_length",
         "model/discarded",
+        "model/reward_holdout_error",
+        "model/termination_holdout_error",
     )
     """Keys of :meth:`metrics`."""
 
@@ -110,14 +116,11 @@ class Dyna:
         seed: int,
         device: torch.device,
         increments: IncrementalMap | None = None,
+        reward: str = "auto",
+        termination: str = "auto",
+        termination_fn: TerminationFn | None = None,
     ) -> None:
-        task = task_functions(env_id)
-        if task is None:
-            raise DimctrlError(
-                f"model-based training needs the reward and termination functions of {env_id}, which dimctrl "
-                f"does not know; tasks with known functions: {', '.join(known_tasks())}"
-            )
-        self.task: TaskFunctions = task
+        self.outcomes = Outcomes(env_id, obs_dim, action_dim, reward, termination, device, termination_fn)
         self.config, self.seed, self.device = config, seed, device
         self.model: IncrementalModel | ProbabilisticEnsemble
         with torch.random.fork_rng(devices=[]):
@@ -176,6 +179,7 @@ class Dyna:
         self.model.train()
         report = fit_model(self.model, data, self.config.fit, seed=self.seed + self.fits, optimizer=self.optimizer)
         self.model.eval()
+        self.outcomes.refit(data, self.config.fit, seed=self.seed + self.fits)
         self.fits += 1
         self.last_fit = report
         return report
@@ -218,7 +222,7 @@ class Dyna:
             s_next = self.model.predict(s, a_prev, a, generator=self.generator)
         else:
             s_next = self.model.predict(s, a_prev, a)
-        reward, done = self.task.reward(s, a, s_next), self.task.terminated(s_next)
+        reward, done = self.outcomes.reward(s, a, s_next), self.outcomes.terminated(s_next)
         return (s_next if inc is None else torch.cat([s_next, a], -1)), reward, done
 
     def sample_parts(
@@ -253,6 +257,7 @@ class Dyna:
             "model/buffer": float(min(len(self.buffer), self.retained)),
             "model/rollout_length": float(self.rollout_length),
             "model/discarded": float(self.discarded),
+            **self.outcomes.metrics(),
         }
 
     def state_dict(self) -> dict[str, Any]:
@@ -264,6 +269,7 @@ class Dyna:
                 "generator": self.generator.get_state(),
                 "fits": self.fits,
                 "discarded": self.discarded,
+                "outcomes": self.outcomes.state_dict(),
             }
         )
 
@@ -274,3 +280,5 @@ class Dyna:
         self.generator.set_state(state["generator"])
         self.fits = int(state["fits"])
         self.discarded = int(state.get("discarded", 0))
+        if "outcomes" in state:
+            self.outcomes.load_state_dict(state["outcomes"])

@@ -49,6 +49,7 @@ from dimctrl.agents.sac import SAC
 from dimctrl.batch import Batch
 from dimctrl.config import MBPOConfig, MnMConfig
 from dimctrl.models.fit import FitReport
+from dimctrl.models.outcomes import TerminationFn
 from dimctrl.networks import mlp
 from dimctrl.training.buffer import ReplayBuffer
 from dimctrl.training.dyna import Dyna
@@ -142,6 +143,8 @@ class MnM:
         Seeds the model, the classifiers and their sampling.
     device : torch.device
         Where everything lives.
+    reward, termination, termination_fn
+        As :class:`~dimctrl.training.dyna.Dyna` takes them; the bound's reward is the run's.
     """
 
     metric_keys = (*Dyna.metric_keys, "mnm/classifier_loss", "mnm/classifier_accuracy", "mnm/log_ratio")
@@ -157,8 +160,11 @@ class MnM:
         gamma: float,
         seed: int,
         device: torch.device,
+        reward: str = "auto",
+        termination: str = "auto",
+        termination_fn: TerminationFn | None = None,
     ) -> None:
-        self.dyna = Dyna(env_id, obs_dim, action_dim, mbpo, seed, device)
+        self.dyna = Dyna(env_id, obs_dim, action_dim, mbpo, seed, device, None, reward, termination, termination_fn)
         self.config, self.gamma = config, gamma
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed + 11)
@@ -201,7 +207,7 @@ class MnM:
             imagined = Batch(s, a, zero, nxt, zero, a)
             ratio = self.classifier.log_ratio(imagined).clamp(-cfg.ratio_clip, cfg.ratio_clip)
             value = self._soft_value(agent, nxt)
-            reward = self.dyna.task.reward(s, a, nxt)
+            reward = self.dyna.outcomes.reward(s, a, nxt)
             bound = reward + cfg.reward_weight * ratio + self.gamma * value
             scale = value.detach().abs().mean() + 1.0
             loss = nll - cfg.model_weight * bound.mean() / scale

@@ -46,6 +46,7 @@ from dimctrl.config import DynaConfig, MBPOConfig, TrainConfig, from_dict, to_di
 from dimctrl.envs import make_env
 from dimctrl.envs.incremental import IncrementalActions, IncrementalMap
 from dimctrl.errors import ArtifactError, DimctrlError, Interrupted
+from dimctrl.models.outcomes import TerminationFn, check_termination, user_termination
 from dimctrl.plotting import plot_learning_curve
 from dimctrl.training.buffer import ReplayBuffer
 from dimctrl.training.dyna import Dyna
@@ -142,6 +143,20 @@ class Trainer:
         The run folder; it must not hold a run yet (see :meth:`resume` for that).
     show_progress : bool
         Show a progress bar (rich) with the current return.
+    termination : callable, optional
+        The robot's termination for imagined transitions (model-based algos), a Python
+        function of the ``(B, n)`` next observations (float64 NumPy) returning ``(B,)``
+        booleans; it replaces ``config.termination``. A module-level function is recorded as
+        ``module:function`` so that a resume finds it again; any other must be passed again
+        to :meth:`resume`.
+
+    Raises
+    ------
+    DimctrlError
+        Before anything is trained: a run folder already in use, an unknown task, a
+        termination function that cannot be imported, takes other arguments or does not
+        return one boolean per observation, a reward or termination named ``known`` on a
+        task whose functions dimctrl does not know.
     """
 
     def __init__(
@@ -149,6 +164,7 @@ class Trainer:
         config: TrainConfig,
         run_dir: str | Path,
         show_progress: bool = True,
+        termination: TerminationFn | None = None,
         _checkpoint: dict[str, Any] | None = None,
         _restart: bool = False,
     ) -> None:
@@ -163,10 +179,13 @@ class Trainer:
                 f"{self.run_dir} already holds a run; pass --resume {self.run_dir} to continue it, "
                 "or choose another --out"
             )
+        if termination is not None:
+            config = dataclasses.replace(config, termination=python_name(termination))
         self.config = config
         self.device = resolve_device(config.device)
         torch.manual_seed(config.seed)
         self.env = make_env(config.env_id, scenario=config.scenario, seed=config.seed)
+        self.termination_fn = self._termination(termination)
         self.eval_env = make_env(config.env_id, scenario=config.scenario, seed=config.seed + EVAL_SEED_OFFSET)
         obs_space, act_space = self.env.observation_space, self.env.action_space
         if not (isinstance(obs_space, gym.spaces.Box) and isinstance(act_space, gym.spaces.Box)):
@@ -188,7 +207,9 @@ class Trainer:
         self.agent = SAC(self.obs_dim, act_space.low, act_space.high, config.sac, config.seed, self.device)
         self.buffer = ReplayBuffer(self.obs_dim, self.action_dim, min(config.buffer_size, config.steps), self.device)
         self.sampler = torch.Generator(device=self.device).manual_seed(config.seed + 2)
-        self.dyna = model_based(config, robot_obs_dim, self.action_dim, self.device, self.increments)
+        self.dyna = model_based(
+            config, robot_obs_dim, self.action_dim, self.device, self.increments, self.termination_fn
+        )
         self.progress = Progress()
         if _checkpoint is not None:
             self._restore(_checkpoint)
@@ -196,7 +217,13 @@ class Trainer:
             self._init_agent(config.init_from)
 
     @classmethod
-    def resume(cls, run_dir: str | Path, steps: int | None = None, show_progress: bool = True) -> Trainer:
+    def resume(
+        cls,
+        run_dir: str | Path,
+        steps: int | None = None,
+        show_progress: bool = True,
+        termination: TerminationFn | None = None,
+    ) -> Trainer:
         """Continue the run in ``run_dir`` from its checkpoint.
 
         Parameters
@@ -205,18 +232,39 @@ class Trainer:
             A run folder with ``checkpoint.pt``.
         steps : int, optional
             A new, larger step budget (to extend a finished run); by default the saved one.
+        termination : callable, optional
+            The run's Python termination function, where it was not a module-level one.
         """
         if not (Path(run_dir) / CHECKPOINT).exists() and (Path(run_dir) / "run.json").exists():
             # Killed before its first checkpoint: start again from step 0 with the recorded settings.
             saved = from_dict(TrainConfig, _read_run_record(run_dir)["config"])
             config = dataclasses.replace(saved, steps=steps) if steps is not None else saved
-            return cls(config, run_dir, show_progress=show_progress, _restart=True)
+            return cls(config, run_dir, show_progress=show_progress, termination=termination, _restart=True)
         checkpoint = load_checkpoint(run_dir)
         saved = from_dict(TrainConfig, checkpoint["config"])
         if steps is not None and steps < checkpoint["progress"]["step"]:
             raise DimctrlError(f"--steps {steps} is below the {checkpoint['progress']['step']} steps already done")
         config = dataclasses.replace(saved, steps=steps) if steps is not None else saved
-        return cls(config, run_dir, show_progress=show_progress, _checkpoint=checkpoint)
+        return cls(config, run_dir, show_progress=show_progress, termination=termination, _checkpoint=checkpoint)
+
+    def _termination(self, given: TerminationFn | None) -> TerminationFn | None:
+        """The user's termination function, checked on this task's observations before training;
+        None where the run's termination is named (auto, known, learned, never)."""
+        spec = self.config.termination
+        if given is None and spec == "python":
+            raise DimctrlError(
+                f"{self.run_dir}: this run's termination was a Python function that cannot be imported by name; "
+                "pass it again (Trainer.resume(run, termination=fn))"
+            )
+        if given is None and ":" not in spec:
+            return None
+        if self.config.algo == "sac":
+            raise DimctrlError("--termination scores imagined transitions; --algo sac imagines none")
+        sample = observation_sample(self.config.env_id, self.config.scenario, self.config.seed)
+        if given is not None:
+            check_termination(given, sample, spec)
+            return given
+        return user_termination(spec, sample)
 
     # -- checkpoints -------------------------------------------------------------------
 
@@ -472,14 +520,51 @@ def model_based(
     action_dim: int,
     device: torch.device,
     increments: IncrementalMap | None = None,
+    termination_fn: TerminationFn | None = None,
 ) -> Dyna | MnM | None:
     """The model-based half of an algorithm: None for sac, a :class:`Dyna` for dim-sac and mbpo,
     :class:`MnM` for mnm. ``obs_dim`` is the robot's observation width (the model's)."""
     if config.algo == "sac":
         return None
+    outcomes = (config.reward, config.termination, termination_fn)
     if config.algo == "mnm":
-        return MnM(config.env_id, obs_dim, action_dim, config.mbpo, config.mnm, config.sac.gamma, config.seed, device)
-    return Dyna(config.env_id, obs_dim, action_dim, dyna_config(config), config.seed, device, increments)
+        mnm = (config.mbpo, config.mnm, config.sac.gamma)
+        return MnM(config.env_id, obs_dim, action_dim, *mnm, config.seed, device, *outcomes)
+    return Dyna(config.env_id, obs_dim, action_dim, dyna_config(config), config.seed, device, increments, *outcomes)
+
+
+def python_name(fn: TerminationFn) -> str:
+    """``module:qualname`` of a function importable by that name, else ``python``."""
+    import importlib
+
+    module, name = getattr(fn, "__module__", None), getattr(fn, "__qualname__", "")
+    if not module or "<" in name or module == "__main__":
+        return "python"
+    try:
+        found: Any = importlib.import_module(module)
+        for part in name.split("."):
+            found = getattr(found, part)
+    except (ImportError, AttributeError):
+        return "python"
+    return f"{module}:{name}" if found is fn else "python"
+
+
+def observation_sample(env_id: str, scenario: str | None, seed: int, rows: int = 32) -> np.ndarray:
+    """``(rows, n)`` float64 observations of the task for checking a user's function: the first
+    steps of episodes under random actions, in an environment of its own (the run's
+    environments and their random streams are not touched)."""
+    probe = make_env(env_id, scenario=scenario, seed=seed + 31_337)
+    try:
+        obs, _ = probe.reset(seed=seed + 31_337)
+        out = [np.asarray(obs, np.float64).ravel()]
+        while len(out) < rows:
+            obs, _, terminated, truncated, _ = probe.step(probe.action_space.sample())
+            out.append(np.asarray(obs, np.float64).ravel())
+            if terminated or truncated:
+                obs, _ = probe.reset()
+        return np.stack(out)
+    finally:
+        probe.close()
 
 
 def _holds_run(run_dir: Path) -> bool:
