@@ -345,12 +345,14 @@ def save_policy(
     training: Mapping[str, Any],
     model: torch.nn.Module | None = None,
     increment_limit: float | None = None,
+    outcomes: Mapping[str, torch.nn.Module] | None = None,
 ) -> Path:
     """Save a trained actor (and optionally its dynamics model) as one artifact.
 
     ``increment_limit`` marks an incremental policy (:mod:`dimctrl.envs.incremental`): its
     actor sees the robot's observation and previous action and outputs an increment; the
-    observation and action recorded are the robot's."""
+    observation and action recorded are the robot's. ``outcomes`` are a learned reward and
+    termination (:mod:`dimctrl.models.outcomes`) by name, read back by :func:`load_outcomes`."""
     metadata = {
         "kind": "policy",
         "env_id": env_id,
@@ -371,7 +373,55 @@ def save_policy(
     if model is not None:
         metadata["model"] = model_spec(model)
         weights["model"] = model.state_dict()
+    _add_outcomes(metadata, weights, outcomes)
     return save_artifact(directory, weights, metadata)
+
+
+def _add_outcomes(
+    metadata: dict[str, Any], weights: dict[str, Mapping[str, torch.Tensor]], outcomes: Mapping[str, Any] | None
+) -> None:
+    if not outcomes:
+        return
+    metadata["outcomes"] = {
+        name: {
+            "class": type(m).__name__,
+            "obs_dim": m.obs_dim,
+            "action_dim": getattr(m, "action_dim", None),
+            "hidden": list(m.hidden),
+        }
+        for name, m in outcomes.items()
+    }
+    weights.update({name: m.state_dict() for name, m in outcomes.items()})
+
+
+def load_outcomes(directory: str | os.PathLike[str]) -> dict[str, Any]:
+    """The learned reward and termination an artifact holds, by name (``reward``: a
+    :class:`~dimctrl.models.outcomes.RewardModel`, ``termination``: a
+    :class:`~dimctrl.models.outcomes.TerminationModel`); empty where it holds none.
+
+    Raises
+    ------
+    ArtifactError
+        If the artifact is corrupt or its outcome weights do not fit their record.
+    """
+    from dimctrl.models.outcomes import RewardModel, TerminationModel
+
+    directory = artifact_dir(directory)
+    meta = read_metadata(directory)
+    out: dict[str, Any] = {}
+    for name, spec in (meta.get("outcomes") or {}).items():
+        try:
+            if spec["class"] == "RewardModel":
+                part: Any = RewardModel(spec["obs_dim"], spec["action_dim"], tuple(spec["hidden"]))
+            elif spec["class"] == "TerminationModel":
+                part = TerminationModel(spec["obs_dim"], tuple(spec["hidden"]))
+            else:
+                raise ArtifactError(f"{directory}: unknown outcome class {spec['class']!r}")
+            part.load_state_dict(load_weights(directory, name, meta))
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+            raise ArtifactError(f"{directory}: the '{name}' weights do not fit their record ({exc})") from exc
+        out[name] = part.eval()
+    return out
 
 
 def model_spec(model: torch.nn.Module) -> dict[str, Any]:
@@ -387,11 +437,18 @@ def model_spec(model: torch.nn.Module) -> dict[str, Any]:
 
 
 def save_model(
-    directory: str | os.PathLike[str], model: torch.nn.Module, env_id: str, training: Mapping[str, Any]
+    directory: str | os.PathLike[str],
+    model: torch.nn.Module,
+    env_id: str,
+    training: Mapping[str, Any],
+    outcomes: Mapping[str, torch.nn.Module] | None = None,
 ) -> Path:
-    """Save a dynamics model on its own (``dimctrl fit-model``)."""
+    """Save a dynamics model on its own (``dimctrl fit-model``), with the learned reward and
+    termination fitted beside it (``outcomes``, see :func:`load_outcomes`)."""
     meta = {"kind": "model", "env_id": env_id, "model": model_spec(model), "training": dict(training)}
-    return save_artifact(directory, {"model": model.state_dict()}, meta)
+    weights: dict[str, Mapping[str, torch.Tensor]] = {"model": model.state_dict()}
+    _add_outcomes(meta, weights, outcomes)
+    return save_artifact(directory, weights, meta)
 
 
 def load_model(directory: str | os.PathLike[str], env_id: str | None = None) -> Any:

@@ -474,6 +474,7 @@ def cmd_fit_model(args: argparse.Namespace) -> int:
     from dimctrl.models.ensemble import ProbabilisticEnsemble
     from dimctrl.models.fit import fit_model
     from dimctrl.models.incremental import IncrementalModel
+    from dimctrl.models.outcomes import fit_outcomes
     from dimctrl.models.prior import simulator_prior
     from dimctrl.models.scoring import score
 
@@ -507,14 +508,25 @@ def cmd_fit_model(args: argparse.Namespace) -> int:
         raise DimctrlError(
             f"the fit diverged ({', '.join(broken)} not finite); nothing was saved: try a smaller --lr or more data"
         )
+    parts, outcome_scores = fit_outcomes(train, test, fit, args.seed)
     training = {"data": Path(args.data).name, "fit": report.to_dict(), "fit_config": to_dict(fit), "test": scores}
-    save_model(out, model, env_id, training)
+    save_model(out, model, env_id, {**training, "outcomes": outcome_scores}, outcomes=parts)
     summary = {"env": env_id, "model": type(model).__name__, "out": args.out, **report.to_dict(), **scores}
-    _write_json(args.json, summary)
+    _write_json(args.json, {**summary, "outcomes": outcome_scores})
     print(
         f"{summary['model']} fitted in {report.wall_s:.1f} s ({report.epochs} epochs): held-out episodes "
         f"one-step error {scores['one_step']:.4f}, 10-step {_num(scores['k_step'])}; saved to {args.out}"
     )
+    reward_error = outcome_scores["reward"]["holdout_error"]
+    print(f"reward model: held-out episodes error {reward_error:.4f} of the reward's variance")
+    done = outcome_scores.get("termination")
+    if done is None:
+        print("termination: none in the data, no classifier fitted (imagined episodes would never end)")
+    else:
+        print(
+            f"termination classifier: held-out episodes accuracy {done['accuracy']:.4f}, balanced "
+            f"{done['balanced_accuracy']:.4f} ({done['terminations']} terminations in {done['rows']} rows)"
+        )
     return 0
 
 

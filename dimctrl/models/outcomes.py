@@ -201,6 +201,40 @@ def score_termination(predicted: np.ndarray, true: np.ndarray) -> ClassifierScor
     )
 
 
+def fit_outcomes(
+    train: TransitionData, test: TransitionData, fit: FitConfig, seed: int
+) -> tuple[dict[str, RewardModel | TerminationModel], dict[str, Any]]:
+    """Fit a reward model, and a termination classifier where ``train`` holds terminations, and
+    score them on ``test`` (``dimctrl fit-model``: held-out episodes).
+
+    Returns
+    -------
+    parts : dict
+        ``reward`` and, where fitted, ``termination``.
+    scores : dict
+        ``reward``: the held-out error in units of the reward's variance (as
+        :meth:`RewardModel.errors`), and its root mean squared error in reward units;
+        ``termination`` (where fitted): :class:`ClassifierScore` against the data's labels.
+    """
+    reward = RewardModel(train.obs_dim, train.action_dim)
+    report = fit_model(reward, train, fit, seed=seed)
+    parts: dict[str, RewardModel | TerminationModel] = {"reward": reward.eval()}
+    with torch.no_grad():
+        rows = reward.rows(test)
+        error = float(reward.errors(*rows))
+        rmse = float((reward(*rows[:3]) - rows[3]).square().mean().sqrt())
+    scores: dict[str, Any] = {"reward": {"holdout_error": error, "rmse": rmse, "fit": report.to_dict()}}
+    if train.terminated.any():
+        done = TerminationModel(train.obs_dim)
+        done.seen.fill_(True)
+        report = fit_model(done, train, fit, seed=seed)
+        parts["termination"] = done.eval()
+        with torch.no_grad():
+            predicted = done(_as_float(test.next_obs)).numpy()
+        scores["termination"] = {**score_termination(predicted, test.terminated).to_dict(), "fit": report.to_dict()}
+    return parts, scores
+
+
 # -- the user's termination function ----------------------------------------------------------
 
 TerminationFn = Callable[[np.ndarray], Any]
@@ -283,7 +317,8 @@ def resolve(env_id: str, reward: str, termination: str) -> tuple[str, str]:
     Returns
     -------
     tuple of str
-        ``(reward, termination)``, each ``known``, ``learned``, ``never`` or a ``module:function``.
+        ``(reward, termination)``, each ``known``, ``learned``, ``never``, a ``module:function``
+        or ``python`` (a Python function given to the trainer, not importable by name).
 
     Raises
     ------
@@ -292,7 +327,7 @@ def resolve(env_id: str, reward: str, termination: str) -> tuple[str, str]:
     """
     if reward not in REWARDS:
         raise DimctrlError(f"--reward {reward!r}: choose from {', '.join(REWARDS)}")
-    if termination not in TERMINATIONS and ":" not in termination:
+    if termination not in (*TERMINATIONS, "python") and ":" not in termination:
         raise DimctrlError(f"--termination {termination!r}: choose from {', '.join(TERMINATIONS)} or module:function")
     known = task_functions(env_id) is not None
     for what, value in (("reward", reward), ("termination", termination)):

@@ -49,7 +49,7 @@ from dimctrl.agents.sac import SAC
 from dimctrl.batch import Batch
 from dimctrl.config import MBPOConfig, MnMConfig
 from dimctrl.models.fit import FitReport
-from dimctrl.models.outcomes import TerminationFn
+from dimctrl.models.outcomes import Outcomes, TerminationFn
 from dimctrl.networks import mlp
 from dimctrl.training.buffer import ReplayBuffer
 from dimctrl.training.dyna import Dyna
@@ -176,6 +176,11 @@ class MnM:
     @property
     def model(self) -> torch.nn.Module:
         return self.dyna.model
+
+    @property
+    def outcomes(self) -> Outcomes:
+        """The run's reward and termination of imagined transitions (MBPO's)."""
+        return self.dyna.outcomes
 
     @property
     def ready(self) -> bool:

@@ -500,6 +500,7 @@ class Trainer:
             {k: summary[k] for k in ("steps", "eval_return_mean", "eval_return_std", "learning_curve", "wall_s")},
             model=None if self.dyna is None else self.dyna.model,
             increment_limit=cfg.increment_limit if cfg.policy == "incremental" else None,
+            outcomes=None if self.dyna is None else self.dyna.outcomes.learned,
         )
         plot_learning_curve(
             prog.curve, self.run_dir / "learning_curve.png", f"{cfg.algo} on {cfg.env_id}, seed {cfg.seed}"

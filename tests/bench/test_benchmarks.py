@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from dimctrl.bench.learning_curves import (
+    GENERIC,
     budget,
     curves_config,
     first_reaching,
@@ -66,8 +67,13 @@ def test_run_configs_match_update_ratios_and_mbpos_task_settings():
         run_config(cfg, "ppo", 0)
     with pytest.raises(ValueError, match="unknown preset"):
         curves_config("Hopper-v5", "huge")
-    with pytest.raises(ValueError, match="no settings for"):
-        curves_config("Reacher-v5")
+    with pytest.raises(ValueError, match=r"no settings for Reacher-v5.*quick preset takes any task"):
+        curves_config("Reacher-v5", "paper")
+    generic = curves_config("dmc:cartpole-swingup", algos=("sac", "dim-sac-learned", "mbpo-learned"))
+    assert generic.settings == GENERIC
+    learned = run_config(generic, "dim-sac-learned", 0)
+    assert (learned.algo, learned.reward, learned.updates_per_step) == ("dim-sac", "learned", GENERIC.utd)
+    assert run_config(generic, "mbpo-learned", 0).algo == "mbpo"
 
 
 def test_learning_curves_end_to_end_resume_and_report(tmp_path):

@@ -125,9 +125,11 @@ def test_the_oracle_imagines_what_the_simulator_does():
     assert not torch.allclose(dyna.model.predict(b.obs, b.prev_action, b.action), b.next_obs, atol=1e-3)
 
 
-def test_unknown_task_is_refused():
-    with pytest.raises(DimctrlError, match="needs the reward and termination functions"):
-        Dyna("dmc:cartpole-balance", 5, 1, TINY_DYNA, seed=0, device=torch.device("cpu"))
+def test_a_task_without_known_functions_learns_its_reward():
+    dyna = Dyna("dmc:cartpole-balance", 5, 1, TINY_DYNA, seed=0, device=torch.device("cpu"))
+    assert (dyna.outcomes.reward_source, dyna.outcomes.termination_source) == ("learned", "never")
+    with pytest.raises(DimctrlError, match="use --reward learned"):
+        Dyna("dmc:cartpole-balance", 5, 1, TINY_DYNA, seed=0, device=torch.device("cpu"), reward="known")
 
 
 def test_policy_without_model_says_so(tmp_path):
