@@ -2,8 +2,8 @@
 
 Model-based training needs ``r(s, a, s')`` and ``done(s')`` for imagined transitions.
 Where a task's reward can be computed from its v5 observation layout it is written here
-(batched, torch); elsewhere a learned reward head is used and episodes never terminate
-in imagination (see :func:`task_functions`).
+(batched, torch); elsewhere the reward and termination are learned or given by the user
+(:mod:`dimctrl.models.outcomes`).
 
 ======================== ====================================================================
 task                     what is computed here
@@ -95,7 +95,7 @@ _TASKS = {
 
 
 def task_functions(env_id: str) -> TaskFunctions | None:
-    """Known reward/termination for ``env_id``, or None (then a reward head is learned)."""
+    """Known reward/termination for ``env_id``, or None (then they are learned or given by the user)."""
     return _TASKS.get(env_id)
 
 
