@@ -93,6 +93,7 @@ def _episode(controller, policy, steps=25):
 
 def test_the_controllers_run_an_incremental_policy_on_the_previous_applied_action(dim_sac_run):
     from dimctrl.baselines.one_step import OneStepConfig, OneStepController
+    from dimctrl.controllers.config import ResidualConfig
     from dimctrl.controllers.horizon import ResidualController
     from dimctrl.errors import ControllerError
     from dimctrl.finetune import controller_config
@@ -110,8 +111,11 @@ def test_the_controllers_run_an_incremental_policy_on_the_previous_applied_actio
     plain = controller_config("none", OneStepConfig())  # finetune's "none": no residual, no identification
     pairs = _episode(OneStepController.from_artifact(folder, config=plain), policy)
     np.testing.assert_allclose(pairs[:, 0], pairs[:, 1], atol=1e-5)
-    # On the nominal robot the horizon residual's prediction is its reference: no residual.
-    pairs = _episode(ResidualController.from_artifact(folder, mode="lqr"), policy)
+    # On the nominal robot the horizon residual's prediction is its reference: no residual. The
+    # copies integrate as the robot does (RK4): with the default Euler copies the identification
+    # may take up their model error near a fall, which is not what this test is about.
+    exact = ResidualConfig(integrator="model")
+    pairs = _episode(ResidualController.from_artifact(folder, mode="lqr", config=exact), policy)
     np.testing.assert_allclose(pairs[:, 0], pairs[:, 1], atol=1e-5)
 
 
