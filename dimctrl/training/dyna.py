@@ -56,9 +56,16 @@ class SimulatorPredictor:
     determines, stepped with its action and mapped back."""
 
     def __init__(self, env_id: str) -> None:
+        from dimctrl.errors import DimctrlError
         from dimctrl.robot.simulator import BatchSimulator
 
         self.simulator = BatchSimulator(env_id)
+        if self.simulator.robot.layout is None:
+            raise DimctrlError(
+                f"--oracle imagines with the simulator, stepping the state each observation determines; "
+                f"{env_id}'s observation does not determine its state (InvertedPendulum, InvertedDoublePendulum, "
+                "Hopper and Reacher's do)"
+            )
 
     def predict(self, s: Tensor, a: Tensor) -> Tensor:
         """``(B, n)`` next observations of ``(B, n)`` observations under ``(B, m)`` actions."""

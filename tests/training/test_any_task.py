@@ -189,3 +189,10 @@ def test_the_trainer_refuses_a_bad_termination_function_before_training(tmp_path
 def test_known_on_an_unknown_task_is_refused(tmp_path):
     with pytest.raises(DimctrlError, match="use --reward learned"):
         Trainer(replace(_config("Walker2d-v5", "mbpo"), reward="known"), tmp_path / "r", show_progress=False)
+
+
+def test_the_oracle_says_why_it_cannot_run_where_the_observation_hides_the_state(tmp_path):
+    cfg = _config("dmc:cartpole-balance", "dim-sac")
+    cfg = replace(cfg, dyna=replace(cfg.dyna, oracle=True))
+    with pytest.raises(DimctrlError, match=r"--oracle imagines with the simulator.*does not determine its state"):
+        Trainer(cfg, tmp_path / "run", show_progress=False)
