@@ -4,7 +4,7 @@
 
 dimctrl knows the reward and termination of four tasks only; on any other, DIM-SAC (like MBPO
 and MnM) learns the reward of its imagined transitions from the real ones and takes the
-termination you give. Here a two-link arm must hold a posture; an episode ends when the
+termination you give. Here the two-link arm of ``own_mjcf_robot.py`` must hold its posture; an episode ends when the
 shoulder swings more than 1.5 rad from it (``swung_away``, the termination passed to the
 trainer). The task is registered with Gymnasium, so ``dimctrl pretrain --env
 pretrain_own_robot:OwnArm-v0 --termination pretrain_own_robot:swung_away`` trains it from the
@@ -26,32 +26,12 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 from gymnasium.envs.mujoco import MujocoEnv
+from own_mjcf_robot import ARM, TARGET  # the same arm and posture (this script's folder is on sys.path)
 
 from dimctrl.artifacts import load_outcomes, load_policy
 from dimctrl.config import DynaConfig, TrainConfig
 from dimctrl.training.evaluate import run_episodes
 from dimctrl.training.trainer import Trainer
-
-ARM = """
-<mujoco model="two-link arm">
-  <option timestep="0.005"/>
-  <worldbody>
-    <body name="upper" pos="0 0 1">
-      <joint name="shoulder" type="hinge" axis="0 1 0" damping="0.1"/>
-      <geom type="capsule" fromto="0 0 0 0.3 0 0" size="0.03" mass="1"/>
-      <body name="fore" pos="0.3 0 0">
-        <joint name="elbow" type="hinge" axis="0 1 0" damping="0.1"/>
-        <geom type="capsule" fromto="0 0 0 0.3 0 0" size="0.025" mass="0.5"/>
-      </body>
-    </body>
-  </worldbody>
-  <actuator>
-    <motor joint="shoulder" gear="12" ctrlrange="-1 1" ctrllimited="true"/>
-    <motor joint="elbow" gear="6" ctrlrange="-1 1" ctrllimited="true"/>
-  </actuator>
-</mujoco>
-"""
-TARGET = np.array([-0.6, 0.9])  # shoulder and elbow angles (rad) to hold
 
 
 def swung_away(obs: np.ndarray) -> np.ndarray:
