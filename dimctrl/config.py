@@ -355,9 +355,9 @@ class TrainConfig:
         _require(self.algo in ALGOS, "algo", f"one of {', '.join(ALGOS)}")
         _require(self.policy in POLICIES, "policy", f"one of {', '.join(POLICIES)}")
         _require(0.0 < self.increment_limit <= 1.0, "increment_limit", "a number in (0, 1]")
-        _require(self.reward in ("auto", "known", "learned"), "reward", "one of auto, known, learned")
+        _require(self.reward in REWARDS, "reward", "one of auto, known, learned")
         _require(
-            self.termination in ("auto", "known", "learned", "never", "python") or ":" in self.termination,
+            self.termination in (*TERMINATIONS, "python") or ":" in self.termination,
             "termination",
             "one of auto, known, learned, never, or module:function",
         )
@@ -367,6 +367,11 @@ ALGOS = ("sac", "dim-sac", "mbpo", "mnm")
 """Training algorithms `dimctrl pretrain` knows."""
 POLICIES = ("absolute", "incremental")
 """Policy forms (TrainConfig.policy)."""
+REWARDS = ("auto", "known", "learned")
+"""Values of TrainConfig.reward (dimctrl.models.outcomes)."""
+TERMINATIONS = ("auto", "known", "learned", "never")
+"""Named values of TrainConfig.termination, besides module:function (and python: a function
+given to the trainer that cannot be imported by name)."""
 
 
 def _require(ok: bool, name: str, expected: str) -> None:

@@ -43,7 +43,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from dimctrl.config import FitConfig
+from dimctrl.config import REWARDS, TERMINATIONS, FitConfig
 from dimctrl.errors import DimctrlError
 from dimctrl.models.data import TransitionData, input_scales
 from dimctrl.models.fit import FitReport, fit_model
@@ -51,10 +51,6 @@ from dimctrl.models.incremental import standardised_change
 from dimctrl.models.tasks import TaskFunctions, never_terminated, task_functions
 from dimctrl.networks import mlp
 
-REWARDS = ("auto", "known", "learned")
-"""Values of ``TrainConfig.reward``."""
-TERMINATIONS = ("auto", "known", "learned", "never")
-"""Named values of ``TrainConfig.termination`` (besides ``module:function``)."""
 HIDDEN = (200, 200)
 """Hidden widths of the reward model and the termination classifier."""
 
