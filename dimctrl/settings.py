@@ -99,7 +99,7 @@ _ALL = [
     _horizon("h-oracle", "the MPC predicting with the true robot (the ceiling)", ceiling=True, default=True),
     _horizon(
         "h-mpc-ff",
-        "h-mpc with the identified gears' feed-forward: the gain correction as the horizon's nominal",
+        "h-mpc with the identified gears' feed-forward whatever the robot (by default not where contacts can occur)",
         lambda: ResidualConfig(feedforward="gears"),
     ),
     _horizon(
@@ -152,13 +152,18 @@ _ALL = [
         ceiling=True,
     ),
     _horizon(
-        "h-mpc-simpler",
-        "h-mpc with a gears-only model beside the young full identification, the better predictor used",
-        lambda: ResidualConfig(physics=PhysicsConfig(simpler=("actuator_gear",))),
+        "h-mpc-no-simpler",
+        "h-mpc without the gears-only model beside the young full identification",
+        lambda: ResidualConfig(physics=PhysicsConfig(simpler=())),
+    ),
+    _horizon(
+        "h-mpc-no-ff",
+        "h-mpc predicting the policy's actions as they are (no feed-forward of the identified gears)",
+        lambda: ResidualConfig(feedforward="none"),
     ),
     _horizon(
         "h-mpc-detect",
-        "h-mpc with change detection: the identification restarts where the robot changes",
+        "h-mpc with change detection on whatever the robot (by default off where contacts can occur)",
         lambda: ResidualConfig(physics=PhysicsConfig(change_ratio=10.0)),
     ),
     _horizon(

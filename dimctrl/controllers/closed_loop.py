@@ -41,7 +41,13 @@ class ClosedLoop:
     def __init__(self, policy: Any, model: RobotModel, config: ResidualConfig, value: Any = None) -> None:
         self.policy, self.model, self.config, self.value = policy, model, config, value
         self.incremental = bool(getattr(policy, "incremental", False))
-        self.feedforward = config.feedforward != "none"
+        predictor = model.predictor
+        if config.feedforward == "auto":  # the gears where nothing touches (Hopper measured worse)
+            free = isinstance(predictor, BatchSimulator) and not predictor.contacts_possible
+            self.kind = "gears" if free else "none"
+        else:
+            self.kind = config.feedforward
+        self.feedforward = self.kind != "none"
         self.n, self.m, self.nx = model.robot.obs_dim, model.robot.action_dim, model.robot.state_dim
 
     def prepare(self, weight: np.ndarray) -> None:
@@ -87,7 +93,7 @@ class ClosedLoop:
     def input_gain(self, st: ResidualState) -> np.ndarray:
         """``feedforward``: the robot's input gain per actuator (the identified gears, or the last
         linearisation's; 1 before one, and without a feedforward)."""
-        if self.config.feedforward == "gears":
+        if self.kind == "gears":
             return self.model.gain
         return np.ones(self.m) if st.input_gain is None else st.input_gain
 
@@ -163,9 +169,7 @@ class ClosedLoop:
             nxt, uncorrected = predictor.step(states, pushes), x_next - at
         A = (nxt[:nx] + self.model.correction(probes, a_probes) - x_next[None]).T / h
         B = (nxt[nx : nx + m] - uncorrected[None]).T / hu[None, :] + self.model.correction.action_jacobian
-        if (
-            self.config.feedforward == "input-matrix"
-        ):  # the robot's input gain: its input matrix against the nominal one
+        if self.kind == "input-matrix":  # the robot's input gain: its input matrix against the nominal one
             pushed = self.model.nominal.step(
                 np.repeat(x[None], self.m + 1, 0), a[None] + np.vstack([np.zeros(self.m), np.diag(hu)])
             )

@@ -71,20 +71,22 @@ class ResidualConfig:
     with an unannounced two-step delay, nominal motor, fresh controllers, seeds 0-9: gear read
     as 0.89, recovery 0.74 against 1.00 with the model's RK4). Identifying with the model's
     integrator and planning with Euler is the next step."""
-    feedforward: Literal["none", "gears", "input-matrix"] = "none"
+    feedforward: Literal["auto", "none", "gears", "input-matrix"] = "auto"
     """Predict the real closed loop with the policy's actions divided by the robot's input gain
     per actuator, so that the plain gain correction is the nominal of the horizon and the
     residual corrects what it leaves. ``gears``: the identified gear scales (the ceiling: the
     true robot's gears over the nominal ones); ``input-matrix``: the input matrix of the last
     step's linearisation projected on the nominal one; ``none``: the policy's actions as they
-    are. Measured (MPC, seeds 0-9, identification kept, 1000 OSQP iterations; mean return,
-    none / input-matrix / gears): InvertedDoublePendulum with the motor at 2x 1187 / 8435 /
-    9357 (the gain correction 9357), 20x damping 8440 / 7519 / 8441 (input-matrix divides by
-    the response of a damped joint, which is not a gain), motor 0.3x 8431 in all three, heavy
-    poles 9357 / 8432 / 9357. Not the default, because on Hopper (none / gears) stronger motors
-    gave 597 / 449 and the lighter torso 810 / 398: the identification takes a lighter torso
-    partly for stronger motors, and the feedforward then divides by gears the robot does not
-    have. With the true robot (the ceiling) gears helped there: 873 / 1028 and 1030 / 1030."""
+    are; ``auto`` (the default): ``gears`` where the predictor is a simulator on which no
+    contact can occur, ``none`` otherwise (a learned twin; Hopper). Measured earlier (MPC,
+    seeds 0-9, identification kept, 1000 OSQP iterations; mean return, none / input-matrix /
+    gears): InvertedDoublePendulum with the motor at 2x 1187 / 8435 / 9357 (the gain
+    correction 9357), 20x damping 8440 / 7519 / 8441 (input-matrix divides by the response of
+    a damped joint, which is not a gain), motor 0.3x 8431 in all three, heavy poles 9357 /
+    8432 / 9357. Not on Hopper, where (none / gears) stronger motors gave 597 / 449 and the
+    lighter torso 810 / 398: the identification takes a lighter torso partly for stronger
+    motors, and the feedforward then divides by gears the robot does not have (with the true
+    robot, the ceiling, gears helped there: 873 / 1028 and 1030 / 1030)."""
     slew: float | None = None
     """MPC: largest change of the applied action per step, as a share of the actuator range."""
     time_limit: float = 0.005
@@ -158,9 +160,9 @@ class ResidualConfig:
             raise ValueError(f"config field 'terminal_value' must be >= 0, got {self.terminal_value}")
         if self.effort <= 0 or self.fd_step <= 0 or self.time_limit <= 0 or self.process_std <= 0:
             raise ValueError("config fields 'effort', 'fd_step', 'time_limit' and 'process_std' must be positive")
-        if self.feedforward not in ("gears", "input-matrix", "none"):
+        if self.feedforward not in ("auto", "gears", "input-matrix", "none"):
             raise ValueError(
-                f"config field 'feedforward' must be gears, input-matrix or none, got {self.feedforward!r}"
+                f"config field 'feedforward' must be auto, gears, input-matrix or none, got {self.feedforward!r}"
             )
         if self.integrator not in ("auto", "model", "euler", "implicitfast"):
             raise ValueError(

@@ -84,7 +84,11 @@ class RobotModel:
             additive = cfg.physics.additive
             params = parameters_of(self.predictor.model, quantities, cfg.physics.grouped, additive) if identify else []
             self.physical = PhysicalModel(self.predictor.model, params)
-        self.identifier = SelectedIdentifier(params, cfg.physics, fast_probes="identification" in cfg.fast_probes)
+        physics = cfg.physics
+        if physics.change_ratio is None:  # change detection where nothing touches (Hopper's contacts trip it)
+            free = isinstance(self.predictor, BatchSimulator) and not self.predictor.contacts_possible
+            physics = replace(physics, change_ratio=10.0 if free else 0.0)
+        self.identifier = SelectedIdentifier(params, physics, fast_probes="identification" in cfg.fast_probes)
         self._gears = [i for i, p in enumerate(params) if p.quantity == "actuator_gear"]
         correction = cfg.correction if not self.exact else replace(cfg.correction, enabled=False)
         self.correction = TwinCorrection(self.nx, self.m, scale, correction)
@@ -126,12 +130,15 @@ class RobotModel:
     ) -> tuple[np.ndarray, bool]:
         """Everything learns from the last step, ending at the measured ``x``: the delay first
         (:meth:`identify_delay`; not where the sensors are ``noisy``: on Hopper with noise 0.2
-        the bank took a filtered robot for a delayed one), then the physics (:meth:`learn`).
+        the bank took a filtered robot for a delayed one, and there the gears-only model is
+        retired too), then the physics (:meth:`learn`).
         Returns the state to act on (``x`` itself, or where the innovation gate refused it, a
         glitch, the state predicted from the last step) and whether the gate refused it."""
         with self._identifying():
             if not noisy:
                 self.identify_delay(st, x, rest)
+            elif self.identifier.simpler is not None:
+                self.identifier.retire_simpler()
             gated = self.learn(st, x)
         st.predicted_last = False
         if gated and st.last_state is not None and st.applied is not None:
@@ -153,7 +160,8 @@ class RobotModel:
     def identify_delay(self, st: ResidualState, x: np.ndarray, rest: np.ndarray) -> bool:
         """Judge the candidate action delays on the last step, ending at the measured ``x``
         (before anything learns from it); where the delay in use moves, the actions in flight
-        and the one applied are retimed. The physical identification is kept: what it learned
+        and the one applied are retimed, and the simpler model starts again (it is placed by
+        one transition). The full physical identification is kept: what it learned
         under a wrong delay is outweighed within its window, and resetting it on a move was
         measured worse (InvertedDoublePendulum, motor 0.3x, fresh controllers, seeds 700-709:
         6 of 10 held with the reset, 7 of 10 without, as without the bank). Returns whether it
@@ -164,6 +172,7 @@ class RobotModel:
         if not self.delays.observe(st.last_state, x, st.sent, rest, step, self.weight):
             return False
         st.retime(self.delays.delay, rest)
+        self.identifier.restart_simpler()
         return True
 
     def learn(self, st: ResidualState, x: np.ndarray) -> bool:

@@ -20,6 +20,7 @@ step worse, so the data must earn the full model its place. After the full model
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -69,7 +70,8 @@ class SelectedIdentifier:
         # it; a log-scale's linearisation falls short (0.3 read as 0.5 from the nominal 1),
         # and the normal equations keep that short first reading for a hundred steps and more.
         simpler = [parameters[i] for i in index]
-        self.simpler = PhysicsIdentifier(simpler, config, fast_probes, linear=True) if useful else None
+        own = replace(config, prior_weight=config.simpler_prior)
+        self.simpler = PhysicsIdentifier(simpler, own, fast_probes, linear=True) if useful else None
         self.selected = "simpler" if useful else "full"
         """Which model the predictor uses: ``simpler`` or ``full``."""
 
@@ -160,6 +162,21 @@ class SelectedIdentifier:
             return "full" if self.full.trusted else "simpler"
         full, simple = _windowed(self.full), _windowed(simpler)
         return "full" if full < self.config.simpler_ratio * simple else "simpler"
+
+    def restart_simpler(self) -> None:
+        """The simpler model without data, the full one kept: where the action delay in use
+        moved, what it learned under the wrong delay (a delay read as a gear) is dropped, and
+        one transition places it again."""
+        if self.simpler is not None:
+            self.simpler.reset()
+            self.selected = self._select(self.simpler) if self.active else "full"
+
+    def retire_simpler(self) -> None:
+        """The full model alone from now on: with noisy sensors one transition is no basis for
+        a gear (InvertedDoublePendulum with sensor noise 0.05: the state filter, whose model is
+        the predictor, kept 0.92 of the raw velocity error with the gears model against 0.78
+        without)."""
+        self.simpler, self.selected = None, "full"
 
     def reset(self) -> None:
         """Back to the nominal robot; no data (the simpler model selected again)."""

@@ -61,7 +61,9 @@ class PhysicsConfig:
     prior_weight: float = 1.0
     """Pull of each parameter towards nominal, in units of one step's information about it
     (per parameter: a scale the data say little about per step, such as a joint's damping
-    beside the motor's gear, is not pinned by the others' information)."""
+    beside the motor's gear, is not pinned by the others' information). One step's
+    information is the average over the steps the normal equations hold, forgetting applied,
+    so the prior weighs as much after the first step as after the thousandth."""
     bounds: tuple[float, float] = (0.05, 20.0)
     """Bounds of each scale factor."""
     window: int = 25
@@ -98,8 +100,10 @@ class PhysicsConfig:
     transitions: into the bad measurement and out of it); an error that persists is the robot,
     and is learned from."""
 
-    change_ratio: float = 0.0
-    """Change detection (0: off): where the estimate's mean error over the last
+    change_ratio: float | None = None
+    """Change detection (0: off; None, the default: 10 in a
+    :class:`~dimctrl.controllers.horizon.ResidualController` whose simulator no contact can
+    touch, off where one can and for an identifier used alone): where the estimate's mean error over the last
     ``change_steps`` steps exceeds ``change_floor`` and this multiple of its median over the
     ``window`` steps before, or this multiple of the nominal parameters' error over the same
     steps, the robot has changed: the normal equations are scaled down to
@@ -112,8 +116,11 @@ class PhysicsConfig:
     20x damping from step 300: 6 of 6 either way; the constant scenarios unchanged. Off by
     default because on Hopper its contacts trip it again and again (light torso: 36 detections
     in 3 episodes, mean return 1057 -> 789; weak motors 482 -> 466; against the window's largest
-    error instead of its median, 17 detections and 805, and IDP's first episode lost)."""
-    simpler: tuple[str, ...] = ()
+    error instead of its median, 17 detections and 805, and IDP's first episode lost), hence
+    on only where nothing touches. Measured with this commit's other defaults (seeds 0-9):
+    InvertedDoublePendulum's motor dropping to 0.3x at step 300 recovered 0.30 / 0.31 (kept /
+    fresh) without it, 0.47 / 1.00 with it; 20x damping from step 300 1.00 either way."""
+    simpler: tuple[str, ...] = ("actuator_gear",)
     """A simpler model identified beside the full one while the full one is young: these
     quantities alone (``("actuator_gear",)``: the gears, in linear scale), the others nominal;
     the predictor uses a trusted model over an untrusted one, and between two trusted ones the
@@ -130,6 +137,9 @@ class PhysicsConfig:
     steps, a thousandth of a step's information per step learned (it averages the
     information as if over the forgetting's full memory); until that is mended the selection
     is off by default."""
+    simpler_prior: float = 0.01
+    """The simpler model's pull towards nominal, in units of one step's information (its
+    ``prior_weight``): one transition places a gear, so the prior need barely hold it."""
     simpler_ratio: float = 0.8
     """How much better (in windowed squared error) the full model must predict to be used."""
     simpler_steps: int = 100
@@ -151,7 +161,12 @@ class PhysicsConfig:
         unknown = set(self.quantities) - set(QUANTITIES)
         if unknown:
             raise ValueError(f"config field 'quantities': unknown {sorted(unknown)}; known: {', '.join(QUANTITIES)}")
-        if self.change_ratio < 0 or self.change_steps < 1 or self.change_floor < 0 or not 0 < self.change_keep <= 1:
+        if (
+            (self.change_ratio is not None and self.change_ratio < 0)
+            or self.change_steps < 1
+            or self.change_floor < 0
+            or not 0 < self.change_keep <= 1
+        ):
             raise ValueError(
                 "config fields need change_ratio >= 0, change_steps >= 1, change_floor >= 0, change_keep in (0, 1]"
             )
@@ -163,8 +178,10 @@ class PhysicsConfig:
             raise ValueError("config field 'forgetting' must be in (0, 1]")
         if not 0.0 < self.bounds[0] < 1.0 < self.bounds[1]:
             raise ValueError("config field 'bounds' must satisfy 0 < low < 1 < high")
-        if self.prior_weight < 0 or self.window < 1 or not 0.0 < self.trust_ratio <= 1.0 or self.fd_step <= 0:
-            raise ValueError("config fields need prior_weight >= 0, window >= 1, trust_ratio in (0, 1], fd_step > 0")
+        if min(self.prior_weight, self.simpler_prior) < 0 or self.window < 1 or self.fd_step <= 0:
+            raise ValueError("config fields need prior_weight >= 0, simpler_prior >= 0, window >= 1, fd_step > 0")
+        if not 0.0 < self.trust_ratio <= 1.0:
+            raise ValueError(f"config field 'trust_ratio' must be in (0, 1], got {self.trust_ratio}")
 
 
 class PhysicsIdentifier:
@@ -197,7 +214,9 @@ class PhysicsIdentifier:
         self._info = np.zeros((self.p, self.p))
         self._moment = np.zeros(self.p)
         self._energy = np.zeros(self.p)
+        self._steps = 0.0  # the normal equations' effective number of steps (forgetting applied)
         self._window: deque[tuple[float, float]] = deque(maxlen=self.config.window)
+        self._first_fit = 0.0  # a linear model's first step in the trust test: its error before less after its fit
         self.updates = 0
         self.trusted = False
         self.rejected = 0
@@ -296,7 +315,7 @@ class PhysicsIdentifier:
         self._detect_change(float(residual @ residual), float(nominal_residual @ nominal_residual))
         J = jacobian
         self._window.append((float(residual @ residual), float(nominal_residual @ nominal_residual)))
-        identified = sum(e for e, _ in self._window)
+        identified = sum(e for e, _ in self._window) - (self._first_fit if self.updates < cfg.window else 0.0)
         nominal = sum(e for _, e in self._window)
         self.trusted = self.updates > 0 and identified < cfg.trust_ratio * nominal
         lam = cfg.forgetting
@@ -304,8 +323,11 @@ class PhysicsIdentifier:
         self._info = lam * self._info + J.T @ J
         self._moment = lam * self._moment + J.T @ target
         self._energy = lam * self._energy + np.sum(J * J, axis=0)
+        self._steps = lam * self._steps + 1.0
         self.updates += 1
-        average = self._energy * (1.0 - lam) if lam < 1.0 else self._energy / self.updates
+        # One step's information per parameter: the energy over the steps it sums (after k steps
+        # that is (1 - lam^k) / (1 - lam), not the forgetting's full memory 1 / (1 - lam)).
+        average = self._energy / self._steps
         reg = cfg.prior_weight * np.diag(np.maximum(average, 1e-12))
         # The prior: the nominal robot (log-scale 0, or scale 1 where linear).
         estimate = solve(self._info + reg, self._moment + reg @ np.ones(self.p) if self.linear else self._moment)
@@ -314,15 +336,18 @@ class PhysicsIdentifier:
             # A fast start for a model linear in its coordinates (the gears): trusted after its
             # first step where what it now predicts for that step (to first order, which is
             # exact for a gear) beats the nominal parameters by the trust ratio; from the next
-            # step on the window decides.
+            # step on the window decides, counting this step at that fitted error (at the
+            # estimate before it, the nominal one, this step would distrust the next one's);
+            # the window itself keeps the error before the fit, as the model selection compares.
             fitted = residual - J @ (self.theta - before)
+            self._first_fit = float(residual @ residual) - float(fitted @ fitted)
             self.trusted = float(fitted @ fitted) < cfg.trust_ratio * float(nominal_residual @ nominal_residual)
 
     def _detect_change(self, identified: float, nominal: float) -> None:
         """The change test (``change_ratio``) on this step's errors with the estimate and with
         the nominal parameters."""
         cfg = self.config
-        if cfg.change_ratio <= 0:
+        if not cfg.change_ratio:  # 0 or None (unresolved: off)
             return
         self._history.append((identified, nominal))
         k = cfg.change_steps
@@ -338,7 +363,9 @@ class PhysicsIdentifier:
             self._info *= keep
             self._moment *= keep
             self._energy *= keep
+            self._steps *= keep
             self._window.clear()
+            self._first_fit = 0.0
             self._history.clear()
             self.trusted = False
             self.changes += 1
@@ -346,7 +373,8 @@ class PhysicsIdentifier:
     def state_dict(self) -> dict[str, Any]:
         """The identification state, to keep or save."""
         return {"log_scale": self.log_scale.copy(), "info": self._info.copy(), "moment": self._moment.copy(),
-                "energy": self._energy.copy(), "updates": self.updates, "trusted": self.trusted,
+                "energy": self._energy.copy(), "steps": self._steps, "first_fit": self._first_fit,
+                "updates": self.updates, "trusted": self.trusted,
                 "window": [list(pair) for pair in self._window]}  # fmt: skip
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -379,8 +407,20 @@ class PhysicsIdentifier:
         window = np.array(state.get("window", []), dtype=float).reshape(-1, 2)
         if not (np.all(np.isfinite(window)) and np.all(window >= 0)):
             raise ValueError("'window' must hold pairs of finite errors >= 0")
+        lam = self.config.forgetting  # a state saved before "steps" was kept: no change detected since
+        steps = _finite_at_least_zero(state, "steps", (1 - lam**updates) / (1 - lam) if lam < 1 else updates)
+        first_fit = _finite_at_least_zero(state, "first_fit", 0.0)
         self.theta = np.exp(log_scale) if self.linear else log_scale
+        self._steps, self._first_fit = steps, first_fit
         self._info, self._moment, self._energy = info, moment, energy
         self.updates, self.trusted = int(updates), bool(state["trusted"])
         self._window.clear()
         self._window.extend((float(e), float(n)) for e, n in window)
+
+
+def _finite_at_least_zero(state: dict[str, Any], key: str, default: float) -> float:
+    """A saved state's entry ``key`` (``default`` where it predates it), checked."""
+    value = state.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, int | float | np.number) or not 0 <= value < np.inf:
+        raise ValueError(f"'{key}' must be finite and >= 0, got {value!r}")
+    return float(value)

@@ -403,6 +403,28 @@ def test_with_a_perfect_predictor_the_real_closed_loop_follows_the_nominal_one(i
     assert tracking < 0.1 * np.abs((alone[:k] - nominal[:k])[:, :8] / scale).max()
 
 
+def test_with_the_gears_feedforward_the_gain_correction_is_the_horizons_nominal():
+    # The motor at 2x, predicted exactly: the policy's actions halved drive the real robot as the
+    # nominal one, so the prediction is the reference and the residual is zero.
+    oracle = ResidualController.from_artifact(
+        "dim-sac-InvertedDoublePendulum-v5", config=ResidualConfig(feedforward="gears"), ceiling=True
+    )
+    oracle.set_true_model(_true_model("InvertedDoublePendulum-v5", "idp-strong-actuator"))
+    np.testing.assert_allclose(oracle.model.gain, [2.0])
+    obs, _ = make_env("InvertedDoublePendulum-v5", seed=0).reset(seed=0)
+    intended = oracle.policy(obs[None])[0]
+    assert 0.05 < abs(intended[0]) < 1.0  # inside the limits, where halving is exact
+    oracle.reset(obs)
+    np.testing.assert_allclose(oracle.compute(obs), intended / 2.0, atol=1e-6)
+
+
+@pytest.mark.parametrize("env_id", TASKS)
+def test_the_automatic_feedforward_uses_the_gears_where_nothing_can_touch(env_id):
+    ctrl = ResidualController.from_artifact(f"dim-sac-{env_id}", config=ResidualConfig(feedforward="auto"))
+    assert ctrl.loop.kind == ("none" if env_id == "Hopper-v5" else "gears")
+    assert ResidualController.from_artifact(f"dim-sac-{env_id}").loop.kind == ctrl.loop.kind  # the default
+
+
 def test_a_diverging_identification_falls_back_to_the_pretrained_action():
     ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
     p = ctrl.model.identifier.p
@@ -758,6 +780,7 @@ _CONFIGS = {
     "default": {},
     "each": {"linearize": "each", "horizon": 4},
     "feedforward": {"feedforward": "input-matrix"},
+    "gears-feedforward": {"feedforward": "gears"},
     "no-feedforward": {"feedforward": "none"},
     "effort": {"effort": 1.0},
     "no-physics": {"physics": PhysicsConfig(enabled=False), "correction": CorrectionConfig(enabled=True)},

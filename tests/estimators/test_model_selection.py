@@ -90,6 +90,20 @@ def test_no_simpler_model_where_it_would_be_the_full_one():
     ident = SelectedIdentifier(params, GEARS)
     assert ident.simpler is None and ident.selected == "full"
     full = parameters_of(BatchSimulator(ENV).model, QUANTITIES, grouped=True)
-    assert SelectedIdentifier(full, PhysicsConfig()).simpler is None  # off by default
+    assert SelectedIdentifier(full, PhysicsConfig(simpler=())).simpler is None  # off where asked
+    assert SelectedIdentifier(full, PhysicsConfig()).simpler is not None  # the gears, by default
     with pytest.raises(ValueError, match="simpler"):
         PhysicsConfig(simpler=("motor",))
+
+
+def test_a_restart_drops_what_the_gears_learned_and_keeps_the_full_model():
+    params, learn = _setup(_weak)
+    ident = SelectedIdentifier(params, GEARS)
+    for _ in range(3):
+        learn(ident)
+    full = ident.full.state_dict()
+    ident.restart_simpler()  # as where the action delay in use moved
+    assert ident.simpler is not None and ident.simpler.updates == 0 and not ident.simpler.trusted
+    np.testing.assert_array_equal(ident.full.state_dict()["log_scale"], full["log_scale"])
+    learn(ident)  # one transition places the gear again
+    assert ident.simpler.updates == 1 and ident.simpler.trusted and abs(ident.simpler.scales[0] - 0.3) < 0.03

@@ -1,0 +1,79 @@
+"""The recursive identification's normal equations and prior (:mod:`dimctrl.estimators.physics_id`)."""
+
+import numpy as np
+import pytest
+
+from dimctrl.estimators.physics_id import PhysicsConfig, PhysicsIdentifier
+from dimctrl.robot.physics import Parameter
+
+
+def _identifier(p: int, **config) -> PhysicsIdentifier:
+    params = [Parameter(f"actuator_gear[{i}]", "actuator_gear", (i,)) for i in range(p)]
+    return PhysicsIdentifier(params, PhysicsConfig(**config))
+
+
+@pytest.mark.parametrize("forgetting", [0.999, 0.98, 1.0])
+@pytest.mark.parametrize("k", [1, 5, 200])
+def test_the_prior_weighs_one_steps_information_at_any_age(forgetting, k):
+    # k identical steps that read the log-scale as 0.5: with a prior of one step's information
+    # the estimate is k_eff / (k_eff + 1) of the reading, k_eff the forgetting's effective steps.
+    ident = _identifier(1, forgetting=forgetting, prior_weight=1.0, gate=1e9)
+    jacobian = np.array([[2.0], [1.0]])
+    for _ in range(k):
+        residual = jacobian @ (np.array([0.5]) - ident.theta)  # the error of the estimate, linear
+        ident.update(residual, jacobian, jacobian @ np.array([0.5]))
+    k_eff = k if forgetting == 1.0 else (1 - forgetting**k) / (1 - forgetting)
+    np.testing.assert_allclose(ident.theta, [0.5 * k_eff / (k_eff + 1)], rtol=1e-9)
+
+
+def test_the_prior_holds_a_direction_the_data_cannot_tell_from_the_first_step():
+    # Two parameters the data see only as their sum (a gear and a mass on one cart): the data
+    # place the sum; the prior splits it evenly instead of leaving the split to rounding.
+    ident = _identifier(2, prior_weight=1.0, gate=1e9)
+    jacobian = np.array([[1.0, 1.0]])
+    for _ in range(3):
+        ident.update(jacobian @ (np.array([0.3, 0.3]) - ident.theta), jacobian, jacobian @ np.array([0.3, 0.3]))
+    assert abs(ident.theta[0] - ident.theta[1]) < 1e-9
+    assert 0.2 < ident.theta.sum() < 0.6  # the sum near the reading 0.6, pulled a little towards 0
+
+
+def test_the_effective_steps_survive_a_saved_state():
+    ident = _identifier(1, gate=1e9)
+    jacobian = np.array([[1.0]])
+    for _ in range(4):
+        ident.update(jacobian @ (np.array([0.2]) - ident.theta), jacobian, jacobian @ np.array([0.2]))
+    copy = _identifier(1, gate=1e9)
+    copy.load_state_dict(ident.state_dict())
+    old = {k: v for k, v in ident.state_dict().items() if k != "steps"}  # saved before the count was kept
+    older = _identifier(1, gate=1e9)
+    older.load_state_dict(old)
+    for other in (copy, older):
+        other.update(jacobian @ (np.array([0.2]) - other.theta), jacobian, jacobian @ np.array([0.2]))
+    ident.update(jacobian @ (np.array([0.2]) - ident.theta), jacobian, jacobian @ np.array([0.2]))
+    np.testing.assert_allclose(copy.theta, ident.theta, rtol=1e-12)
+    np.testing.assert_allclose(older.theta, ident.theta, rtol=1e-9)
+
+
+def test_a_bad_effective_step_count_is_refused():
+    ident = _identifier(1)
+    state = ident.state_dict()
+    with pytest.raises(ValueError, match="'steps' must be finite"):
+        ident.load_state_dict({**state, "steps": -1.0})
+
+
+def _linear(**config) -> PhysicsIdentifier:
+    params = [Parameter("actuator_gear[0]", "actuator_gear", (0,))]
+    return PhysicsIdentifier(params, PhysicsConfig(**config), linear=True)
+
+
+def test_a_gear_trusted_after_its_first_step_stays_trusted_on_a_consistent_second():
+    # Gear 2 read from one step; the second step's input is a tenth of the first's, so its own
+    # nominal error is small beside the first's. Judged with the first step at its error before
+    # the fit (the nominal one), the window would distrust the estimate on step two.
+    ident = _linear(gate=1e9, prior_weight=0.01)
+    for push in (1.0, 0.1):
+        jacobian = np.array([[push], [0.5 * push]])  # a step is affine in a gear
+        truth = jacobian @ np.array([2.0])
+        ident.update(truth - jacobian @ ident.theta, jacobian, truth - jacobian @ np.ones(1))
+        assert ident.trusted, push
+    np.testing.assert_allclose(ident.theta, [2.0], rtol=0.01)
