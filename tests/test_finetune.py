@@ -175,7 +175,7 @@ def test_the_identification_state_round_trips_and_names_its_parameters():
     a = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
     state = a.identification_state()
     state["log_scale"] = np.full_like(state["log_scale"], 0.1)
-    state["trusted"] = True
+    state["trusted"], state["selected"] = True, "full"  # the full model's estimate in use
     b = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
     b.load_identification(json.loads(json.dumps(state, default=lambda v: v.tolist())))
     np.testing.assert_allclose(b.model.identifier.used_scales, np.exp(0.1))

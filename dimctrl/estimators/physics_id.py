@@ -122,21 +122,19 @@ class PhysicsConfig:
     fresh) without it, 0.47 / 1.00 with it; 20x damping from step 300 1.00 either way."""
     simpler: tuple[str, ...] = ("actuator_gear",)
     """A simpler model identified beside the full one while the full one is young: these
-    quantities alone (``("actuator_gear",)``: the gears, in linear scale), the others nominal;
-    the predictor uses a trusted model over an untrusted one, and between two trusted ones the
-    simpler unless the full model's errors over the trust window are below ``simpler_ratio``
-    times its own (:class:`~dimctrl.estimators.model_selection.SelectedIdentifier`). Empty
-    (the default): the full model alone. Measured with the gears (MPC, seeds 0-9, 1000 OSQP
-    iterations, recovery without / with): a fresh controller per episode on
-    InvertedDoublePendulum's 0.3x motor 0.60 / 0.80, 2x motor 0.69 / 0.56, damped, combined
-    and randomised unchanged; Reacher's weak motors 0.68 / 0.89, damped 0.69 / 0.72 (by
-    distance); but with the identification kept over the episodes, 20x damping 0.90 / 0.00:
-    the first episode falls either way, and as it falls the full model's estimate runs along
-    the direction the data cannot tell (gears and masses together, to 17x and 19x) and starts
-    every later episode there. The prior that should hold that direction is, in the first
-    steps, a thousandth of a step's information per step learned (it averages the
-    information as if over the forgetting's full memory); until that is mended the selection
-    is off by default."""
+    quantities alone (``("actuator_gear",)``, the default: the gears, in linear scale), the
+    others nominal; the predictor uses a trusted model over an untrusted one, and between two
+    trusted ones the simpler unless the full model's errors over the trust window are below
+    ``simpler_ratio`` times its own
+    (:class:`~dimctrl.estimators.model_selection.SelectedIdentifier`). Empty: the full model
+    alone. Measured (MPC, seeds 0-9, 1000 OSQP iterations, InvertedDoublePendulum, the gears'
+    feed-forward on; recovery without / with): a fresh controller per episode on the 0.3x
+    motor 0.40 / 0.90, the weak motor with 20x damping 0.90 / 1.00 (kept and fresh alike); an
+    unannounced one-step delay, fresh, 1.00 / 0.90 (the copies' Euler steps against the
+    robot's RK4 read the nominal motor as 0.89x, which one transition turns into a trusted
+    gear). It was off while the prior was mended: with the identification kept, 20x damping
+    recovered 0.90 / 0.00 under the old prior (a thousandth of a step's information in the
+    first steps), 0.90 / 0.90 now."""
     simpler_prior: float = 0.01
     """The simpler model's pull towards nominal, in units of one step's information (its
     ``prior_weight``): one transition places a gear, so the prior need barely hold it."""
