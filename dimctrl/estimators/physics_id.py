@@ -406,7 +406,7 @@ class PhysicsIdentifier:
         if not (np.all(np.isfinite(window)) and np.all(window >= 0)):
             raise ValueError("'window' must hold pairs of finite errors >= 0")
         lam = self.config.forgetting  # a state saved before "steps" was kept: no change detected since
-        steps = _finite_at_least_zero(state, "steps", (1 - lam**updates) / (1 - lam) if lam < 1 else updates)
+        steps = _finite_at_least_zero(state, "steps", float((1 - lam**updates) / (1 - lam) if lam < 1 else updates))
         first_fit = _finite_at_least_zero(state, "first_fit", 0.0)
         self.theta = np.exp(log_scale) if self.linear else log_scale
         self._steps, self._first_fit = steps, first_fit
