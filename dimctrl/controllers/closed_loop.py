@@ -41,10 +41,8 @@ class ClosedLoop:
     def __init__(self, policy: Any, model: RobotModel, config: ResidualConfig, value: Any = None) -> None:
         self.policy, self.model, self.config, self.value = policy, model, config, value
         self.incremental = bool(getattr(policy, "incremental", False))
-        predictor = model.predictor
         if config.feedforward == "auto":  # the gears where nothing touches (Hopper measured worse)
-            free = isinstance(predictor, BatchSimulator) and not predictor.contacts_possible
-            self.kind = "gears" if free else "none"
+            self.kind = "gears" if model.contact_free else "none"
         else:
             self.kind = config.feedforward
         self.feedforward = self.kind != "none"

@@ -86,8 +86,7 @@ class RobotModel:
             self.physical = PhysicalModel(self.predictor.model, params)
         physics = cfg.physics
         if physics.change_ratio is None:  # change detection where nothing touches (Hopper's contacts trip it)
-            free = isinstance(self.predictor, BatchSimulator) and not self.predictor.contacts_possible
-            physics = replace(physics, change_ratio=10.0 if free else 0.0)
+            physics = replace(physics, change_ratio=10.0 if self.contact_free else 0.0)
         self.identifier = SelectedIdentifier(params, physics, fast_probes="identification" in cfg.fast_probes)
         self._gears = [i for i, p in enumerate(params) if p.quantity == "actuator_gear"]
         correction = cfg.correction if not self.exact else replace(cfg.correction, enabled=False)
@@ -101,6 +100,12 @@ class RobotModel:
     def step(self, x: np.ndarray, a: np.ndarray) -> np.ndarray:
         """The predicted next state: the predictor's step plus the correction."""
         return self.predictor.step_one(x, a) + self.correction(x, a)
+
+    @property
+    def contact_free(self) -> bool:
+        """Whether the predictor is a simulator on which no contact can occur (the ``auto``
+        settings' test: the gears' feed-forward and change detection there, not on Hopper)."""
+        return isinstance(self.predictor, BatchSimulator) and not self.predictor.contacts_possible
 
     @property
     def identity(self) -> bool:

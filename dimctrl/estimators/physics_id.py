@@ -117,9 +117,11 @@ class PhysicsConfig:
     default because on Hopper its contacts trip it again and again (light torso: 36 detections
     in 3 episodes, mean return 1057 -> 789; weak motors 482 -> 466; against the window's largest
     error instead of its median, 17 detections and 805, and IDP's first episode lost), hence
-    on only where nothing touches. Measured with this commit's other defaults (seeds 0-9):
-    InvertedDoublePendulum's motor dropping to 0.3x at step 300 recovered 0.30 / 0.31 (kept /
-    fresh) without it, 0.47 / 1.00 with it; 20x damping from step 300 1.00 either way."""
+    on only where nothing touches. Measured with the other defaults of this commit (seeds
+    0-9, kept / fresh): InvertedDoublePendulum's motor dropping to 0.3x at step 300 0.54 /
+    1.00 with it (docs/results/horizon), 0.30 / 0.31 without it (before the trust test's
+    first-step change); 20x damping from step 300 1.00 either way. It costs robots that do not
+    change: without it the 0.3x motor recovered 0.90 kept (0.70 with), 20x damping 0.90 (0.80)."""
     simpler: tuple[str, ...] = ("actuator_gear",)
     """A simpler model identified beside the full one while the full one is young: these
     quantities alone (``("actuator_gear",)``, the default: the gears, in linear scale), the
