@@ -10,6 +10,7 @@ the chain rule :math:`J = W_L D_{L-1} W_{L-1} \cdots D_1 W_1` with
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable
 from typing import Any
@@ -34,6 +35,21 @@ _ACTIVATIONS: dict[type[nn.Module], _Activation] = {
     nn.SiLU: (lambda z: z * expit(z), _silu_grad),
     nn.Tanh: (np.tanh, lambda z: 1.0 - np.tanh(z) ** 2),
 }
+
+
+_ROWS, _WIDE = 3, 64
+"""Batches of 2 to ``_ROWS`` inputs go through layers at least ``_WIDE`` wide one row at a
+time: measured with NumPy's OpenBLAS on this project's machines, a (2, 256) by (256, 256)
+float32 product took 23 µs as one matrix product and 11 µs as two vector products (the
+matrix product packs its operands first); at 4 rows the two ways were even."""
+
+
+def _by_rows(h: np.ndarray, Wt: np.ndarray) -> np.ndarray:
+    """``h @ Wt`` row by row (matrix-vector products) for a batch of a few rows."""
+    out = np.empty((h.shape[0], Wt.shape[1]), np.result_type(h, Wt))
+    for i in range(h.shape[0]):
+        np.matmul(h[i], Wt, out=out[i])
+    return out
 
 
 class FrozenMLP:
@@ -69,20 +85,34 @@ class FrozenMLP:
         # ReLU layers are applied in place.
         self._forward = [np.ascontiguousarray(W.T) for W in self.weights]
         self._relu = [act is _ACTIVATIONS[nn.ReLU] for act in self.activations]
+        self._wide = [min(W.shape) >= _WIDE for W in self.weights]
+        layers = (self._forward[:-1], self.biases[:-1], self.activations, self._relu, self._wide[:-1])
+        self._hidden = list(zip(*layers, strict=True))
 
     @property
     def in_features(self) -> int:
         return int(self.weights[0].shape[1])
 
+    def first_outputs(self, k: int) -> FrozenMLP:
+        """A copy that computes only the first ``k`` outputs (a SAC actor's means, not its
+        log-standard deviations)."""
+        head = copy.copy(self)
+        head.weights, head.biases = [*self.weights[:-1], self.weights[-1][:k]], [*self.biases[:-1], self.biases[-1][:k]]
+        head._forward = [*self._forward[:-1], np.ascontiguousarray(self._forward[-1][:, :k])]
+        head._wide = [*self._wide[:-1], min(head.weights[-1].shape) >= _WIDE]
+        return head
+
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """Output for one input ``(in,)`` or a batch ``(B, in)``."""
         h: np.ndarray = np.asarray(x, self.dtype)
-        layers = zip(self._forward[:-1], self.biases[:-1], self.activations, self._relu, strict=True)
-        for Wt, b, (act, _), relu in layers:
-            h = h @ Wt
+        rows = h.ndim == 2 and 1 < h.shape[0] <= _ROWS
+        for Wt, b, (act, _), relu, wide in self._hidden:
+            h = _by_rows(h, Wt) if rows and wide else h @ Wt
             h += b
             h = np.maximum(h, 0.0, out=h) if relu else act(h)
-        return np.asarray(h @ self._forward[-1] + self.biases[-1], np.float64)
+        Wt = self._forward[-1]
+        out = _by_rows(h, Wt) if rows and self._wide[-1] else h @ Wt
+        return np.asarray(out + self.biases[-1], np.float64)
 
     def with_jacobian(self, x: np.ndarray, columns: slice, rows: slice) -> tuple[np.ndarray, np.ndarray]:
         """Output for one input ``(in,)`` and the Jacobian of ``out[rows]`` w.r.t. ``x[columns]``."""
@@ -118,13 +148,14 @@ class FrozenPolicy:
     """
 
     def __init__(self, policy: Any) -> None:
-        self._net = FrozenMLP(policy.actor.net)
         self.action_dim = int(policy.action_dim)
+        self._net = FrozenMLP(policy.actor.net).first_outputs(self.action_dim)  # the means
         self.obs_dim = int(policy.obs_dim)
         self.increment_limit: float | None = getattr(policy, "increment_limit", None)
         self._low = np.asarray(policy.action_spec.low, float)
         self._high = np.asarray(policy.action_spec.high, float)
         self._half = 0.5 * (self._high - self._low)
+        self._mid = self._low + self._half
         self._step = None if self.increment_limit is None else self.increment_limit * (self._high - self._low)
 
     @property
@@ -141,8 +172,7 @@ class FrozenPolicy:
         """The action (an observation the network overflows on gives the range's centre, or
         for an incremental policy no increment)."""
         if self._step is None:
-            t = _finite(np.tanh(self._net(obs)[..., : self.action_dim]))
-            action = self._low + (t + 1.0) * self._half
+            action = self._mid + _finite(np.tanh(self._net(obs))) * self._half
         else:
             if prev is None:
                 from dimctrl.errors import ControllerError
@@ -150,7 +180,7 @@ class FrozenPolicy:
                 raise ControllerError("this policy is incremental: call it with the previous action too")
             obs, prev = np.asarray(obs, float), np.asarray(prev, float)
             mu = self._net(np.concatenate([obs, np.broadcast_to(prev, (*obs.shape[:-1], self.action_dim))], -1))
-            action = prev + self._step * _finite(np.tanh(mu[..., : self.action_dim]))
+            action = prev + self._step * _finite(np.tanh(mu))
         return np.minimum(np.maximum(action, self._low), self._high)
 
     act = __call__
@@ -163,6 +193,5 @@ class FrozenPolicy:
         m = self.action_dim
         out, dmu = self._net.with_jacobian(np.asarray(obs, float), slice(0, self.obs_dim), slice(0, m))
         t = np.tanh(out[:m])
-        half = 0.5 * (self._high - self._low)
-        action = np.minimum(np.maximum(self._low + (t + 1.0) * half, self._low), self._high)
-        return action, (half * (1.0 - t * t))[:, None] * dmu
+        action = np.minimum(np.maximum(self._mid + t * self._half, self._low), self._high)
+        return action, (self._half * (1.0 - t * t))[:, None] * dmu

@@ -67,9 +67,10 @@ class ClosedLoop:
         (to the LQR plan, or with anything non-finite to no residual), and the clock after the
         rollouts, the linearisation and the solve. ``filtered``: keep the predictor's open-loop
         Jacobian for the state filter's next step."""
-        ref, xb, actions, outputs, ref_outputs = self.rollouts(st, act, act.limited, x, s)
+        gain = self.input_gain(st)  # once per plan: the same over the horizon
+        ref, xb, actions, outputs, ref_outputs = self.rollouts(st, act, act.limited, x, s, gain)
         t_roll = time.perf_counter()
-        A, B, F = self.linearize(st, act, xb, actions, outputs)
+        A, B, F = self.linearize(st, act, xb, actions, outputs, gain)
         if filtered:  # the filter's model for the next step
             st.open_loop_jacobian = (A[0] - B[0] @ F[0])[: self.nx, : self.nx]
         g = self.terminal_gradient(xb[-1])  # the value's gradient, if the objective has one
@@ -106,43 +107,60 @@ class ClosedLoop:
         return np.asarray(self.policy(obs, prev) if self.incremental else self.policy(obs))
 
     def rollouts(
-        self, st: ResidualState, act: Actuators, limited: bool, x: np.ndarray, s: np.ndarray
-    ) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+        self, st: ResidualState, act: Actuators, limited: bool, x: np.ndarray, s: np.ndarray,
+        gain: np.ndarray | None = None,
+    ) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
         """The nominal closed loop (reference) and the predicted real one, H steps from ``x``:
         their states, the predicted applied actions, and the policy's outputs along the
-        prediction and along the reference."""
+        prediction and along the reference. ``gain``: the feed-forward's input gain (default
+        :meth:`input_gain`)."""
         H = self.config.horizon
+        prev = self.previous(st) if self.incremental else np.zeros(self.m)  # unused by an absolute policy
+        if not limited and self.model.identity:  # the predictor is the nominal robot: one rollout serves both
+            ref, ref_outputs = self._reference(x, s, prev)
+            return ref, list(ref), ref_outputs, ref_outputs, ref_outputs
+        divide = (self.input_gain(st) if gain is None else gain) if self.feedforward else None
         ref, xb = [x], [x]
         actions = np.empty((H, self.m))
-        prev = self.previous(st) if self.incremental else np.zeros(self.m)  # unused by an absolute policy
-        if not limited and self.model.identity:
-            for j in range(H):  # the predictor is the nominal robot: one rollout serves both
-                seen = (s if j == 0 else self.model.nominal.obs_of(ref[j])[0])[None]
-                actions[j] = prev = self.policy_actions(seen, prev[None])[0]
-                ref.append(self.model.nominal.step_one(ref[j], actions[j]))
-            return ref, list(ref), actions, actions, actions
-        previous = st.last_action
-        outputs = np.empty((2, H, self.m))  # the policy's, along the reference and the prediction
+        previous, nominal, step = st.last_action, self.model.nominal, self.model.step
+        both = np.empty((2, H, self.m))  # the policy's outputs, along the reference and the prediction
         prevs = np.array([prev, prev])
+        for j in range(H):  # both in one batch of the policy (one state at the start, where they meet)
+            if j == 0:
+                both[:, 0] = self.policy_actions(s[None], prevs[:1])
+                prevs = both[:, 0]
+            else:
+                prevs = both[:, j] = self.policy_actions(nominal.obs_of(np.array([ref[j], xb[j]])), prevs)
+            command = both[1, j] if divide is None else both[1, j] / divide
+            actions[j] = previous = act.one(command, previous)  # the robot's actuators
+            ref.append(nominal.step_one(ref[j], both[0, j]))
+            xb.append(step(xb[j], actions[j]))
+        return ref, xb, actions, both[1], both[0]
+
+    def _reference(self, x: np.ndarray, s: np.ndarray, prev: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+        """The nominal closed loop from ``x`` (observation ``s``): its states and the policy's
+        outputs."""
+        H, nominal = self.config.horizon, self.model.nominal
+        ref, outputs = [x], np.empty((H, self.m))
         for j in range(H):
-            seen = np.array([s, s]) if j == 0 else self.model.nominal.obs_of(np.array([ref[j], xb[j]]))
-            both = prevs = outputs[:, j] = self.policy_actions(seen, prevs)
-            command = both[1] / self.input_gain(st) if self.feedforward else both[1]
-            actions[j] = previous = act(command[None], previous)[0]  # the robot's actuators
-            ref.append(self.model.nominal.step_one(ref[j], both[0]))
-            xb.append(self.model.step(xb[j], actions[j]))
-        return ref, xb, actions, outputs[1], outputs[0]
+            seen = (s if j == 0 else nominal.obs_of(ref[j])[0])[None]
+            outputs[j] = prev = self.policy_actions(seen, prev[None])[0]
+            ref.append(nominal.step_one(ref[j], outputs[j]))
+        return ref, outputs
 
     def jacobians(
-        self, st: ResidualState, act: Actuators, x: np.ndarray, x_next: np.ndarray, a: np.ndarray, prev: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        self, st: ResidualState, act: Actuators, x: np.ndarray, x_next: np.ndarray, a: np.ndarray, prev: np.ndarray,
+        gain: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
         """At ``(x, a)``, by forward differences in one batch: the closed-loop Jacobian
         ``d/dx [f(x, pi(obs(x))) + c(x, pi(obs(x)))]`` (policy feedback included), the input
         matrix ``d f / d a`` and the policy's Jacobian ``F = d pi(obs(x)) / d x`` (from the same
         probes); ``x_next`` is the unperturbed prediction. For an incremental policy (``prev``
         its previous output) ``A`` and ``F`` are of the state ``(x, prev)``: ``A`` also holds
         ``d/dprev`` and the rows of the policy's next output, ``F`` is ``(m, nx + m)``; ``B``
-        is the state's rows only."""
+        is the state's rows only. ``gain``: the feed-forward's input gain (default
+        :meth:`input_gain`)."""
+        gain = self.input_gain(st) if gain is None else gain
         h, hu = self.config.fd_step, self.config.fd_step * (act.high - act.low)
         nx, m = self.nx, self.m
         probes = x[None] + h * np.eye(nx)
@@ -153,7 +171,7 @@ class ClosedLoop:
             prevs = np.concatenate([np.repeat(prev[None], nx + 1, 0), prev[None] + np.diag(hu)])
         seen = self.policy_actions(obs, prevs)
         if self.feedforward:
-            seen = seen / self.input_gain(st)[None]
+            seen = seen / gain[None]
         pi, a_probes, p_probes = seen[0], seen[1 : nx + 1], seen[nx + 1 :]
         states = np.concatenate([probes, np.repeat(x[None], m + len(p_probes), 0)])
         pushes = np.concatenate([a_probes, a[None] + np.diag(hu), p_probes])
@@ -181,14 +199,15 @@ class ClosedLoop:
         A_prev = (nxt[nx + m :] + self.model.correction(at_x, p_probes) - x_next[None]).T / hu[None, :]
         F = np.hstack([F, (p_probes - pi[None]).T / hu[None, :]])
         # The policy's next output is its action before the feedforward's division.
-        output = F * self.input_gain(st)[:, None] if self.feedforward else F
+        output = F * gain[:, None] if self.feedforward else F
         return np.block([[A, A_prev], [output]]), B, F
 
     def linearize(
-        self, st: ResidualState, act: Actuators, xb: list[np.ndarray], actions: np.ndarray, outputs: np.ndarray
-    ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+        self, st: ResidualState, act: Actuators, xb: list[np.ndarray], actions: np.ndarray, outputs: np.ndarray,
+        gain: np.ndarray | None = None,
+    ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:  # fmt: skip
         """Closed-loop Jacobians, input matrices and policy Jacobians along the prediction
-        (``outputs``: an incremental policy's along it)."""
+        (``outputs``: an incremental policy's along it; ``gain``: as in :meth:`jacobians`)."""
         cfg, H = self.config, self.config.horizon
         last = st.last_action if st.last_action is not None else actions[0]
         Acl: list[np.ndarray] = []
@@ -199,7 +218,7 @@ class ClosedLoop:
             if j % stride == 0:
                 a_prev = last if j == 0 else actions[j - 1]
                 own = (self.previous(st) if j == 0 else outputs[j - 1]) if self.incremental else a_prev
-                A, B, F = self.jacobians(st, act, xb[j], xb[j + 1], actions[j], own)
+                A, B, F = self.jacobians(st, act, xb[j], xb[j + 1], actions[j], own, gain)
                 if self.incremental:  # the residual does not reach the policy's own previous action
                     B = np.vstack([B, np.zeros((self.m, self.m))])
                 Acl.append(A)

@@ -125,6 +125,10 @@ class Actuators:
                 return self(np.asarray(candidate, float)[None], previous)[0]
         raise AssertionError("the range's centre is finite")  # pragma: no cover - limits are checked finite
 
+    def one(self, command: np.ndarray, previous: np.ndarray | None) -> np.ndarray:
+        """What the actuators make of one command ``(m,)``: range, then slew."""
+        return actuate(command, self.low, self.high, self.slew, previous)
+
     def __call__(self, commands: np.ndarray, previous: np.ndarray | None) -> np.ndarray:
         """What the actuators make of a sequence of commands ``(k, m)``: range, then slew."""
         out = np.empty_like(commands)

@@ -98,8 +98,9 @@ class RobotModel:
     # -- predicting and learning ----------------------------------------------------------
 
     def step(self, x: np.ndarray, a: np.ndarray) -> np.ndarray:
-        """The predicted next state: the predictor's step plus the correction."""
-        return self.predictor.step_one(x, a) + self.correction(x, a)
+        """The predicted next state: the predictor's step plus the correction (while trusted)."""
+        nxt = self.predictor.step_one(x, a)
+        return nxt + self.correction(x, a) if self.correction.trusted else nxt
 
     @property
     def contact_free(self) -> bool:

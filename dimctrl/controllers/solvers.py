@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from functools import cache
 
 import numpy as np
 import osqp
@@ -227,18 +228,23 @@ def _box_stage(H: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> 
     return np.array([1 if v[i] >= hil[i] else -1 if v[i] <= lol[i] else 0 for i in range(m)], dtype=int)
 
 
+@cache
+def _toeplitz(H: int) -> np.ndarray:
+    """``(H, H)`` block indices: ``l - j`` on and below the diagonal, ``H`` (the zero block) above."""
+    lag = np.arange(H)[:, None] - np.arange(H)[None, :]
+    return np.where(lag >= 0, lag, H)
+
+
 def condense(A: list[np.ndarray], B: list[np.ndarray]) -> np.ndarray:
     """``G`` ``(H n, H m)`` with ``delta x_{l}`` (rows ``(l-1) n .. l n``) ``= G_l U``."""
     H, (n, m) = len(A), B[0].shape
-    G = np.zeros((H * n, H * m))
     if all(a is A[0] for a in A) and all(b is B[0] for b in B):  # held: G is block Toeplitz
-        powers = [B[0]]  # A^k B
-        for _ in range(H - 1):
-            powers.append(A[0] @ powers[-1])
-        blocks = G.reshape(H, n, H, m)
-        for j in range(H):
-            blocks[j:, :, j, :] = np.asarray(powers[: H - j])
-        return G
+        powers = np.empty((H + 1, n, m))  # A^k B, and a block of zeros
+        powers[0], powers[H] = B[0], 0.0
+        for k in range(1, H):
+            np.matmul(A[0], powers[k - 1], out=powers[k])
+        return powers[_toeplitz(H)].transpose(0, 2, 1, 3).reshape(H * n, H * m)
+    G = np.zeros((H * n, H * m))
     for j in range(H):
         M = B[j]
         for ell in range(j + 1, H + 1):  # delta x_ell depends on u_j for ell > j
@@ -287,6 +293,9 @@ class HorizonMPC:
         rows = size * (2 if slew is not None else 1)
         self._P_pattern = sp.triu(np.ones((size, size)), format="csc")
         self._A_pattern = sp.csc_matrix(np.ones((rows, size)))
+        self._range = (np.tile(self.low, horizon), np.tile(self.high, horizon))
+        self._R: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._triu = np.tril_indices(size)[::-1]  # the upper triangle's entries in CSC order (column by column)
         self._solver: osqp.OSQP | None = None
 
     def solve(
@@ -310,39 +319,8 @@ class HorizonMPC:
             ``(n,)`` a linear term ``g' delta x_H`` added to the cost (a terminal value's
             negative gradient at the predicted last state).
         """
-        H, m, n = self.H, self.m, A[0].shape[0]
-        G = condense(A, B)
-        weights = np.tile(np.diag(Q), H)
-        if P_terminal is not None:  # the terminal weight is used through its diagonal here
-            weights[-n:] += np.diag(P_terminal)
-        D = np.concatenate(d)
-        WG = weights[:, None] * G
-        hess = G.T @ WG
-        for j in range(H):  # + the block diagonal of R
-            hess[j * m : (j + 1) * m, j * m : (j + 1) * m] += R
-        hess *= 2.0
-        q = 2.0 * (WG.T @ D)
-        if terminal_gradient is not None:
-            q += G[-n:].T @ terminal_gradient
-        # Applied action at step j: actions_j + F_j delta x_j + u_j = actions_j + C_j U.
-        C = np.zeros((H * m, H * m))
-        C[:m, :m] = np.eye(m)
-        for j in range(1, H):
-            C[j * m : (j + 1) * m] = F[j] @ G[(j - 1) * n : j * n]
-            C[j * m : (j + 1) * m, j * m : (j + 1) * m] += np.eye(m)
-        flat = actions.reshape(-1)
-        lo, hi = np.tile(self.low, H) - flat, np.tile(self.high, H) - flat
-        blocks = [C]
-        if self.slew is not None:
-            change = C.copy()
-            change[m:] -= C[:-m]
-            step = np.concatenate([actions[:1] - previous[None], np.diff(actions, axis=0)]).reshape(-1)
-            bound = np.tile(self.slew, H)
-            blocks.append(change)
-            lo, hi = np.concatenate([lo, -bound - step]), np.concatenate([hi, bound - step])
-        Acon = np.vstack(blocks)
-        px = _triu_values(hess)
-        ax = Acon.T.reshape(-1)  # column-major, matching the dense CSC pattern
+        px, q, ax, lo, hi = self.problem(A, B, d, Q, R, F, actions, previous, P_terminal, terminal_gradient)
+        H, m = self.H, self.m
         start = time.perf_counter()
         try:
             if self._solver is None:
@@ -367,13 +345,54 @@ class HorizonMPC:
         u = np.asarray(res.x, float).reshape(H, m).copy() if ok else np.zeros((H, m))
         return HorizonMPCResult(u, status, ok, int(res.info.iter), elapsed)
 
+    def problem(
+        self, A: list[np.ndarray], B: list[np.ndarray], d: list[np.ndarray], Q: np.ndarray, R: np.ndarray,
+        F: list[np.ndarray], actions: np.ndarray, previous: np.ndarray, P_terminal: np.ndarray | None = None,
+        terminal_gradient: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+        """OSQP's data for :meth:`solve`'s arguments: the Hessian's upper triangle and the
+        constraint matrix as the values of their dense CSC patterns, the linear term and the
+        constraint bounds (the arrays built at once: in Python, block by block, this took
+        longer than OSQP's solve on InvertedDoublePendulum)."""
+        H, m, n = self.H, self.m, A[0].shape[0]
+        G = condense(A, B)
+        weights = self._repeated(np.diag(Q))
+        if P_terminal is not None:  # the terminal weight is used through its diagonal here
+            weights[-n:] += np.diag(P_terminal)
+        D = np.concatenate(d)
+        WG = weights[:, None] * G
+        hess = G.T @ WG
+        hess += self._block_diagonal(R)
+        hess *= 2.0
+        q = 2.0 * (WG.T @ D)
+        if terminal_gradient is not None:
+            q += G[-n:].T @ terminal_gradient
+        # Applied action at step j: actions_j + F_j delta x_j + u_j = actions_j + C_j U.
+        C = np.eye(H * m)
+        rows = G.reshape(H, n, H * m)[:-1]  # delta x_1 .. delta x_{H-1}
+        policy = F[0] if all(f is F[0] for f in F) else np.asarray(F[1:])  # held over the horizon, or each
+        C[m:] += np.matmul(policy, rows).reshape(-1, H * m)
+        flat = actions.reshape(-1)
+        lo, hi = self._range[0] - flat, self._range[1] - flat
+        if self.slew is not None:
+            change = C.copy()
+            change[m:] -= C[:-m]
+            step = np.concatenate([actions[:1] - previous[None], np.diff(actions, axis=0)]).reshape(-1)
+            bound = self._repeated(self.slew)
+            C = np.vstack([C, change])
+            lo, hi = np.concatenate([lo, -bound - step]), np.concatenate([hi, bound - step])
+        return hess[self._triu], q, C.T.reshape(-1), lo, hi
+
+    def _repeated(self, v: np.ndarray) -> np.ndarray:
+        """A new array of ``v`` repeated over the horizon (as ``np.tile``, a quarter of its time)."""
+        return np.concatenate([v] * self.H)
+
+    def _block_diagonal(self, R: np.ndarray) -> np.ndarray:
+        """``R`` on the horizon's diagonal blocks (kept while the caller passes the same ``R``)."""
+        if self._R is None or self._R[0] is not R or not np.array_equal(self._R[1], R):
+            self._R = (R, R.copy(), np.kron(np.eye(self.H), R))
+        return self._R[2]
+
     def reset(self) -> None:
         """Drop the solver (no warm start at the next solve)."""
         self._solver = None
-
-
-def _triu_values(M: np.ndarray) -> np.ndarray:
-    """The upper triangle of ``M`` in CSC order (column by column, rows 0..j)."""
-    size = M.shape[0]
-    cols = [M[: j + 1, j] for j in range(size)]
-    return np.concatenate(cols)

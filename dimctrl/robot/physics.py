@@ -137,7 +137,11 @@ def _massive(model: mujoco.MjModel, share: float = 0.01) -> list[int]:
 
 
 class PhysicalModel:
-    """Sets a simulator model's parameters to nominal times per-parameter scales."""
+    """Sets a simulator model's parameters to nominal times per-parameter scales.
+
+    The parameters' entries of the model are this object's to write: it skips a parameter
+    whose scale has not moved since it last wrote it, so a value written there by anything
+    else stays until that scale moves."""
 
     def __init__(self, model: mujoco.MjModel, parameters: list[Parameter]) -> None:
         self.model, self.parameters = model, parameters
@@ -162,21 +166,27 @@ class PhysicalModel:
                 model.body_inertia if inertia else None, self._nominal["body_inertia"][rows] if inertia else None,
             ))  # fmt: skip
             self._additive.append(None if p.reference is None else np.asarray(p.reference, float))
+        self._written = [np.nan] * len(parameters)  # the scale each parameter was last written at (none yet)
 
     def apply(self, scales: np.ndarray) -> None:
         """Nominal values times ``scales`` (one per parameter; 1 everywhere is the nominal robot).
 
-        Only the parameters' own entries are written (the identification's finite differences
-        call this once per parameter and step). Body inertia scales with mass. ``mj_setConst``
-        is not run: the quantities it derives (subtree masses, solver scalings) do not enter
-        the smooth dynamics of a step.
+        Only the parameters' own entries are written, and only those whose scale differs from
+        the one this wrote last (the identification's finite differences call this once per
+        parameter and step, each probe moving one scale). Body inertia scales with mass.
+        ``mj_setConst`` is not run: the quantities it derives (subtree masses, solver
+        scalings) do not enter the smooth dynamics of a step.
         """
-        for (target, nominal, rows, twin, twin_nominal), added, scale in zip(
-            self._writes, self._additive, scales, strict=True
+        for k, ((target, nominal, rows, twin, twin_nominal), added, value) in enumerate(
+            zip(self._writes, self._additive, scales, strict=True)
         ):
+            scale = float(value)
+            if scale == self._written[k]:
+                continue
+            self._written[k] = scale
             if added is not None:  # zero in the nominal model: an amount added above scale 1
-                target[rows] = nominal + added * max(float(scale) - 1.0, 0.0)
+                target[rows] = nominal + added * max(scale - 1.0, 0.0)
                 continue
             target[rows] = nominal * scale
-            if twin is not None:
+            if twin is not None and twin_nominal is not None:
                 twin[rows] = twin_nominal * scale

@@ -34,6 +34,20 @@ def test_frozen_mlp_and_its_jacobian_match_torch(activation):
     np.testing.assert_allclose(single(x), out, atol=1e-5)
 
 
+@pytest.mark.parametrize("batch", [1, 2, 3, 4])
+def test_frozen_mlp_of_wide_layers_matches_torch_at_every_small_batch(batch):
+    # Batches of 2 and 3 go through the wide layers row by row, the others as one matrix product.
+    torch.manual_seed(2)
+    net = mlp(9, 6, (96, 80)).double()
+    x = np.random.default_rng(batch).normal(size=(batch, 9))
+    expected = net(torch.as_tensor(x)).detach().numpy()
+    np.testing.assert_allclose(FrozenMLP(net, dtype=np.float64)(x), expected, atol=1e-12)
+    np.testing.assert_allclose(FrozenMLP(net)(x), expected, atol=1e-4)
+    head = FrozenMLP(net, dtype=np.float64).first_outputs(2)
+    np.testing.assert_allclose(head(x), expected[:, :2], atol=1e-12)
+    np.testing.assert_allclose(head.with_jacobian(x[0], slice(0, 9), slice(0, 2))[0], expected[0, :2], atol=1e-12)
+
+
 def test_frozen_mlp_refuses_other_layers():
     with pytest.raises(TypeError, match="FrozenMLP"):
         FrozenMLP(torch.nn.Sequential(torch.nn.Linear(2, 2), torch.nn.Dropout(), torch.nn.Linear(2, 2)))
@@ -44,6 +58,9 @@ def test_frozen_policy_matches_the_policy(ip_artifact):
     frozen = FrozenPolicy(policy)
     obs = np.random.default_rng(0).normal(size=(20, 4)) * 0.3
     np.testing.assert_allclose(frozen(obs), policy.act(obs), atol=1e-5)
+    for batch in (1, 2, 3):
+        np.testing.assert_allclose(frozen(obs[:batch]), policy.act(obs[:batch]), atol=1e-5)
+    np.testing.assert_allclose(frozen(obs[0]), policy.act(obs[:1])[0], atol=1e-5)
 
 
 @pytest.mark.parametrize("form", ["affine", "paper"])

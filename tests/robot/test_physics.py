@@ -1,0 +1,48 @@
+import numpy as np
+import pytest
+
+from dimctrl.robot import Robot
+from dimctrl.robot.physics import PhysicalModel, parameters_of
+
+
+def _values(model):
+    return (model.actuator_gear[:, 0].copy(), model.dof_damping.copy(), model.body_mass.copy(),
+            model.body_inertia.copy(), model.dof_armature.copy())  # fmt: skip
+
+
+def test_apply_writes_nominal_values_times_scales_whatever_was_written_before():
+    robot = Robot.from_env_id("InvertedDoublePendulum-v5")
+    model = robot.model
+    params = parameters_of(model, ("actuator_gear", "joint_damping", "body_mass", "joint_armature"), grouped=True,
+                           additive=("joint_armature",))  # fmt: skip
+    names = [p.quantity for p in params]
+    assert sorted(names) == ["actuator_gear", "body_mass", "joint_armature", "joint_damping"]
+    gear, damping, mass, inertia, armature = _values(model)
+    physical = PhysicalModel(model, params)
+    rng = np.random.default_rng(0)
+    for scales in [rng.uniform(0.5, 2.0, len(params)) for _ in range(6)] + [np.ones(len(params))]:
+        # one scale moved at a time (as the identification's probes do), then all of them
+        for k in range(len(params)):
+            probe = np.ones(len(params))
+            probe[k] = 1.5
+            physical.apply(probe)
+        physical.apply(scales)
+        physical.apply(scales)  # again: nothing to write
+        by = dict(zip(names, scales, strict=True))
+        np.testing.assert_array_equal(model.actuator_gear[:, 0], gear * by["actuator_gear"])
+        np.testing.assert_array_equal(model.dof_damping, damping * by["joint_damping"])
+        moved = list(params[names.index("body_mass")].rows)
+        np.testing.assert_array_equal(model.body_mass[moved], mass[moved] * by["body_mass"])
+        np.testing.assert_array_equal(model.body_inertia[moved], inertia[moved] * by["body_mass"])
+        added = params[names.index("joint_armature")]
+        rows = list(added.rows)
+        expected = armature[rows] + np.asarray(added.reference) * max(by["joint_armature"] - 1.0, 0.0)
+        np.testing.assert_array_equal(model.dof_armature[rows], expected)
+    np.testing.assert_array_equal(model.actuator_gear[:, 0], gear)  # the last scales were the nominal ones
+
+
+def test_apply_refuses_a_wrong_number_of_scales():
+    model = Robot.from_env_id("InvertedPendulum-v5").model
+    physical = PhysicalModel(model, parameters_of(model, ("actuator_gear", "joint_damping")))
+    with pytest.raises(ValueError):
+        physical.apply(np.ones(5))
