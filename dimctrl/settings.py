@@ -157,6 +157,16 @@ _ALL = [
         lambda: ResidualConfig(physics=PhysicsConfig(simpler=())),
     ),
     _horizon(
+        "h-mpc-per-body",
+        "h-mpc with one mass scale per body on every robot (the default where a contact can occur)",
+        lambda: ResidualConfig(physics=PhysicsConfig(apart=("body_mass",))),
+    ),
+    _horizon(
+        "h-mpc-grouped-masses",
+        "h-mpc with one mass scale for all bodies on every robot (the default where nothing touches)",
+        lambda: ResidualConfig(physics=PhysicsConfig(apart=())),
+    ),
+    _horizon(
         "h-mpc-no-ff",
         "h-mpc predicting the policy's actions as they are (no feed-forward of the identified gears)",
         lambda: ResidualConfig(feedforward="none"),

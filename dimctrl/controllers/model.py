@@ -82,7 +82,10 @@ class RobotModel:
             self.physical = InputGains(self.predictor, params)
         else:
             additive = cfg.physics.additive
-            params = parameters_of(self.predictor.model, quantities, cfg.physics.grouped, additive) if identify else []
+            grouped, apart = cfg.physics.grouped, cfg.physics.apart
+            if apart is None:  # one mass per body where a contact can occur (Hopper's lighter torso)
+                apart = () if self.contact_free else ("body_mass",)
+            params = parameters_of(self.predictor.model, quantities, grouped, additive, apart) if identify else []
             self.physical = PhysicalModel(self.predictor.model, params)
         physics = cfg.physics
         if physics.change_ratio is None:  # change detection where nothing touches (Hopper's contacts trip it)

@@ -82,6 +82,19 @@ class PhysicsConfig:
     episodes after the first; grouped (3 scales) the prediction error fell to 0.02 and only
     the first episode was lost, on the motor and under 20x damping alike. A mismatch of one
     body or joint alone (heavier poles, a heavier torso) is then met by the group's scale."""
+    apart: tuple[str, ...] | None = None
+    """With ``grouped``, the quantities identified per element all the same (``("body_mass",)``:
+    one scale per body), for a robot where one body's change matters and a group's scale
+    cannot represent it. None (the default): ``("body_mass",)`` in a
+    :class:`~dimctrl.controllers.horizon.ResidualController` whose simulator a contact can
+    touch, ``()`` elsewhere. Measured on Hopper (MPC, seeds 0-9, 1000 OSQP iterations,
+    identification kept / fresh; setting ``h-mpc-per-body`` against the grouped masses): the
+    lighter torso 1.17 / 1.11 against 0.58 / 1.09 (the oracle 1.05 / 0.95), the heavy torso
+    0.04 / -0.02 against -0.07 / -0.04, the slew limit 0.17 / 0.21 against 0.13 / 0.15, the
+    stronger motors 0.15 / 0.48 against 0.19 / 0.18, the motor weakening at step 200 -0.52 /
+    0.02 against -0.11 / 0.02: the cells that miss the bar 13 -> 8. Grouped, the lighter torso
+    was read as every body at 0.4-0.6x with the gears and damping moved to make up the rest.
+    Not measured where nothing touches (there the grouped scale stays)."""
 
     gate: float = 20.0
     """Innovation gate: a step whose one-step error exceeds this many typical one-step changes
@@ -170,6 +183,8 @@ class PhysicsConfig:
             raise ValueError(
                 "config fields need change_ratio >= 0, change_steps >= 1, change_floor >= 0, change_keep in (0, 1]"
             )
+        if self.apart is not None and set(self.apart) - set(QUANTITIES):
+            raise ValueError(f"config field 'apart': unknown {sorted(set(self.apart) - set(QUANTITIES))}")
         if set(self.simpler) - set(QUANTITIES) or not 0 < self.simpler_ratio <= 1 or self.simpler_steps < 0:
             raise ValueError(
                 "config fields need simpler among the quantities, simpler_ratio in (0, 1], simpler_steps >= 0"

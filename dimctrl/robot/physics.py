@@ -33,8 +33,9 @@ class Parameter:
 
 
 def parameters_of(
-    model: mujoco.MjModel, quantities: tuple[str, ...], grouped: bool = False, additive: tuple[str, ...] = ()
-) -> list[Parameter]:
+    model: mujoco.MjModel, quantities: tuple[str, ...], grouped: bool = False, additive: tuple[str, ...] = (),
+    apart: tuple[str, ...] = (),
+) -> list[Parameter]:  # fmt: skip
     """The scales a model has among ``quantities``: elements whose nominal value is not zero
     (a scale of zero changes nothing), and the masses of the bodies the actuators move whose
     doubling changes the joint-space inertia by at least 1% (Reacher's links weigh 36 g beside
@@ -44,7 +45,8 @@ def parameters_of(
     zero get an additive parameter (:attr:`Parameter.reference`): the joint's own inertia (the
     diagonal of the joint-space inertia at the reference pose) for armature, so that a scale of 2
     doubles it; that inertia per 100 physics steps for damping, so that a scale of 2 damps the
-    joint alone with a time constant of 100 steps."""
+    joint alone with a time constant of 100 steps. ``grouped``: one scale per quantity (the
+    gears per actuator, and the quantities in ``apart`` per element)."""
     out: list[Parameter] = []
     diagonal = _inertia_diagonal(model) if additive else np.zeros(model.nv)
 
@@ -77,7 +79,7 @@ def parameters_of(
         merged: dict[str, Parameter] = {}
         for p in out:
             key = p.quantity + ("+" if p.reference is not None else "")  # additive ones in groups of their own
-            if p.quantity == "actuator_gear":
+            if p.quantity == "actuator_gear" or p.quantity in apart:
                 merged[p.name] = p
             elif key in merged:
                 q = merged[key]

@@ -46,3 +46,21 @@ def test_apply_refuses_a_wrong_number_of_scales():
     physical = PhysicalModel(model, parameters_of(model, ("actuator_gear", "joint_damping")))
     with pytest.raises(ValueError):
         physical.apply(np.ones(5))
+
+
+def test_grouped_parameters_can_keep_one_quantity_per_element():
+    model = Robot.from_env_id("Hopper-v5").model
+    quantities = ("actuator_gear", "joint_damping", "body_mass")
+    grouped = [p.name for p in parameters_of(model, quantities, grouped=True)]
+    assert grouped == [
+        "actuator_gear[#0]",
+        "actuator_gear[#1]",
+        "actuator_gear[#2]",
+        "joint_damping[*]",
+        "body_mass[*]",
+    ]
+    apart = parameters_of(model, quantities, grouped=True, apart=("body_mass",))
+    bodies = [p for p in apart if p.quantity == "body_mass"]
+    assert [p.name for p in bodies] == ["body_mass[torso]", "body_mass[thigh]", "body_mass[leg]", "body_mass[foot]"]
+    assert sorted(r for p in bodies for r in p.rows) == sorted(parameters_of(model, quantities, grouped=True)[-1].rows)
+    assert [p.name for p in apart if p.quantity == "joint_damping"] == ["joint_damping[*]"]
