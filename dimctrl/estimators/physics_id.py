@@ -94,7 +94,8 @@ class PhysicsConfig:
     stronger motors 0.15 / 0.48 against 0.19 / 0.18, the motor weakening at step 200 -0.52 /
     0.02 against -0.11 / 0.02: the cells that miss the bar 13 -> 8. Grouped, the lighter torso
     was read as every body at 0.4-0.6x with the gears and damping moved to make up the rest.
-    Not measured where nothing touches (there the grouped scale stays)."""
+    It costs Hopper's identification three more probes (about 0.3 ms a step). Not measured
+    where nothing touches (there the grouped scale stays)."""
 
     gate: float = 20.0
     """Innovation gate: a step whose one-step error exceeds this many typical one-step changes
