@@ -95,8 +95,11 @@ def main() -> None:
         zip([p.name for p in ctrl_id.model.identifier.parameters], ctrl_id.model.identifier.used_scales, strict=True)
     )
     print("identified scales:", {k: round(float(v), 2) for k, v in scales.items()})
-    # An arm that mostly holds still shows the motors' strength relative to its weight, not each:
-    print(f"motor strength / weight: {scales['actuator_gear[#0]'] / scales['body_mass[*]']:.2f} (true 0.50)")
+    # An arm that mostly holds still shows the motors' strength relative to the weight they hold,
+    # not each (one mass scale per body here: MuJoCo's geoms of the two links could touch).
+    shoulder = scales["actuator_gear[#0]"] / np.mean([scales["body_mass[upper]"], scales["body_mass[fore]"]])
+    elbow = scales["actuator_gear[#1]"] / scales["body_mass[fore]"]
+    print(f"motor strength / weight held: shoulder {shoulder:.2f}, elbow {elbow:.2f} (true 0.50)")
 
 
 if __name__ == "__main__":
