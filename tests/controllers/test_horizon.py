@@ -426,6 +426,21 @@ def test_the_automatic_feedforward_uses_the_gears_where_nothing_can_touch(env_id
     assert ResidualController.from_artifact(f"dim-sac-{env_id}").loop.kind == ctrl.loop.kind  # the default
 
 
+@pytest.mark.parametrize("env_id", TASKS)
+def test_masses_are_identified_per_body_by_default_where_a_contact_can_occur(env_id):
+    masses = [p.name for p in ResidualController.from_artifact(f"dim-sac-{env_id}").model.identifier.parameters]
+    masses = [name for name in masses if name.startswith("body_mass")]
+    if env_id == "Hopper-v5":
+        assert masses == ["body_mass[torso]", "body_mass[thigh]", "body_mass[leg]", "body_mass[foot]"]
+    else:  # Reacher's links are too light to identify at all
+        assert masses == ([] if env_id == "Reacher-v5" else ["body_mass[*]"])
+    config = ResidualConfig(physics=PhysicsConfig(apart=()))
+    grouped = ResidualController.from_artifact(f"dim-sac-{env_id}", config=config)
+    assert [p.name for p in grouped.model.identifier.parameters if p.quantity == "body_mass"] == (
+        [] if env_id == "Reacher-v5" else ["body_mass[*]"]
+    )
+
+
 def test_a_diverging_identification_falls_back_to_the_pretrained_action():
     # Without the gears' feed-forward, which would divide the actions by the wild gear instead.
     ctrl = ResidualController.from_artifact(
