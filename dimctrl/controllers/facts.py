@@ -133,5 +133,5 @@ class Actuators:
         """What the actuators make of a sequence of commands ``(k, m)``: range, then slew."""
         out = np.empty_like(commands)
         for j, command in enumerate(commands):
-            out[j] = previous = actuate(command, self.low, self.high, self.slew, previous)
+            out[j] = previous = self.one(command, previous)
         return out
