@@ -174,11 +174,22 @@ class RobotModel:
         under a wrong delay is outweighed within its window, and resetting it on a move was
         measured worse (InvertedDoublePendulum, motor 0.3x, fresh controllers, seeds 700-709:
         6 of 10 held with the reset, 7 of 10 without, as without the bank). Returns whether it
-        moved."""
+        moved.
+
+        The bank steps with the model's own integrator where the copies plan with a cheaper
+        one: the integrators' difference is no evidence about the delay (measured on
+        InvertedDoublePendulum with an unannounced two-step delay, fresh controllers, seeds
+        0-9: 7 of 10 held, 6 judged in Euler). Where the bank leaves open that the action in
+        use had not reached the robot yet (:attr:`DelayEstimator.unsettled`), the physics
+        does not learn from the step (:meth:`learn`)."""
+        self.delays.unsettled = False
         if st.last_state is None or st.predicted_last or not st.sent or not self.delays.due(st.steps):
             return False
         step = getattr(self.predictor, "step_apart", self.predictor.step)  # the simulator's warm start untouched
-        if not self.delays.observe(st.last_state, x, st.sent, rest, step, self.weight):
+        exactly = self.predictor.exactly() if isinstance(self.predictor, BatchSimulator) else contextlib.nullcontext()
+        with exactly:  # the candidates judged by the model's own physics, its integrator's error no evidence
+            moved = self.delays.observe(st.last_state, x, st.sent, rest, step, self.weight)
+        if not moved:
             return False
         st.retime(self.delays.delay, rest)
         self.identifier.restart_simpler()
@@ -192,7 +203,9 @@ class RobotModel:
         x_last, applied = st.last_state, st.applied
         if self.identifier.p:
             nominal_next = self.nominal.step_one(x_last, applied)
-            learn = not st.predicted_last  # from a state put in a glitch's place: the gate only
+            # From a state put in a glitch's place, or a step the delay bank says the action may
+            # not have reached yet: the gate only.
+            learn = not st.predicted_last and not self.delays.unsettled
             self.identifier.observe(self.predictor, self.physical, x_last, applied, x, self.weight, nominal_next, learn)
             if self.identifier.last_rejected or not learn:
                 return self.identifier.last_rejected

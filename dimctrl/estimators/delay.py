@@ -102,6 +102,12 @@ class DelayEstimator:
         self.errors = np.zeros(k)
         """Each candidate's windowed error with its best gain (this episode)."""
         self.steps = 0
+        self.unsettled = False
+        """Whether the last step judged left open that the action in use had not arrived yet:
+        a candidate under which no action has reached the robot (more steps of delay than
+        actions sent) explains the evidence about as well (within ``margin``) as the one in use,
+        whose action is not the rest. In a delayed robot's first steps its motor seems to do
+        nothing, and a gear learned from such a step reads near zero."""
 
     def reset(self, prior: int | None = None, keep: bool = True) -> None:
         """A new episode: the evidence starts again; the delay in use stays where it was
@@ -144,6 +150,7 @@ class DelayEstimator:
             ``(nx,)`` weights of the error (inverse typical one-step changes).
         """
         cfg = self.config
+        self.unsettled = False
         if not cfg.enabled:
             return False
         actions = np.vstack([rest[None], self.candidates(sent, rest)])
@@ -163,13 +170,21 @@ class DelayEstimator:
         self.errors = np.maximum(self._s_rr - 2 * g * self._s_rd + g**2 * dd + p * dd * (g - 1) ** 2, 0.0)
         self.steps += 1
         best = int(np.argmin(self.errors))
-        if best == self.delay or self.steps < cfg.min_steps:
-            return False
-        if self.errors[best] < cfg.margin * self.errors[self.delay]:
+        clearly = self.errors[best] < cfg.margin * self.errors[self.delay]
+        moved = best != self.delay and self.steps >= cfg.min_steps and bool(clearly)
+        if moved:
             self.delay = best
             self.moves += 1
-            return True
-        return False
+        self._judge_arrival(len(sent), actions[1:], rest)
+        return moved
+
+    def _judge_arrival(self, sent: int, candidates: np.ndarray, rest: np.ndarray) -> None:
+        """:attr:`unsettled` for this step, ``sent`` actions sent so far and each candidate's
+        applied action."""
+        d, errors = self.delay, self.errors
+        if d >= sent or np.array_equal(candidates[d], rest) or sent > self.config.max_delay:
+            return  # the action in use is the rest itself, or every candidate's has arrived
+        self.unsettled = bool(np.any(errors[d] >= self.config.margin * errors[sent:]))
 
     def state_dict(self) -> dict[str, int]:
         """The delay identified (the evidence is per episode)."""

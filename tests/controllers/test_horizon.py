@@ -913,6 +913,24 @@ def test_a_delay_nobody_told_is_identified_within_its_own_steps_and_the_pendulum
         fresh.load_identification({**state, "delay": 9})
 
 
+@pytest.mark.parametrize("seed", [3, 8])
+def test_a_robot_at_rest_under_a_delay_nobody_told_is_not_read_as_a_motor_that_does_nothing(seed):
+    # An unannounced two-step delay: in the first steps the robot rests whatever was sent. The
+    # bank judged in Euler left open whether the action had arrived, and a gear learned from
+    # those steps read 0.05 on seed 3 (the bound), which the feed-forward then divided by; the
+    # bank judged by the model's own integrator finds the delay at once.
+    ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
+    env = make_env("InvertedDoublePendulum-v5", scenario="idp-hidden-delay-2", seed=seed)
+    obs, _ = env.reset(seed=seed)
+    ctrl.reset(obs)
+    gains, delays = [], []
+    for _ in range(6):
+        obs, *_ = env.step(ctrl.compute(obs))
+        gains.append(float(ctrl.gain[0]))
+        delays.append(ctrl.delay)
+    assert delays == [0, 1, 2, 2, 2, 2] and min(gains) > 0.8  # each compute judges the step before it
+
+
 @settings(max_examples=12, deadline=None)
 @given(st.integers(0, 4), st.integers(0, 4), st.floats(0.3, 3.0), st.floats(0.3, 1.0), st.integers(0, 1000))
 def test_every_action_is_finite_and_in_range_whatever_delay_the_robot_has_and_is_told(true, told, gear, share, seed):

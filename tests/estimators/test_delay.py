@@ -61,3 +61,42 @@ def test_bad_settings_are_refused():
         DelayConfig(memory=1.0)
     with pytest.raises(ValueError, match="max_delay"):
         DelayConfig(max_delay=-1)
+
+
+def _first_steps(delay: int, steps: int, seed: int = 0) -> list[bool]:
+    """:attr:`DelayEstimator.unsettled` after each of a linear plant's first steps."""
+    rng = np.random.default_rng(seed)
+    B = rng.normal(size=(4, 1))
+    est = DelayEstimator(DelayConfig())
+    x, sent, rest, unsettled = np.zeros(4), [], np.zeros(1), []
+    for _ in range(steps):
+        sent.append(rng.uniform(0.5, 1.0, size=1))
+        applied = sent[-1 - delay] if delay < len(sent) else rest
+        x_next = x + B @ applied
+        est.observe(x, x_next, sent, rest, lambda s, u: s + u @ B.T, np.ones(4))
+        unsettled.append(est.unsettled)
+        x = x_next
+    return unsettled
+
+
+def test_a_step_that_a_not_yet_arrived_action_explains_is_unsettled_until_the_first_action_lands():
+    # Without a delay the first action's effect shows at once: nothing is left open.
+    assert _first_steps(0, 6) == [False] * 6
+    # With one of two steps the robot rests at first; the delay in use says the rest was
+    # applied (the bank moves at once), so the gear is not misread there either; once the
+    # first action lands the candidates that said "nothing arrived" are refuted.
+    for delay in (1, 2):
+        assert not any(_first_steps(delay, 6)[delay:])
+
+
+def test_a_robot_that_barely_responds_in_its_first_step_leaves_open_whether_the_action_arrived():
+    # The motor at 0.03x: the bank keeps delay 0 (a gear near zero explains the step), but a
+    # candidate that says no action has arrived yet explains it about as well: unsettled.
+    B, a, model = np.ones((3, 1)), np.array([0.8]), (lambda s, u: s + u @ np.ones((1, 3)))
+    est = DelayEstimator(DelayConfig())
+    est.observe(np.zeros(3), 0.03 * B @ a, [a], np.zeros(1), model, np.ones(3))
+    assert est.delay == 0 and est.unsettled
+    # The same step where the robot moved as the action says: settled.
+    est = DelayEstimator(DelayConfig())
+    est.observe(np.zeros(3), B @ a, [a], np.zeros(1), model, np.ones(3))
+    assert est.delay == 0 and not est.unsettled
