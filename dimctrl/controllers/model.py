@@ -248,7 +248,12 @@ class RobotModel:
     # -- what it learned, as one state ----------------------------------------------------
 
     def reset(self, keep_identification: bool = True) -> None:
-        """Start an episode: the filter anew, the identification kept unless asked otherwise."""
+        """Start an episode: the filter anew, the identification kept unless asked otherwise
+        (where it detected a change in the last episode, as it stood before that:
+        :attr:`PhysicsConfig.revert_changes`)."""
+        if keep_identification and self.ready and self.identifier.begin_episode():
+            self.correction.reset(basis=self.identifier.used_scales)
+            self.physical.apply(self.identifier.used_scales)
         if not keep_identification:
             self._forget()
             if self.adaptation is not None:

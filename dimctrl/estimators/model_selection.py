@@ -178,6 +178,10 @@ class SelectedIdentifier:
         without)."""
         self.simpler, self.selected = None, "full"
 
+    def begin_episode(self) -> bool:
+        """A new episode (see :meth:`PhysicsIdentifier.begin_episode`; the full model's)."""
+        return self.full.begin_episode()
+
     def reset(self) -> None:
         """Back to the nominal robot; no data (the simpler model selected again)."""
         self.full.reset()

@@ -165,6 +165,14 @@ class PhysicsConfig:
     state) that counts as a change."""
     change_keep: float = 0.01
     """Share of the normal equations kept at a detected change."""
+    revert_changes: bool = True
+    """A change detected within an episode is taken for one of that episode (a payload picked
+    up, a motor that weakens under load): the next episode starts from the estimate as it
+    stood before the episode's first detection, and the change test finds the change again
+    where it stayed. Without it, measured on InvertedDoublePendulum whose motor drops to 0.3x
+    at step 300 of each episode (the robot nominal again at the next start), the next
+    episode's first action was the weak motor's, three times too strong, and 3 of 10 such
+    episodes were lost."""
 
     def __post_init__(self) -> None:
         check_types(self)
@@ -244,6 +252,7 @@ class PhysicsIdentifier:
         self._history: deque[tuple[float, float]] = deque(maxlen=self.config.window + self.config.change_steps)
         self.changes = 0
         """Changes of the robot detected (``change_ratio``)."""
+        self._before: dict[str, Any] | None = None  # the estimate before this episode's first change
 
     @property
     def scales(self) -> np.ndarray:
@@ -375,6 +384,8 @@ class PhysicsIdentifier:
         near = sum(e for _, e in list(self._history)[-k:]) / k
         grew = len(self._history) == self._history.maxlen and now > cfg.change_ratio * before
         if now > cfg.change_floor and (grew or now > cfg.change_ratio * near):
+            if self._before is None and cfg.revert_changes:
+                self._before = self.state_dict()
             keep = cfg.change_keep
             self._info *= keep
             self._moment *= keep
@@ -385,6 +396,16 @@ class PhysicsIdentifier:
             self._history.clear()
             self.trusted = False
             self.changes += 1
+
+    def begin_episode(self) -> bool:
+        """A new episode of the same robot: where a change was detected in the last one (and
+        ``revert_changes``), back to the estimate from before its first detection. Returns
+        whether it went back."""
+        before, self._before = self._before, None
+        if before is None:
+            return False
+        self.load_state_dict(before)
+        return True
 
     def state_dict(self) -> dict[str, Any]:
         """The identification state, to keep or save."""

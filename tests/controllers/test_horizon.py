@@ -981,15 +981,18 @@ def test_every_action_is_finite_and_in_range_whatever_changes_within_the_episode
             break
 
 
-def test_a_change_within_an_episode_is_detected_and_the_nominal_robot_after_it_too():
-    config = ResidualConfig(physics=PhysicsConfig(change_ratio=10.0), time_limit=3600, max_iter=1000)
+@pytest.mark.parametrize("revert", [True, False])
+def test_a_change_within_an_episode_is_detected_and_the_nominal_robot_after_it_too(revert):
+    physics = PhysicsConfig(change_ratio=10.0, revert_changes=revert)
+    config = ResidualConfig(physics=physics, time_limit=3600, max_iter=1000)
     ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", config=config)
     ident = ctrl.model.identifier
-    detected = []
+    detected, at_start = [], []
     for episode in range(2):  # the motor drops to 0.3x at step 300; the next episode starts nominal again
         env = make_env("InvertedDoublePendulum-v5", scenario="idp-weakens-at-300", seed=2)
         obs, _ = env.reset(seed=2)
         ctrl.reset(obs)
+        at_start.append(float(ctrl.gain[0]))
         for k in range(400 if episode == 0 else 30):
             before = ident.changes
             obs, _, terminated, _, _ = env.step(ctrl.compute(obs))
@@ -998,7 +1001,10 @@ def test_a_change_within_an_episode_is_detected_and_the_nominal_robot_after_it_t
                 detected.append((episode, k))
     first = [k for e, k in detected if e == 0]
     assert first and 300 <= first[0] <= 320  # none before the change, found within 20 steps of it
-    assert any(e == 1 and k <= 5 for e, k in detected)  # the nominal robot again, found at once
+    if revert:  # the next episode starts from the estimate before the change: the full motor
+        assert abs(at_start[1] - 1.0) < 0.1
+    else:  # it starts from the weak motor's estimate, and the nominal robot is found at once
+        assert at_start[1] < 0.8 and any(e == 1 and k <= 5 for e, k in detected)
     assert abs(ctrl.gain[0] - 1.0) < 0.1  # the motor at full strength again, not the 0.3 it had learned
 
 

@@ -77,3 +77,24 @@ def test_a_gear_trusted_after_its_first_step_stays_trusted_on_a_consistent_secon
         ident.update(truth - jacobian @ ident.theta, jacobian, truth - jacobian @ np.ones(1))
         assert ident.trusted, push
     np.testing.assert_allclose(ident.theta, [2.0], rtol=0.01)
+
+
+@pytest.mark.parametrize("revert", [True, False])
+def test_a_change_within_an_episode_is_undone_at_the_next_start_only_where_asked(revert):
+    # 40 steps that read the log-scale 0.3, then a change to -1.2 (detected at once); at the next
+    # episode's start the estimate is the one from before the change (revert), or the new one.
+    ident = _identifier(1, gate=1e9, change_ratio=10.0, revert_changes=revert)
+    jacobian = np.array([[1.0]])
+
+    def step(truth: float) -> None:
+        ident.update(jacobian @ (np.array([truth]) - ident.theta), jacobian, jacobian @ np.array([truth]))
+
+    for _ in range(40):
+        step(0.3)
+    before = ident.theta.copy()
+    for _ in range(40):
+        step(-1.2)
+    assert ident.changes >= 1 and ident.theta[0] < -1.0
+    assert ident.begin_episode() is revert
+    np.testing.assert_allclose(ident.theta, before if revert else [-1.2], atol=0.05)
+    assert ident.begin_episode() is False  # once: no change since
