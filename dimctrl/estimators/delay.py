@@ -23,8 +23,9 @@ whose motor does nothing; judged by plain prediction error a weak motor (measure
 InvertedDoublePendulum at 0.3x, a fresh controller) was taken for a delayed one within a step
 and the episode lost, while with the gain free a weak motor is explained by candidate 0 and
 only a delay by a later one. Candidates differ only where the actions sent differ from step to
-step, so a constant command never moves the estimate; a delay told by the robot's datasheet is
-the starting point (a prior), not a requirement.
+step, so a constant command never moves the estimate; nor does a step that the delay in use
+explains but for a sliver (``explained``). A delay
+told by the robot's datasheet is the starting point (a prior), not a requirement.
 """
 
 from __future__ import annotations
@@ -61,6 +62,14 @@ class DelayConfig:
     2 starts and lost one of them (4 of 10 held, 5 without the bank); 0.001 moved on the same 2
     for a step and held 5 of 10, as without the bank; unannounced delays were found alike."""
 
+    explained: float = 1e-3
+    """No move while the delay in use leaves less than this share of the measured effect
+    unexplained: the candidates are then ranked by what neither models. Measured on
+    InvertedPendulum with an unannounced one-step delay (seeds 0-9, fresh controllers): the
+    loop settled into a cycle of period 3, where delay 1 left 4e-4 of the effect and delay 4
+    (a period later, the same actions but for a drift) 2e-4; the bank moved to 4 at step 760
+    and the pendulum fell five steps later."""
+
     settle: int = 50
     """Steps of each episode in which every step is judged; after them only every ``every``-th
     (a delay that changes later is still followed, within tens of steps, at a sixth of the cost:
@@ -72,8 +81,10 @@ class DelayConfig:
         check_types(self)
         if self.settle < 0 or self.every < 1:
             raise ValueError("config fields need settle >= 0 and every >= 1")
-        if self.max_delay < 0 or self.min_steps < 1 or not self.gain_prior >= 0:
-            raise ValueError("config fields need max_delay >= 0, min_steps >= 1 and gain_prior >= 0")
+        if self.max_delay < 0 or self.min_steps < 1 or not self.gain_prior >= 0 or not 0 <= self.explained < 1:
+            raise ValueError(
+                "config fields need max_delay >= 0, min_steps >= 1, gain_prior >= 0 and explained in [0, 1)"
+            )
         if not (0 < self.memory < 1 and 0 < self.margin < 1):
             raise ValueError("config fields 'memory' and 'margin' must lie in (0, 1)")
 
@@ -170,8 +181,10 @@ class DelayEstimator:
         self.errors = np.maximum(self._s_rr - 2 * g * self._s_rd + g**2 * dd + p * dd * (g - 1) ** 2, 0.0)
         self.steps += 1
         best = int(np.argmin(self.errors))
-        clearly = self.errors[best] < cfg.margin * self.errors[self.delay]
-        moved = best != self.delay and self.steps >= cfg.min_steps and bool(clearly)
+        d = self.delay
+        clearly = self.errors[best] < cfg.margin * self.errors[d]
+        unexplained = self.errors[d] > cfg.explained * self._s_rr  # the one in use leaves more than a sliver
+        moved = best != d and self.steps >= cfg.min_steps and bool(clearly and unexplained)
         if moved:
             self.delay = best
             self.moves += 1

@@ -100,3 +100,28 @@ def test_a_robot_that_barely_responds_in_its_first_step_leaves_open_whether_the_
     est = DelayEstimator(DelayConfig())
     est.observe(np.zeros(3), B @ a, [a], np.zeros(1), model, np.ones(3))
     assert est.delay == 0 and not est.unsettled
+
+
+def test_a_delay_that_explains_all_but_a_sliver_is_kept_whatever_the_others_do_in_the_sliver():
+    # Delay 1 under a command of period 3 with a little drift, so that the action sent four
+    # steps back is nearly the one applied; the plant's response leans towards that older one
+    # in the drift, as a model error might. Candidate 4 then errs less in what is left, but
+    # delay 1 explains all but a sliver and stays (with explained=0 the bank moves to 4).
+    def run(explained: float) -> list[int]:
+        rng = np.random.default_rng(0)
+        B = rng.normal(size=(4, 1))
+        cycle = np.array([[-2.4], [0.26], [2.1]])
+        est = DelayEstimator(DelayConfig(explained=explained), prior=1)
+        x, sent, rest, found = np.zeros(4), [], np.zeros(1), []
+        for k in range(100):
+            sent = [*sent[-4:], cycle[k % 3] + 0.01 * rng.normal(size=1)]
+            applied = sent[-2] if len(sent) > 1 else rest
+            older = sent[-5] if len(sent) > 4 else applied
+            x_next = x + B @ (applied + 0.9 * (older - applied))
+            est.observe(x, x_next, sent, rest, lambda s, u: s + u @ B.T, np.ones(4))
+            found.append(est.delay)
+            x = x_next
+        return found
+
+    assert set(run(1e-3)) == {1}
+    assert 4 in run(0.0)
