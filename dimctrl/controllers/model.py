@@ -179,7 +179,7 @@ class RobotModel:
         The bank steps with the model's own integrator where the copies plan with a cheaper
         one: the integrators' difference is no evidence about the delay (measured on
         InvertedDoublePendulum with an unannounced two-step delay, fresh controllers, seeds
-        0-9: 7 of 10 held, 6 judged in Euler). Where the bank leaves open that the action in
+        0-9, with the rule below: 7 of 10 held, 6 judged in Euler). Where the bank leaves open that the action in
         use had not reached the robot yet (:attr:`DelayEstimator.unsettled`), the physics
         does not learn from the step (:meth:`learn`)."""
         self.delays.unsettled = False

@@ -24,8 +24,8 @@ InvertedDoublePendulum at 0.3x, a fresh controller) was taken for a delayed one 
 and the episode lost, while with the gain free a weak motor is explained by candidate 0 and
 only a delay by a later one. Candidates differ only where the actions sent differ from step to
 step, so a constant command never moves the estimate; nor does a step that the delay in use
-explains but for a sliver (``explained``). A delay
-told by the robot's datasheet is the starting point (a prior), not a requirement.
+explains but for a sliver (``explained``). A delay told by the robot's datasheet is the
+starting point (a prior), not a requirement.
 """
 
 from __future__ import annotations
@@ -195,8 +195,9 @@ class DelayEstimator:
         """:attr:`unsettled` for this step, ``sent`` actions sent so far and each candidate's
         applied action."""
         d, errors = self.delay, self.errors
-        if d >= sent or np.array_equal(candidates[d], rest) or sent > self.config.max_delay:
-            return  # the action in use is the rest itself, or every candidate's has arrived
+        if d >= sent or np.array_equal(candidates[d], rest):
+            return  # the action in use is the rest itself
+        # The candidates from ``sent`` on say nothing has arrived (none once every one's has).
         self.unsettled = bool(np.any(errors[d] >= self.config.margin * errors[sent:]))
 
     def state_dict(self) -> dict[str, int]:
