@@ -15,7 +15,7 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parent.parent / "dimctrl"
 LAYERS = [
     {"errors", "config", "atomic", "logs", "stats", "fastmath", "small_linalg", "observations", "resources",
-     "plotting", "batch", "networks", "frozen", "sweep", "version", "imports"},
+     "plotting", "batch", "networks", "frozen", "sweep", "version", "imports", "threads"},
     {"scenarios"},
     {"envs"},
     {"rollout", "agents", "robot"},

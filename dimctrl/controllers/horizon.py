@@ -74,6 +74,7 @@ from dimctrl.controllers.tracking import state_scale, tracking_weights
 from dimctrl.errors import ControllerError, refuse_copy
 from dimctrl.frozen import FrozenMLP
 from dimctrl.observations import check_single_observation
+from dimctrl.threads import on_one_blas_thread
 
 _KEEP = "keep what it identified with identification_state() and give it to a new one's load_identification()"
 __all__ = ["ResidualConfig", "ResidualController", "ResidualDiagnostics", "ResidualState", "RobotFacts", "state_scale"]
@@ -220,6 +221,7 @@ class ResidualController:
         """What the controller knows of the robot, built on the tracking weights at first use."""
         return self._ready()
 
+    @on_one_blas_thread  # the tracking weights' nominal run
     def _ready(self) -> RobotModel:
         if not self._model.ready:
             scale, weight, contacts = tracking_weights(self.nominal, self.policy, self.seed)
@@ -243,6 +245,7 @@ class ResidualController:
         self.loop.mpc.reset()
         self.supervisor.reset()
 
+    @on_one_blas_thread  # small products: a second BLAS thread costs more than it gives
     def compute(self, obs: Any, state: Any = None) -> np.ndarray:
         """The action for observation ``obs``: the pretrained one plus the horizon residual.
 

@@ -90,6 +90,8 @@ class RobotModel:
         physics = cfg.physics
         if physics.change_ratio is None:  # change detection where nothing touches (Hopper's contacts trip it)
             physics = replace(physics, change_ratio=10.0 if self.contact_free else 0.0)
+        if physics.retrust is None:  # trust earned again each episode where that detection is off
+            physics = replace(physics, retrust=not self.contact_free)
         self.identifier = SelectedIdentifier(params, physics, fast_probes="identification" in cfg.fast_probes)
         self._gears = [i for i, p in enumerate(params) if p.quantity == "actuator_gear"]
         correction = cfg.correction if not self.exact else replace(cfg.correction, enabled=False)
@@ -251,9 +253,10 @@ class RobotModel:
         """Start an episode: the filter anew, the identification kept unless asked otherwise
         (where it detected a change in the last episode, as it stood before that:
         :attr:`PhysicsConfig.revert_changes`)."""
-        if keep_identification and self.ready and self.identifier.begin_episode():
-            self.correction.reset(basis=self.identifier.used_scales)
-            self.physical.apply(self.identifier.used_scales)
+        if keep_identification and self.ready:
+            if self.identifier.begin_episode():
+                self.correction.reset(basis=self.identifier.used_scales)
+            self.physical.apply(self.identifier.used_scales)  # the estimate, or with retrust nominal
         if not keep_identification:
             self._forget()
             if self.adaptation is not None:

@@ -179,8 +179,14 @@ class SelectedIdentifier:
         self.simpler, self.selected = None, "full"
 
     def begin_episode(self) -> bool:
-        """A new episode (see :meth:`PhysicsIdentifier.begin_episode`; the full model's)."""
-        return self.full.begin_episode()
+        """A new episode (see :meth:`PhysicsIdentifier.begin_episode`): the full model's revert,
+        and with ``retrust`` both models' trust judged again on the new episode's steps."""
+        changed = self.full.begin_episode()
+        if self.simpler is not None and self.config.retrust:
+            self.simpler.begin_episode()
+            if self.active:
+                self.selected = self._select(self.simpler)
+        return changed
 
     def reset(self) -> None:
         """Back to the nominal robot; no data (the simpler model selected again)."""

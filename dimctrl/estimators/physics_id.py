@@ -175,6 +175,20 @@ class PhysicsConfig:
     were lost (MPC, identification kept, seeds 0-9, 1000 OSQP iterations); with it 10 of 10
     held, and the constant scenarios of IDP were unchanged."""
 
+    retrust: bool | None = None
+    """An estimate carried over from earlier episodes earns trust again on the new episode's
+    own steps: at an episode's start the trust test's window starts empty and the nominal
+    parameters predict until the estimate beats them there (from the first step on, as the
+    window then holds that one). None, the default: on where a contact can occur, where change
+    detection is off (:attr:`change_ratio`) and nothing else tells a robot that changed within
+    the last episode from one that changed for good; off elsewhere and for an identifier used
+    alone. Measured on Hopper whose motors weaken to 0.6x at step 200 of each episode (MPC,
+    identification kept, seeds 0-19, 1000 OSQP iterations): without it each episode started
+    from the weak motors' estimate on motors that were nominal again, 8 of 20 episodes lost
+    200-500 of the pretrained policy's return and the recovery was -0.63 (the gain correction
+    +0.29); with it +0.02, each episode within a few points of the pretrained policy's. Hopper's
+    other cells moved within their intervals (``docs/results/horizon``)."""
+
     def __post_init__(self) -> None:
         check_types(self)
         if not (self.gate > 0 and self.gate_spread > 0) or self.gate_run < 0:
@@ -400,13 +414,16 @@ class PhysicsIdentifier:
 
     def begin_episode(self) -> bool:
         """A new episode of the same robot: where a change was detected in the last one (and
-        ``revert_changes``), back to the estimate from before its first detection. Returns
-        whether it went back."""
+        ``revert_changes``), back to the estimate from before its first detection; with
+        ``retrust``, the trust test's window empty and the estimate untrusted until it beats
+        the nominal parameters on this episode's steps. Returns whether it went back."""
         before, self._before = self._before, None
-        if before is None:
-            return False
-        self.load_state_dict(before)
-        return True
+        if before is not None:
+            self.load_state_dict(before)
+        if self.config.retrust:
+            self._window.clear()
+            self.trusted = False
+        return before is not None
 
     def state_dict(self) -> dict[str, Any]:
         """The identification state, to keep or save."""

@@ -1008,6 +1008,35 @@ def test_a_change_within_an_episode_is_detected_and_the_nominal_robot_after_it_t
     assert abs(ctrl.gain[0] - 1.0) < 0.1  # the motor at full strength again, not the 0.3 it had learned
 
 
+def test_a_control_step_runs_its_products_on_one_blas_thread_and_leaves_the_count_as_it_was():
+    from threadpoolctl import ThreadpoolController
+
+    blas = ThreadpoolController().select(user_api="blas")
+    ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
+    env = make_env("InvertedDoublePendulum-v5", scenario="idp-damped", seed=0)
+    obs, _ = env.reset(seed=0)
+    inside, plan = [], ctrl.loop.plan
+
+    def watched(*args, **kwargs):
+        inside.append(max(lib.get_num_threads() for lib in blas.lib_controllers))
+        return plan(*args, **kwargs)
+
+    ctrl.loop.plan = watched
+    with blas.limit(limits=2):
+        outside = [lib.get_num_threads() for lib in blas.lib_controllers]
+        ctrl.reset(obs)
+        for _ in range(3):
+            obs, *_ = env.step(ctrl.compute(obs))
+        assert [lib.get_num_threads() for lib in blas.lib_controllers] == outside
+    assert inside == [1, 1, 1]
+
+
+def test_an_estimate_earns_trust_again_each_episode_where_contacts_keep_change_detection_off():
+    for env_id, contacts in (("Hopper-v5", True), ("InvertedDoublePendulum-v5", False)):
+        physics = ResidualController.from_artifact(f"dim-sac-{env_id}").model.identifier.config
+        assert physics.retrust is contacts and (physics.change_ratio == 0.0) is contacts
+
+
 def test_a_quantity_the_nominal_model_lacks_is_identified_from_zero():
     # IDP's pole joints have no armature: no scale can give them one. The additive parameter
     # adds the joints' own inertia times (s - 1); from transitions of a robot with armature 0.05

@@ -98,3 +98,25 @@ def test_a_change_within_an_episode_is_undone_at_the_next_start_only_where_asked
     assert ident.begin_episode() is revert
     np.testing.assert_allclose(ident.theta, before if revert else [-1.2], atol=0.05)
     assert ident.begin_episode() is False  # once: no change since
+
+
+@pytest.mark.parametrize("back", [True, False])
+def test_an_estimate_kept_from_an_earlier_episode_earns_trust_again_on_the_new_ones_steps(back):
+    # 40 steps of a robot at log-scale 0.5 earn the estimate trust. With retrust the next
+    # episode starts from it untrusted (the nominal parameters predict); its first step trusts
+    # it again where the robot is as it was, not where it is nominal again (back).
+    jacobian = np.array([[1.0]])
+    kept, retrusted = _identifier(1, gate=1e9), _identifier(1, gate=1e9, retrust=True)
+    for ident in (kept, retrusted):
+        for _ in range(40):
+            ident.update(jacobian @ (np.array([0.5]) - ident.theta), jacobian, jacobian @ np.array([0.5]))
+        assert ident.trusted
+        assert ident.begin_episode() is False  # nothing to revert
+    estimate = retrusted.theta.copy()
+    assert kept.trusted and len(kept.window) > 0  # without retrust: the last episode's verdict
+    assert not retrusted.trusted and retrusted.window == []
+    np.testing.assert_allclose(retrusted.used_scales, [1.0])
+    truth = 0.0 if back else 0.5
+    retrusted.update(jacobian @ (np.array([truth]) - retrusted.theta), jacobian, jacobian @ np.array([truth]))
+    assert retrusted.trusted is (not back)
+    np.testing.assert_allclose(retrusted.theta, estimate, atol=0.05)  # the estimate itself was kept

@@ -1,0 +1,85 @@
+"""One BLAS thread for a control step's linear algebra: :class:`OneBlasThread`.
+
+A control step's matrices are small (tens to a few hundred rows), but OpenBLAS splits the
+larger of its products over every core from about 260 thousand multiply-adds on (on Hopper the
+condensed MPC's, not on the smaller tasks). Handing a product to a second thread and waiting
+for it costs more than the product, and after each product that thread spins for more work:
+where the control loop shares the machine (an evaluation's workers, a robot's own processes)
+it takes a core from someone. Its rounding also depends on the number of threads, so a run
+repeats exactly only where that number is fixed. Measured on Hopper with MPC, 150 steps
+beside an evaluation's two workers on this project's 2-core machine: the second thread ran
+for 2.7 s of the run's 9.6 s, which took 4.5 s with one thread; the median call 24.3 and 14.7
+ms against 8.6 and 10.8 (two rounds); an evaluation of five Hopper scenarios, 20 episodes,
+23 against 7 minutes with the BLAS libraries at one thread. On a quiet machine the medians
+were alike (``docs/controller.md``).
+
+:mod:`threadpoolctl` finds the BLAS libraries loaded in the process; their thread counts are
+set to one inside the block and put back after it (a few microseconds). The counts are the
+process's, so one shared block serves every controller (:func:`on_one_blas_thread`).
+"""
+
+from __future__ import annotations
+
+import functools
+import threading
+from collections.abc import Callable
+from types import TracebackType
+from typing import Any, TypeVar
+
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+class OneBlasThread:
+    """A reusable context manager: the process's BLAS libraries run one thread inside it.
+
+    The libraries are looked up at the first entry (those loaded by then: NumPy's and SciPy's
+    OpenBLAS, torch's); each gets back the count it had outside the outermost block.
+    """
+
+    def __init__(self) -> None:
+        self._libraries: list[Any] | None = None
+        self._outside: list[int] = []
+        self._depth = 0
+        self._lock = threading.Lock()
+
+    def __enter__(self) -> OneBlasThread:
+        with self._lock:
+            self._depth += 1
+            if self._depth == 1:
+                self._one()
+        return self
+
+    def _one(self) -> None:
+        if self._libraries is None:
+            from threadpoolctl import ThreadpoolController
+
+            self._libraries = list(ThreadpoolController().select(user_api="blas").lib_controllers)
+        self._outside = [lib.get_num_threads() for lib in self._libraries]
+        for lib, n in zip(self._libraries, self._outside, strict=True):
+            if n != 1:
+                lib.set_num_threads(1)
+
+    def __exit__(
+        self, kind: type[BaseException] | None, error: BaseException | None, trace: TracebackType | None
+    ) -> None:
+        with self._lock:
+            self._depth -= 1
+            if self._depth > 0:
+                return
+            for lib, n in zip(self._libraries or [], self._outside, strict=True):
+                if n != 1:
+                    lib.set_num_threads(n)
+
+
+_SHARED = OneBlasThread()
+
+
+def on_one_blas_thread(method: _F) -> _F:
+    """Run ``method`` inside the process's shared :class:`OneBlasThread` block."""
+
+    @functools.wraps(method)
+    def within(*args: Any, **kwargs: Any) -> Any:
+        with _SHARED:
+            return method(*args, **kwargs)
+
+    return within  # type: ignore[return-value]

@@ -1,0 +1,30 @@
+"""One BLAS thread inside a control step (:mod:`dimctrl.threads`)."""
+
+import numpy as np
+import pytest
+from threadpoolctl import ThreadpoolController
+
+from dimctrl.threads import OneBlasThread
+
+
+def _counts() -> list[int]:
+    return [lib.get_num_threads() for lib in ThreadpoolController().select(user_api="blas").lib_controllers]
+
+
+def test_the_blas_libraries_run_one_thread_inside_and_get_their_count_back_after():
+    np.ones((2, 2)) @ np.ones((2, 2))  # NumPy's BLAS loaded
+    blas = ThreadpoolController().select(user_api="blas")
+    with blas.limit(limits=2):
+        if not _counts() or max(_counts()) < 2:
+            pytest.skip("no BLAS library here runs two threads")
+        outside = _counts()
+        one = OneBlasThread()
+        with one:
+            assert set(_counts()) == {1}
+            with one:  # nested: still one, and the outer block's count is not lost
+                assert set(_counts()) == {1}
+            assert set(_counts()) == {1}
+        assert _counts() == outside
+        with pytest.raises(RuntimeError), one:  # an error inside gives the count back too
+            raise RuntimeError("inside")
+        assert _counts() == outside
