@@ -20,6 +20,9 @@ MuJoCo model by MuJoCo names and can delay actions or add observation noise::
     [joint_armature]                      # reflected rotor inertia added to a joint
     hinge = 3.0
 
+    [joint_frictionloss]                  # dry friction of a joint (a gearbox's), N m or N
+    "*" = { add = 0.5 }
+
     [actuator_gear]                       # actuator strength
     slide = 0.5                           # unnamed actuators go by the joint they drive
 
@@ -61,6 +64,7 @@ _MODEL_ARRAY = {
     "geom_friction": "geom_friction",
     "joint_damping": "dof_damping",
     "joint_armature": "dof_armature",
+    "joint_frictionloss": "dof_frictionloss",
     "actuator_gear": "actuator_gear",
 }
 """The ``MjModel`` array behind each table (body inertia follows the mass, see apply)."""
@@ -471,6 +475,10 @@ def get_scenario(name_or_path: str | os.PathLike[str] | Scenario) -> Scenario:
 # -- applying to a compiled model ------------------------------------------------------------
 
 
+_JOINT_TABLES = ("joint_damping", "joint_armature", "joint_frictionloss")
+"""The tables whose rows are a joint's degrees of freedom."""
+
+
 def _names(model: mujoco.MjModel, obj: mujoco.mjtObj, count: int) -> list[str | None]:
     return [mujoco.mj_id2name(model, obj, i) for i in range(count)]
 
@@ -483,7 +491,7 @@ def _index(model: mujoco.MjModel, table: str) -> dict[str, list[int]]:
     if table == "geom_friction":
         names = _names(model, mujoco.mjtObj.mjOBJ_GEOM, model.ngeom)
         return {n: [i] for i, n in enumerate(names) if n}
-    if table in ("joint_damping", "joint_armature"):
+    if table in _JOINT_TABLES:
         index: dict[str, list[int]] = {}
         for j, n in enumerate(_names(model, mujoco.mjtObj.mjOBJ_JOINT, model.njnt)):
             if n:
@@ -507,7 +515,7 @@ def _index(model: mujoco.MjModel, table: str) -> dict[str, list[int]]:
 
 def _row_name(model: mujoco.MjModel, table: str, row: int) -> str:
     """The MuJoCo name behind row ``row`` of ``table``'s array (dofs go by their joint)."""
-    if table in ("joint_damping", "joint_armature"):
+    if table in _JOINT_TABLES:
         obj, index = mujoco.mjtObj.mjOBJ_JOINT, int(model.dof_jntid[row])
     else:
         obj = {"body_mass": mujoco.mjtObj.mjOBJ_BODY, "geom_friction": mujoco.mjtObj.mjOBJ_GEOM}.get(
@@ -530,6 +538,7 @@ _ELEMENT = {
     "geom_friction": "geoms",
     "joint_damping": "joints",
     "joint_armature": "joints",
+    "joint_frictionloss": "joints",
     "actuator_gear": "actuators (or the joints they drive)",
 }
 
@@ -584,8 +593,8 @@ class ModelPerturber:
         return arrays
 
     def _problems(self, arrays: Mapping[str, np.ndarray]) -> list[str]:
-        """What in ``arrays`` no robot can have: a mass <= 0, a negative friction, damping or
-        armature, an actuator whose gear is zero or has changed sign (dead or reversed)."""
+        """What in ``arrays`` no robot can have: a mass <= 0, a negative friction, damping,
+        armature or friction loss, an actuator whose gear is zero or has changed sign (dead or reversed)."""
         first = {t: (a[:, 0] if a.ndim == 2 else a) for t, a in arrays.items()}  # the component changed
         nominal_gear = self.nominal["actuator_gear"][:, 0]
         bad = {
@@ -593,10 +602,12 @@ class ModelPerturber:
             "geom_friction": first["geom_friction"] < 0,
             "joint_damping": first["joint_damping"] < 0,
             "joint_armature": first["joint_armature"] < 0,
+            "joint_frictionloss": first["joint_frictionloss"] < 0,
             "actuator_gear": (nominal_gear != 0) & (first["actuator_gear"] * nominal_gear <= 0),
         }
         what = {"body_mass": "mass <= 0", "geom_friction": "friction < 0", "joint_damping": "damping < 0",
-                "joint_armature": "armature < 0", "actuator_gear": "gear zero or reversed"}  # fmt: skip
+                "joint_armature": "armature < 0", "joint_frictionloss": "friction loss < 0",
+                "actuator_gear": "gear zero or reversed"}  # fmt: skip
         return [
             f"{what[table]} for {_row_name(self.model, table, int(row))!r} ({first[table][row]:g})"
             for table, rows in bad.items()

@@ -182,6 +182,11 @@ _ALL = [
         lambda: ResidualConfig(physics=PhysicsConfig(additive=("joint_damping", "joint_armature"))),
     ),
     _horizon(
+        "h-mpc-held",
+        "h-mpc linearising every third step (the linearisation and the MPC's matrices held between)",
+        lambda: ResidualConfig(relinearize=3),
+    ),
+    _horizon(
         "h-mpc-supervised",
         "h-mpc with the supervisor: faded to the gain correction where it drifts from the reference",
         lambda: ResidualConfig(supervisor=SupervisorConfig()),

@@ -26,7 +26,7 @@ def test_every_shipped_scenario_loads_applies_and_restores(path):
     model, data = mujoco_handles(env)
     before = {
         k: getattr(model, k).copy()
-        for k in ("body_mass", "geom_friction", "dof_damping", "dof_armature", "actuator_gear")
+        for k in ("body_mass", "geom_friction", "dof_damping", "dof_armature", "dof_frictionloss", "actuator_gear")
     }
     perturber = ModelPerturber(model, data, scenario, scenario.env)
     perturber.apply(scenario.sample(np.random.default_rng(0)))
@@ -78,6 +78,26 @@ def test_armature_scales_the_joints_reflected_inertia(write_toml):
     assert dense[0, 0] > 3.0  # the mass matrix carries it
     env.close()
     np.testing.assert_allclose(model.dof_armature[:2], [1.0, 1.0])
+
+
+def test_friction_loss_is_added_to_joints_that_have_none(write_toml):
+    # Reacher's joints have no dry friction in the nominal model: the robot's gearbox brings it.
+    scenario = load_scenario(write_toml("[joint_frictionloss]\njoint1 = { add = 20.0 }\n"))
+    env = make_env("Reacher-v5", scenario=scenario)
+    env.reset(seed=0)
+    model, data = mujoco_handles(env)
+    np.testing.assert_allclose(model.dof_frictionloss, [0.0, 20.0, 0.0, 0.0])
+    free = make_env("Reacher-v5")
+    free.reset(seed=0)
+    push = np.array([0.0, 0.05])  # 10 N m at the elbow, half of what the friction holds
+    env.step(push)
+    free.step(push)
+    assert abs(data.qvel[1]) < 0.1 * abs(mujoco_handles(free)[1].qvel[1])  # held, but for the constraint's softness
+    env.close()
+    free.close()
+    np.testing.assert_allclose(model.dof_frictionloss, 0.0)
+    with pytest.raises(ScenarioError, match="friction loss < 0 for 'joint0'"):
+        make_env("Reacher-v5", scenario=write_toml("[joint_frictionloss]\njoint0 = { add = -1.0 }\n", "bad.toml"))
 
 
 def test_friction_scales_the_sliding_coefficient_only(write_toml):

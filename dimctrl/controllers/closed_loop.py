@@ -47,6 +47,7 @@ class ClosedLoop:
             self.kind = config.feedforward
         self.feedforward = self.kind != "none"
         self.n, self.m, self.nx = model.robot.obs_dim, model.robot.action_dim, model.robot.state_dim
+        self._held: tuple[tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]], np.ndarray, int] | None = None
 
     def prepare(self, weight: np.ndarray) -> None:
         """The tracking and effort weights (the closed loop's state: x, and for an incremental
@@ -57,6 +58,7 @@ class ClosedLoop:
     def set_actuators(self, act: Actuators) -> None:
         """The MPC for the actuators' range and slew."""
         cfg = self.config
+        self._held = None
         self.mpc = HorizonMPC(cfg.horizon, self.m, act.low, act.high, act.slew, cfg.time_limit, max_iter=cfg.max_iter)
 
     def plan(
@@ -70,7 +72,7 @@ class ClosedLoop:
         gain = self.input_gain(st)  # once per plan: the same over the horizon
         ref, xb, actions, outputs, ref_outputs = self.rollouts(st, act, act.limited, x, s, gain)
         t_roll = time.perf_counter()
-        A, B, F = self.linearize(st, act, xb, actions, outputs, gain)
+        A, B, F = self.linearisation(st, act, xb, actions, outputs, gain)
         if filtered:  # the filter's model for the next step
             st.open_loop_jacobian = (A[0] - B[0] @ F[0])[: self.nx, : self.nx]
         g = self.terminal_gradient(xb[-1])  # the value's gradient, if the objective has one
@@ -88,6 +90,28 @@ class ClosedLoop:
         except np.linalg.LinAlgError:  # a predictor gone stiff
             status = "singular"
         return actions[0], u0, ref[1], status, fallback, [t_roll, t_jac, time.perf_counter()]
+
+    def linearisation(
+        self, st: ResidualState, act: Actuators, xb: list[np.ndarray], actions: np.ndarray, outputs: np.ndarray,
+        gain: np.ndarray,
+    ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:  # fmt: skip
+        """:meth:`linearize`, or the last step's linearisation held (``relinearize``: for that
+        many steps at most, while the identified parameters in use stay within 1% of those it
+        was made with; the MPC then reuses its matrices without a new factorisation)."""
+        used = np.concatenate([self.model.identifier.used_scales, gain, [float(self.model.correction.trusted)]])
+        if self._held is not None:
+            (held, made_with, age) = self._held
+            if age < self.config.relinearize and bool(np.all(np.abs(used - made_with) <= 0.01 * np.abs(made_with))):
+                self._held = (held, made_with, age + 1)
+                return held
+        fresh = self.linearize(st, act, xb, actions, outputs, gain)
+        self._held = (fresh, used, 1)
+        return fresh
+
+    def reset(self) -> None:
+        """An episode's start: no linearisation held, the MPC without a warm start."""
+        self._held = None
+        self.mpc.reset()
 
     def input_gain(self, st: ResidualState) -> np.ndarray:
         """``feedforward``: the robot's input gain per actuator (the identified gears, or the last

@@ -29,6 +29,18 @@ class ResidualConfig:
     """Weight of the residual (per actuator, relative to a normalised tracking error of 1)."""
     linearize: Literal["first", "each"] = "first"
     """State Jacobian at the first predicted point, held over the horizon, or at every point."""
+    relinearize: int = 1
+    """Linearise at most every this many steps: between, the last linearisation is held (and
+    the MPC's matrices with it, no new factorisation) while the identified parameters in use
+    stay within 1% of those it was made with. 1 (the default): at every step. A speed knob
+    with a measured cost (setting ``h-mpc-held``, 3): median latency, side by side, IDP 2.2 ->
+    1.9 ms and Hopper 6.7 -> 5.3 ms (the Jacobians' 0.3 and 1.5 ms, and a third of the solve,
+    on two steps of three); Reacher's estimate moves by more than 1% on half its steps, which
+    then linearise anyway. On InvertedDoublePendulum (MPC, seeds 0-9, 1000 OSQP iterations;
+    recovery kept / fresh, every step / every third) the cells held but where the actuators
+    bind: the narrow range 0.50 / 0.25 against 0.50 / 0.00, the slew limit 0.17 / 0.17
+    against 0.17 / 0.00, and added armature 0.98 / 0.67 against 0.85 / 0.70; every second
+    step lost the same two fresh cells."""
     fd_step: float = 1e-4
     """Finite-difference step of the state Jacobian (observation units)."""
     identify_integrator: Literal["same", "model"] = "same"
@@ -154,8 +166,8 @@ class ResidualConfig:
             raise ValueError("config field 'adaptation' adapts the learned twin's network: it needs twin='learned'")
         if self.mode not in ("lqr", "mpc", "none", "gain"):
             raise ValueError(f"config field 'mode' must be lqr, mpc, none or gain, got {self.mode!r}")
-        if self.horizon < 1 or self.max_iter < 1:
-            raise ValueError("config fields 'horizon' and 'max_iter' must be >= 1")
+        if self.horizon < 1 or self.max_iter < 1 or self.relinearize < 1:
+            raise ValueError("config fields 'horizon', 'max_iter' and 'relinearize' must be >= 1")
         if not (np.isfinite(self.terminal_value) and self.terminal_value >= 0):
             raise ValueError(f"config field 'terminal_value' must be >= 0, got {self.terminal_value}")
         if self.effort <= 0 or self.fd_step <= 0 or self.time_limit <= 0 or self.process_std <= 0:

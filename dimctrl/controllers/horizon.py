@@ -242,7 +242,7 @@ class ResidualController:
         self.delay = self._model.delays.delay
         self.state = ResidualState()
         self.state.hold(self.delay, self.actuators.rest)
-        self.loop.mpc.reset()
+        self.loop.reset()
         self.supervisor.reset()
 
     @on_one_blas_thread  # small products: a second BLAS thread costs more than it gives

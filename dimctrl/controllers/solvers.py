@@ -38,6 +38,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from functools import cache
+from typing import Any
 
 import numpy as np
 import osqp
@@ -297,6 +298,7 @@ class HorizonMPC:
         self._R: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._triu = np.tril_indices(size)[::-1]  # the upper triangle's entries in CSC order (column by column)
         self._solver: osqp.OSQP | None = None
+        self._matrices: tuple[tuple[int, ...], tuple[Any, ...], tuple[np.ndarray, ...]] | None = None
 
     def solve(
         self, A: list[np.ndarray], B: list[np.ndarray], d: list[np.ndarray], Q: np.ndarray, R: np.ndarray,
@@ -319,6 +321,7 @@ class HorizonMPC:
             ``(n,)`` a linear term ``g' delta x_H`` added to the cost (a terminal value's
             negative gradient at the predicted last state).
         """
+        held = self._matrices is not None and self._matrices[0] == (id(A), id(B), id(F), id(Q), id(P_terminal))
         px, q, ax, lo, hi = self.problem(A, B, d, Q, R, F, actions, previous, P_terminal, terminal_gradient)
         H, m = self.H, self.m
         start = time.perf_counter()
@@ -331,6 +334,8 @@ class HorizonMPC:
                     P=P, q=q, A=Am, l=lo, u=hi, verbose=False, warm_starting=True, polishing=False,
                     eps_abs=self.eps, eps_rel=self.eps, max_iter=self.max_iter, time_limit=self.time_limit,
                 )  # fmt: skip
+            elif held:  # the same matrices as the last solve: no new factorisation
+                self._solver.update(q=q, l=lo, u=hi)
             else:
                 self._solver.update(Px=px, Ax=ax, q=q, l=lo, u=hi)
             res = self._solver.solve(raise_error=False)
@@ -355,23 +360,31 @@ class HorizonMPC:
         constraint bounds (the arrays built at once: in Python, block by block, this took
         longer than OSQP's solve on InvertedDoublePendulum)."""
         H, m, n = self.H, self.m, A[0].shape[0]
-        G = condense(A, B)
-        weights = self._repeated(np.diag(Q))
-        if P_terminal is not None:  # the terminal weight is used through its diagonal here
-            weights[-n:] += np.diag(P_terminal)
+        key = (id(A), id(B), id(F), id(Q), id(P_terminal))
+        if self._matrices is not None and self._matrices[0] == key:  # the linearisation held from the last step
+            G, WG, px, C0 = self._matrices[2]
+        else:
+            G = condense(A, B)
+            weights = self._repeated(np.diag(Q))
+            if P_terminal is not None:  # the terminal weight is used through its diagonal here
+                weights[-n:] += np.diag(P_terminal)
+            WG = weights[:, None] * G
+            hess = G.T @ WG
+            hess += self._block_diagonal(R)
+            hess *= 2.0
+            px = hess[self._triu]
+            # Applied action at step j: actions_j + F_j delta x_j + u_j = actions_j + C_j U.
+            C0 = np.eye(H * m)
+            rows = G.reshape(H, n, H * m)[:-1]  # delta x_1 .. delta x_{H-1}
+            policy = F[0] if all(f is F[0] for f in F) else np.asarray(F[1:])  # held over the horizon, or each
+            C0[m:] += np.matmul(policy, rows).reshape(-1, H * m)
+            # The objects are kept with their ids, so that no other list can take those ids.
+            self._matrices = (key, (A, B, F, Q, P_terminal), (G, WG, px, C0))
         D = np.concatenate(d)
-        WG = weights[:, None] * G
-        hess = G.T @ WG
-        hess += self._block_diagonal(R)
-        hess *= 2.0
         q = 2.0 * (WG.T @ D)
         if terminal_gradient is not None:
             q += G[-n:].T @ terminal_gradient
-        # Applied action at step j: actions_j + F_j delta x_j + u_j = actions_j + C_j U.
-        C = np.eye(H * m)
-        rows = G.reshape(H, n, H * m)[:-1]  # delta x_1 .. delta x_{H-1}
-        policy = F[0] if all(f is F[0] for f in F) else np.asarray(F[1:])  # held over the horizon, or each
-        C[m:] += np.matmul(policy, rows).reshape(-1, H * m)
+        C = C0
         flat = actions.reshape(-1)
         lo, hi = self._range[0] - flat, self._range[1] - flat
         if self.slew is not None:
@@ -381,7 +394,7 @@ class HorizonMPC:
             bound = self._repeated(self.slew)
             C = np.vstack([C, change])
             lo, hi = np.concatenate([lo, -bound - step]), np.concatenate([hi, bound - step])
-        return hess[self._triu], q, C.T.reshape(-1), lo, hi
+        return px, q, C.T.reshape(-1), lo, hi
 
     def _repeated(self, v: np.ndarray) -> np.ndarray:
         """A new array of ``v`` repeated over the horizon (as ``np.tile``, a quarter of its time)."""
@@ -394,5 +407,5 @@ class HorizonMPC:
         return self._R[2]
 
     def reset(self) -> None:
-        """Drop the solver (no warm start at the next solve)."""
-        self._solver = None
+        """Drop the solver (no warm start at the next solve) and the matrices it was given."""
+        self._solver, self._matrices = None, None
