@@ -182,6 +182,16 @@ _ALL = [
         lambda: ResidualConfig(physics=PhysicsConfig(additive=("joint_damping", "joint_armature"))),
     ),
     _horizon(
+        "h-mpc-retrust",
+        "h-mpc whose kept estimate earns trust again each episode on every robot (by default where contacts occur)",
+        lambda: ResidualConfig(physics=PhysicsConfig(retrust=True)),
+    ),
+    _horizon(
+        "h-mpc-friction-loss",
+        "h-mpc also identifying dry friction (friction loss) in the driven joints that have none",
+        lambda: ResidualConfig(physics=PhysicsConfig(additive=("joint_frictionloss",))),
+    ),
+    _horizon(
         "h-mpc-held",
         "h-mpc linearising every third step (the linearisation and the MPC's matrices held between)",
         lambda: ResidualConfig(relinearize=3),

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from dimctrl.config import check_types
-from dimctrl.robot.physics import QUANTITIES, Parameter
+from dimctrl.robot.physics import JOINT_QUANTITIES, QUANTITIES, Parameter
 from dimctrl.small_linalg import solve
 
 
@@ -42,8 +42,8 @@ class PhysicsConfig:
     """Identify (False: the nominal simulator predicts the robot)."""
     quantities: tuple[str, ...] = QUANTITIES
     additive: tuple[str, ...] = ()
-    """Quantities (``joint_damping``, ``joint_armature``) also identified where the nominal
-    model has none of them, as an amount added (:func:`~dimctrl.robot.physics.parameters_of`).
+    """Quantities (``joint_damping``, ``joint_armature``, ``joint_frictionloss``) also identified
+    where the nominal model has none of them, as an amount added (:func:`~dimctrl.robot.physics.parameters_of`).
     Measured on InvertedDoublePendulum (MPC, seeds 0-9, identification kept, 1000 OSQP
     iterations; mean return without / with both): armature 0.05 added to the pole joints
     (``idp-added-armature``) 3889 / 8430 (the oracle 9357), 20x damping 8440 / 8441, the motor
@@ -187,14 +187,19 @@ class PhysicsConfig:
     from the weak motors' estimate on motors that were nominal again, 8 of 20 episodes lost
     200-500 of the pretrained policy's return and the recovery was -0.63 (the gain correction
     +0.29); with it +0.02, each episode within a few points of the pretrained policy's. Hopper's
-    other cells moved within their intervals (``docs/results/horizon``)."""
+    other cells moved within their intervals (``docs/results/horizon``). On everywhere (setting
+    ``h-mpc-retrust``), measured where nothing touches (kept, seeds 0-9, recovery):
+    InvertedDoublePendulum's weak motor 0.70 -> 0.90, damping 0.80 -> 0.90, added armature
+    0.98 -> 1.00, but the combined robot 1.00 -> 0.90 (below its gain correction's 1.00);
+    Reacher's 50-step episodes lost by the distance (combined 0.95 -> 0.81, heavy arm 1.03 ->
+    0.78, weak motors 1.00 -> 0.88). Hence not there."""
 
     def __post_init__(self) -> None:
         check_types(self)
         if not (self.gate > 0 and self.gate_spread > 0) or self.gate_run < 0:
             raise ValueError("config fields need gate > 0, gate_spread > 0 and gate_run >= 0")
-        if set(self.additive) - {"joint_damping", "joint_armature"}:
-            raise ValueError(f"config field 'additive' takes joint_damping and joint_armature, got {self.additive}")
+        if set(self.additive) - set(JOINT_QUANTITIES):
+            raise ValueError(f"config field 'additive' takes {', '.join(JOINT_QUANTITIES)}, got {self.additive}")
         unknown = set(self.quantities) - set(QUANTITIES)
         if unknown:
             raise ValueError(f"config field 'quantities': unknown {sorted(unknown)}; known: {', '.join(QUANTITIES)}")

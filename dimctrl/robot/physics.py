@@ -1,7 +1,8 @@
 """A MuJoCo model's physical parameters as scales on their nominal values.
 
-Each actuator's gear, each joint's damping and armature, each body's mass (inertia follows)
-and the contacts' sliding friction: the quantities a motor, a load, wear or a floor change.
+Each actuator's gear, each joint's damping, armature and friction loss (dry friction), each
+body's mass (inertia follows) and the contacts' sliding friction: the quantities a motor, a
+gearbox, a load, wear or a floor change.
 :func:`parameters_of` lists those a model has, :class:`PhysicalModel` writes nominal values
 times scales into a simulator's model (the predictor's, which
 :class:`~dimctrl.estimators.physics_id.PhysicsIdentifier` identifies).
@@ -14,7 +15,13 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-QUANTITIES = ("actuator_gear", "joint_damping", "joint_armature", "body_mass", "geom_friction")
+QUANTITIES = ("actuator_gear", "joint_damping", "joint_armature", "joint_frictionloss", "body_mass", "geom_friction")
+JOINT_QUANTITIES = {
+    "joint_damping": "dof_damping",
+    "joint_armature": "dof_armature",
+    "joint_frictionloss": "dof_frictionloss",
+}
+"""The per-degree-of-freedom quantities and their ``MjModel`` arrays."""
 
 
 @dataclass(frozen=True)
@@ -41,14 +48,16 @@ def parameters_of(
     doubling changes the joint-space inertia by at least 1% (Reacher's links weigh 36 g beside
     a reflected inertia that is nearly all of the arm's: their masses cannot be identified,
     and an estimate driven to its bound made the predictor stiff). For the quantities in
-    ``additive`` (``joint_damping``, ``joint_armature``), the hinge and slide joints where they are
+    ``additive`` (:data:`JOINT_QUANTITIES`), the hinge and slide joints where they are
     zero get an additive parameter (:attr:`Parameter.reference`): the joint's own inertia (the
     diagonal of the joint-space inertia at the reference pose) for armature, so that a scale of 2
     doubles it; that inertia per 100 physics steps for damping, so that a scale of 2 damps the
-    joint alone with a time constant of 100 steps. ``grouped``: one scale per quantity (the
+    joint alone with a time constant of 100 steps; a tenth of the peak force of the actuators
+    driving the joint for friction loss (joints no actuator drives get none). ``grouped``: one scale per quantity (the
     gears per actuator, and the quantities in ``apart`` per element)."""
     out: list[Parameter] = []
     diagonal = _inertia_diagonal(model) if additive else np.zeros(model.nv)
+    peak = _peak_force(model)
 
     def name(obj: mujoco.mjtObj, i: int) -> str:
         return mujoco.mj_id2name(model, obj, i) or f"#{i}"
@@ -57,9 +66,10 @@ def parameters_of(
         for a in range(model.nu):
             if model.actuator_gear[a, 0] != 0:
                 out.append(Parameter(f"actuator_gear[{name(mujoco.mjtObj.mjOBJ_ACTUATOR, a)}]", "actuator_gear", (a,)))
-    for quantity, array in (("joint_damping", model.dof_damping), ("joint_armature", model.dof_armature)):
+    for quantity, attr in JOINT_QUANTITIES.items():
         if quantity not in quantities:
             continue
+        array = getattr(model, attr)
         for j in range(model.njnt):
             start = int(model.jnt_dofadr[j])
             width = {0: 6, 1: 3}.get(int(model.jnt_type[j]), 1)
@@ -67,7 +77,12 @@ def parameters_of(
             if np.any(array[list(rows)] != 0):
                 out.append(Parameter(f"{quantity}[{name(mujoco.mjtObj.mjOBJ_JOINT, j)}]", quantity, rows))
             elif quantity in additive and width == 1 and diagonal[start] > 0:
-                per = diagonal[start] / (100 * model.opt.timestep if quantity == "joint_damping" else 1.0)
+                if quantity == "joint_frictionloss":
+                    if peak[start] <= 0:
+                        continue
+                    per = 0.1 * peak[start]
+                else:
+                    per = diagonal[start] / (100 * model.opt.timestep if quantity == "joint_damping" else 1.0)
                 label = f"{quantity}+[{name(mujoco.mjtObj.mjOBJ_JOINT, j)}]"
                 out.append(Parameter(label, quantity, rows, (float(per),)))
     if "body_mass" in quantities:
@@ -101,6 +116,18 @@ def _joint_inertia(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
     except TypeError:  # MuJoCo before 3.3: (model, dst, qM)
         mujoco.mj_fullM(model, M, data.qM)
     return M
+
+
+def _peak_force(model: mujoco.MjModel) -> np.ndarray:
+    """Per degree of freedom, the sum of the peak forces of the joint actuators driving it
+    (``|gear| * max |ctrlrange|``; 0 where none does, or where a control is unlimited)."""
+    out = np.zeros(model.nv)
+    for a in range(model.nu):
+        if int(model.actuator_trntype[a]) != int(mujoco.mjtTrn.mjTRN_JOINT) or not model.actuator_ctrllimited[a]:
+            continue
+        dof = int(model.jnt_dofadr[int(model.actuator_trnid[a, 0])])
+        out[dof] += abs(float(model.actuator_gear[a, 0])) * float(np.max(np.abs(model.actuator_ctrlrange[a])))
+    return out
 
 
 def _inertia_diagonal(model: mujoco.MjModel) -> np.ndarray:
@@ -151,12 +178,14 @@ class PhysicalModel:
             "actuator_gear": model.actuator_gear[:, 0].copy(),
             "joint_damping": model.dof_damping.copy(),
             "joint_armature": model.dof_armature.copy(),
+            "joint_frictionloss": model.dof_frictionloss.copy(),
             "body_mass": model.body_mass.copy(),
             "body_inertia": model.body_inertia.copy(),
             "geom_friction": model.geom_friction[:, 0].copy(),
         }
         arrays = {"actuator_gear": model.actuator_gear[:, 0], "joint_damping": model.dof_damping,
-                  "joint_armature": model.dof_armature, "body_mass": model.body_mass,
+                  "joint_armature": model.dof_armature, "joint_frictionloss": model.dof_frictionloss,
+                  "body_mass": model.body_mass,
                   "geom_friction": model.geom_friction[:, 0]}  # fmt: skip
         self._writes: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]] = []
         self._additive: list[np.ndarray | None] = []

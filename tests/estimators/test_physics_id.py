@@ -120,3 +120,39 @@ def test_an_estimate_kept_from_an_earlier_episode_earns_trust_again_on_the_new_o
     retrusted.update(jacobian @ (np.array([truth]) - retrusted.theta), jacobian, jacobian @ np.array([truth]))
     assert retrusted.trusted is (not back)
     np.testing.assert_allclose(retrusted.theta, estimate, atol=0.05)  # the estimate itself was kept
+
+
+def test_dry_friction_is_identified_from_zero_on_a_moving_arm():
+    # Reacher's nominal joints have no friction loss; the robot's have 20 N m (a tenth of the
+    # motors' peak torque). From transitions of the moving arm (sliding joints, where dry
+    # friction acts as a torque against the motion) the additive parameter moves off zero and
+    # predicts far better than the nominal model.
+    from dimctrl.robot.physics import PhysicalModel, parameters_of
+    from dimctrl.robot.simulator import BatchSimulator
+
+    nominal, real, predictor = (BatchSimulator("Reacher-v5") for _ in range(3))
+    real.model.dof_frictionloss[:2] = 20.0
+    params = parameters_of(predictor.model, ("actuator_gear", "joint_frictionloss"), True, ("joint_frictionloss",))
+    assert [p.name for p in params] == ["actuator_gear[#0]", "actuator_gear[#1]", "joint_frictionloss+[*]"]
+    physical = PhysicalModel(predictor.model, params)
+    ident = PhysicsIdentifier(params, PhysicsConfig(additive=("joint_frictionloss",)))
+    rng = np.random.default_rng(0)
+    weight = np.ones(nominal.state_dim)
+
+    def transition():
+        q = np.concatenate([rng.uniform(-np.pi, np.pi, 2), rng.uniform(-0.2, 0.2, 2)])
+        x = np.concatenate([q, rng.choice([-1, 1], 2) * rng.uniform(2.0, 6.0, 2), np.zeros(2)])
+        a = rng.uniform(-1, 1, (1, 2))
+        return x, a, real.step(x, a)[0]
+
+    for _ in range(200):
+        x, a, nxt = transition()
+        ident.observe(predictor, physical, x, a, nxt, weight, nominal.step(x, a)[0])
+    assert ident.trusted
+    np.testing.assert_allclose(ident.scales[2], 2.0, atol=0.05)  # 20 N m added: the reference's one unit
+    np.testing.assert_allclose(ident.scales[:2], 1.0, atol=0.01)  # not taken for a weaker motor
+    errors = np.zeros(2)
+    for _ in range(50):
+        x, a, nxt = transition()
+        errors += [np.sum((predictor.step(x, a)[0] - nxt) ** 2), np.sum((nominal.step(x, a)[0] - nxt) ** 2)]
+    assert errors[0] < 0.01 * errors[1]

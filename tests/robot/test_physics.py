@@ -64,3 +64,19 @@ def test_grouped_parameters_can_keep_one_quantity_per_element():
     assert [p.name for p in bodies] == ["body_mass[torso]", "body_mass[thigh]", "body_mass[leg]", "body_mass[foot]"]
     assert sorted(r for p in bodies for r in p.rows) == sorted(parameters_of(model, quantities, grouped=True)[-1].rows)
     assert [p.name for p in apart if p.quantity == "joint_damping"] == ["joint_damping[*]"]
+
+
+def test_friction_loss_is_added_where_an_actuator_drives_the_joint():
+    # Reacher's two arm joints are driven (gear 200, controls in [-1, 1]); the target's slides are not.
+    model = Robot.from_env_id("Reacher-v5").model
+    params = parameters_of(model, ("joint_frictionloss",), grouped=False, additive=("joint_frictionloss",))
+    assert [(p.name, p.rows, p.reference) for p in params] == [
+        ("joint_frictionloss+[joint0]", (0,), (20.0,)),
+        ("joint_frictionloss+[joint1]", (1,), (20.0,)),
+    ]
+    physical = PhysicalModel(model, params)
+    physical.apply(np.array([2.0, 0.5]))  # a tenth of the peak torque added per unit above 1, none below
+    np.testing.assert_array_equal(model.dof_frictionloss, [20.0, 0.0, 0.0, 0.0])
+    physical.apply(np.ones(2))
+    np.testing.assert_array_equal(model.dof_frictionloss, 0.0)
+    assert parameters_of(model, ("joint_frictionloss",)) == []  # without additive: nothing to scale
