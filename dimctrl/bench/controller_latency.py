@@ -54,10 +54,11 @@ SCENARIOS = {
 }
 HORIZON_SETTINGS = (
     "horizon lqr", "horizon mpc", "horizon lqr learned", "horizon mpc learned", "horizon mpc adapted",
-    "horizon mpc value",
+    "horizon mpc value", "horizon mpc held",
 )  # fmt: skip
 """The horizon residual's settings; the ``learned`` and ``adapted`` ones (the learned state twin,
-identified or with its network adapted) run where the shipped artifact carries one."""
+identified or with its network adapted) run where the shipped artifact carries one; ``held``
+linearises every third step (``h-mpc-held``)."""
 
 
 @dataclass(frozen=True)
