@@ -305,7 +305,9 @@ class HorizonMPC:
         F: list[np.ndarray], actions: np.ndarray, previous: np.ndarray, P_terminal: np.ndarray | None = None,
         terminal_gradient: np.ndarray | None = None,
     ) -> HorizonMPCResult:  # fmt: skip
-        """Solve for one linearisation.
+        """Solve for one linearisation. Given the same ``A``, ``B``, ``F``, ``Q`` and ``R`` objects
+        as the last solve (a held linearisation), only the vectors are new: OSQP keeps its
+        factorisation. Pass new objects for new values.
 
         Parameters
         ----------
@@ -321,7 +323,7 @@ class HorizonMPC:
             ``(n,)`` a linear term ``g' delta x_H`` added to the cost (a terminal value's
             negative gradient at the predicted last state).
         """
-        held = self._matrices is not None and self._matrices[0] == (id(A), id(B), id(F), id(Q), id(P_terminal))
+        held = self._matrices is not None and self._matrices[0] == self._key(A, B, F, Q, R, P_terminal)
         px, q, ax, lo, hi = self.problem(A, B, d, Q, R, F, actions, previous, P_terminal, terminal_gradient)
         H, m = self.H, self.m
         start = time.perf_counter()
@@ -360,7 +362,7 @@ class HorizonMPC:
         constraint bounds (the arrays built at once: in Python, block by block, this took
         longer than OSQP's solve on InvertedDoublePendulum)."""
         H, m, n = self.H, self.m, A[0].shape[0]
-        key = (id(A), id(B), id(F), id(Q), id(P_terminal))
+        key = self._key(A, B, F, Q, R, P_terminal)
         if self._matrices is not None and self._matrices[0] == key:  # the linearisation held from the last step
             G, WG, px, C0 = self._matrices[2]
         else:
@@ -379,7 +381,7 @@ class HorizonMPC:
             policy = F[0] if all(f is F[0] for f in F) else np.asarray(F[1:])  # held over the horizon, or each
             C0[m:] += np.matmul(policy, rows).reshape(-1, H * m)
             # The objects are kept with their ids, so that no other list can take those ids.
-            self._matrices = (key, (A, B, F, Q, P_terminal), (G, WG, px, C0))
+            self._matrices = (key, (A, B, F, Q, R, P_terminal), (G, WG, px, C0))
         D = np.concatenate(d)
         q = 2.0 * (WG.T @ D)
         if terminal_gradient is not None:
@@ -395,6 +397,12 @@ class HorizonMPC:
             C = np.vstack([C, change])
             lo, hi = np.concatenate([lo, -bound - step]), np.concatenate([hi, bound - step])
         return px, q, C.T.reshape(-1), lo, hi
+
+    @staticmethod
+    def _key(*matrices: Any) -> tuple[int, ...]:
+        """Which matrices a solve was given: the same objects as the last solve's (the lists of a
+        linearisation held from one step to the next) are taken to hold the same values."""
+        return tuple(id(M) for M in matrices)
 
     def _repeated(self, v: np.ndarray) -> np.ndarray:
         """A new array of ``v`` repeated over the horizon (as ``np.tile``, a quarter of its time)."""

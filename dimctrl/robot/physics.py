@@ -53,8 +53,8 @@ def parameters_of(
     diagonal of the joint-space inertia at the reference pose) for armature, so that a scale of 2
     doubles it; that inertia per 100 physics steps for damping, so that a scale of 2 damps the
     joint alone with a time constant of 100 steps; a tenth of the peak force of the actuators
-    driving the joint for friction loss (joints no actuator drives get none). ``grouped``: one scale per quantity (the
-    gears per actuator, and the quantities in ``apart`` per element)."""
+    driving the joint for friction loss (joints no actuator drives get none). ``grouped``: one
+    scale per quantity (the gears per actuator, and the quantities in ``apart`` per element)."""
     out: list[Parameter] = []
     diagonal = _inertia_diagonal(model) if additive else np.zeros(model.nv)
     peak = _peak_force(model)
