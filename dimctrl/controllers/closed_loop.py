@@ -98,6 +98,8 @@ class ClosedLoop:
         """:meth:`linearize`, or the last step's linearisation held (``relinearize``: for that
         many steps at most, while the identified parameters in use stay within 1% of those it
         was made with; the MPC then reuses its matrices without a new factorisation)."""
+        if self.config.relinearize == 1:  # the default: nothing to hold, nothing to compare
+            return self.linearize(st, act, xb, actions, outputs, gain)
         used = np.concatenate([self.model.identifier.used_scales, gain, [float(self.model.correction.trusted)]])
         if self._held is not None:
             (held, made_with, age) = self._held

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import itertools
 
-import numpy as np
 import pytest
 
 from dimctrl.controllers.horizon import ResidualConfig, ResidualController
@@ -57,7 +56,9 @@ def test_a_move_of_the_parameters_in_use_makes_a_new_linearisation():
     _run(ctrl, 40, seed=1, scenario="idp-weak-actuator")
     # The weak motor is identified and trusted within the first steps, and its estimate moves
     # by more than 1% several times as it settles: each move linearises anew.
-    assert calls[0] == 0 and 1 < len(calls) < 40
+    assert calls[0] == 0 and len(calls) < 40
+    assert any(b - a < 10 for a, b in itertools.pairwise(calls))  # before the ten steps ran out
     assert abs(ctrl.gain[0] - 1.0) > 0.1
-    ctrl.reset(np.zeros(9) + np.array([0, 0, 0, 1, 1, 0, 0, 0, 0]))
-    assert ctrl.loop._held is None  # an episode starts from a new one
+    before = len(calls)
+    _run(ctrl, 3, seed=2, scenario="idp-weak-actuator")
+    assert calls[before] == 0  # an episode starts from a new linearisation
