@@ -59,12 +59,16 @@ import numpy as np
 
 from dimctrl.errors import ScenarioError, UnknownNameError
 
-_MODEL_ARRAY = {
-    "body_mass": "body_mass",
-    "geom_friction": "geom_friction",
+JOINT_ARRAYS = {
     "joint_damping": "dof_damping",
     "joint_armature": "dof_armature",
     "joint_frictionloss": "dof_frictionloss",
+}
+"""The tables whose rows are a joint's degrees of freedom, and their ``MjModel`` arrays."""
+_MODEL_ARRAY = {
+    "body_mass": "body_mass",
+    "geom_friction": "geom_friction",
+    **JOINT_ARRAYS,
     "actuator_gear": "actuator_gear",
 }
 """The ``MjModel`` array behind each table (body inertia follows the mass, see apply)."""
@@ -475,10 +479,6 @@ def get_scenario(name_or_path: str | os.PathLike[str] | Scenario) -> Scenario:
 # -- applying to a compiled model ------------------------------------------------------------
 
 
-_JOINT_TABLES = ("joint_damping", "joint_armature", "joint_frictionloss")
-"""The tables whose rows are a joint's degrees of freedom."""
-
-
 def _names(model: mujoco.MjModel, obj: mujoco.mjtObj, count: int) -> list[str | None]:
     return [mujoco.mj_id2name(model, obj, i) for i in range(count)]
 
@@ -491,7 +491,7 @@ def _index(model: mujoco.MjModel, table: str) -> dict[str, list[int]]:
     if table == "geom_friction":
         names = _names(model, mujoco.mjtObj.mjOBJ_GEOM, model.ngeom)
         return {n: [i] for i, n in enumerate(names) if n}
-    if table in _JOINT_TABLES:
+    if table in JOINT_ARRAYS:
         index: dict[str, list[int]] = {}
         for j, n in enumerate(_names(model, mujoco.mjtObj.mjOBJ_JOINT, model.njnt)):
             if n:
@@ -515,7 +515,7 @@ def _index(model: mujoco.MjModel, table: str) -> dict[str, list[int]]:
 
 def _row_name(model: mujoco.MjModel, table: str, row: int) -> str:
     """The MuJoCo name behind row ``row`` of ``table``'s array (dofs go by their joint)."""
-    if table in _JOINT_TABLES:
+    if table in JOINT_ARRAYS:
         obj, index = mujoco.mjtObj.mjOBJ_JOINT, int(model.dof_jntid[row])
     else:
         obj = {"body_mass": mujoco.mjtObj.mjOBJ_BODY, "geom_friction": mujoco.mjtObj.mjOBJ_GEOM}.get(

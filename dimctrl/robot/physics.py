@@ -15,13 +15,11 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from dimctrl.scenarios import JOINT_ARRAYS
+
 QUANTITIES = ("actuator_gear", "joint_damping", "joint_armature", "joint_frictionloss", "body_mass", "geom_friction")
-JOINT_QUANTITIES = {
-    "joint_damping": "dof_damping",
-    "joint_armature": "dof_armature",
-    "joint_frictionloss": "dof_frictionloss",
-}
-"""The per-degree-of-freedom quantities and their ``MjModel`` arrays."""
+JOINT_QUANTITIES = JOINT_ARRAYS
+"""The per-degree-of-freedom quantities and their ``MjModel`` arrays (a scenario's joint tables)."""
 
 
 @dataclass(frozen=True)
@@ -176,17 +174,14 @@ class PhysicalModel:
         self.model, self.parameters = model, parameters
         self._nominal = {
             "actuator_gear": model.actuator_gear[:, 0].copy(),
-            "joint_damping": model.dof_damping.copy(),
-            "joint_armature": model.dof_armature.copy(),
-            "joint_frictionloss": model.dof_frictionloss.copy(),
+            **{q: getattr(model, attr).copy() for q, attr in JOINT_QUANTITIES.items()},
             "body_mass": model.body_mass.copy(),
             "body_inertia": model.body_inertia.copy(),
             "geom_friction": model.geom_friction[:, 0].copy(),
         }
-        arrays = {"actuator_gear": model.actuator_gear[:, 0], "joint_damping": model.dof_damping,
-                  "joint_armature": model.dof_armature, "joint_frictionloss": model.dof_frictionloss,
-                  "body_mass": model.body_mass,
-                  "geom_friction": model.geom_friction[:, 0]}  # fmt: skip
+        arrays = {"actuator_gear": model.actuator_gear[:, 0], "body_mass": model.body_mass,
+                  "geom_friction": model.geom_friction[:, 0],
+                  **{q: getattr(model, attr) for q, attr in JOINT_QUANTITIES.items()}}  # fmt: skip
         self._writes: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]] = []
         self._additive: list[np.ndarray | None] = []
         for p in parameters:
