@@ -20,6 +20,7 @@ from dimctrl.controllers.diagnostics import ResidualState
 from dimctrl.controllers.facts import Actuators
 from dimctrl.controllers.model import RobotModel
 from dimctrl.controllers.solvers import HorizonMPC, plan_clamped_lqr
+from dimctrl.controllers.tracking import first_push_departs
 from dimctrl.robot.simulator import BatchSimulator
 
 
@@ -48,12 +49,22 @@ class ClosedLoop:
         self.feedforward = self.kind != "none"
         self.n, self.m, self.nx = model.robot.obs_dim, model.robot.action_dim, model.robot.state_dim
         self._held: tuple[tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]], np.ndarray, int] | None = None
+        self.first_gain = 1.0  # the first action's gain, set by prepare
 
-    def prepare(self, weight: np.ndarray) -> None:
+    def prepare(self, weight: np.ndarray, seed: int = 0) -> None:
         """The tracking and effort weights (the closed loop's state: x, and for an incremental
-        policy the previous action, not tracked)."""
+        policy the previous action, not tracked), and the first action's gain
+        (``initial_gain``; where it is None, 1.5 with the gears' feed-forward where a first
+        push twice too strong sends the nominal closed loop away,
+        :func:`~dimctrl.controllers.tracking.first_push_departs`, else 1)."""
         self.Q = np.diag(np.concatenate([weight**2, np.zeros(self.m if self.incremental else 0)]))
         self.R = self.config.effort * np.eye(self.m)
+        gain = self.config.initial_gain
+        if gain is None:
+            nominal, gain = self.model.nominal, 1.0
+            if self.kind == "gears" and isinstance(nominal, BatchSimulator) and not self.model.exact:
+                gain = 1.5 if first_push_departs(nominal, self.policy, weight, seed) else 1.0
+        self.first_gain = gain
 
     def set_actuators(self, act: Actuators) -> None:
         """The MPC for the actuators' range and slew."""
@@ -89,7 +100,19 @@ class ClosedLoop:
                 u0, status, fallback = self.solve(st, act, A, B, d, F, actions, g)
         except np.linalg.LinAlgError:  # a predictor gone stiff
             status = "singular"
+        if self.cautious(st):  # nothing learned yet: the gain correction's prior, not the full push
+            u0, status, fallback = actions[0] / self.first_gain - actions[0], "cautious", False
         return actions[0], u0, ref[1], status, fallback, [t_roll, t_jac, time.perf_counter()]
+
+    def cautious(self, st: ResidualState) -> bool:
+        """Whether this step's action is the pretrained one over the first action's gain (see
+        :meth:`prepare`): an episode's first step before the identification's first update,
+        not for the ceiling."""
+        model = self.model
+        return (
+            self.first_gain != 1.0 and st.steps == 0 and not model.exact and model.identifier.updates == 0
+            and model.identifier.p > 0
+        )  # fmt: skip
 
     def linearisation(
         self, st: ResidualState, act: Actuators, xb: list[np.ndarray], actions: np.ndarray, outputs: np.ndarray,

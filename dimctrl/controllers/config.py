@@ -99,6 +99,25 @@ class ResidualConfig:
     lighter torso 810 / 398: the identification takes a lighter torso partly for stronger
     motors, and the feedforward then divides by gears the robot does not have (with the true
     robot, the ceiling, gears helped there: 873 / 1028 and 1030 / 1030)."""
+    initial_gain: float | None = None
+    """The actuator gain assumed for the first action on a robot nothing has been learned of
+    (an episode's first step before the identification's first update; not for the ceiling):
+    that action is the pretrained one divided by it, the cautious prior of the plain gain
+    correction (:attr:`~dimctrl.baselines.identification.IdentificationConfig.initial_gain`).
+    Before any data the prediction is the nominal robot's and the residual is zero, so without
+    it the first action is the pretrained one at whatever strength the motor has: on
+    InvertedDoublePendulum's 2x motor that push alone loses the start (followed by the exact
+    gain correction, 5 of 10 starts fell within 10 steps). None (the default): 1.5 with the
+    gears' feed-forward (``feedforward``) where a first push twice too strong sends the
+    nominal closed loop away (:func:`~dimctrl.controllers.tracking.push_departs`:
+    InvertedDoublePendulum), 1 elsewhere; a number: that gain on every robot (1: the
+    pretrained action). Measured on InvertedDoublePendulum (MPC, fresh controllers, seeds
+    0-19, 1000 OSQP iterations; episodes held of 20, 1 / 1.5): the 2x motor 14 / 20, narrow
+    range 12 / 15, slew limit 12 / 14, added armature 12 / 15, heavy poles 20 / 19, 20x
+    damping 16 / 16, the unannounced two-step delay 16 / 14; seeds 0-9 of the other eight
+    scenarios alike but the 0.3x motor (9 / 9, another start lost) and sensor noise (2 / 4).
+    On Reacher, where nothing falls, 1.5 cost every fresh episode a little distance (heavy arm
+    0.92 -> 0.78 by distance, combined 0.82 -> 0.75), hence not there."""
     slew: float | None = None
     """MPC: largest change of the applied action per step, as a share of the actuator range."""
     time_limit: float = 0.005
@@ -168,6 +187,8 @@ class ResidualConfig:
             raise ValueError(f"config field 'mode' must be lqr, mpc, none or gain, got {self.mode!r}")
         if self.horizon < 1 or self.max_iter < 1 or self.relinearize < 1:
             raise ValueError("config fields 'horizon', 'max_iter' and 'relinearize' must be >= 1")
+        if self.initial_gain is not None and not (np.isfinite(self.initial_gain) and self.initial_gain > 0):
+            raise ValueError(f"config field 'initial_gain' must be positive or None, got {self.initial_gain}")
         if not (np.isfinite(self.terminal_value) and self.terminal_value >= 0):
             raise ValueError(f"config field 'terminal_value' must be >= 0, got {self.terminal_value}")
         if self.effort <= 0 or self.fd_step <= 0 or self.time_limit <= 0 or self.process_std <= 0:

@@ -226,7 +226,7 @@ class ResidualController:
         if not self._model.ready:
             scale, weight, contacts = tracking_weights(self.nominal, self.policy, self.seed)
             self._model.prepare(scale, weight, contacts)
-            self.loop.prepare(weight)
+            self.loop.prepare(weight, self.seed)
         return self._model
 
     # -- the protocol ----------------------------------------------------------------------

@@ -98,3 +98,60 @@ def policy_key(policy: Any) -> Any:
             digest.update(np.ascontiguousarray(w).tobytes())
         return ("weights", digest.hexdigest(), getattr(policy, "increment_limit", None))
     return ("object", id(getattr(policy, "_act", policy)))
+
+
+def first_push_departs(sim: BatchSimulator, policy: Any, weight: np.ndarray, seed: int) -> bool:
+    """:func:`push_departs` of ``policy`` on ``sim``'s robot, computed on first use and cached."""
+    key = ("first_push", policy_key(policy), seed)
+    if key not in sim.robot.cache:
+        sim.robot.cache[key] = push_departs(sim, policy, weight, seed)
+    return bool(sim.robot.cache[key])
+
+
+def push_departs(
+    sim: BatchSimulator, policy: Any, weight: np.ndarray, seed: int,
+    factor: float = 2.0, starts: int = 10, steps: int = 30, growth: float = 10.0,
+) -> bool:  # fmt: skip
+    """Whether one first action ``factor`` times too strong sends the nominal closed loop away.
+
+    From ``starts`` seeded start states (the nominal environment's resets where the robot has
+    one, else its reference state with small noise) the policy's closed loop on the nominal
+    simulator is rolled ``steps`` steps twice: as it is, and with its first action multiplied
+    by ``factor`` (within the actuator range). Where on some start the weighted distance
+    between the two after ``steps`` steps exceeds ``growth`` times that after the first step,
+    the loop amplifies an over-strong push instead of absorbing it (a balancing robot whose
+    motor is stronger than its model says falls from its first action). Measured (the shipped
+    policies, seeds 0-9): InvertedDoublePendulum 3 of 10 starts grew 15-109x; on
+    InvertedPendulum and Reacher the gap after 30 steps was at most 0.16x and 1.7x the first."""
+    robot = sim.robot
+    rng = np.random.default_rng(seed)
+    incremental = bool(getattr(policy, "incremental", False))
+    states = []
+    if robot.make_env is not None:
+        env = robot.make_env()
+        try:
+            for i in range(starts):
+                obs, _ = env.reset(seed=seed + i)
+                states.append(robot.measure(env, obs))
+        finally:
+            env.close()
+    else:
+        scale = np.where(weight > 0, 1.0 / np.where(weight > 0, weight, 1.0), 0.0)
+        states = [robot.reference_state() + scale * rng.normal(size=robot.state_dim) for _ in range(starts)]
+
+    def act(obs: np.ndarray, prev: np.ndarray) -> np.ndarray:
+        return np.asarray(policy(obs, prev[None]) if incremental else policy(obs), float)[0]
+
+    for x0 in states:
+        ends = []
+        for k in (1.0, factor):
+            x, prev, path = np.asarray(x0, float), np.asarray(getattr(policy, "rest", 0.0), float), []
+            for j in range(steps):
+                a = prev = act(sim.obs_of(x), prev)  # an incremental policy's previous output
+                x = sim.step_one(x, np.clip(a * k, robot.low, robot.high) if j == 0 else a)
+                path.append(x)
+            ends.append(np.array(path))
+        gap = np.sqrt(np.sum((weight * (ends[1] - ends[0])) ** 2, axis=1))
+        if not np.all(np.isfinite(gap)) or gap[-1] > growth * max(gap[0], 1e-12):
+            return True
+    return False

@@ -5,12 +5,12 @@ A robot that applies each action :math:`d` control steps after it was sent moves
 the first one arrives, as a delayed robot holds at an episode's start). Every candidate delay
 :math:`d \in \{0, \dots, D\}` predicts the action's effect
 :math:`\Delta_d = W (f(x_{k-1}, a_{k-1-d}) - f(x_{k-1}, a_\mathrm{rest}))` and is judged by how
-well that effect, times one gain :math:`g_d \ge 0` fitted over a window, explains the measured
-one :math:`r = W (x_k - f(x_{k-1}, a_\mathrm{rest}))`:
+well that effect, times one gain :math:`0 \le g_d \le g_\max` (``max_gain``) fitted over a
+window, explains the measured one :math:`r = W (x_k - f(x_{k-1}, a_\mathrm{rest}))`:
 
 .. math::
 
-    E_d = \min_{g \ge 0} \; S^{rr} - 2 g S^{r\Delta}_d + g^2 S^{\Delta\Delta}_d
+    E_d = \min_{0 \le g \le g_\max} \; S^{rr} - 2 g S^{r\Delta}_d + g^2 S^{\Delta\Delta}_d
           + p\, S^{\Delta\Delta}_d (g - 1)^2, \quad
     S \leftarrow \lambda S + (\text{this step's products}),
 
@@ -62,6 +62,14 @@ class DelayConfig:
     2 starts and lost one of them (4 of 10 held, 5 without the bank); 0.001 moved on the same 2
     for a step and held 5 of 10, as without the bank; unannounced delays were found alike."""
 
+    max_gain: float = 5.0
+    """Largest gain a candidate may claim (relative to the predictor in use): without a bound a
+    candidate under which a small action arrived explains a large push's response with a huge
+    gain. Measured on InvertedDoublePendulum with heavier poles (a fresh controller, seed 1,
+    the cautious first action of 0.07): the next push of 1.0 was explained as the 0.07 arriving
+    one step late with a gain of 30, the delay moved to 1, the gears were read under it at 7.95
+    and the poles fell."""
+
     explained: float = 1e-3
     """No move while the delay in use leaves less than this share of the measured effect
     unexplained: the candidates are then ranked by what neither models. Measured on
@@ -81,6 +89,8 @@ class DelayConfig:
         check_types(self)
         if self.settle < 0 or self.every < 1:
             raise ValueError("config fields need settle >= 0 and every >= 1")
+        if not self.max_gain > 0:
+            raise ValueError(f"config field 'max_gain' must be positive, got {self.max_gain}")
         if self.max_delay < 0 or self.min_steps < 1 or not self.gain_prior >= 0 or not 0 <= self.explained < 1:
             raise ValueError(
                 "config fields need max_delay >= 0, min_steps >= 1, gain_prior >= 0 and explained in [0, 1)"
@@ -175,9 +185,10 @@ class DelayEstimator:
         self._s_rd = lam * self._s_rd + effect @ measured
         self._s_dd = lam * self._s_dd + np.sum(effect**2, axis=1)
         # The gain's least squares with a pull to 1 of gain_prior times the effect's own weight:
-        # min_g S_rr - 2 g S_rd + g^2 S_dd + p S_dd (g - 1)^2, over g >= 0.
+        # min_g S_rr - 2 g S_rd + g^2 S_dd + p S_dd (g - 1)^2, over 0 <= g <= max_gain (the
+        # error is a parabola in g, so the clipped optimum is the bounded one).
         p, dd = cfg.gain_prior, self._s_dd
-        g = np.maximum((self._s_rd + p * dd) / np.maximum((1 + p) * dd, 1e-300), 0.0)
+        g = np.clip((self._s_rd + p * dd) / np.maximum((1 + p) * dd, 1e-300), 0.0, cfg.max_gain)
         self.errors = np.maximum(self._s_rr - 2 * g * self._s_rd + g**2 * dd + p * dd * (g - 1) ** 2, 0.0)
         self.steps += 1
         best = int(np.argmin(self.errors))

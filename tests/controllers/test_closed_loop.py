@@ -1,4 +1,5 @@
-"""The closed loop's linearisation held over a few steps (``ResidualConfig.relinearize``)."""
+"""The closed loop: its linearisation held over a few steps (``ResidualConfig.relinearize``) and
+the cautious first action (``ResidualConfig.initial_gain``)."""
 
 from __future__ import annotations
 
@@ -62,3 +63,61 @@ def test_a_move_of_the_parameters_in_use_makes_a_new_linearisation():
     before = len(calls)
     _run(ctrl, 3, seed=2, scenario="idp-weak-actuator")
     assert calls[before] == 0  # an episode starts from a new linearisation
+
+
+def _first_steps(ctrl, steps, seed=0, scenario=None):
+    """The actions of an episode's first ``steps``, the policy's own beside them, and the status."""
+    env = make_env("InvertedDoublePendulum-v5", scenario=scenario, seed=seed)
+    obs, _ = env.reset(seed=seed)
+    ctrl.reset(obs)
+    out = []
+    for _ in range(steps):
+        action = ctrl.compute(obs)
+        pretrained = ctrl.loop.policy_actions(obs[None], None)[0]
+        out.append((action[0], pretrained[0], ctrl.diagnostics.status))
+        obs, *_ = env.step(action)
+    return out
+
+
+def test_the_first_action_on_a_robot_nothing_is_known_of_is_the_cautious_gain_correction():
+    ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5")
+    (a0, pretrained0, status0), (_, _, status1) = _first_steps(ctrl, 2, seed=2)
+    # Seed 2's first pretrained action is well inside the range: divided by the prior 1.5.
+    assert abs(pretrained0) > 0.1 and a0 == pytest.approx(pretrained0 / 1.5, rel=1e-9)
+    assert status0 == "cautious" and status1 != "cautious"  # from the first update on, the residual
+    # Kept over episodes: the next episode starts from what was learned, with no caution.
+    assert _first_steps(ctrl, 1, seed=3)[0][2] != "cautious"
+
+
+@pytest.mark.parametrize(
+    "config, oracle",
+    [(ResidualConfig(initial_gain=1.0), False), (ResidualConfig(feedforward="none"), False), (ResidualConfig(), True)],
+)
+def test_no_caution_where_it_is_turned_off_without_the_feedforward_and_for_the_ceiling(config, oracle):
+    ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", config=config, ceiling=oracle)
+    if oracle:  # the ceiling knows the robot: a 2x motor
+        ctrl.set_true_model(make_env("InvertedDoublePendulum-v5", scenario="idp-strong-actuator").unwrapped.model)
+    (a0, pretrained0, status0), *_ = _first_steps(ctrl, 1, seed=2, scenario="idp-strong-actuator")
+    assert status0 != "cautious"
+    if oracle:  # the true gears' feed-forward, and a small residual on top
+        assert a0 == pytest.approx(pretrained0 / 2.0, abs=0.02)
+    else:  # the pretrained action itself (the prediction is the nominal robot's)
+        assert a0 == pytest.approx(pretrained0, abs=1e-12)
+
+
+def test_the_cautious_first_action_holds_a_fresh_start_on_a_stronger_motor():
+    # Seed 0 on the 2x motor: the pretrained first push (initial_gain 1) loses the poles within
+    # the first tens of steps, the cautious one holds them.
+    held = {}
+    for gain in (1.0, 1.5):
+        config = ResidualConfig(initial_gain=gain, max_iter=1000, time_limit=10.0)
+        ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", config=config)
+        env = make_env("InvertedDoublePendulum-v5", scenario="idp-strong-actuator", seed=0)
+        obs, _ = env.reset(seed=0)
+        ctrl.reset(obs)
+        steps, ended = 0, False
+        while steps < 100 and not ended:
+            obs, _, terminated, truncated, _ = env.step(ctrl.compute(obs))
+            steps, ended = steps + 1, terminated or truncated
+        held[gain] = steps
+    assert held[1.0] < 100 and held[1.5] == 100

@@ -61,6 +61,8 @@ def test_bad_settings_are_refused():
         DelayConfig(memory=1.0)
     with pytest.raises(ValueError, match="max_delay"):
         DelayConfig(max_delay=-1)
+    with pytest.raises(ValueError, match="max_gain"):
+        DelayConfig(max_gain=0.0)
 
 
 def _first_steps(delay: int, steps: int, seed: int = 0) -> list[bool]:
@@ -125,3 +127,19 @@ def test_a_delay_that_explains_all_but_a_sliver_is_kept_whatever_the_others_do_i
 
     assert set(run(1e-3)) == {1}
     assert 4 in run(0.0)
+
+
+@pytest.mark.parametrize("max_gain", [5.0, 1e9])
+def test_a_small_first_action_cannot_claim_a_large_push_by_a_large_gain(max_gain):
+    # Delay 0; the robot answers the first, small action weakly (0.1x) and the next, large one
+    # strongly (2x): one gain for both leaves an error, while a delay of 1 with a free gain of
+    # 40 would explain the large push as the small action arriving late.
+    B = np.array([1.0, 0.5, -0.3, 0.2])
+    est = DelayEstimator(DelayConfig(max_gain=max_gain))
+    x, sent, rest = np.zeros(4), [], np.zeros(1)
+    for a, c in ((0.05, 0.1), (1.0, 2.0)):
+        sent.append(np.array([a]))
+        x_next = x + c * B * a
+        est.observe(x, x_next, sent, rest, lambda s, u: s + u @ B[None], np.ones(4))
+        x = x_next
+    assert est.delay == (0 if max_gain == 5.0 else 1)
