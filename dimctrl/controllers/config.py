@@ -113,9 +113,10 @@ class ResidualConfig:
     InvertedDoublePendulum), 1 elsewhere; a number: that gain on every robot (1: the
     pretrained action). Measured on InvertedDoublePendulum (MPC, fresh controllers, seeds
     0-19, 1000 OSQP iterations; episodes held of 20, 1 / 1.5): the 2x motor 14 / 20, narrow
-    range 12 / 15, slew limit 12 / 14, added armature 12 / 15, heavy poles 20 / 19, 20x
-    damping 16 / 16, the unannounced two-step delay 16 / 14; seeds 0-9 of the other eight
-    scenarios alike but the 0.3x motor (9 / 9, another start lost) and sensor noise (2 / 4).
+    range 12 / 15, slew limit 12 / 14, added armature 12 / 15, heavy poles 20 / 19 (20 / 20
+    with the delay bank's gain bound, ``DelayConfig.max_gain``), 20x damping 16 / 16, the
+    unannounced two-step delay 16 / 14; seeds 0-9 of the other eight scenarios alike but the
+    0.3x motor (9 / 9, another start lost) and sensor noise (2 / 4).
     On Reacher, where nothing falls, 1.5 cost every fresh episode a little distance (heavy arm
     0.92 -> 0.78 by distance, combined 0.82 -> 0.75), hence not there."""
     slew: float | None = None
