@@ -23,6 +23,11 @@ from dimctrl.controllers.solvers import HorizonMPC, plan_clamped_lqr
 from dimctrl.controllers.tracking import first_push_departs
 from dimctrl.robot.simulator import BatchSimulator
 
+CAUTIOUS_GAIN = 1.5
+"""The actuator gain a robot's first action assumes where a strong first push would topple it
+(``ResidualConfig.initial_gain=None``): the plain gain correction's cautious prior
+(:attr:`~dimctrl.baselines.identification.IdentificationConfig.initial_gain`)."""
+
 
 class ClosedLoop:
     """The policy in closed loop with the nominal and the predicted robot.
@@ -54,8 +59,8 @@ class ClosedLoop:
     def prepare(self, weight: np.ndarray, seed: int = 0) -> None:
         """The tracking and effort weights (the closed loop's state: x, and for an incremental
         policy the previous action, not tracked), and the first action's gain
-        (``initial_gain``; where it is None, 1.5 with the gears' feed-forward where a first
-        push twice too strong sends the nominal closed loop away,
+        (``initial_gain``; where it is None, :data:`CAUTIOUS_GAIN` with the gears' feed-forward
+        where a first push twice too strong sends the nominal closed loop away,
         :func:`~dimctrl.controllers.tracking.first_push_departs`, else 1)."""
         self.Q = np.diag(np.concatenate([weight**2, np.zeros(self.m if self.incremental else 0)]))
         self.R = self.config.effort * np.eye(self.m)
@@ -63,7 +68,7 @@ class ClosedLoop:
         if gain is None:
             nominal, gain = self.model.nominal, 1.0
             if self.kind == "gears" and isinstance(nominal, BatchSimulator) and not self.model.exact:
-                gain = 1.5 if first_push_departs(nominal, self.policy, weight, seed) else 1.0
+                gain = CAUTIOUS_GAIN if first_push_departs(nominal, self.policy, weight, seed) else 1.0
         self.first_gain = gain
 
     def set_actuators(self, act: Actuators) -> None:
