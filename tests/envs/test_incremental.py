@@ -113,8 +113,10 @@ def test_the_controllers_run_an_incremental_policy_on_the_previous_applied_actio
     np.testing.assert_allclose(pairs[:, 0], pairs[:, 1], atol=1e-5)
     # On the nominal robot the horizon residual's prediction is its reference: no residual. The
     # copies integrate as the robot does (RK4): with the default Euler copies the identification
-    # may take up their model error near a fall, which is not what this test is about.
-    exact = ResidualConfig(integrator="model")
+    # may take up their model error near a fall, which is not what this test is about. Nor is
+    # the cautious first action, which this briefly trained policy's loop may call for (a
+    # doubled first push that it does not absorb): initial_gain=1 keeps the policy's own.
+    exact = ResidualConfig(integrator="model", initial_gain=1.0)
     pairs = _episode(ResidualController.from_artifact(folder, mode="lqr", config=exact), policy)
     np.testing.assert_allclose(pairs[:, 0], pairs[:, 1], atol=1e-5)
 
