@@ -536,9 +536,7 @@ def _row_name(model: mujoco.MjModel, table: str, row: int) -> str:
 _ELEMENT = {
     "body_mass": "bodies",
     "geom_friction": "geoms",
-    "joint_damping": "joints",
-    "joint_armature": "joints",
-    "joint_frictionloss": "joints",
+    **dict.fromkeys(JOINT_ARRAYS, "joints"),
     "actuator_gear": "actuators (or the joints they drive)",
 }
 
@@ -600,9 +598,7 @@ class ModelPerturber:
         bad = {
             "body_mass": (first["body_mass"] <= 0) & (np.arange(self.model.nbody) > 0),  # the world has no mass
             "geom_friction": first["geom_friction"] < 0,
-            "joint_damping": first["joint_damping"] < 0,
-            "joint_armature": first["joint_armature"] < 0,
-            "joint_frictionloss": first["joint_frictionloss"] < 0,
+            **{table: first[table] < 0 for table in JOINT_ARRAYS},
             "actuator_gear": (nominal_gear != 0) & (first["actuator_gear"] * nominal_gear <= 0),
         }
         what = {"body_mass": "mass <= 0", "geom_friction": "friction < 0", "joint_damping": "damping < 0",

@@ -55,7 +55,7 @@ def parameters_of(
     scale per quantity (the gears per actuator, and the quantities in ``apart`` per element)."""
     out: list[Parameter] = []
     diagonal = _inertia_diagonal(model) if additive else np.zeros(model.nv)
-    peak = _peak_force(model)
+    peak = _peak_force(model) if "joint_frictionloss" in additive else np.zeros(model.nv)
 
     def name(obj: mujoco.mjtObj, i: int) -> str:
         return mujoco.mj_id2name(model, obj, i) or f"#{i}"
