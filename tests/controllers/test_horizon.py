@@ -664,6 +664,8 @@ def test_bad_actuator_limits_are_refused_where_they_are_set(ip_mpc, low, high, s
         ("correction_reset", -1.0),
         ("time_limit", float("nan")),
         ("linearize", 2.5),
+        ("initial_gain", 0.0),
+        ("initial_gain", float("nan")),
     ],
 )
 def test_a_bad_residual_config_is_refused_at_construction(field, value):
