@@ -121,8 +121,18 @@ _ALL = [
     ),
     _horizon(
         "h-mpc-exact-identified",
-        "h-mpc whose identification steps with the model's own integrator while its copies plan in Euler",
+        "h-mpc whose identification, its sensitivities too, steps with the model's own integrator",
         lambda: ResidualConfig(identify_integrator="model"),
+    ),
+    _horizon(
+        "h-mpc-euler-identified",
+        "h-mpc whose identification judges the robot's steps against the copies' cheaper integrator",
+        lambda: ResidualConfig(identify_integrator="same"),
+    ),
+    _horizon(
+        "h-mpc-no-added-armature",
+        "h-mpc identifying no armature where the nominal model has none (the scales of what it has alone)",
+        lambda: ResidualConfig(physics=PhysicsConfig(additive=())),
     ),
     _horizon(
         "h-mpc-own-integrator",
@@ -178,7 +188,7 @@ _ALL = [
     ),
     _horizon(
         "h-mpc-additive",
-        "h-mpc also identifying damping and armature where the nominal model has none",
+        "h-mpc identifying damping and armature where the nominal model has none, on every robot",
         lambda: ResidualConfig(physics=PhysicsConfig(additive=("joint_damping", "joint_armature"))),
     ),
     _horizon(

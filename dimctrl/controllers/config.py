@@ -43,18 +43,20 @@ class ResidualConfig:
     step lost the same two fresh cells."""
     fd_step: float = 1e-4
     """Finite-difference step of the state Jacobian (observation units)."""
-    identify_integrator: Literal["same", "model"] = "same"
-    """What the identification (the parameters' error and sensitivities, the nominal
-    prediction it is judged against, the delay bank's candidates, the correction) steps with:
-    the same integrator as the copies, or the model's own whatever the copies plan with.
-    Measured with Euler copies (MPC, seeds 0-9, 1000 OSQP iterations; mean return, same /
-    model): InvertedPendulum with an unannounced two-step delay, fresh controllers, 741 /
-    1000 (judged in Euler, the identification reads part of the integrators' difference as a
-    weaker motor: gear 0.89 on a nominal one); InvertedDoublePendulum's two-step delay fresh
-    7511 / 8442, damped 8439 / 8442 kept and 7535 / 7535 fresh, the 0.3x motor 8431 / 8431
-    kept and 5664 / 4738 fresh, but the 2x motor 8474 / 1337 kept and 6673 / 670 fresh. On the
-    2x motor the oracle itself recovers 0.03: what helped there was the model error, not the
-    identification. Not yet the default for that loss; the setting is ``h-mpc-exact-identified``."""
+    identify_integrator: Literal["judged", "same", "model"] = "judged"
+    """What the identification steps with (the parameters' error at the estimate and their
+    sensitivities, the nominal prediction it is judged against, the correction; the delay
+    bank's candidates always step with the model's own): ``judged`` (the default) the robot's
+    steps judged against the model's own integrator, the sensitivities stepped as the copies
+    plan (a quarter of the work where they plan in Euler; the estimate is where the exact
+    error vanishes, whatever integrates the sensitivities); ``model`` all of it with the
+    model's own; ``same`` all of it with the copies' integrator. Judged by the copies' Euler
+    steps, the identification reads part of the integrators' difference as a change of the
+    robot: InvertedDoublePendulum's motor at 0.5 was read as 0.458 (``same``), 0.508
+    (``judged``) and 0.500 (``model``) after 40 steps, InvertedPendulum's as 0.375, 0.535 and
+    0.500, and InvertedPendulum's nominal motor as 0.75 by ``same``. Where the copies plan
+    with the model's own integrator (Hopper) the three are one. The settings are
+    ``h-mpc-euler-identified`` (``same``) and ``h-mpc-exact-identified`` (``model``)."""
     fast_probes: tuple[str, ...] = ()
     """Which finite-difference probes step by semi-implicit Euler where the simulator copies
     integrate by RK4 (with ``integrator="auto"``: the robots where a contact can occur, Hopper),
@@ -78,11 +80,11 @@ class ResidualConfig:
     InvertedDoublePendulum damped 8440 / 8439, motor 0.3x 8431 / 8431, motor 2x 1187 / 8474,
     heavy poles 9357 / 9357; but Hopper's lighter torso 810 / 400 and stronger motors 597 / 425
     (its oracle 1030 / 899 and 873 / 778): through a contact the integrators part. A cost
-    where nothing touches too: the identification compares the copy's Euler steps with the
-    robot's RK4 ones and takes part of the difference for a parameter change (InvertedPendulum
-    with an unannounced two-step delay, nominal motor, fresh controllers, seeds 0-9: gear read
-    as 0.89, recovery 0.74 against 1.00 with the model's RK4). Identifying with the model's
-    integrator and planning with Euler is the next step."""
+    where nothing touches too, were the identification to judge the robot's RK4 steps by the
+    copy's Euler ones: it takes part of the difference for a parameter change
+    (InvertedPendulum with an unannounced two-step delay, nominal motor, fresh controllers,
+    seeds 0-9: gear read as 0.89, recovery 0.74 against 1.00 with the model's RK4); it judges
+    them by the model's own (``identify_integrator``)."""
     feedforward: Literal["auto", "none", "gears", "input-matrix"] = "auto"
     """Predict the real closed loop with the policy's actions divided by the robot's input gain
     per actuator, so that the plain gain correction is the nominal of the horizon and the
@@ -202,9 +204,9 @@ class ResidualConfig:
             raise ValueError(
                 f"config field 'integrator' must be auto, model, euler or implicitfast, got {self.integrator!r}"
             )
-        if self.identify_integrator not in ("model", "same"):
+        if self.identify_integrator not in ("judged", "model", "same"):
             raise ValueError(
-                f"config field 'identify_integrator' must be model or same, got {self.identify_integrator!r}"
+                f"config field 'identify_integrator' must be judged, same or model, got {self.identify_integrator!r}"
             )
         if set(self.fast_probes) - {"identification", "jacobians"}:
             raise ValueError(f"config field 'fast_probes' takes identification and jacobians, got {self.fast_probes}")

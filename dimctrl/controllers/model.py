@@ -82,17 +82,25 @@ class RobotModel:
             self.physical = InputGains(self.predictor, params)
         else:
             additive = cfg.physics.additive
+            if additive is None:  # added armature where nothing touches (IDP's added armature)
+                additive = ("joint_armature",) if self.contact_free else ()
             grouped, apart = cfg.physics.grouped, cfg.physics.apart
             if apart is None:  # one mass per body where a contact can occur (Hopper's lighter torso)
-                apart = () if self.contact_free else ("body_mass",)
+                apart = ("joint_armature+",) if self.contact_free else ("body_mass",)
             params = parameters_of(self.predictor.model, quantities, grouped, additive, apart) if identify else []
             self.physical = PhysicalModel(self.predictor.model, params)
         physics = cfg.physics
         if physics.change_ratio is None:  # change detection where nothing touches (Hopper's contacts trip it)
             physics = replace(physics, change_ratio=10.0 if self.contact_free else 0.0)
+        if physics.trust_cap is None:  # measured where nothing touches
+            physics = replace(physics, trust_cap=3.0 if self.contact_free else 0.0)
         if physics.retrust is None:  # trust earned again each episode where that detection is off
             physics = replace(physics, retrust=not self.contact_free)
-        self.identifier = SelectedIdentifier(params, physics, fast_probes="identification" in cfg.fast_probes)
+        # Judged in the model's own integrator, the sensitivities stepped as the copies plan.
+        predictor = self.predictor
+        judged = cfg.identify_integrator == "judged" and isinstance(predictor, BatchSimulator) and predictor.cheaper
+        fast = "identification" in cfg.fast_probes or judged
+        self.identifier = SelectedIdentifier(params, physics, fast_probes=fast)
         self._gears = [i for i, p in enumerate(params) if p.quantity == "actuator_gear"]
         correction = cfg.correction if not self.exact else replace(cfg.correction, enabled=False)
         self.correction = TwinCorrection(self.nx, self.m, scale, correction)
@@ -160,7 +168,7 @@ class RobotModel:
     def _identifying(self) -> contextlib.AbstractContextManager[Any]:
         """The simulator copies stepping with the model's own integrator, where
         ``identify_integrator`` asks for it (the copies may plan with a cheaper one)."""
-        if self.config.identify_integrator != "model":
+        if self.config.identify_integrator == "same":
             return contextlib.nullcontext()
         stack = contextlib.ExitStack()
         for sim in (self.nominal, self.predictor):

@@ -74,6 +74,10 @@ class SelectedIdentifier:
         self.simpler = PhysicsIdentifier(simpler, own, fast_probes, linear=True) if useful else None
         self.selected = "simpler" if useful else "full"
         """Which model the predictor uses: ``simpler`` or ``full``."""
+        self.young_from = 0
+        """The full model's update count at its last detected change (0: none): it is young
+        again from there, and the simpler model competes again from no data."""
+        self._young_before: int | None = None  # young_from before this episode's first change
 
     # -- the full model's face ---------------------------------------------------------------
 
@@ -107,8 +111,9 @@ class SelectedIdentifier:
 
     @property
     def active(self) -> bool:
-        """Whether the simpler model still competes."""
-        return self.simpler is not None and self.full.updates < self.config.simpler_steps
+        """Whether the simpler model still competes: over the full model's first
+        ``simpler_steps`` updates, and as many after each change it detects."""
+        return self.simpler is not None and self.full.updates - self.young_from < self.config.simpler_steps
 
     def _chosen(self) -> tuple[PhysicsIdentifier, bool]:
         if self.selected == "simpler" and self.simpler is not None:
@@ -146,7 +151,17 @@ class SelectedIdentifier:
         if active and self.simpler is not None:
             subset = _Subset(physical, self.index, self.p)
             self.simpler.observe(sim, subset, x, a, x_next, weight, nominal_next, learn)
+        changes = self.full.changes
         self.full.observe(sim, physical, x, a, x_next, weight, nominal_next, learn)
+        if self.full.changes != changes and self.simpler is not None:
+            # A changed robot: the full model restarts from few data, which placed damping at its
+            # bound from two transitions (InvertedDoublePendulum, poles and motor randomised per
+            # episode); the gears alone place the motor from one.
+            if self._young_before is None:
+                self._young_before = self.young_from
+            self.young_from = self.full.updates
+            self.simpler.reset()
+            active = True
         if active and self.simpler is not None:
             self.selected = self._select(self.simpler)
         else:
@@ -182,6 +197,12 @@ class SelectedIdentifier:
         """A new episode (see :meth:`PhysicsIdentifier.begin_episode`): the full model's revert,
         and with ``retrust`` both models' trust judged again on the new episode's steps."""
         changed = self.full.begin_episode()
+        young_before, self._young_before = self._young_before, None
+        if changed and young_before is not None and self.simpler is not None:
+            # The full model as before the change: young as it was then, the gears from no data.
+            self.young_from = young_before
+            self.simpler.reset()
+            self.selected = self._select(self.simpler) if self.active else "full"
         if self.simpler is not None and self.config.retrust:
             self.simpler.begin_episode()
             if self.active:
@@ -194,11 +215,12 @@ class SelectedIdentifier:
         if self.simpler is not None:
             self.simpler.reset()
         self.selected = "simpler" if self.simpler is not None else "full"
+        self.young_from, self._young_before = 0, None
 
     def state_dict(self) -> dict[str, Any]:
         """The full model's state, the simpler one's (``simpler``) and the selection."""
         simpler = None if self.simpler is None else self.simpler.state_dict()
-        return {**self.full.state_dict(), "simpler": simpler, "selected": self.selected}
+        return {**self.full.state_dict(), "simpler": simpler, "selected": self.selected, "young_from": self.young_from}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore a :meth:`state_dict` (one without the simpler model's starts it afresh and
@@ -212,7 +234,13 @@ class SelectedIdentifier:
         selected = state.get("selected", "full")
         if selected not in ("full", "simpler"):
             raise ValueError(f"'selected' must be full or simpler, got {selected!r}")
-        self.full.load_state_dict({k: v for k, v in state.items() if k not in ("simpler", "selected")})
+        young_from = state.get("young_from", 0)
+        if isinstance(young_from, bool) or not isinstance(young_from, int | np.integer):
+            raise ValueError(f"'young_from' must be a count, got {young_from!r}")
+        if not 0 <= young_from <= state.get("updates", young_from):
+            raise ValueError(f"'young_from' must be within the full model's updates, got {young_from}")
+        self.full.load_state_dict({k: v for k, v in state.items() if k not in ("simpler", "selected", "young_from")})
+        self.young_from = int(young_from)
         if self.simpler is not None:
             if state.get("simpler") is not None:
                 self.simpler.load_state_dict(state["simpler"])

@@ -41,16 +41,22 @@ class PhysicsConfig:
     enabled: bool = True
     """Identify (False: the nominal simulator predicts the robot)."""
     quantities: tuple[str, ...] = QUANTITIES
-    additive: tuple[str, ...] = ()
+    """Which scales are identified (those a model does not have are skipped)."""
+    additive: tuple[str, ...] | None = None
     """Quantities (``joint_damping``, ``joint_armature``, ``joint_frictionloss``) also identified
     where the nominal model has none of them, as an amount added (:func:`~dimctrl.robot.physics.parameters_of`).
-    Measured on InvertedDoublePendulum (MPC, seeds 0-9, identification kept, 1000 OSQP
-    iterations; mean return without / with both): armature 0.05 added to the pole joints
-    (``idp-added-armature``) 3889 / 8430 (the oracle 9357), 20x damping 8440 / 8441, the motor
-    at 0.3x 8431 / 8431, at 2x 1187 / 1484; Hopper (its root joints' damping and armature added)
-    light torso 810 / 711 (std 385 / 276), weak motors 477 / 474, damped 576 / 580. Off by default
-    until measured on every task."""
-    """Which scales are identified (those a model does not have are skipped)."""
+    None (the default): ``("joint_armature",)`` in a
+    :class:`~dimctrl.controllers.horizon.ResidualController` whose simulator no contact can
+    touch, ``()`` elsewhere. Measured on InvertedDoublePendulum before the feed-forward (MPC,
+    seeds 0-9, identification kept, 1000 OSQP iterations; mean return without / with damping
+    and armature): armature 0.05 added to the pole joints (``idp-added-armature``) 3889 / 8430
+    (the oracle 9357), 20x damping 8440 / 8441, the motor at 0.3x 8431 / 8431, at 2x 1187 /
+    1484; Hopper (its root joints' damping and armature added) light torso 810 / 711 (std 385 /
+    276), weak motors 477 / 474, damped 576 / 580, hence not where contacts occur. Without the
+    added armature and judged in Euler (before ``identify_integrator="judged"``) the added
+    armature was met by reading the motor as weaker, helped by the integrators' bias; judged
+    in the model's own physics that bias is gone, and without the armature fresh controllers
+    held 2 of 20 starts there (setting ``h-mpc-no-added-armature``; with it, per joint, 18)."""
     forgetting: float = 0.999
     """Exponential forgetting of the normal equations per step. Measured on
     InvertedDoublePendulum (seeds 1000-1009, identification kept over the episodes, the
@@ -71,6 +77,18 @@ class PhysicsConfig:
     trust_ratio: float = 0.7
     """Identified parameters are used while their windowed error is below this multiple of the
     nominal parameters' (a mismatch they cannot explain must not move the predictor)."""
+    trust_cap: float | None = None
+    """In the trust test, each step's error at the estimate counts at most this multiple of
+    the nominal parameters' error on it (0: as it is; None, the default: 3 in a
+    :class:`~dimctrl.controllers.horizon.ResidualController` whose simulator no contact can
+    touch, 0 where one can and for an identifier used alone), so that one wild early estimate
+    does not keep a good one untrusted for the whole window. Measured on
+    InvertedDoublePendulum under 20x damping (MPC, fresh controllers, seeds 0-19, 1000 OSQP
+    iterations, the joints' armature identified apart): uncapped, an estimate from two
+    transitions (damping 2.9 where it is 20) erred 280 times the nominal parameters on the
+    next step, the better estimates after it stayed untrusted for 17 steps, and 14 of 20
+    starts held; capped at 3, 16 of 20 (at 10, 14), the added armature and the two-step delay
+    unchanged (18 and 17). Not measured where contacts occur."""
     fd_step: float = 1e-3
     """Forward-difference step in log-scale."""
     grouped: bool = True
@@ -87,15 +105,23 @@ class PhysicsConfig:
     one scale per body), for a robot where one body's change matters and a group's scale
     cannot represent it. None (the default): ``("body_mass",)`` in a
     :class:`~dimctrl.controllers.horizon.ResidualController` whose simulator a contact can
-    touch, ``()`` elsewhere. Measured on Hopper (MPC, seeds 0-9, 1000 OSQP iterations,
+    touch, ``("joint_armature+",)`` (the added armature per joint, a ``+`` naming a
+    quantity's additive parameters) where none can, ``()`` for an identifier used alone.
+    Measured on Hopper (MPC, seeds 0-9, 1000 OSQP iterations,
     identification kept / fresh; setting ``h-mpc-per-body`` against the grouped masses): the
     lighter torso 1.17 / 1.11 against 0.58 / 1.09 (the oracle 1.05 / 0.95), the heavy torso
     0.04 / -0.02 against -0.07 / -0.04, the slew limit 0.17 / 0.21 against 0.13 / 0.15, the
     stronger motors 0.15 / 0.48 against 0.19 / 0.18, the motor weakening at step 200 -0.52 /
     0.02 against -0.11 / 0.02: the cells that miss the bar 13 -> 8. Grouped, the lighter torso
     was read as every body at 0.4-0.6x with the gears and damping moved to make up the rest.
-    It costs Hopper's identification three more probes (about 0.3 ms a step). Not measured
-    where nothing touches (there the grouped scale stays)."""
+    It costs Hopper's identification three more probes (about 0.3 ms a step). Measured on
+    InvertedDoublePendulum (MPC, 1000 OSQP iterations, no ``trust_cap``; starts held, armature
+    grouped against per joint): identification kept over seeds 0-9, the added armature 8 / 10
+    against 10 / 10 (one amount for the cart and the poles alike, scaled by each joint's own
+    inertia, cannot add armature to the poles alone), the 0.3x motor 8 / 10 against 10 / 10,
+    20x damping 8 / 10 and randomised poles and motor 10 / 10 either way; fresh controllers
+    over seeds 0-19, the added armature 17 / 20 against 18 / 20, the unannounced two-step
+    delay 17 / 20 either way, 20x damping 16 / 20 against 14 / 20 (16 / 20 with the cap)."""
 
     gate: float = 20.0
     """Innovation gate: a step whose one-step error exceeds this many typical one-step changes
@@ -196,9 +222,11 @@ class PhysicsConfig:
 
     def __post_init__(self) -> None:
         check_types(self)
+        if self.trust_cap is not None and not (self.trust_cap == 0 or self.trust_cap >= 1):
+            raise ValueError(f"config field 'trust_cap' must be 0 (off), at least 1 or None, got {self.trust_cap}")
         if not (self.gate > 0 and self.gate_spread > 0) or self.gate_run < 0:
             raise ValueError("config fields need gate > 0, gate_spread > 0 and gate_run >= 0")
-        if set(self.additive) - set(JOINT_QUANTITIES):
+        if set(self.additive or ()) - set(JOINT_QUANTITIES):
             raise ValueError(f"config field 'additive' takes {', '.join(JOINT_QUANTITIES)}, got {self.additive}")
         unknown = set(self.quantities) - set(QUANTITIES)
         if unknown:
@@ -212,8 +240,9 @@ class PhysicsConfig:
             raise ValueError(
                 "config fields need change_ratio >= 0, change_steps >= 1, change_floor >= 0, change_keep in (0, 1]"
             )
-        if self.apart is not None and set(self.apart) - set(QUANTITIES):
-            raise ValueError(f"config field 'apart': unknown {sorted(set(self.apart) - set(QUANTITIES))}")
+        known = {*QUANTITIES, *(f"{q}+" for q in JOINT_QUANTITIES)}
+        if self.apart is not None and set(self.apart) - known:
+            raise ValueError(f"config field 'apart': unknown {sorted(set(self.apart) - known)}")
         if set(self.simpler) - set(QUANTITIES) or not 0 < self.simpler_ratio <= 1 or self.simpler_steps < 0:
             raise ValueError(
                 "config fields need simpler among the quantities, simpler_ratio in (0, 1], simpler_steps >= 0"
@@ -360,7 +389,9 @@ class PhysicsIdentifier:
         self._detect_change(float(residual @ residual), float(nominal_residual @ nominal_residual))
         J = jacobian
         self._window.append((float(residual @ residual), float(nominal_residual @ nominal_residual)))
-        identified = sum(e for e, _ in self._window) - (self._first_fit if self.updates < cfg.window else 0.0)
+        cap = cfg.trust_cap or np.inf
+        first_fit = self._first_fit if self.updates < cfg.window else 0.0
+        identified = sum(min(e, cap * n) for e, n in self._window) - first_fit
         nominal = sum(e for _, e in self._window)
         self.trusted = self.updates > 0 and identified < cfg.trust_ratio * nominal
         lam = cfg.forgetting

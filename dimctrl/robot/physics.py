@@ -51,10 +51,13 @@ def parameters_of(
     diagonal of the joint-space inertia at the reference pose) for armature, so that a scale of 2
     doubles it; that inertia per 100 physics steps for damping, so that a scale of 2 damps the
     joint alone with a time constant of 100 steps; a tenth of the peak force of the actuators
-    driving the joint for friction loss (joints no actuator drives get none). ``grouped``: one
-    scale per quantity (the gears per actuator, and the quantities in ``apart`` per element)."""
+    driving the joint for friction loss (joints no actuator drives get none); only joints an
+    actuator moves, itself or through the joint-space inertia (not Reacher's target). ``grouped``:
+    one scale per quantity (the gears per actuator, and the quantities in ``apart`` per element;
+    a quantity there with a ``+``, such as ``joint_armature+``, its additive parameters alone)."""
     out: list[Parameter] = []
     diagonal = _inertia_diagonal(model) if additive else np.zeros(model.nv)
+    moved = _moved(model) if additive else np.zeros(model.nv, bool)
     peak = _peak_force(model) if "joint_frictionloss" in additive else np.zeros(model.nv)
 
     def name(obj: mujoco.mjtObj, i: int) -> str:
@@ -74,7 +77,7 @@ def parameters_of(
             rows = tuple(range(start, start + width))
             if np.any(array[list(rows)] != 0):
                 out.append(Parameter(f"{quantity}[{name(mujoco.mjtObj.mjOBJ_JOINT, j)}]", quantity, rows))
-            elif quantity in additive and width == 1 and diagonal[start] > 0:
+            elif quantity in additive and width == 1 and diagonal[start] > 0 and moved[start]:
                 if quantity == "joint_frictionloss":
                     if peak[start] <= 0:
                         continue
@@ -92,7 +95,7 @@ def parameters_of(
         merged: dict[str, Parameter] = {}
         for p in out:
             key = p.quantity + ("+" if p.reference is not None else "")  # additive ones in groups of their own
-            if p.quantity == "actuator_gear" or p.quantity in apart:
+            if p.quantity == "actuator_gear" or p.quantity in apart or key in apart:
                 merged[p.name] = p
             elif key in merged:
                 q = merged[key]
@@ -126,6 +129,19 @@ def _peak_force(model: mujoco.MjModel) -> np.ndarray:
         dof = int(model.jnt_dofadr[int(model.actuator_trnid[a, 0])])
         out[dof] += abs(float(model.actuator_gear[a, 0])) * float(np.max(np.abs(model.actuator_ctrlrange[a])))
     return out
+
+
+def _moved(model: mujoco.MjModel) -> np.ndarray:
+    """Per degree of freedom, whether an actuator moves it: a joint actuator drives it, or it
+    shares joint-space inertia with one that is driven (every one where an actuator acts
+    through a tendon or a site)."""
+    driven = np.zeros(model.nv, bool)
+    for a in range(model.nu):
+        if int(model.actuator_trntype[a]) != int(mujoco.mjtTrn.mjTRN_JOINT):
+            return np.ones(model.nv, bool)
+        driven[int(model.jnt_dofadr[int(model.actuator_trnid[a, 0])])] = True
+    M = _joint_inertia(model, mujoco.MjData(model))
+    return driven | np.any(M[:, driven] != 0, axis=1)
 
 
 def _inertia_diagonal(model: mujoco.MjModel) -> np.ndarray:

@@ -103,8 +103,8 @@ class BatchSimulator:
             self.model.opt.integrator = int(chosen)
         self.integrator = integrator
         """The integrator stepped (``auto`` resolved)."""
-        rk4 = self.model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
-        self._probe_integrator = int(mujoco.mjtIntegrator.mjINT_EULER) if rk4 else None
+        self.planned_integrator = int(self.model.opt.integrator)
+        """The MuJoCo integrator the copy steps with (outside :meth:`exactly`)."""
         self._observer = robot.observer(self.model)
         self._data = self._observer.data
         self._ctrl = self._data.ctrl  # a view fetched once: each attribute access builds an array
@@ -193,10 +193,17 @@ class BatchSimulator:
         return self._integrating(self._own_integrator)
 
     @property
+    def cheaper(self) -> bool:
+        """Whether this copy plans with another integrator than the model's own (outside
+        :meth:`exactly`)."""
+        return self.planned_integrator != self._own_integrator
+
+    @property
     def fast_probes(self) -> bool:
-        """Whether ``fast=True`` steps differently: this copy integrates by RK4, and its
-        probes can step by semi-implicit Euler, a quarter of the work."""
-        return self._probe_integrator is not None
+        """Whether ``fast=True`` steps differently: this copy integrates by RK4 now (as it
+        plans, or within :meth:`exactly`), and its probes can step by semi-implicit Euler, a
+        quarter of the work."""
+        return self.model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
 
     def step(self, x: np.ndarray, action: np.ndarray, fast: bool = False) -> np.ndarray:
         """Next states of a batch: ``(B, nx)`` states, ``(B, m)`` actions -> ``(B, nx)``.
@@ -207,7 +214,8 @@ class BatchSimulator:
         x = np.atleast_2d(x)
         action = np.atleast_2d(action)
         out = np.empty_like(x)
-        with self._integrating(self._probe_integrator if fast else None):
+        probe = int(mujoco.mjtIntegrator.mjINT_EULER) if fast and self.fast_probes else None
+        with self._integrating(probe):
             for i in range(x.shape[0]):
                 out[i] = self._advance(self._data, self._ctrl, x[i], action[i])
         return out

@@ -79,6 +79,50 @@ def test_a_euler_copy_steps_with_the_models_own_integrator_within_exactly():
         ResidualConfig(identify_integrator="rk4")
 
 
+def _read_gear(config: ResidualConfig, strength: float) -> float:
+    """The input gain the default controller reads on InvertedDoublePendulum's motor at
+    ``strength`` after 40 steps."""
+    env = make_env("InvertedDoublePendulum-v5", seed=0)
+    env.unwrapped.model.actuator_gear[:, 0] *= strength
+    ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", config=config)
+    obs, _ = env.reset(seed=0)
+    ctrl.reset(obs)
+    for _ in range(40):
+        obs, _, terminated, _, _ = env.step(ctrl.compute(obs))
+        assert not terminated
+    return float(ctrl.gain[0])
+
+
+def test_the_identification_reads_the_motor_in_the_models_own_physics_though_the_copies_plan_in_euler():
+    default = ResidualConfig()
+    assert default.identify_integrator == "judged"
+    ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", config=default)
+    assert ctrl.model.predictor.cheaper and ctrl.model.identifier.full.fast_probes  # sensitivities in Euler
+    hopper = ResidualController.from_artifact("dim-sac-Hopper-v5")
+    assert not hopper.model.predictor.cheaper and not hopper.model.identifier.full.fast_probes  # RK4 alike
+    # Judged by the copies' Euler steps, part of the integrators' difference reads as a weaker motor.
+    assert abs(_read_gear(default, 0.5) - 0.5) < 0.02
+    assert abs(_read_gear(replace(default, identify_integrator="same"), 0.5) - 0.5) > 0.03
+
+
+def test_armature_is_identified_from_zero_by_default_where_nothing_touches():
+    def quantities(ctrl: ResidualController) -> dict[str, bool]:
+        params = ctrl.model.identifier.full.parameters
+        return {p.name: p.reference is not None for p in params}
+
+    idp = quantities(ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5"))
+    added = [f"joint_armature+[{j}]" for j in ("slider", "hinge", "hinge2")]  # one amount per joint
+    assert [name for name, is_added in idp.items() if is_added] == added
+    assert "joint_damping[*]" in idp and "body_mass[*]" in idp  # what the model has, grouped as before
+    reacher = quantities(ResidualController.from_artifact("dim-sac-Reacher-v5"))
+    assert "joint_armature[*]" in reacher and not any(reacher.values())  # its target's joints: no actuator moves them
+    hopper = quantities(ResidualController.from_artifact("dim-sac-Hopper-v5"))
+    assert not any(hopper.values())
+    off = ResidualConfig(physics=PhysicsConfig(additive=()))
+    none_added = quantities(ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", config=off))
+    assert not any(none_added.values())
+
+
 def test_an_unknown_integrator_is_refused_by_name():
     with pytest.raises(ControllerError, match="integrator must be one of"):
         BatchSimulator("InvertedPendulum-v5", integrator="rk5")

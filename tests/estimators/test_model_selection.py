@@ -107,3 +107,58 @@ def test_a_restart_drops_what_the_gears_learned_and_keeps_the_full_model():
     np.testing.assert_array_equal(ident.full.state_dict()["log_scale"], full["log_scale"])
     learn(ident)  # one transition places the gear again
     assert ident.simpler.updates == 1 and ident.simpler.trusted and abs(ident.simpler.scales[0] - 0.3) < 0.03
+
+
+def _changing(config, seed):
+    """An identifier for IDP on ``config``, and a step of learning from a robot of 0.3x or 2x motor."""
+    nominal, weak, strong, predictor = (BatchSimulator(ENV) for _ in range(4))
+    weak.model.actuator_gear[:, 0] *= 0.3
+    strong.model.actuator_gear[:, 0] *= 2.0
+    params = parameters_of(predictor.model, QUANTITIES, grouped=True)
+    physical = PhysicalModel(predictor.model, params)
+    ident = SelectedIdentifier(params, config)
+    rng = np.random.default_rng(seed)
+    weight = np.ones(nominal.state_dim)
+
+    def learn(real):
+        x = np.concatenate([rng.normal(0, 0.1, 3), rng.normal(0, 0.5, 3)])
+        a = rng.uniform(-1, 1, (1, 1))
+        ident.observe(predictor, physical, x, a, real.step(x, a)[0], weight, nominal.step(x, a)[0])
+
+    return ident, params, learn, weak, strong
+
+
+def test_a_detected_change_makes_the_full_model_young_again_and_the_gears_compete_from_no_data():
+    config = PhysicsConfig(simpler=("actuator_gear",), simpler_steps=5, change_ratio=10.0)
+    ident, params, learn, weak, strong = _changing(config, 0)
+    for _ in range(40):
+        learn(weak)
+    assert not ident.active and ident.selected == "full" and ident.changes == 0
+    learn(strong)  # the motor is 2x now, nearly seven times the estimate
+    assert ident.changes == 1 and ident.young_from == ident.full.updates and ident.active
+    assert ident.simpler.updates == 0  # what the gears learned of the weak motor dropped
+    learn(strong)  # one transition places the gear
+    assert ident.selected == "simpler" and abs(ident.used_scales[0] - 2.0) < 0.1
+    saved = ident.state_dict()
+    other = SelectedIdentifier(params, config)
+    other.load_state_dict(saved)
+    assert other.young_from == ident.young_from and other.active
+    with pytest.raises(ValueError, match="young_from"):
+        other.load_state_dict({**saved, "young_from": saved["updates"] + 1})
+    for _ in range(5):
+        learn(strong)
+    assert not ident.active and ident.selected == "full"  # the selection ends again after its steps
+
+
+def test_a_change_undone_at_the_next_start_leaves_the_full_model_as_it_was_before_it():
+    config = PhysicsConfig(simpler=("actuator_gear",), simpler_steps=5, change_ratio=10.0, revert_changes=True)
+    ident, _, learn, weak, strong = _changing(config, 1)
+    for _ in range(40):
+        learn(weak)
+    settled = ident.used_scales.copy()
+    learn(strong)
+    learn(strong)
+    assert ident.changes == 1 and ident.selected == "simpler"  # within the episode: the gears rule again
+    assert ident.begin_episode()  # the next episode: back to the estimate from before the change
+    assert ident.young_from == 0 and not ident.active and ident.selected == "full"
+    np.testing.assert_allclose(ident.used_scales, settled)

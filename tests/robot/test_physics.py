@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from dimctrl.estimators.physics_id import PhysicsConfig
 from dimctrl.robot import Robot
 from dimctrl.robot.physics import PhysicalModel, parameters_of
 
@@ -80,3 +81,20 @@ def test_friction_loss_is_added_where_an_actuator_drives_the_joint():
     physical.apply(np.ones(2))
     np.testing.assert_array_equal(model.dof_frictionloss, 0.0)
     assert parameters_of(model, ("joint_frictionloss",)) == []  # without additive: nothing to scale
+
+
+def test_added_armature_goes_where_an_actuator_moves_the_joint_and_apart_with_a_plus():
+    idp = Robot.from_env_id("InvertedDoublePendulum-v5").model
+    grouped = parameters_of(idp, ("joint_armature",), grouped=True, additive=("joint_armature",))
+    assert [p.name for p in grouped] == ["joint_armature+[*]"]
+    apart = parameters_of(idp, ("joint_armature",), grouped=True, additive=("joint_armature",),
+                          apart=("joint_armature+",))  # fmt: skip
+    assert [p.name for p in apart] == ["joint_armature+[slider]", "joint_armature+[hinge]", "joint_armature+[hinge2]"]
+    # Reacher's arm has armature (scaled, grouped); its target's slides have none, but no actuator moves them.
+    reacher = Robot.from_env_id("Reacher-v5").model
+    params = parameters_of(reacher, ("joint_armature",), grouped=True, additive=("joint_armature",),
+                           apart=("joint_armature+",))  # fmt: skip
+    assert [p.name for p in params] == ["joint_armature[*]"]
+    assert PhysicsConfig(apart=("joint_armature+",)).apart == ("joint_armature+",)
+    with pytest.raises(ValueError, match="apart"):
+        PhysicsConfig(apart=("body_mass+",))
