@@ -240,7 +240,7 @@ class SelectedIdentifier:
         if not 0 <= young_from <= state.get("updates", young_from):
             raise ValueError(f"'young_from' must be within the full model's updates, got {young_from}")
         self.full.load_state_dict({k: v for k, v in state.items() if k not in ("simpler", "selected", "young_from")})
-        self.young_from = int(young_from)
+        self.young_from, self._young_before = int(young_from), None
         if self.simpler is not None:
             if state.get("simpler") is not None:
                 self.simpler.load_state_dict(state["simpler"])
