@@ -56,8 +56,8 @@ def parameters_of(
     one scale per quantity (the gears per actuator, and the quantities in ``apart`` per element;
     a quantity there with a ``+``, such as ``joint_armature+``, its additive parameters alone)."""
     out: list[Parameter] = []
-    diagonal = _inertia_diagonal(model) if additive else np.zeros(model.nv)
-    moved = _moved(model) if additive else np.zeros(model.nv, bool)
+    inertia = _joint_inertia(model, mujoco.MjData(model)) if additive else np.zeros((model.nv, model.nv))
+    diagonal, moved = np.diag(inertia).copy(), _moved(model, inertia)
     peak = _peak_force(model) if "joint_frictionloss" in additive else np.zeros(model.nv)
 
     def name(obj: mujoco.mjtObj, i: int) -> str:
@@ -131,22 +131,16 @@ def _peak_force(model: mujoco.MjModel) -> np.ndarray:
     return out
 
 
-def _moved(model: mujoco.MjModel) -> np.ndarray:
+def _moved(model: mujoco.MjModel, inertia: np.ndarray) -> np.ndarray:
     """Per degree of freedom, whether an actuator moves it: a joint actuator drives it, or it
-    shares joint-space inertia with one that is driven (every one where an actuator acts
-    through a tendon or a site)."""
+    shares joint-space inertia (``inertia``, at the reference pose) with one that is driven
+    (every one where an actuator acts through a tendon or a site)."""
     driven = np.zeros(model.nv, bool)
     for a in range(model.nu):
         if int(model.actuator_trntype[a]) != int(mujoco.mjtTrn.mjTRN_JOINT):
             return np.ones(model.nv, bool)
         driven[int(model.jnt_dofadr[int(model.actuator_trnid[a, 0])])] = True
-    M = _joint_inertia(model, mujoco.MjData(model))
-    return driven | np.any(M[:, driven] != 0, axis=1)
-
-
-def _inertia_diagonal(model: mujoco.MjModel) -> np.ndarray:
-    """The diagonal of the joint-space inertia matrix at the model's reference pose."""
-    return np.diag(_joint_inertia(model, mujoco.MjData(model))).copy()
+    return driven | np.any(inertia[:, driven] != 0, axis=1)
 
 
 def _massive(model: mujoco.MjModel, share: float = 0.01) -> list[int]:
