@@ -146,6 +146,11 @@ _ALL = [
         ceiling=True,
     ),
     _horizon(
+        "h-mpc-one-thread",
+        "h-mpc on one thread (by default the reference and half the probes step on a second core where a step is dear)",
+        lambda: ResidualConfig(side_thread="off"),
+    ),
+    _horizon(
         "h-mpc-exact-probes",
         "h-mpc with every finite-difference probe integrated as the predictions are (RK4 on Hopper)",
         lambda: ResidualConfig(fast_probes=()),

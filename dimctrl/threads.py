@@ -1,4 +1,5 @@
-"""One BLAS thread for a control step's linear algebra: :class:`OneBlasThread`.
+"""One BLAS thread for a control step's linear algebra (:class:`OneBlasThread`), and one
+helper thread for the physics a control step can do side by side (:func:`helper`).
 
 A control step's matrices are small (tens to a few hundred rows), but OpenBLAS splits the
 larger of its products over every core from about 260 thousand multiply-adds on (on Hopper the
@@ -16,13 +17,20 @@ were alike (``docs/controller.md``).
 :mod:`threadpoolctl` finds the BLAS libraries loaded in the process; their thread counts are
 set to one inside the block and put back after it (a few microseconds). The counts are the
 process's, so one shared block serves every controller (:func:`on_one_blas_thread`).
+
+MuJoCo's ``mj_step`` releases the interpreter lock, so two chains of simulator steps on two
+``MjData`` run on two cores at once (Hopper, 400 control steps on each of two: 61 ms one after
+the other, 32 ms side by side). :func:`helper` is the process's one persistent helper thread
+for that; handing it a task and waiting for the result costs about 20 µs.
 """
 
 from __future__ import annotations
 
 import functools
+import os
 import threading
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from types import TracebackType
 from typing import Any, TypeVar
 
@@ -83,3 +91,18 @@ def on_one_blas_thread(method: _F) -> _F:
             return method(*args, **kwargs)
 
     return within  # type: ignore[return-value]
+
+
+_HELPER: tuple[int, ThreadPoolExecutor] | None = None  # with the process that started it
+_HELPER_LOCK = threading.Lock()
+
+
+def helper() -> ThreadPoolExecutor:
+    """The process's one helper thread (started at the first call, a daemon-like worker that
+    ends with the interpreter; a forked child starts its own). Its tasks run one at a time, in
+    the order handed in: a task must not wait on another task of this helper."""
+    global _HELPER
+    with _HELPER_LOCK:
+        if _HELPER is None or _HELPER[0] != os.getpid():
+            _HELPER = (os.getpid(), ThreadPoolExecutor(max_workers=1, thread_name_prefix="dimctrl-helper"))
+        return _HELPER[1]

@@ -54,11 +54,12 @@ SCENARIOS = {
 }
 HORIZON_SETTINGS = (
     "horizon lqr", "horizon mpc", "horizon lqr learned", "horizon mpc learned", "horizon mpc adapted",
-    "horizon mpc value", "horizon mpc held",
+    "horizon mpc value", "horizon mpc held", "horizon mpc one-thread",
 )  # fmt: skip
 """The horizon residual's settings; the ``learned`` and ``adapted`` ones (the learned state twin,
 identified or with its network adapted) run where the shipped artifact carries one; ``held``
-linearises every third step (``h-mpc-held``)."""
+linearises every third step (``h-mpc-held``); ``one-thread`` uses no helper thread
+(``h-mpc-one-thread``)."""
 
 
 @dataclass(frozen=True)

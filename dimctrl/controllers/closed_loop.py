@@ -21,12 +21,22 @@ from dimctrl.controllers.facts import Actuators
 from dimctrl.controllers.model import RobotModel
 from dimctrl.controllers.solvers import HorizonMPC, plan_clamped_lqr
 from dimctrl.controllers.tracking import first_push_departs
+from dimctrl.frozen import FrozenPolicy
 from dimctrl.robot.simulator import BatchSimulator
+from dimctrl.threads import helper
 
 CAUTIOUS_GAIN = 1.5
 """The actuator gain a robot's first action assumes where a strong first push would topple it
 (``ResidualConfig.initial_gain=None``): the plain gain correction's cautious prior
 (:attr:`~dimctrl.baselines.identification.IdentificationConfig.initial_gain`)."""
+
+
+SIDE_STEP_SECONDS = 40e-6
+"""``side_thread="auto"`` uses the helper thread where one control step of the copies takes at
+least this long. Measured side by side (MPC, 600 calls, median, one thread / the reference and
+half the probes on the helper): Hopper (RK4 through contacts, about 70 µs a step) 6418 / 5007
+µs; InvertedDoublePendulum (Euler copies, about 15 µs) 3004 / 3235 µs, where the interpreter's
+work between the steps outweighs the physics the threads overlap."""
 
 
 class ClosedLoop:
@@ -55,6 +65,16 @@ class ClosedLoop:
         self.n, self.m, self.nx = model.robot.obs_dim, model.robot.action_dim, model.robot.state_dim
         self._held: tuple[tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]], np.ndarray, int] | None = None
         self.first_gain = 1.0  # the first action's gain, set by prepare
+        side, predictor = config.side_thread, model.predictor
+        simulators = isinstance(model.nominal, BatchSimulator) and isinstance(predictor, BatchSimulator)
+        if side == "auto":  # only where the physics outweighs the threads' handing over
+            dear = isinstance(predictor, BatchSimulator) and predictor.step_seconds() >= SIDE_STEP_SECONDS
+            side = "auto" if simulators and dear else "off"
+        # The reference on the helper thread: the policy called from two threads (dimctrl's own
+        # is plain NumPy; another only where asked), the prediction's observations off MjData.
+        safe = side == "on" or (side == "auto" and isinstance(policy, FrozenPolicy))
+        self._side_rollouts = simulators and safe and model.nominal.has_layout
+        self._side_probes = side != "off" and isinstance(predictor, BatchSimulator)
 
     def prepare(self, weight: np.ndarray, seed: int = 0) -> None:
         """The tracking and effort weights (the closed loop's state: x, and for an incremental
@@ -168,39 +188,52 @@ class ClosedLoop:
         their states, the predicted applied actions, and the policy's outputs along the
         prediction and along the reference. ``gain``: the feed-forward's input gain (default
         :meth:`input_gain`)."""
-        H = self.config.horizon
         prev = self.previous(st) if self.incremental else np.zeros(self.m)  # unused by an absolute policy
         if not limited and self.model.identity:  # the predictor is the nominal robot: one rollout serves both
             ref, ref_outputs = self._reference(x, s, prev)
             return ref, list(ref), ref_outputs, ref_outputs, ref_outputs
         divide = (self.input_gain(st) if gain is None else gain) if self.feedforward else None
-        ref, xb = [x], [x]
-        actions = np.empty((H, self.m))
-        previous, nominal, step = st.last_action, self.model.nominal, self.model.step
-        both = np.empty((2, H, self.m))  # the policy's outputs, along the reference and the prediction
-        prevs = np.array([prev, prev])
-        for j in range(H):  # both in one batch of the policy (one state at the start, where they meet)
-            if j == 0:
-                both[:, 0] = self.policy_actions(s[None], prevs[:1])
-                prevs = both[:, 0]
-            else:
-                prevs = both[:, j] = self.policy_actions(nominal.obs_of(np.array([ref[j], xb[j]])), prevs)
-            command = both[1, j] if divide is None else both[1, j] / divide
-            actions[j] = previous = act.one(command, previous)  # the robot's actuators
-            ref.append(nominal.step_one(ref[j], both[0, j]))
-            xb.append(step(xb[j], actions[j]))
-        return ref, xb, actions, both[1], both[0]
+        first = self.policy_actions(s[None], prev[None])[0]  # where the two start together
+        if self._side_rollouts:  # the reference on the helper thread meanwhile
+            task = helper().submit(self._reference, x, s, prev, first)
+            xb, actions, outputs = self._prediction(st, act, x, first, divide)
+            ref, ref_outputs = task.result()
+        else:
+            xb, actions, outputs = self._prediction(st, act, x, first, divide)
+            ref, ref_outputs = self._reference(x, s, prev, first)
+        return ref, xb, actions, outputs, ref_outputs
 
-    def _reference(self, x: np.ndarray, s: np.ndarray, prev: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
-        """The nominal closed loop from ``x`` (observation ``s``): its states and the policy's
-        outputs."""
+    def _reference(
+        self, x: np.ndarray, s: np.ndarray, prev: np.ndarray, first: np.ndarray | None = None
+    ) -> tuple[list[np.ndarray], np.ndarray]:
+        """The nominal closed loop from ``x`` (observation ``s``; ``first``: the policy's output
+        there, where already known): its states and the policy's outputs."""
         H, nominal = self.config.horizon, self.model.nominal
         ref, outputs = [x], np.empty((H, self.m))
         for j in range(H):
-            seen = (s if j == 0 else nominal.obs_of(ref[j])[0])[None]
-            outputs[j] = prev = self.policy_actions(seen, prev[None])[0]
+            if j == 0 and first is not None:
+                outputs[0] = prev = first
+            else:
+                seen = (s if j == 0 else nominal.obs_of(ref[j])[0])[None]
+                outputs[j] = prev = self.policy_actions(seen, prev[None])[0]
             ref.append(nominal.step_one(ref[j], outputs[j]))
         return ref, outputs
+
+    def _prediction(
+        self, st: ResidualState, act: Actuators, x: np.ndarray, first: np.ndarray, divide: np.ndarray | None
+    ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+        """The predicted real closed loop without residual from ``x`` (the policy's output there
+        ``first``): its states, the applied actions (``divide``: the feed-forward's input gain)
+        and the policy's outputs. Observations by the nominal robot's layout or observer."""
+        H, nominal, step = self.config.horizon, self.model.nominal, self.model.step
+        xb, actions, outputs = [x], np.empty((H, self.m)), np.empty((H, self.m))
+        previous, prev = st.last_action, first
+        for j in range(H):
+            prev = outputs[j] = first if j == 0 else self.policy_actions(nominal.obs_of(xb[j]), prev[None])[0]
+            command = prev if divide is None else prev / divide
+            actions[j] = previous = act.one(command, previous)  # the robot's actuators
+            xb.append(step(xb[j], actions[j]))
+        return xb, actions, outputs
 
     def jacobians(
         self, st: ResidualState, act: Actuators, x: np.ndarray, x_next: np.ndarray, a: np.ndarray, prev: np.ndarray,
@@ -230,11 +263,15 @@ class ClosedLoop:
         states = np.concatenate([probes, np.repeat(x[None], m + len(p_probes), 0)])
         pushes = np.concatenate([a_probes, a[None] + np.diag(hu), p_probes])
         predictor, at = self.model.predictor, self.model.correction(x[None], a[None])[0]
+        pool = helper() if self._side_probes else None
         if "jacobians" in self.config.fast_probes and isinstance(predictor, BatchSimulator) and predictor.fast_probes:
             # The probes and their base by semi-implicit Euler (Hopper's RK4: 87 -> 25 µs a step).
-            stepped = predictor.step(np.concatenate([x[None], states]), np.concatenate([a[None], pushes]), fast=True)
+            both = (np.concatenate([x[None], states]), np.concatenate([a[None], pushes]))
+            stepped = predictor.step_split(*both, fast=True, pool=pool)
             uncorrected, nxt = stepped[0], stepped[1:]
             x_next = uncorrected + at
+        elif isinstance(predictor, BatchSimulator):  # half the probes on a second MjData, side by side
+            nxt, uncorrected = predictor.step_split(states, pushes, pool=pool), x_next - at
         else:
             nxt, uncorrected = predictor.step(states, pushes), x_next - at
         A = (nxt[:nx] + self.model.correction(probes, a_probes) - x_next[None]).T / h

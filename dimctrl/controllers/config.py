@@ -57,6 +57,14 @@ class ResidualConfig:
     0.500, and InvertedPendulum's nominal motor as 0.75 by ``same``. Where the copies plan
     with the model's own integrator (Hopper) the three are one. The settings are
     ``h-mpc-euler-identified`` (``same``) and ``h-mpc-exact-identified`` (``model``)."""
+    side_thread: Literal["auto", "on", "off"] = "auto"
+    """Use a second core (:func:`~dimctrl.threads.helper`, one persistent thread): the
+    reference rolls there while this thread rolls the prediction, and the Jacobians' probes
+    step half there. ``auto``: the probes always, the reference where the policy is a
+    dimctrl policy (plain NumPy, safe to call from two threads) and the observation needs
+    no ``MjData`` (a layout's robot); ``on``: the reference with any policy too (one that can
+    be called from two threads at once); ``off``: one thread. The numbers are the same
+    either way: each chain, and each half of the probes, steps on its own ``MjData``."""
     fast_probes: tuple[str, ...] = ()
     """Which finite-difference probes step by semi-implicit Euler where the simulator copies
     integrate by RK4 (with ``integrator="auto"``: the robots where a contact can occur, Hopper),
@@ -204,6 +212,8 @@ class ResidualConfig:
             raise ValueError(
                 f"config field 'integrator' must be auto, model, euler or implicitfast, got {self.integrator!r}"
             )
+        if self.side_thread not in ("auto", "on", "off"):
+            raise ValueError(f"config field 'side_thread' must be auto, on or off, got {self.side_thread!r}")
         if self.identify_integrator not in ("judged", "model", "same"):
             raise ValueError(
                 f"config field 'identify_integrator' must be judged, same or model, got {self.identify_integrator!r}"

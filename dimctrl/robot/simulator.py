@@ -20,7 +20,9 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import time
 from collections.abc import Iterator
+from concurrent.futures import Executor
 
 import mujoco
 import numpy as np
@@ -109,6 +111,7 @@ class BatchSimulator:
         self._data = self._observer.data
         self._ctrl = self._data.ctrl  # a view fetched once: each attribute access builds an array
         self._apart: mujoco.MjData | None = None
+        self._side: mujoco.MjData | None = None  # the second half of a split batch
 
     def load_model(self, model: mujoco.MjModel) -> None:
         """Step ``model``'s parameters from now on: its arrays copied into the private model,
@@ -216,9 +219,49 @@ class BatchSimulator:
         out = np.empty_like(x)
         probe = int(mujoco.mjtIntegrator.mjINT_EULER) if fast and self.fast_probes else None
         with self._integrating(probe):
-            for i in range(x.shape[0]):
-                out[i] = self._advance(self._data, self._ctrl, x[i], action[i])
+            self._run(self._data, self._ctrl, x, action, out)
         return out
+
+    def step_split(
+        self, x: np.ndarray, action: np.ndarray, fast: bool = False, pool: Executor | None = None
+    ) -> np.ndarray:
+        """:meth:`step` with the batch's second half on a second private ``MjData``: on
+        ``pool``'s thread while this one steps the first half (MuJoCo's step releases the
+        interpreter lock), or after it where ``pool`` is None. The numbers do not depend on
+        ``pool``: each half always steps on its own ``MjData`` (whose constraint solver warm
+        starts from its own last step)."""
+        x, action = np.atleast_2d(x), np.atleast_2d(action)
+        out = np.empty_like(x)
+        if self._side is None:
+            self._side = mujoco.MjData(self.model)
+        half, side = (x.shape[0] + 1) // 2, self._side
+        probe = int(mujoco.mjtIntegrator.mjINT_EULER) if fast and self.fast_probes else None
+        with self._integrating(probe):
+            if pool is None:
+                self._run(self._data, self._ctrl, x[:half], action[:half], out[:half])
+                self._run(side, side.ctrl, x[half:], action[half:], out[half:])
+            else:
+                task = pool.submit(self._run, side, side.ctrl, x[half:], action[half:], out[half:])
+                self._run(self._data, self._ctrl, x[:half], action[:half], out[:half])
+                task.result()
+        return out
+
+    def _run(self, data: mujoco.MjData, ctrl: np.ndarray, x: np.ndarray, action: np.ndarray, out: np.ndarray) -> None:
+        """One control step of each row of ``x`` on ``data``, into the rows of ``out``."""
+        for i in range(x.shape[0]):
+            out[i] = self._advance(data, ctrl, x[i], action[i])
+
+    def step_seconds(self, repeats: int = 9) -> float:
+        """The median wall time of one control step of this copy (from the model's reference
+        pose at rest, on a throwaway ``MjData``: the copy's own stepping is left as it was)."""
+        data = mujoco.MjData(self.model)
+        x = np.concatenate([self.model.qpos0, np.zeros(self.nv + self.na)])
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            self._advance(data, data.ctrl, x, np.zeros(self.action_dim))
+            times.append(time.perf_counter() - start)
+        return float(np.median(times))
 
     def step_apart(self, x: np.ndarray, action: np.ndarray) -> np.ndarray:
         """:meth:`step` on a second private ``MjData`` of the same model: a side computation (the

@@ -121,3 +121,28 @@ def test_the_cautious_first_action_holds_a_fresh_start_on_a_stronger_motor():
             steps, ended = steps + 1, terminated or truncated
         held[gain] = steps
     assert held[1.0] < 100 and held[1.5] == 100
+
+
+def test_the_helper_thread_changes_no_action_on_hopper():
+    """The reference on the helper thread and half the probes there give the same actions as
+    one thread (OSQP's time limit lifted: the solves then run to the same iterate)."""
+    actions = {}
+    for side in ("off", "on"):
+        ctrl = ResidualController.from_artifact(
+            "dim-sac-Hopper-v5", mode="mpc", config=ResidualConfig(side_thread=side, time_limit=1.0)
+        )
+        assert (ctrl.loop._side_rollouts, ctrl.loop._side_probes) == ((False, False) if side == "off" else (True, True))
+        env = make_env("Hopper-v5", scenario="hopper-weak-actuators", seed=3)
+        obs, _ = env.reset(seed=3)
+        ctrl.reset(obs)
+        actions[side] = []
+        for _ in range(25):
+            actions[side].append(ctrl.compute(obs))
+            obs, _, terminated, truncated, _ = env.step(actions[side][-1])
+            assert not (terminated or truncated)
+    assert all((a == b).all() for a, b in zip(actions["off"], actions["on"], strict=True))
+
+
+def test_an_unknown_side_thread_setting_is_refused_by_name():
+    with pytest.raises(ValueError, match="side_thread"):
+        ResidualConfig(side_thread="both")
