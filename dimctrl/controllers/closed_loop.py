@@ -13,6 +13,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
+import mujoco
 import numpy as np
 
 from dimctrl.controllers.config import ResidualConfig
@@ -31,12 +32,13 @@ CAUTIOUS_GAIN = 1.5
 (:attr:`~dimctrl.baselines.identification.IdentificationConfig.initial_gain`)."""
 
 
-SIDE_STEP_SECONDS = 40e-6
-"""``side_thread="auto"`` uses the helper thread where one control step of the copies takes at
-least this long. Measured side by side (MPC, 600 calls, median, one thread / the reference and
-half the probes on the helper): Hopper (RK4 through contacts, about 70 µs a step) 6418 / 5007
-µs; InvertedDoublePendulum (Euler copies, about 15 µs) 3004 / 3235 µs, where the interpreter's
-work between the steps outweighs the physics the threads overlap."""
+RK4 = int(mujoco.mjtIntegrator.mjINT_RK4)
+"""``side_thread="auto"`` uses the helper thread where the copies plan with RK4 (four
+evaluations of the dynamics a physics step). Measured side by side (MPC, 600 calls, median,
+one thread / the reference and half the probes on the helper): Hopper (RK4 through contacts,
+about 60 µs a control step) 6418 / 5007 µs; InvertedDoublePendulum (Euler copies, about
+15 µs) 3004 / 3235 µs, where the interpreter's work between the steps outweighs the physics
+the threads overlap."""
 
 
 class ClosedLoop:
@@ -67,9 +69,10 @@ class ClosedLoop:
         self.first_gain = 1.0  # the first action's gain, set by prepare
         side, predictor = config.side_thread, model.predictor
         simulators = isinstance(model.nominal, BatchSimulator) and isinstance(predictor, BatchSimulator)
-        if side == "auto":  # only where the physics outweighs the threads' handing over
-            dear = isinstance(predictor, BatchSimulator) and predictor.step_seconds() >= SIDE_STEP_SECONDS
-            side = "auto" if simulators and dear else "off"
+        if side == "auto":  # where the physics outweighs the threads' handing over (not a timing: the
+            # numbers differ in their last digits with and without, and must not depend on the machine)
+            rk4 = isinstance(predictor, BatchSimulator) and predictor.planned_integrator == RK4
+            side = "auto" if simulators and rk4 else "off"
         # The reference on the helper thread: the policy called from two threads (dimctrl's own
         # is plain NumPy; another only where asked), the prediction's observations off MjData.
         safe = side == "on" or (side == "auto" and isinstance(policy, FrozenPolicy))
@@ -193,15 +196,29 @@ class ClosedLoop:
             ref, ref_outputs = self._reference(x, s, prev)
             return ref, list(ref), ref_outputs, ref_outputs, ref_outputs
         divide = (self.input_gain(st) if gain is None else gain) if self.feedforward else None
-        first = self.policy_actions(s[None], prev[None])[0]  # where the two start together
-        if self._side_rollouts:  # the reference on the helper thread meanwhile
+        if self._side_rollouts:  # two chains: the reference on the helper thread meanwhile
+            first = self.policy_actions(s[None], prev[None])[0]  # where the two start together
             task = helper().submit(self._reference, x, s, prev, first)
             xb, actions, outputs = self._prediction(st, act, x, first, divide)
             ref, ref_outputs = task.result()
-        else:
-            xb, actions, outputs = self._prediction(st, act, x, first, divide)
-            ref, ref_outputs = self._reference(x, s, prev, first)
-        return ref, xb, actions, outputs, ref_outputs
+            return ref, xb, actions, outputs, ref_outputs
+        H = self.config.horizon
+        ref, xb = [x], [x]
+        actions = np.empty((H, self.m))
+        previous, nominal, step = st.last_action, self.model.nominal, self.model.step
+        both = np.empty((2, H, self.m))  # the policy's outputs, along the reference and the prediction
+        prevs = np.array([prev, prev])
+        for j in range(H):  # both in one batch of the policy (one state at the start, where they meet)
+            if j == 0:
+                both[:, 0] = self.policy_actions(s[None], prevs[:1])
+                prevs = both[:, 0]
+            else:
+                prevs = both[:, j] = self.policy_actions(nominal.obs_of(np.array([ref[j], xb[j]])), prevs)
+            command = both[1, j] if divide is None else both[1, j] / divide
+            actions[j] = previous = act.one(command, previous)  # the robot's actuators
+            ref.append(nominal.step_one(ref[j], both[0, j]))
+            xb.append(step(xb[j], actions[j]))
+        return ref, xb, actions, both[1], both[0]
 
     def _reference(
         self, x: np.ndarray, s: np.ndarray, prev: np.ndarray, first: np.ndarray | None = None
@@ -263,17 +280,13 @@ class ClosedLoop:
         states = np.concatenate([probes, np.repeat(x[None], m + len(p_probes), 0)])
         pushes = np.concatenate([a_probes, a[None] + np.diag(hu), p_probes])
         predictor, at = self.model.predictor, self.model.correction(x[None], a[None])[0]
-        pool = helper() if self._side_probes else None
         if "jacobians" in self.config.fast_probes and isinstance(predictor, BatchSimulator) and predictor.fast_probes:
             # The probes and their base by semi-implicit Euler (Hopper's RK4: 87 -> 25 µs a step).
-            both = (np.concatenate([x[None], states]), np.concatenate([a[None], pushes]))
-            stepped = predictor.step_split(*both, fast=True, pool=pool)
+            stepped = self._probed(np.concatenate([x[None], states]), np.concatenate([a[None], pushes]), True)
             uncorrected, nxt = stepped[0], stepped[1:]
             x_next = uncorrected + at
-        elif isinstance(predictor, BatchSimulator):  # half the probes on a second MjData, side by side
-            nxt, uncorrected = predictor.step_split(states, pushes, pool=pool), x_next - at
         else:
-            nxt, uncorrected = predictor.step(states, pushes), x_next - at
+            nxt, uncorrected = self._probed(states, pushes, False), x_next - at
         A = (nxt[:nx] + self.model.correction(probes, a_probes) - x_next[None]).T / h
         B = (nxt[nx : nx + m] - uncorrected[None]).T / hu[None, :] + self.model.correction.action_jacobian
         if self.kind == "input-matrix":  # the robot's input gain: its input matrix against the nominal one
@@ -292,6 +305,15 @@ class ClosedLoop:
         # The policy's next output is its action before the feedforward's division.
         output = F * gain[:, None] if self.feedforward else F
         return np.block([[A, A_prev], [output]]), B, F
+
+    def _probed(self, states: np.ndarray, pushes: np.ndarray, fast: bool) -> np.ndarray:
+        """The predictor's step of the probes (half of them on the helper thread, where used)."""
+        predictor = self.model.predictor
+        if not isinstance(predictor, BatchSimulator):
+            return predictor.step(states, pushes)
+        if self._side_probes:
+            return predictor.step_split(states, pushes, fast, helper())
+        return predictor.step(states, pushes, fast=fast)
 
     def linearize(
         self, st: ResidualState, act: Actuators, xb: list[np.ndarray], actions: np.ndarray, outputs: np.ndarray,

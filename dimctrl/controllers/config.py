@@ -59,12 +59,17 @@ class ResidualConfig:
     ``h-mpc-euler-identified`` (``same``) and ``h-mpc-exact-identified`` (``model``)."""
     side_thread: Literal["auto", "on", "off"] = "auto"
     """Use a second core (:func:`~dimctrl.threads.helper`, one persistent thread): the
-    reference rolls there while this thread rolls the prediction, and the Jacobians' probes
-    step half there. ``auto``: the probes always, the reference where the policy is a
-    dimctrl policy (plain NumPy, safe to call from two threads) and the observation needs
-    no ``MjData`` (a layout's robot); ``on``: the reference with any policy too (one that can
-    be called from two threads at once); ``off``: one thread. The numbers are the same
-    either way: each chain, and each half of the probes, steps on its own ``MjData``."""
+    reference rolls there while this thread rolls the prediction, each a chain of one-row
+    policy calls, and half the Jacobians' probes step there on a second ``MjData``. ``auto``:
+    where the simulator copies plan with RK4 (Hopper: median 6.0 -> 4.9 ms), the reference
+    only where the policy is a dimctrl policy (plain NumPy, safe to call from two threads) and
+    the observation needs no ``MjData`` (a layout's robot); ``on``: wherever the copies are
+    simulators, with any policy (one that can be called from two threads at once); ``off``:
+    one thread, the reference and the prediction in one two-row batch of the policy per step
+    (where a step is cheap, the Euler copies of InvertedDoublePendulum, 15 µs, the threads'
+    handing over costs more than they overlap: 3.0 -> 3.2 ms). The threads change no number
+    (each chain and each half of the probes steps on its own ``MjData``); the two ways of
+    batching the policy differ in the float32 network's last digits."""
     fast_probes: tuple[str, ...] = ()
     """Which finite-difference probes step by semi-implicit Euler where the simulator copies
     integrate by RK4 (with ``integrator="auto"``: the robots where a contact can occur, Hopper),

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import time
 from collections.abc import Iterator
 from concurrent.futures import Executor
 
@@ -250,18 +249,6 @@ class BatchSimulator:
         """One control step of each row of ``x`` on ``data``, into the rows of ``out``."""
         for i in range(x.shape[0]):
             out[i] = self._advance(data, ctrl, x[i], action[i])
-
-    def step_seconds(self, repeats: int = 9) -> float:
-        """The median wall time of one control step of this copy (from the model's reference
-        pose at rest, on a throwaway ``MjData``: the copy's own stepping is left as it was)."""
-        data = mujoco.MjData(self.model)
-        x = np.concatenate([self.model.qpos0, np.zeros(self.nv + self.na)])
-        times = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            self._advance(data, data.ctrl, x, np.zeros(self.action_dim))
-            times.append(time.perf_counter() - start)
-        return float(np.median(times))
 
     def step_apart(self, x: np.ndarray, action: np.ndarray) -> np.ndarray:
         """:meth:`step` on a second private ``MjData`` of the same model: a side computation (the

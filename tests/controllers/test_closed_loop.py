@@ -4,6 +4,7 @@ the cautious first action (``ResidualConfig.initial_gain``)."""
 from __future__ import annotations
 
 import itertools
+from concurrent.futures import Executor, Future
 
 import pytest
 
@@ -123,24 +124,43 @@ def test_the_cautious_first_action_holds_a_fresh_start_on_a_stronger_motor():
     assert held[1.0] < 100 and held[1.5] == 100
 
 
-def test_the_helper_thread_changes_no_action_on_hopper():
+class _Inline(Executor):
+    """Runs each task at once, on the calling thread."""
+
+    def submit(self, fn, /, *args, **kwargs):
+        done = Future()
+        done.set_result(fn(*args, **kwargs))
+        return done
+
+
+def test_the_helper_thread_changes_no_action_on_hopper(monkeypatch):
     """The reference on the helper thread and half the probes there give the same actions as
-    one thread (OSQP's time limit lifted: the solves then run to the same iterate)."""
+    the same work on this thread (OSQP's time limit lifted: the solves then run to the same
+    iterate)."""
     actions = {}
-    for side in ("off", "on"):
-        ctrl = ResidualController.from_artifact(
-            "dim-sac-Hopper-v5", mode="mpc", config=ResidualConfig(side_thread=side, time_limit=1.0)
-        )
-        assert (ctrl.loop._side_rollouts, ctrl.loop._side_probes) == ((False, False) if side == "off" else (True, True))
+    for where in ("helper", "inline"):
+        if where == "inline":
+            monkeypatch.setattr("dimctrl.controllers.closed_loop.helper", _Inline)
+        ctrl = ResidualController.from_artifact("dim-sac-Hopper-v5", mode="mpc", config=ResidualConfig(time_limit=1.0))
+        assert ctrl.loop._side_rollouts and ctrl.loop._side_probes  # auto: Hopper's copies plan with RK4
         env = make_env("Hopper-v5", scenario="hopper-weak-actuators", seed=3)
         obs, _ = env.reset(seed=3)
         ctrl.reset(obs)
-        actions[side] = []
+        actions[where] = []
         for _ in range(25):
-            actions[side].append(ctrl.compute(obs))
-            obs, _, terminated, truncated, _ = env.step(actions[side][-1])
+            actions[where].append(ctrl.compute(obs))
+            obs, _, terminated, truncated, _ = env.step(actions[where][-1])
             assert not (terminated or truncated)
-    assert all((a == b).all() for a, b in zip(actions["off"], actions["on"], strict=True))
+    assert all((a == b).all() for a, b in zip(actions["helper"], actions["inline"], strict=True))
+
+
+@pytest.mark.parametrize(("env_id", "side", "used"), [
+    ("InvertedDoublePendulum-v5", "auto", False), ("InvertedDoublePendulum-v5", "on", True),
+    ("Hopper-v5", "off", False),
+])  # fmt: skip
+def test_auto_uses_the_helper_thread_where_the_copies_plan_with_rk4(env_id, side, used):
+    ctrl = ResidualController.from_artifact(f"dim-sac-{env_id}", mode="mpc", config=ResidualConfig(side_thread=side))
+    assert ctrl.loop._side_rollouts == used and ctrl.loop._side_probes == used
 
 
 def test_an_unknown_side_thread_setting_is_refused_by_name():

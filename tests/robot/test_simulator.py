@@ -27,11 +27,3 @@ def test_a_split_batch_gives_the_same_states_on_one_thread_and_on_two(env_id):
     # Each half is a plain step: where nothing touches, the batch stepped in one piece.
     if env_id != "Hopper-v5":
         np.testing.assert_allclose(alone, BatchSimulator(env_id).step(x, a), rtol=0, atol=1e-12)
-
-
-def test_a_control_step_is_timed_without_touching_the_copy():
-    sim = BatchSimulator("Hopper-v5")
-    x, a = _batch(sim, 3)
-    before = BatchSimulator("Hopper-v5").step(x, a)
-    assert 0.0 < sim.step_seconds() < 0.1
-    np.testing.assert_array_equal(sim.step(x, a), before)
