@@ -199,8 +199,10 @@ class ClosedLoop:
         if self._side_rollouts:  # two chains: the reference on the helper thread meanwhile
             first = self.policy_actions(s[None], prev[None])[0]  # where the two start together
             task = helper().submit(self._reference, x, s, prev, first)
-            xb, actions, outputs = self._prediction(st, act, x, first, divide)
-            ref, ref_outputs = task.result()
+            try:
+                xb, actions, outputs = self._prediction(st, act, x, first, divide)
+            finally:  # the nominal copy is free again only once its chain has ended
+                ref, ref_outputs = task.result()
             return ref, xb, actions, outputs, ref_outputs
         H = self.config.horizon
         ref, xb = [x], [x]

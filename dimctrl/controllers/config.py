@@ -63,8 +63,9 @@ class ResidualConfig:
     policy calls, and half the Jacobians' probes step there on a second ``MjData``. ``auto``:
     where the simulator copies plan with RK4 (Hopper: median 6.0 -> 4.9 ms), the reference
     only where the policy is a dimctrl policy (plain NumPy, safe to call from two threads) and
-    the observation needs no ``MjData`` (a layout's robot); ``on``: wherever the copies are
-    simulators, with any policy (one that can be called from two threads at once); ``off``:
+    the observation needs no ``MjData`` (a layout's robot); ``on``: on any simulator copies
+    (Euler ones too), the reference with any policy (one that can be called from two threads
+    at once) where the observation needs no ``MjData``; ``off``:
     one thread, the reference and the prediction in one two-row batch of the policy per step
     (where a step is cheap, the Euler copies of InvertedDoublePendulum, 15 µs, the threads'
     handing over costs more than they overlap: 3.0 -> 3.2 ms). The threads change no number

@@ -122,8 +122,7 @@ class ResidualController:
         self.n, self.m, self.nx = self.robot.obs_dim, self.robot.action_dim, self.robot.state_dim
         self.policy = as_policy(policy, self.robot)
         self._model = RobotModel(self.robot, cfg, seed, state_twin, true_model)
-        self.nominal = self._model.nominal
-        fitted = None
+        self.nominal, fitted = self._model.nominal, None
         if cfg.terminal_value > 0:
             if value is None or value.env_id != self.env_id:
                 raise ControllerError(f"terminal_value needs the policy's value for {self.env_id} (dimctrl fit-value)")
@@ -289,6 +288,7 @@ class ResidualController:
         """The state of this step (measured, filtered, or predicted in a glitch's place), its
         observation, and whether the innovation gate refused the measurement."""
         st, model = self.state, self.model
+        raw = None  # with noisy sensors, the raw measurement beside the filtered state
         if state is not None:
             measured = self.robot.as_state(state)
         else:
@@ -296,9 +296,9 @@ class ResidualController:
             if st.last_state is not None:
                 measured = self.nominal.unwrap(measured, st.last_state)
             if self._sensor_var is not None:
-                measured = model.filtered(st, measured, s, self._sensor_var)
+                raw, measured = measured, model.filtered(st, measured, s, self._sensor_var)
                 s = self.nominal.obs_of(measured)[0]
-        acted, gated = model.observe(st, measured, self.actuators.rest, noisy=self._sensor_var is not None)
+        acted, gated = model.observe(st, measured, self.actuators.rest, self._sensor_var is not None, raw)
         self.delay = model.delays.delay
         return acted, (s if acted is measured else self.nominal.obs_of(acted)[0]), gated
 

@@ -145,8 +145,9 @@ class RobotModel:
         return gains
 
     def observe(
-        self, st: ResidualState, x: np.ndarray, rest: np.ndarray, noisy: bool = False
-    ) -> tuple[np.ndarray, bool]:
+        self, st: ResidualState, x: np.ndarray, rest: np.ndarray, noisy: bool = False,
+        measured: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, bool]:  # fmt: skip
         """Everything learns from the last step, ending at the measured ``x``: the delay first
         (:meth:`identify_delay`; not where the sensors are ``noisy``: on Hopper with noise 0.2
         the bank took a filtered robot for a delayed one, and there the gears-only model is
@@ -158,7 +159,7 @@ class RobotModel:
                 self.identify_delay(st, x, rest)
             elif self.identifier.simpler is not None:
                 self.identifier.retire_simpler()
-            gated = self.learn(st, x)
+            gated = self.learn(st, x, measured)
         st.predicted_last = False
         if gated and st.last_state is not None and st.applied is not None:
             st.predicted_last = True  # act on (and continue from) the prediction instead
@@ -205,9 +206,11 @@ class RobotModel:
         self.identifier.restart_simpler()
         return True
 
-    def learn(self, st: ResidualState, x: np.ndarray) -> bool:
-        """Learn from the last step, ending at the measured state ``x``; returns whether the
-        innovation gate refused ``x`` (a glitch: nothing learns from it)."""
+    def learn(self, st: ResidualState, x: np.ndarray, measured: np.ndarray | None = None) -> bool:
+        """Learn from the last step, ending at the measured state ``x`` (with noisy sensors the
+        filtered one, ``measured`` the raw measurement the identification's trust is judged
+        by); returns whether the innovation gate refused ``x`` (a glitch: nothing learns from
+        it)."""
         if st.last_state is None or st.applied is None:
             return False
         x_last, applied = st.last_state, st.applied
@@ -216,7 +219,9 @@ class RobotModel:
             # From a state put in a glitch's place, or a step the delay bank says the action may
             # not have reached yet: the gate only.
             learn = not st.predicted_last and not self.delays.unsettled
-            self.identifier.observe(self.predictor, self.physical, x_last, applied, x, self.weight, nominal_next, learn)
+            self.identifier.observe(
+                self.predictor, self.physical, x_last, applied, x, self.weight, nominal_next, learn, measured
+            )
             if self.identifier.last_rejected or not learn:
                 return self.identifier.last_rejected
             used = self.identifier.used_scales

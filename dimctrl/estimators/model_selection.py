@@ -143,16 +143,16 @@ class SelectedIdentifier:
 
     def observe(
         self, sim: Any, physical: Any, x: np.ndarray, a: np.ndarray, x_next: np.ndarray,
-        weight: np.ndarray, nominal_next: np.ndarray, learn: bool = True,
+        weight: np.ndarray, nominal_next: np.ndarray, learn: bool = True, measured: np.ndarray | None = None,
     ) -> None:  # fmt: skip
         """Both models learn from one real transition (see :meth:`PhysicsIdentifier.observe`);
         then the selection, and ``physical`` is left at :attr:`used_scales`."""
         active = self.active
         if active and self.simpler is not None:
             subset = _Subset(physical, self.index, self.p)
-            self.simpler.observe(sim, subset, x, a, x_next, weight, nominal_next, learn)
+            self.simpler.observe(sim, subset, x, a, x_next, weight, nominal_next, learn, measured)
         changes = self.full.changes
-        self.full.observe(sim, physical, x, a, x_next, weight, nominal_next, learn)
+        self.full.observe(sim, physical, x, a, x_next, weight, nominal_next, learn, measured)
         if self.full.changes != changes and self.simpler is not None:
             # A changed robot: the full model restarts from few data, which placed damping at its
             # bound from two transitions (InvertedDoublePendulum, poles and motor randomised per

@@ -330,7 +330,7 @@ class PhysicsIdentifier:
 
     def observe(
         self, sim: Any, physical: Any, x: np.ndarray, a: np.ndarray, x_next: np.ndarray,
-        weight: np.ndarray, nominal_next: np.ndarray, learn: bool = True,
+        weight: np.ndarray, nominal_next: np.ndarray, learn: bool = True, measured: np.ndarray | None = None,
     ) -> None:  # fmt: skip
         """Learn from one real transition ``(x, a) -> x_next``.
 
@@ -338,7 +338,9 @@ class PhysicsIdentifier:
         :class:`~dimctrl.robot.simulator.BatchSimulator`); ``nominal_next`` is the nominal
         robot's prediction (for the trust test); ``weight`` scales each state coordinate.
         ``learn=False``: only the innovation gate judges ``x_next`` (:attr:`last_rejected`), for a
-        transition from a state that was not measured. Leaves ``physical`` set to
+        transition from a state that was not measured. ``measured``: with noisy sensors, the
+        raw measurement whose filtered state ``x_next`` is; the trust and change tests judge
+        the predictions against it (see :meth:`update`). Leaves ``physical`` set to
         :attr:`used_scales`.
         """
         if self.p:
@@ -355,14 +357,26 @@ class PhysicsIdentifier:
                     physical.apply(self._at(self.theta + up[i]))
                     stepped[i + 1] = sim.step(x[None], a[None], fast=True)[0] if fast else sim.step_one(x, a)
                 J = weight[:, None] * (stepped[1:] - stepped[:1]).T / h
-            self.update(weight * (x_next - at_estimate), J, weight * (x_next - nominal_next), learn)
+            judged = None  # with noisy sensors: the predictions against the raw measurement
+            if measured is not None:
+                judged = (weight * (measured - at_estimate), weight * (measured - nominal_next))
+            self.update(weight * (x_next - at_estimate), J, weight * (x_next - nominal_next), learn, judged)
         physical.apply(self.used_scales)
 
     def update(
-        self, residual: np.ndarray, jacobian: np.ndarray, nominal_residual: np.ndarray, learn: bool = True
-    ) -> None:
+        self, residual: np.ndarray, jacobian: np.ndarray, nominal_residual: np.ndarray, learn: bool = True,
+        judged: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> None:  # fmt: skip
         """One step of data, all weighted: the error at the estimate ``(n,)``, its Jacobian in the
         log-scales ``(n, p)``, and the error with the nominal parameters ``(n,)``.
+
+        ``judged``: the two errors the trust test, its first-step fit and the change test weigh
+        instead (default: ``residual`` and ``nominal_residual``). With noisy sensors these are
+        against the raw measurement: the filtered state leans on the prediction of the
+        predictor the estimate sets, so judged by filtered states an estimate partly confirms
+        itself (InvertedPendulum with sensor noise 0.05 on a nominal robot: estimates fitted to
+        the noise, the motor at 1.21x and damping at 2.9x, were trusted on 34% of an episode's
+        steps).
 
         The innovation gate first: where neither error comes within the gate (``gate`` typical
         one-step changes, or ``gate_spread`` times the recent errors' median where that is
@@ -386,9 +400,10 @@ class PhysicsIdentifier:
         if not learn:
             return
         self._recent.append(float(worst))
-        self._detect_change(float(residual @ residual), float(nominal_residual @ nominal_residual))
+        error, nominal_error = judged if judged is not None else (residual, nominal_residual)
+        self._detect_change(float(error @ error), float(nominal_error @ nominal_error))
         J = jacobian
-        self._window.append((float(residual @ residual), float(nominal_residual @ nominal_residual)))
+        self._window.append((float(error @ error), float(nominal_error @ nominal_error)))
         cap = cfg.trust_cap or np.inf
         first_fit = self._first_fit if self.updates < cfg.window else 0.0
         identified = sum(min(e, cap * n) for e, n in self._window) - first_fit
@@ -415,9 +430,9 @@ class PhysicsIdentifier:
             # step on the window decides, counting this step at that fitted error (at the
             # estimate before it, the nominal one, this step would distrust the next one's);
             # the window itself keeps the error before the fit, as the model selection compares.
-            fitted = residual - J @ (self.theta - before)
-            self._first_fit = float(residual @ residual) - float(fitted @ fitted)
-            self.trusted = float(fitted @ fitted) < cfg.trust_ratio * float(nominal_residual @ nominal_residual)
+            fitted = error - J @ (self.theta - before)
+            self._first_fit = float(error @ error) - float(fitted @ fitted)
+            self.trusted = float(fitted @ fitted) < cfg.trust_ratio * float(nominal_error @ nominal_error)
 
     def _detect_change(self, identified: float, nominal: float) -> None:
         """The change test (``change_ratio``) on this step's errors with the estimate and with

@@ -241,8 +241,10 @@ class BatchSimulator:
                 self._run(side, side.ctrl, x[half:], action[half:], out[half:])
             else:
                 task = pool.submit(self._run, side, side.ctrl, x[half:], action[half:], out[half:])
-                self._run(self._data, self._ctrl, x[:half], action[:half], out[:half])
-                task.result()
+                try:
+                    self._run(self._data, self._ctrl, x[:half], action[:half], out[:half])
+                finally:  # the second MjData is free again only once its half has ended
+                    task.result()
         return out
 
     def _run(self, data: mujoco.MjData, ctrl: np.ndarray, x: np.ndarray, action: np.ndarray, out: np.ndarray) -> None:

@@ -123,6 +123,25 @@ def test_armature_is_identified_from_zero_by_default_where_nothing_touches():
     assert not any(none_added.values())
 
 
+def test_a_nominal_robot_behind_noisy_sensors_earns_no_trust_in_a_noise_fitted_estimate():
+    # Judged by the filtered states, whose filter leans on the predictor the estimate sets,
+    # estimates fitted to the noise were trusted on 18% of these 300 steps (34% on another
+    # episode); judged by the raw measurements, on none.
+    from dimctrl.scenarios import get_scenario
+
+    ctrl = ResidualController.from_artifact("dim-sac-InvertedPendulum-v5")
+    ctrl.set_facts(RobotFacts.of_scenario(get_scenario("ip-noisy"), ctrl.robot.low, ctrl.robot.high))
+    env = make_env("InvertedPendulum-v5", scenario="ip-noisy", seed=0)
+    obs, _ = env.reset(seed=0)
+    ctrl.reset(obs)
+    trusted = []
+    for _ in range(300):
+        obs, _, terminated, truncated, _ = env.step(ctrl.compute(obs))
+        trusted.append(ctrl.model.identifier.trusted)
+        assert not (terminated or truncated)
+    assert ctrl.model.identifier.updates > 200 and not any(trusted)
+
+
 def test_an_unknown_integrator_is_refused_by_name():
     with pytest.raises(ControllerError, match="integrator must be one of"):
         BatchSimulator("InvertedPendulum-v5", integrator="rk5")

@@ -79,6 +79,28 @@ def test_a_gear_trusted_after_its_first_step_stays_trusted_on_a_consistent_secon
     np.testing.assert_allclose(ident.theta, [2.0], rtol=0.01)
 
 
+@pytest.mark.parametrize("judged", [False, True])
+def test_with_noisy_sensors_trust_is_judged_against_the_raw_measurement(judged):
+    # A nominal robot (each step's prediction 0 with the nominal parameters, J @ theta at the
+    # estimate) seen through a filter that leans on an estimate: the filtered states read a
+    # log-scale of 0.4 and the estimate explains them; the raw measurements, the nominal
+    # steps plus noise, it explains worse than the nominal parameters do.
+    rng = np.random.default_rng(0)
+    ident = _identifier(1, gate=1e9, window=10, trust_cap=3.0)
+    jacobian = np.array([[1.0], [0.5]])
+    trusted = []
+    for _ in range(30):
+        filtered = jacobian @ np.array([0.4])
+        raw = 0.3 * rng.standard_normal(2)
+        pair = (raw - jacobian @ ident.theta, raw) if judged else None
+        ident.update(filtered - jacobian @ ident.theta, jacobian, filtered, judged=pair)
+        trusted.append(ident.trusted)
+    assert ident.theta[0] > 0.3  # it learns from the filtered states either way
+    # Judged by the raw measurements: untrusted once the window is full (before, a step or two
+    # of noise can favour either side).
+    assert (sum(trusted[10:]) == 0) if judged else all(trusted[1:])
+
+
 @pytest.mark.parametrize("revert", [True, False])
 def test_a_change_within_an_episode_is_undone_at_the_next_start_only_where_asked(revert):
     # 40 steps that read the log-scale 0.3, then a change to -1.2 (detected at once); at the next
