@@ -92,6 +92,8 @@ class RobotModel:
         physics = cfg.physics
         if physics.change_ratio is None:  # change detection where nothing touches (Hopper's contacts trip it)
             physics = replace(physics, change_ratio=10.0 if self.contact_free else 0.0)
+        if physics.rivals is None:  # damped joints told from a weak motor at the first step, where nothing touches
+            physics = replace(physics, rivals=("joint_damping", "joint_armature") if self.contact_free else ())
         if physics.trust_cap is None:  # measured where nothing touches
             physics = replace(physics, trust_cap=3.0 if self.contact_free else 0.0)
         if physics.retrust is None:  # trust earned again each episode where that detection is off

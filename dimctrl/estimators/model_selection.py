@@ -1,4 +1,4 @@
-r"""Two physical models of a young robot side by side: :class:`SelectedIdentifier`.
+r"""Physical models of a young robot side by side: :class:`SelectedIdentifier`.
 
 In its first steps the full identification (gears, damping, armature, masses, friction) has
 more parameters than the data can tell apart: on InvertedDoublePendulum a uniform scale of
@@ -16,6 +16,12 @@ learning from it, are smaller: the simpler one unless the full one's are below
 prequential model selection: a model with parameters the data cannot pin predicts its next
 step worse, so the data must earn the full model its place. After the full model's first
 ``simpler_steps`` updates the selection ends and the full model is used alone.
+
+Rivals (:attr:`PhysicsConfig.rivals`): further simpler models of one quantity each, the
+damping alone or the added armature alone, identified beside the gears alike. The simpler
+model that competes with the full one is the trusted one whose errors over its window, its
+first step at its fit, are the smallest. From one transition the gears read 20x damping on
+InvertedDoublePendulum as a motor at 0.92x, the damping alone as 12x.
 """
 
 from __future__ import annotations
@@ -47,15 +53,15 @@ class _Subset:
 
 
 class SelectedIdentifier:
-    """The full identification and, while it is young, a simpler one beside it.
+    """The full identification and, while it is young, simpler ones beside it.
 
     Parameters
     ----------
     parameters : list of Parameter
         The full model's parameters.
     config : PhysicsConfig
-        Both identifications' settings and the selection's (``simpler``, ``simpler_ratio``,
-        ``simpler_steps``).
+        The identifications' settings and the selection's (``simpler``, ``rivals``,
+        ``simpler_ratio``, ``simpler_steps``).
     fast_probes : bool
         As for :class:`~dimctrl.estimators.physics_id.PhysicsIdentifier`.
     """
@@ -63,21 +69,37 @@ class SelectedIdentifier:
     def __init__(self, parameters: list[Parameter], config: PhysicsConfig, fast_probes: bool = False) -> None:
         self.config = config
         self.full = PhysicsIdentifier(parameters, config, fast_probes)
-        index = [i for i, p in enumerate(parameters) if p.quantity in config.simpler]
-        useful = 0 < len(index) < len(parameters)  # a simpler model that is another model
-        self.index = index if useful else []
         # The gears in linear scale: the step is affine in a gear, so one transition places
         # it; a log-scale's linearisation falls short (0.3 read as 0.5 from the nominal 1),
         # and the normal equations keep that short first reading for a hundred steps and more.
-        simpler = [parameters[i] for i in index]
         own = replace(config, prior_weight=config.simpler_prior)
-        self.simpler = PhysicsIdentifier(simpler, own, fast_probes, linear=True) if useful else None
-        self.selected = "simpler" if useful else "full"
+        self.candidates: list[tuple[list[int], PhysicsIdentifier]] = []
+        """The simpler models: the parameters each scales and its identification."""
+        kinds = (config.simpler, *((q,) for q in config.rivals or ())) if config.simpler else ()
+        for quantities in kinds:
+            index = [i for i, p in enumerate(parameters) if p.quantity in quantities]
+            # another model than the full one and than those before
+            if 0 < len(index) < len(parameters) and all(index != other for other, _ in self.candidates):
+                model = PhysicsIdentifier([parameters[i] for i in index], own, fast_probes, linear=True)
+                self.candidates.append((index, model))
+        self.lead = 0
+        """Which simpler model competes with the full one (see :meth:`_leading`)."""
+        self.selected = "simpler" if self.candidates else "full"
         """Which model the predictor uses: ``simpler`` or ``full``."""
         self.young_from = 0
         """The full model's update count at its last detected change (0: none): it is young
         again from there, and the simpler model competes again from no data."""
         self._young_before: int | None = None  # young_from before this episode's first change
+
+    @property
+    def simpler(self) -> PhysicsIdentifier | None:
+        """The simpler model that competes with the full one (None: none does)."""
+        return self.candidates[self.lead][1] if self.candidates else None
+
+    @property
+    def index(self) -> list[int]:
+        """The parameters the competing simpler model scales."""
+        return self.candidates[self.lead][0] if self.candidates else []
 
     # -- the full model's face ---------------------------------------------------------------
 
@@ -148,9 +170,10 @@ class SelectedIdentifier:
         """Both models learn from one real transition (see :meth:`PhysicsIdentifier.observe`);
         then the selection, and ``physical`` is left at :attr:`used_scales`."""
         active = self.active
-        if active and self.simpler is not None:
-            subset = _Subset(physical, self.index, self.p)
-            self.simpler.observe(sim, subset, x, a, x_next, weight, nominal_next, learn, measured)
+        if active:
+            for index, model in self.candidates:
+                subset = _Subset(physical, index, self.p)
+                model.observe(sim, subset, x, a, x_next, weight, nominal_next, learn, measured)
         changes = self.full.changes
         self.full.observe(sim, physical, x, a, x_next, weight, nominal_next, learn, measured)
         if self.full.changes != changes and self.simpler is not None:
@@ -160,14 +183,32 @@ class SelectedIdentifier:
             if self._young_before is None:
                 self._young_before = self.young_from
             self.young_from = self.full.updates
-            self.simpler.reset()
+            self._reset_candidates()
             active = True
-        if active and self.simpler is not None:
-            self.selected = self._select(self.simpler)
-        else:
-            self.selected = "full"
+        self._choose(active)
         if self.simpler is not None:  # the full model's observe applied its own scales already
             physical.apply(self.used_scales)
+
+    def _reset_candidates(self) -> None:
+        for _, model in self.candidates:
+            model.reset()
+        self.lead = 0
+
+    def _choose(self, active: bool) -> None:
+        """The simpler model that competes (:meth:`_leading`) and the model the predictor uses."""
+        if active and self.simpler is not None:
+            self.lead = self._leading()
+            self.selected = self._select(self.candidates[self.lead][1])
+        else:
+            self.selected = "full"
+
+    def _leading(self) -> int:
+        """Among the trusted simpler models, the one whose errors over its trust window are the
+        smallest, its first step counted at its fit (:attr:`PhysicsIdentifier.trust_error`; one
+        transition tells a weak motor from damped joints: each model fits it with its one quantity);
+        the first (the gears) where none is trusted."""
+        trusted = [(model.trust_error, k) for k, (_, model) in enumerate(self.candidates) if model.trusted]
+        return min(trusted)[1] if trusted else 0
 
     def _select(self, simpler: PhysicsIdentifier) -> str:
         """A trusted model over one that is not (the nominal parameters); between two trusted
@@ -182,54 +223,57 @@ class SelectedIdentifier:
         """The simpler model without data, the full one kept: where the action delay in use
         moved, what it learned under the wrong delay (a delay read as a gear) is dropped, and
         one transition places it again."""
-        if self.simpler is not None:
-            self.simpler.reset()
-            self.selected = self._select(self.simpler) if self.active else "full"
+        self._reset_candidates()
+        self._choose(self.active)
 
     def retire_simpler(self) -> None:
         """The full model alone from now on: with noisy sensors one transition is no basis for
         a gear (InvertedDoublePendulum with sensor noise 0.05: the state filter, whose model is
         the predictor, kept 0.92 of the raw velocity error with the gears model against 0.78
         without)."""
-        self.simpler, self.selected = None, "full"
+        self.candidates, self.lead, self.selected = [], 0, "full"
 
     def begin_episode(self) -> bool:
         """A new episode (see :meth:`PhysicsIdentifier.begin_episode`): the full model's revert,
         and with ``retrust`` both models' trust judged again on the new episode's steps."""
         changed = self.full.begin_episode()
         young_before, self._young_before = self._young_before, None
-        if changed and young_before is not None and self.simpler is not None:
+        if changed and young_before is not None and self.candidates:
             # The full model as before the change: young as it was then, the gears from no data.
             self.young_from = young_before
-            self.simpler.reset()
-            self.selected = self._select(self.simpler) if self.active else "full"
-        if self.simpler is not None and self.config.retrust:
-            self.simpler.begin_episode()
+            self._reset_candidates()
+            self._choose(self.active)
+        if self.candidates and self.config.retrust:
+            for _, model in self.candidates:
+                model.begin_episode()
             if self.active:
-                self.selected = self._select(self.simpler)
+                self._choose(True)
         return changed
 
     def reset(self) -> None:
         """Back to the nominal robot; no data (the simpler model selected again)."""
         self.full.reset()
-        if self.simpler is not None:
-            self.simpler.reset()
-        self.selected = "simpler" if self.simpler is not None else "full"
+        self._reset_candidates()
+        self.selected = "simpler" if self.candidates else "full"
         self.young_from, self._young_before = 0, None
 
     def state_dict(self) -> dict[str, Any]:
-        """The full model's state, the simpler one's (``simpler``) and the selection."""
-        simpler = None if self.simpler is None else self.simpler.state_dict()
-        return {**self.full.state_dict(), "simpler": simpler, "selected": self.selected, "young_from": self.young_from}
+        """The full model's state, the first simpler one's (``simpler``), the other simpler
+        ones' (``rivals``) and the selection (``lead``, ``selected``)."""
+        states = [model.state_dict() for _, model in self.candidates]
+        selection = {"selected": self.selected, "young_from": self.young_from, "lead": self.lead}
+        return {**self.full.state_dict(), "simpler": states[0] if states else None, "rivals": states[1:], **selection}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore a :meth:`state_dict` (one without the simpler model's starts it afresh and
-        selects the full model).
+        """Restore a :meth:`state_dict` (one without the simpler models' starts them afresh
+        and selects the full model; one without ``rivals``, saved before them, starts those
+        afresh).
 
         Raises
         ------
         ValueError
-            As :meth:`PhysicsIdentifier.load_state_dict`, or for an unknown selection.
+            As :meth:`PhysicsIdentifier.load_state_dict`, for an unknown selection, or for
+            rivals or a lead that do not fit this identifier's simpler models.
         """
         selected = state.get("selected", "full")
         if selected not in ("full", "simpler"):
@@ -239,15 +283,25 @@ class SelectedIdentifier:
             raise ValueError(f"'young_from' must be a count, got {young_from!r}")
         if not 0 <= young_from <= state.get("updates", young_from):
             raise ValueError(f"'young_from' must be within the full model's updates, got {young_from}")
-        self.full.load_state_dict({k: v for k, v in state.items() if k not in ("simpler", "selected", "young_from")})
+        rivals, lead = state.get("rivals", []), state.get("lead", 0)
+        if not isinstance(rivals, list) or (rivals and len(rivals) != len(self.candidates) - 1):
+            raise ValueError(f"'rivals' must list the {max(len(self.candidates) - 1, 0)} other simpler models' states")
+        count = max(len(self.candidates), 1)
+        if isinstance(lead, bool) or not isinstance(lead, int | np.integer) or not 0 <= lead < count:
+            raise ValueError(f"'lead' must index one of the {len(self.candidates)} simpler models, got {lead!r}")
+        saved = ("simpler", "rivals", "lead", "selected", "young_from")
+        self.full.load_state_dict({k: v for k, v in state.items() if k not in saved})
         self.young_from, self._young_before = int(young_from), None
-        if self.simpler is not None:
-            if state.get("simpler") is not None:
-                self.simpler.load_state_dict(state["simpler"])
-            else:
-                self.simpler.reset()
-                selected = "full"
-        self.selected = selected if self.simpler is not None else "full"
+        if not self.candidates:
+            self.selected = "full"
+            return
+        self._reset_candidates()
+        if state.get("simpler") is None:
+            self.selected = "full"
+            return
+        for (_, model), saved_state in zip(self.candidates, [state["simpler"], *rivals], strict=False):
+            model.load_state_dict(saved_state)
+        self.lead, self.selected = int(lead) if rivals else 0, selected
 
 
 def _windowed(ident: PhysicsIdentifier) -> float:

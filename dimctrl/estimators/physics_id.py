@@ -177,6 +177,17 @@ class PhysicsConfig:
     gear). It was off while the prior was mended: with the identification kept, 20x damping
     recovered 0.90 / 0.00 under the old prior (a thousandth of a step's information in the
     first steps), 0.90 / 0.90 now."""
+    rivals: tuple[str, ...] | None = None
+    """Further simpler models beside :attr:`simpler`'s, one quantity each (its multiplicative
+    scales alone, in linear scale, the others nominal; only where :attr:`simpler` is not
+    empty). While the full model is young, the simpler model that competes with it is the
+    trusted one whose errors over its trust window, its first step at its fit, are the
+    smallest, the first (:attr:`simpler`'s) where none is trusted. One transition tells a
+    weak motor from damped joints where each model fits it with its one quantity, so the first
+    steps of a fresh controller act on the right one. None (the default):
+    ``("joint_damping",)`` in a :class:`~dimctrl.controllers.horizon.ResidualController`
+    whose simulator no contact can touch, ``()`` where one can and for an identifier used
+    alone."""
     simpler_prior: float = 0.01
     """The simpler model's pull towards nominal, in units of one step's information (its
     ``prior_weight``): one transition places a gear, so the prior need barely hold it."""
@@ -243,6 +254,8 @@ class PhysicsConfig:
         known = {*QUANTITIES, *(f"{q}+" for q in JOINT_QUANTITIES)}
         if self.apart is not None and set(self.apart) - known:
             raise ValueError(f"config field 'apart': unknown {sorted(set(self.apart) - known)}")
+        if set(self.rivals or ()) - set(QUANTITIES):
+            raise ValueError(f"config field 'rivals': unknown {sorted(set(self.rivals or ()) - set(QUANTITIES))}")
         if set(self.simpler) - set(QUANTITIES) or not 0 < self.simpler_ratio <= 1 or self.simpler_steps < 0:
             raise ValueError(
                 "config fields need simpler among the quantities, simpler_ratio in (0, 1], simpler_steps >= 0"
@@ -322,6 +335,15 @@ class PhysicsIdentifier:
         """The trust test's window: per step, the squared weighted error at the estimate and
         with the nominal parameters, each judged before learning from the step."""
         return list(self._window)
+
+    @property
+    def trust_error(self) -> float:
+        """The trust test's error of the estimate over its window: each step's error judged
+        before learning from it (at most ``trust_cap`` times the nominal parameters'), a linear
+        model's first step at its fitted error."""
+        cap = self.config.trust_cap or np.inf
+        first_fit = self._first_fit if self.updates < self.config.window else 0.0
+        return sum(min(e, cap * n) for e, n in self._window) - first_fit
 
     @property
     def used_scales(self) -> np.ndarray:
@@ -404,11 +426,8 @@ class PhysicsIdentifier:
         self._detect_change(float(error @ error), float(nominal_error @ nominal_error))
         J = jacobian
         self._window.append((float(error @ error), float(nominal_error @ nominal_error)))
-        cap = cfg.trust_cap or np.inf
-        first_fit = self._first_fit if self.updates < cfg.window else 0.0
-        identified = sum(min(e, cap * n) for e, n in self._window) - first_fit
         nominal = sum(e for _, e in self._window)
-        self.trusted = self.updates > 0 and identified < cfg.trust_ratio * nominal
+        self.trusted = self.updates > 0 and self.trust_error < cfg.trust_ratio * nominal
         lam = cfg.forgetting
         target = residual + J @ self.theta  # the data's coordinates, linearised
         self._info = lam * self._info + J.T @ J

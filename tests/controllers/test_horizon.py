@@ -1106,6 +1106,7 @@ def test_an_estimate_earns_trust_again_each_episode_where_contacts_keep_change_d
     for env_id, contacts in (("Hopper-v5", True), ("InvertedDoublePendulum-v5", False)):
         physics = ResidualController.from_artifact(f"dim-sac-{env_id}").model.identifier.config
         assert physics.retrust is contacts and (physics.change_ratio == 0.0) is contacts
+        assert physics.rivals == (() if contacts else ("joint_damping", "joint_armature"))  # their defaults alike
 
 
 def test_a_quantity_the_nominal_model_lacks_is_identified_from_zero():

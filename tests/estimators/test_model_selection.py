@@ -1,4 +1,4 @@
-"""The gears-only model beside the full identification while it is young."""
+"""The simpler models (the gears, and rivals of one quantity each) beside the full identification while it is young."""
 
 from __future__ import annotations
 
@@ -63,6 +63,57 @@ def test_damping_the_gears_cannot_explain_selects_the_full_model():
         learn(ident)
     damping = [i for i, p in enumerate(params) if p.quantity == "joint_damping"]
     assert ident.selected == "full" and ident.used_scales[damping[0]] > 5.0
+
+
+RIVALS = PhysicsConfig(simpler=("actuator_gear",), rivals=("joint_damping",))
+
+
+def _damped(model):
+    model.dof_damping[:] *= 20.0
+
+
+def test_one_transition_tells_damped_joints_from_a_weak_motor():
+    # Each simpler model fits the first transition with its one scale; the one that fits it
+    # best competes with the full model from the first step.
+    damping = [1]  # QUANTITIES' grouped parameters: gear, damping, mass
+    params, learn = _setup(_damped)
+    assert [p.quantity for p in params] == list(QUANTITIES)
+    ident = SelectedIdentifier(params, RIVALS)
+    assert [index for index, _ in ident.candidates] == [[0], damping]
+    learn(ident)
+    assert ident.index == damping and ident.selected == "simpler" and ident.trusted
+    assert ident.used_scales[1] > 5.0 and ident.used_scales[0] == 1.0  # the motor nominal
+    gears_only = SelectedIdentifier(params, GEARS)  # without the rival: the damping read as a weaker motor
+    _, learn_again = _setup(_damped)
+    learn_again(gears_only)
+    assert gears_only.index == [0] and gears_only.used_scales[1] == 1.0
+    params, learn = _setup(_weak)
+    ident = SelectedIdentifier(params, RIVALS)
+    learn(ident)
+    assert ident.lead == 0 and ident.index == [0] and abs(ident.used_scales[0] - 0.3) < 0.03
+
+
+def test_the_rivals_state_round_trips_and_a_state_that_does_not_fit_is_refused():
+    params, learn = _setup(_damped)
+    ident = SelectedIdentifier(params, RIVALS)
+    for _ in range(2):
+        learn(ident)
+    saved = ident.state_dict()
+    assert saved["lead"] == 1 and len(saved["rivals"]) == 1
+    other = SelectedIdentifier(params, RIVALS)
+    other.load_state_dict(saved)
+    assert other.lead == 1 and other.selected == ident.selected
+    np.testing.assert_allclose(other.used_scales, ident.used_scales, rtol=1e-12)  # kept as log-scales
+    with pytest.raises(ValueError, match="rivals"):
+        other.load_state_dict({**saved, "rivals": saved["rivals"] * 2})
+    with pytest.raises(ValueError, match="lead"):
+        other.load_state_dict({**saved, "lead": 2})
+    np.testing.assert_allclose(other.used_scales, ident.used_scales, rtol=1e-12)  # nothing changed by a refusal
+    older = {k: v for k, v in saved.items() if k not in ("rivals", "lead")}  # saved before the rivals
+    other.load_state_dict(older)
+    assert other.lead == 0 and other.candidates[1][1].updates == 0
+    with pytest.raises(ValueError, match="rivals"):
+        PhysicsConfig(rivals=("motor",))
 
 
 def test_the_selection_ends_after_its_steps_and_its_state_round_trips():
