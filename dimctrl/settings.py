@@ -172,6 +172,11 @@ _ALL = [
         lambda: ResidualConfig(physics=PhysicsConfig(simpler=())),
     ),
     _horizon(
+        "h-mpc-no-rivals",
+        "h-mpc with the gears alone as the simpler model (no damping-only or armature-only rival)",
+        lambda: ResidualConfig(physics=PhysicsConfig(rivals=())),
+    ),
+    _horizon(
         "h-mpc-per-body",
         "h-mpc with one mass scale per body on every robot (the default where a contact can occur)",
         lambda: ResidualConfig(physics=PhysicsConfig(apart=("body_mass",))),

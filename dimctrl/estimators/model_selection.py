@@ -137,6 +137,13 @@ class SelectedIdentifier:
         ``simpler_steps`` updates, and as many after each change it detects."""
         return self.simpler is not None and self.full.updates - self.young_from < self.config.simpler_steps
 
+    @property
+    def rivals_compete(self) -> bool:
+        """Whether the simpler models all learn and compete for the lead: over the full model's
+        first ``rival_steps`` updates, and as many after each change it detects (then the
+        leading one alone goes on)."""
+        return self.full.updates - self.young_from < self.config.rival_steps
+
     def _chosen(self) -> tuple[PhysicsIdentifier, bool]:
         if self.selected == "simpler" and self.simpler is not None:
             return self.simpler, True
@@ -169,11 +176,12 @@ class SelectedIdentifier:
     ) -> None:  # fmt: skip
         """Both models learn from one real transition (see :meth:`PhysicsIdentifier.observe`);
         then the selection, and ``physical`` is left at :attr:`used_scales`."""
-        active = self.active
+        active, rivals = self.active, self.rivals_compete
         if active:
-            for index, model in self.candidates:
-                subset = _Subset(physical, index, self.p)
-                model.observe(sim, subset, x, a, x_next, weight, nominal_next, learn, measured)
+            for k, (index, model) in enumerate(self.candidates):
+                if rivals or k == self.lead:
+                    subset = _Subset(physical, index, self.p)
+                    model.observe(sim, subset, x, a, x_next, weight, nominal_next, learn, measured)
         changes = self.full.changes
         self.full.observe(sim, physical, x, a, x_next, weight, nominal_next, learn, measured)
         if self.full.changes != changes and self.simpler is not None:
@@ -197,7 +205,7 @@ class SelectedIdentifier:
     def _choose(self, active: bool) -> None:
         """The simpler model that competes (:meth:`_leading`) and the model the predictor uses."""
         if active and self.simpler is not None:
-            self.lead = self._leading()
+            self.lead = self._leading() if self.rivals_compete else self.lead
             self.selected = self._select(self.candidates[self.lead][1])
         else:
             self.selected = "full"

@@ -188,6 +188,10 @@ class PhysicsConfig:
     ``("joint_damping",)`` in a :class:`~dimctrl.controllers.horizon.ResidualController`
     whose simulator no contact can touch, ``()`` where one can and for an identifier used
     alone."""
+    rival_steps: int = 25
+    """The rivals compete over the full model's first this many updates (and as many after a
+    detected change); then only the simpler model that leads goes on (each model costs a
+    step at its estimate and one per scale)."""
     simpler_prior: float = 0.01
     """The simpler model's pull towards nominal, in units of one step's information (its
     ``prior_weight``): one transition places a gear, so the prior need barely hold it."""
@@ -254,6 +258,8 @@ class PhysicsConfig:
         known = {*QUANTITIES, *(f"{q}+" for q in JOINT_QUANTITIES)}
         if self.apart is not None and set(self.apart) - known:
             raise ValueError(f"config field 'apart': unknown {sorted(set(self.apart) - known)}")
+        if self.rival_steps < 0:
+            raise ValueError(f"config field 'rival_steps' must be >= 0, got {self.rival_steps}")
         if set(self.rivals or ()) - set(QUANTITIES):
             raise ValueError(f"config field 'rivals': unknown {sorted(set(self.rivals or ()) - set(QUANTITIES))}")
         if set(self.simpler) - set(QUANTITIES) or not 0 < self.simpler_ratio <= 1 or self.simpler_steps < 0:

@@ -93,6 +93,23 @@ def test_one_transition_tells_damped_joints_from_a_weak_motor():
     assert ident.lead == 0 and ident.index == [0] and abs(ident.used_scales[0] - 0.3) < 0.03
 
 
+def test_after_their_steps_only_the_leading_simpler_model_goes_on():
+    params, learn = _setup(_damped)
+    ident = SelectedIdentifier(
+        params, PhysicsConfig(simpler=("actuator_gear",), rivals=("joint_damping",), rival_steps=3)
+    )
+    for _ in range(3):
+        learn(ident)
+    assert ident.lead == 1 and not ident.rivals_compete
+    gears, damping = (model for _, model in ident.candidates)
+    assert gears.updates == damping.updates == 3
+    for _ in range(2):
+        learn(ident)
+    assert gears.updates == 3 and damping.updates == 5 and ident.lead == 1  # the lead alone learns, and keeps it
+    with pytest.raises(ValueError, match="rival_steps"):
+        PhysicsConfig(rival_steps=-1)
+
+
 def test_the_rivals_state_round_trips_and_a_state_that_does_not_fit_is_refused():
     params, learn = _setup(_damped)
     ident = SelectedIdentifier(params, RIVALS)
