@@ -178,14 +178,14 @@ class PhysicsConfig:
     recovered 0.90 / 0.00 under the old prior (a thousandth of a step's information in the
     first steps), 0.90 / 0.90 now."""
     rivals: tuple[str, ...] | None = None
-    """Further simpler models beside :attr:`simpler`'s, one quantity each (its multiplicative
-    scales alone, in linear scale, the others nominal; only where :attr:`simpler` is not
-    empty). While the full model is young, the simpler model that competes with it is the
+    """Further simpler models beside :attr:`simpler`'s, one quantity each (its parameters alone,
+    the additive ones included, in linear scale, the others nominal; only where
+    :attr:`simpler` is not empty). While the full model is young, the simpler model that competes with it is the
     trusted one whose errors over its trust window, its first step at its fit, are the
     smallest, the first (:attr:`simpler`'s) where none is trusted. One transition tells a
     weak motor from damped joints where each model fits it with its one quantity, so the first
     steps of a fresh controller act on the right one. None (the default):
-    ``("joint_damping",)`` in a :class:`~dimctrl.controllers.horizon.ResidualController`
+    ``("joint_damping", "joint_armature")`` in a :class:`~dimctrl.controllers.horizon.ResidualController`
     whose simulator no contact can touch, ``()`` where one can and for an identifier used
     alone."""
     rival_steps: int = 25
