@@ -22,6 +22,7 @@ out, unless such steps persist.
 
 from __future__ import annotations
 
+import contextlib
 import statistics
 from collections import deque
 from dataclasses import dataclass
@@ -379,11 +380,12 @@ class PhysicsIdentifier:
             if learn:  # the sensitivities: one step up per parameter, from a base stepped alike
                 fast = self.fast_probes and getattr(sim, "fast_probes", False)
                 stepped = np.empty((self.p + 1, len(x)))
-                stepped[0] = sim.step(x[None], a[None], fast=True)[0] if fast else at_estimate
                 up = h * np.eye(self.p)
-                for i in range(self.p):
-                    physical.apply(self._at(self.theta + up[i]))
-                    stepped[i + 1] = sim.step(x[None], a[None], fast=True)[0] if fast else sim.step_one(x, a)
+                with sim.probing() if fast else contextlib.nullcontext():
+                    stepped[0] = sim.step_one(x, a) if fast else at_estimate
+                    for i in range(self.p):
+                        physical.apply(self._at(self.theta + up[i]))
+                        stepped[i + 1] = sim.step_one(x, a)
                 J = weight[:, None] * (stepped[1:] - stepped[:1]).T / h
             judged = None  # with noisy sensors: the predictions against the raw measurement
             if measured is not None:

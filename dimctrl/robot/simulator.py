@@ -207,6 +207,11 @@ class BatchSimulator:
         quarter of the work."""
         return self.model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
 
+    def probing(self) -> contextlib.AbstractContextManager[None]:
+        """Within the block, :meth:`step_one` steps as ``step(..., fast=True)`` does (by
+        semi-implicit Euler where :attr:`fast_probes`): a run of probes set up once, not per step."""
+        return self._integrating(int(mujoco.mjtIntegrator.mjINT_EULER) if self.fast_probes else None)
+
     def step(self, x: np.ndarray, action: np.ndarray, fast: bool = False) -> np.ndarray:
         """Next states of a batch: ``(B, nx)`` states, ``(B, m)`` actions -> ``(B, nx)``.
 
