@@ -217,6 +217,16 @@ _ALL = [
         lambda: ResidualConfig(relinearize=3),
     ),
     _horizon(
+        "h-mpc-each-step",
+        "h-mpc solving a plan at every step (by default at most every third where nothing touches)",
+        lambda: ResidualConfig(replan=1),
+    ),
+    _horizon(
+        "h-mpc-replan3",
+        "h-mpc solving a plan at most every third step (the last one's residuals between, while it predicts the state)",
+        lambda: ResidualConfig(replan=3),
+    ),
+    _horizon(
         "h-mpc-supervised",
         "h-mpc with the supervisor: faded to the gain correction where it drifts from the reference",
         lambda: ResidualConfig(supervisor=SupervisorConfig()),

@@ -54,12 +54,13 @@ SCENARIOS = {
 }
 HORIZON_SETTINGS = (
     "horizon lqr", "horizon mpc", "horizon lqr learned", "horizon mpc learned", "horizon mpc adapted",
-    "horizon mpc value", "horizon mpc held", "horizon mpc one-thread",
+    "horizon mpc value", "horizon mpc held", "horizon mpc one-thread", "horizon mpc each-step",
 )  # fmt: skip
 """The horizon residual's settings; the ``learned`` and ``adapted`` ones (the learned state twin,
 identified or with its network adapted) run where the shipped artifact carries one; ``held``
 linearises every third step (``h-mpc-held``); ``one-thread`` uses no helper thread
-(``h-mpc-one-thread``)."""
+(``h-mpc-one-thread``); ``each-step`` solves a plan at every step (``h-mpc-each-step``; by
+default a plan is kept for up to three steps where nothing touches)."""
 
 
 @dataclass(frozen=True)
@@ -231,7 +232,8 @@ def time_horizon(env_id: str, name: str, cfg: LatencyConfig) -> dict[str, Any]:
     env = make_env(env_id, scenario=SCENARIOS.get(env_id), seed=cfg.seed)
     compute: list[float] = []
     parts: list[dict[str, float]] = []
-    counts = {"fallbacks": 0, "episodes": 0}
+    planned: list[tuple[float, dict[str, float]]] = []  # the calls that solved a plan (not those that kept the last)
+    counts = {"fallbacks": 0, "episodes": 0, "reused": 0}
 
     def record(k: int, obs: np.ndarray, elapsed: float, began: bool) -> None:
         d = ctrl.diagnostics
@@ -240,6 +242,9 @@ def time_horizon(env_id: str, name: str, cfg: LatencyConfig) -> dict[str, Any]:
             compute.append(elapsed)
             parts.append(d.timings_us)
             counts["fallbacks"] += int(d.fallback)
+            counts["reused"] += int(d.status == "reused")
+            if d.status != "reused":
+                planned.append((elapsed, d.timings_us))
         counts["episodes"] += int(began)
 
     _closed_loop(ctrl, env, cfg, record)
@@ -258,6 +263,11 @@ def time_horizon(env_id: str, name: str, cfg: LatencyConfig) -> dict[str, Any]:
         "split_us": split,
         "solve_us": {"median": split["solve"], "p99": None, "mean": None},
         "fallbacks": counts["fallbacks"],
+        "plans_kept_share": counts["reused"] / len(compute),
+        "planning_compute_us": _stats([t for t, _ in planned]),
+        "planning_split_us": {key: float(np.median([p[key] for _, p in planned])) for key in split}
+        if planned
+        else None,
         "identified_scales": len(ctrl.model.identifier.parameters),
     }
 

@@ -11,6 +11,7 @@ falling back to the clamped LQR plan; or that plan alone). See
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import mujoco
@@ -41,6 +42,20 @@ about 60 µs a control step) 6418 / 5007 µs; InvertedDoublePendulum (Euler copi
 the threads overlap."""
 
 
+@dataclass
+class _Plan:
+    """A solved plan, for the steps after it (``ResidualConfig.replan``): the residuals, the
+    prediction and the reference it was solved along, its linearisation and input gain."""
+
+    u: np.ndarray
+    xb: list[np.ndarray]
+    ref: list[np.ndarray]
+    A: list[np.ndarray]
+    B: list[np.ndarray]
+    gain: np.ndarray
+    age: int = 0
+
+
 class ClosedLoop:
     """The policy in closed loop with the nominal and the predicted robot.
 
@@ -64,8 +79,12 @@ class ClosedLoop:
         else:
             self.kind = config.feedforward
         self.feedforward = self.kind != "none"
+        replan = config.replan if config.replan is not None else 3 if model.contact_free else 1
+        self.replan = 1 if self.incremental else replan
+        """Steps a plan is used at most (``ResidualConfig.replan``, resolved)."""
         self.n, self.m, self.nx = model.robot.obs_dim, model.robot.action_dim, model.robot.state_dim
         self._held: tuple[tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]], np.ndarray, int] | None = None
+        self._plan: _Plan | None = None  # the last plan solved (replan)
         self.first_gain = 1.0  # the first action's gain, set by prepare
         side, predictor = config.side_thread, model.predictor
         simulators = isinstance(model.nominal, BatchSimulator) and isinstance(predictor, BatchSimulator)
@@ -97,7 +116,7 @@ class ClosedLoop:
     def set_actuators(self, act: Actuators) -> None:
         """The MPC for the actuators' range and slew."""
         cfg = self.config
-        self._held = None
+        self._held = self._plan = None
         self.mpc = HorizonMPC(cfg.horizon, self.m, act.low, act.high, act.slew, cfg.time_limit, max_iter=cfg.max_iter)
 
     def plan(
@@ -120,17 +139,55 @@ class ClosedLoop:
         if self.incremental:  # and the deviation of the policy's own previous action
             d = [np.concatenate([dj, outputs[j] - ref_outputs[j]]) for j, dj in enumerate(d)]
             st.policy_output = outputs[0]
-        u0, status, fallback = np.zeros(self.m), "non-finite", True  # the pretrained action
+        u, status, fallback = np.zeros((self.config.horizon, self.m)), "non-finite", True  # the pretrained action
         try:
             distinct = {id(M): M for M in (*A, *B, *F)}.values()  # held matrices repeat over the horizon
             finite = g is None or np.isfinite(g).all()
             if finite and np.isfinite(d).all() and all(np.isfinite(M).all() for M in distinct):
-                u0, status, fallback = self.solve(st, act, A, B, d, F, actions, g)
+                u, status, fallback = self.solve(st, act, A, B, d, F, actions, g)
         except np.linalg.LinAlgError:  # a predictor gone stiff
             status = "singular"
+        u0 = u[0]
+        self._plan = None
         if self.cautious(st):  # nothing learned yet: the gain correction's prior, not the full push
             u0, status, fallback = actions[0] / self.first_gain - actions[0], "cautious", False
+        elif self.replan > 1 and not fallback and np.isfinite(u).all():
+            self._plan = _Plan(u, xb, ref, A, B, gain)
         return actions[0], u0, ref[1], status, fallback, [t_roll, t_jac, time.perf_counter()]
+
+    def plan_step(
+        self, st: ResidualState, act: Actuators, x: np.ndarray, s: np.ndarray, filtered: bool
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, str, bool, list[float]]:
+        """:meth:`reuse` where the last plan still holds (status ``reused``, no rollouts, Jacobians
+        or solve), else :meth:`plan`; returns as :meth:`plan` does."""
+        reused = self.reuse(st, act, x, s) if self.replan > 1 else None
+        if reused is None:
+            return self.plan(st, act, x, s, filtered)
+        now = time.perf_counter()
+        return reused[0], reused[1], reused[2], "reused", False, [now, now, now]
+
+    def reuse(self, st: ResidualState, act: Actuators, x: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, ...] | None:
+        """The last plan's next residual, where it still holds (``replan``): at most
+        ``replan - 1`` steps after it was solved, no action in flight, and the measured state
+        ``x`` within ``replan_tolerance`` (root mean square, weighted by the typical one-step
+        changes) of where the plan predicted it, the residuals' effect included. Returns the
+        pretrained action at ``x`` (observation ``s``; the plan's feed-forward), the residual
+        and the reference's next state, or None: plan again."""
+        plan, cfg = self._plan, self.config
+        if plan is None or st.pending or plan.age + 1 >= min(self.replan, cfg.horizon):
+            return None
+        k = plan.age + 1
+        delta = np.zeros(self.nx)  # the residuals' effect on the predicted state, to first order
+        for j in range(k):
+            delta = plan.A[j] @ delta + plan.B[j] @ plan.u[j]
+        off = self.model.weight * (x - plan.xb[k] - delta)
+        if not float(np.sqrt(np.mean(off * off))) <= cfg.replan_tolerance:
+            self._plan = None
+            return None
+        plan.age = k
+        command = self.policy_actions(s[None], None)[0]
+        pretrained = act.one(command / plan.gain if self.feedforward else command, st.last_action)
+        return pretrained, plan.u[k], plan.ref[k + 1]
 
     def cautious(self, st: ResidualState) -> bool:
         """Whether this step's action is the pretrained one over the first action's gain (see
@@ -163,7 +220,7 @@ class ClosedLoop:
 
     def reset(self) -> None:
         """An episode's start: no linearisation held, the MPC without a warm start."""
-        self._held = None
+        self._held = self._plan = None
         self.mpc.reset()
 
     def input_gain(self, st: ResidualState) -> np.ndarray:
@@ -356,19 +413,20 @@ class ClosedLoop:
         self, st: ResidualState, act: Actuators, A: list[np.ndarray], B: list[np.ndarray], d: list[np.ndarray],
         F: list[np.ndarray], actions: np.ndarray, g: np.ndarray | None = None,
     ) -> tuple[np.ndarray, str, bool]:  # fmt: skip
+        """The residuals ``(H, m)`` over the horizon, the solver's status and whether it fell back."""
         cfg = self.config
         if cfg.mode in ("none", "gain"):
-            return np.zeros(self.m), "off", False
+            return np.zeros((cfg.horizon, self.m)), "off", False
         status = "lqr"
         if cfg.mode == "mpc":
             previous = st.last_action if st.last_action is not None else actions[0]
             result = self.mpc.solve(A, B, d, self.Q, self.R, F, actions, previous, terminal_gradient=g)
             if result.solved:
-                return result.u[0], result.status, False
+                return result.u, result.status, False
             status = result.status  # fall back to the LQR plan
         # The plan keeps the applied actions inside the actuator range (control-limited DDP's
         # clamping). Started from no actuator held: warm-started from the last step's held set
         # (shifted) the passes cycled on 12% of Hopper's solves and returned plans costing up to
         # 1000x the box-constrained optimum (the cold start: none 10% above it, and fewer passes).
         u, _, _ = plan_clamped_lqr(A, B, d, self.Q, self.R, F, actions, act.low, act.high, terminal_gradient=g)
-        return u[0], status, cfg.mode == "mpc"
+        return u, status, cfg.mode == "mpc"

@@ -41,6 +41,24 @@ class ResidualConfig:
     bind: the narrow range 0.50 / 0.25 against 0.50 / 0.00, the slew limit 0.17 / 0.17
     against 0.17 / 0.00, and added armature 0.98 / 0.67 against 0.85 / 0.70; every second
     step lost the same two fresh cells."""
+    replan: int | None = None
+    """Solve a new plan at most every this many steps: between, the last plan's residuals are
+    applied on top of the pretrained action at the measured state (whose feedback the plan's
+    closed-loop linearisation holds) while the state stays within ``replan_tolerance`` of the
+    plan's prediction, the residuals' effect included to first order; an incremental policy
+    plans at every step. 1: a plan at every step (setting ``h-mpc-each-step``). None (the
+    default): 3 where the predictor is a simulator on which no contact can occur, 1 elsewhere
+    (Hopper, not measured; setting ``h-mpc-replan3`` for it). Measured with 3 (MPC, seeds 0-9,
+    1000 OSQP iterations, kept / fresh): InvertedDoublePendulum under 20x damping 0.90 / 0.90
+    -> 1.00 / 1.00, its other cells and InvertedPendulum's unchanged, Reacher's within 0.02 by
+    the distance; the median call (``dimctrl bench controller-latency``, side by side with
+    every step) Reacher 3498 -> 1893 µs, InvertedPendulum 2056 -> 987, InvertedDoublePendulum
+    2544 -> 2405 (48% of its calls keep a plan)."""
+    replan_tolerance: float = 0.05
+    """Largest root-mean-square distance, in typical one-step changes, of the measured state
+    from the plan's prediction at which the plan is kept (``replan``). Measured: 0.1 and 0.2
+    lost one of three 300-step InvertedDoublePendulum episodes under 20x damping that 0.05
+    held; 0.01 kept a third fewer plans."""
     fd_step: float = 1e-4
     """Finite-difference step of the state Jacobian (observation units)."""
     identify_integrator: Literal["judged", "same", "model"] = "judged"
@@ -202,8 +220,15 @@ class ResidualConfig:
             raise ValueError("config field 'adaptation' adapts the learned twin's network: it needs twin='learned'")
         if self.mode not in ("lqr", "mpc", "none", "gain"):
             raise ValueError(f"config field 'mode' must be lqr, mpc, none or gain, got {self.mode!r}")
-        if self.horizon < 1 or self.max_iter < 1 or self.relinearize < 1:
-            raise ValueError("config fields 'horizon', 'max_iter' and 'relinearize' must be >= 1")
+        if (
+            self.horizon < 1
+            or self.max_iter < 1
+            or self.relinearize < 1
+            or (self.replan is not None and self.replan < 1)
+        ):
+            raise ValueError("config fields 'horizon', 'max_iter', 'relinearize' and 'replan' must be >= 1")
+        if not self.replan_tolerance >= 0:
+            raise ValueError(f"config field 'replan_tolerance' must be >= 0, got {self.replan_tolerance}")
         if self.initial_gain is not None and not (np.isfinite(self.initial_gain) and self.initial_gain > 0):
             raise ValueError(f"config field 'initial_gain' must be positive or None, got {self.initial_gain}")
         if not (np.isfinite(self.terminal_value) and self.terminal_value >= 0):

@@ -97,6 +97,11 @@ class ResidualDiagnostics:
     minimises; it compares with the one-step controller's tracking error."""
     solver: str
     status: str
+    """What gave the residual: the solver's status (``solved``, or OSQP's reason where it fell
+    back; ``lqr`` for the LQR plan), ``reused`` (the last plan's next residual,
+    :attr:`~dimctrl.controllers.config.ResidualConfig.replan`), ``off`` (modes none and gain),
+    ``cautious`` (an episode's first action), ``gain`` / ``supervised`` (the gain correction),
+    ``singular`` or ``non-finite`` (no residual)."""
     fallback: bool
     """True when the MPC did not report solved and the LQR solution was used."""
     clipped: bool

@@ -276,8 +276,8 @@ class ResidualController:
             st.policy_output = pretrained if self.incremental else None
             status = "gain" if cfg.mode == "gain" else "supervised"
             return self._send(pretrained, pretrained / model.gain, acted, None, status, False, gated, [start, t_id])
-        pretrained, u0, ref1, status, fallback, times = loop.plan(st, self.actuators, x, s,
-                                                                 filtered=self._sensor_var is not None)  # fmt: skip
+        filtered = self._sensor_var is not None
+        pretrained, u0, ref1, status, fallback, times = loop.plan_step(st, self.actuators, x, s, filtered)
         expected = ref1 if len(st.pending) == 0 else None
         command = self.supervisor.blend(pretrained + u0, pretrained / model.gain)  # the gain correction to fall back to
         return self._send(pretrained, command, acted, expected, status, fallback, gated, [start, t_id, *times])

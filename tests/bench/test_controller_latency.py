@@ -49,5 +49,6 @@ def test_tasks_without_a_sac_policy_get_the_horizon_settings(tmp_path):
         ("InvertedDoublePendulum-v5", "horizon mpc adapted", "learned"),
         ("InvertedDoublePendulum-v5", "horizon mpc held", "simulator"),
         ("InvertedDoublePendulum-v5", "horizon mpc one-thread", "simulator"),
+        ("InvertedDoublePendulum-v5", "horizon mpc each-step", "simulator"),
     ]
     assert set(rows[0]["split_us"]) == {"identification", "rollouts", "jacobians", "solve"}

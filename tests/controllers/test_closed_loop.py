@@ -1,11 +1,14 @@
-"""The closed loop: its linearisation held over a few steps (``ResidualConfig.relinearize``) and
-the cautious first action (``ResidualConfig.initial_gain``)."""
+"""The closed loop: its linearisation held over a few steps (``ResidualConfig.relinearize``), a
+plan kept for the steps after it (``ResidualConfig.replan``) and the cautious first action
+(``ResidualConfig.initial_gain``)."""
 
 from __future__ import annotations
 
 import itertools
 from concurrent.futures import Executor, Future
+from dataclasses import replace
 
+import numpy as np
 import pytest
 
 from dimctrl.controllers.horizon import ResidualConfig, ResidualController
@@ -40,8 +43,8 @@ def _run(ctrl, steps, seed=0, scenario=None):
 @pytest.mark.parametrize("every", [1, 3])
 def test_the_linearisation_is_made_every_relinearize_steps_on_a_steady_robot(every):
     ctrl = ResidualController.from_artifact(
-        "dim-sac-InvertedDoublePendulum-v5", config=ResidualConfig(relinearize=every)
-    )
+        "dim-sac-InvertedDoublePendulum-v5", config=ResidualConfig(relinearize=every, replan=1)
+    )  # a plan (and so a linearisation where not held) at every step
     calls = _counting(ctrl)
     total = _run(ctrl, 30)
     # Held for ``every`` steps at most; on the nominal robot the gears-only model's estimate (a
@@ -64,6 +67,76 @@ def test_a_move_of_the_parameters_in_use_makes_a_new_linearisation():
     before = len(calls)
     _run(ctrl, 3, seed=2, scenario="idp-weak-actuator")
     assert calls[before] == 0  # an episode starts from a new linearisation
+
+
+_REPLAN = ResidualConfig(replan=3, max_iter=1000, time_limit=10.0)  # repeatable on a busy machine
+
+
+def _statuses(ctrl, steps, seed=0, scenario=None, kick=None):
+    """Each step's status and action; ``kick`` (step, push): the cart's velocity pushed there."""
+    env = make_env("InvertedDoublePendulum-v5", scenario=scenario, seed=seed)
+    obs, _ = env.reset(seed=seed)
+    ctrl.reset(obs)
+    out = []
+    for k in range(steps):
+        if kick is not None and k == kick[0]:
+            data = env.unwrapped.data
+            data.qvel[0] += kick[1]
+            obs = env.unwrapped._get_obs()
+        action = ctrl.compute(obs)
+        out.append((ctrl.diagnostics.status, action, obs))
+        obs, _, terminated, truncated, _ = env.step(action)
+        assert not (terminated or truncated)
+    return out
+
+
+def test_a_plan_is_kept_for_replan_steps_at_most_and_with_replan_1_never():
+    steady = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", config=_REPLAN)
+    run = _statuses(steady, 60, scenario="idp-weak-actuator")
+    reused = [status == "reused" for status, _, _ in run]
+    assert not reused[0] and sum(reused) >= 10  # a balanced robot keeps its plans
+    assert all(not all(reused[k : k + 3]) for k in range(len(reused) - 2))  # two in a row at most
+    every = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", config=replace(_REPLAN, replan=1))
+    assert all(status != "reused" for status, _, _ in _statuses(every, 30, scenario="idp-weak-actuator"))
+
+
+def test_a_kept_plans_action_is_the_policys_at_the_measured_state_plus_the_planned_residual():
+    ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", config=_REPLAN)
+    env = make_env("InvertedDoublePendulum-v5", scenario="idp-weak-actuator", seed=0)
+    obs, _ = env.reset(seed=0)
+    ctrl.reset(obs)
+    checked = 0
+    for _ in range(60):
+        plan = ctrl.loop._plan
+        planned = None if plan is None else (plan.u[plan.age + 1].copy(), plan.gain.copy())
+        action = ctrl.compute(obs)
+        if ctrl.diagnostics.status == "reused" and planned is not None:
+            u, gain = planned
+            pretrained = ctrl.loop.policy_actions(obs[None], None)[0] / gain
+            np.testing.assert_allclose(action, np.clip(pretrained + u, -1.0, 1.0), atol=1e-12)
+            checked += 1
+        obs, *_ = env.step(action)
+    assert checked >= 10
+
+
+def test_a_state_off_the_plans_prediction_is_planned_for_anew():
+    # A push to the cart just before a step that keeps its plan: the measured state leaves the
+    # plan's prediction, so that step solves a new plan.
+    def run(kick=None):
+        ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", config=_REPLAN)
+        return [status for status, _, _ in _statuses(ctrl, 60, scenario="idp-weak-actuator", kick=kick)]
+
+    quiet = run()
+    k = next(k for k in range(40, 60) if quiet[k] == "reused")
+    kicked = run((k, 0.3))
+    assert kicked[:k] == quiet[:k] and kicked[k] == "solved"
+
+
+def test_replan_settings_are_checked():
+    with pytest.raises(ValueError, match="replan"):
+        ResidualConfig(replan=0)
+    with pytest.raises(ValueError, match="replan_tolerance"):
+        ResidualConfig(replan_tolerance=-1.0)
 
 
 def _first_steps(ctrl, steps, seed=0, scenario=None):

@@ -1104,9 +1104,11 @@ def test_a_control_step_runs_its_products_on_one_blas_thread_and_leaves_the_coun
 
 def test_an_estimate_earns_trust_again_each_episode_where_contacts_keep_change_detection_off():
     for env_id, contacts in (("Hopper-v5", True), ("InvertedDoublePendulum-v5", False)):
-        physics = ResidualController.from_artifact(f"dim-sac-{env_id}").model.identifier.config
+        ctrl = ResidualController.from_artifact(f"dim-sac-{env_id}")
+        physics = ctrl.model.identifier.config
         assert physics.retrust is contacts and (physics.change_ratio == 0.0) is contacts
         assert physics.rivals == (() if contacts else ("joint_damping", "joint_armature"))  # their defaults alike
+        assert ctrl.loop.replan == (1 if contacts else 3)  # and a plan kept for up to three steps
 
 
 def test_a_quantity_the_nominal_model_lacks_is_identified_from_zero():
