@@ -48,7 +48,8 @@ class ResidualConfig:
     plan's prediction, the residuals' effect included to first order; an incremental policy
     plans at every step. 1: a plan at every step (setting ``h-mpc-each-step``). None (the
     default): 3 where the predictor is a simulator on which no contact can occur, 1 elsewhere
-    (Hopper, not measured; setting ``h-mpc-replan3`` for it). Measured with 3 (MPC, seeds 0-9,
+    (Hopper: setting ``h-mpc-replan3``; ten episodes moved its cells both ways, the lighter
+    torso kept 1.31 -> 1.90, the stronger motors kept 0.18 -> 0.05). Measured with 3 (MPC, seeds 0-9,
     1000 OSQP iterations, kept / fresh): InvertedDoublePendulum under 20x damping 0.90 / 0.90
     -> 1.00 / 1.00, its other cells and InvertedPendulum's unchanged, Reacher's within 0.02 by
     the distance; the median call (``dimctrl bench controller-latency``, side by side with
