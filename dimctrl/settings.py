@@ -227,6 +227,11 @@ _ALL = [
         lambda: ResidualConfig(replan=3),
     ),
     _horizon(
+        "h-mpc-lqr-fallback",
+        "h-mpc falling back to the LQR plan where OSQP does not solve (by default no residual where nothing touches)",
+        lambda: ResidualConfig(fallback="lqr"),
+    ),
+    _horizon(
         "h-mpc-supervised",
         "h-mpc with the supervisor: faded to the gain correction where it drifts from the reference",
         lambda: ResidualConfig(supervisor=SupervisorConfig()),

@@ -4,7 +4,8 @@ The reference (the nominal closed loop rolled :math:`H` steps from the state), t
 (the real robot's closed loop without residual, through :class:`~dimctrl.controllers.model.RobotModel`),
 their linearisation (the closed-loop Jacobians with the policy's feedback, the input matrices
 and the policy's Jacobians, by forward differences in one batch) and the solve (OSQP MPC,
-falling back to the clamped LQR plan; or that plan alone). See
+falling back to the clamped LQR plan or to no residual, ``ResidualConfig.fallback``; or that
+plan alone). See
 :mod:`dimctrl.controllers.horizon` for the method.
 """
 
@@ -124,7 +125,7 @@ class ClosedLoop:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, str, bool, list[float]]:
         """One step's plan from the state ``x`` (observation ``s``): the pretrained action, the
         residual ``u_0``, the reference's next state, the solver's status, whether it fell back
-        (to the LQR plan, or with anything non-finite to no residual), and the clock after the
+        (``ResidualConfig.fallback``, or with anything non-finite to no residual), and the clock after the
         rollouts, the linearisation and the solve. ``filtered``: keep the predictor's open-loop
         Jacobian for the state filter's next step."""
         gain = self.input_gain(st)  # once per plan: the same over the horizon
@@ -188,6 +189,18 @@ class ClosedLoop:
         command = self.policy_actions(s[None], None)[0]
         pretrained = act.one(command / plan.gain if self.feedforward else command, st.last_action)
         return pretrained, plan.u[k], plan.ref[k + 1]
+
+    @property
+    def fallback(self) -> str:
+        """What acts where OSQP does not solve now (``ResidualConfig.fallback`` resolved): with
+        ``auto``, ``gain`` while the identification is young where no contact can occur (its
+        rival models still compete: the full model's first ``PhysicsConfig.rival_steps``
+        updates, and as many after a detected change), else ``lqr``; the ceiling's ``lqr``."""
+        if self.config.fallback != "auto":
+            return self.config.fallback
+        model = self.model
+        young = model.contact_free and not model.exact and model.identifier.p > 0 and model.identifier.rivals_compete
+        return "gain" if young else "lqr"
 
     def cautious(self, st: ResidualState) -> bool:
         """Whether this step's action is the pretrained one over the first action's gain (see
@@ -423,6 +436,8 @@ class ClosedLoop:
             result = self.mpc.solve(A, B, d, self.Q, self.R, F, actions, previous, terminal_gradient=g)
             if result.solved:
                 return result.u, result.status, False
+            if self.fallback == "gain":  # no residual: the pretrained action through the feed-forward
+                return np.zeros((cfg.horizon, self.m)), result.status, True
             status = result.status  # fall back to the LQR plan
         # The plan keeps the applied actions inside the actuator range (control-limited DDP's
         # clamping). Started from no actuator held: warm-started from the last step's held set

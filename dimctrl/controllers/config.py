@@ -157,13 +157,31 @@ class ResidualConfig:
     slew: float | None = None
     """MPC: largest change of the applied action per step, as a share of the actuator range."""
     time_limit: float = 0.005
-    """MPC: seconds per OSQP solve; past it the LQR plan is used. Where it binds, the result
+    """MPC: seconds per OSQP solve; past it the fallback acts. Where it binds, the result
     depends on how busy the machine is: about 1% of Hopper's solves need 2-18 ms, and its
     evaluation cells moved by up to 0.4 between runs of the same code. For reproducible
     evaluation set it high and bound the work by ``max_iter`` instead."""
     max_iter: int = 4000
-    """MPC: most OSQP iterations per solve (then the LQR plan), a bound that does not depend on
+    """MPC: most OSQP iterations per solve (then the fallback), a bound that does not depend on
     the machine's speed."""
+    fallback: Literal["auto", "lqr", "gain"] = "auto"
+    """MPC: what acts where OSQP does not report "solved" (its iterations or time spent, or its
+    set-up failed): ``lqr``, the clamped LQR plan of the same problem; ``gain``, no residual,
+    i.e. the pretrained action through the gears' feed-forward (the plain gain correction where
+    that feed-forward is on). ``auto`` (the default): ``gain`` while the identification is
+    young where no contact can occur (its rival models still compete: the full model's first
+    ``PhysicsConfig.rival_steps`` updates, and as many after a detected change), ``lqr``
+    otherwise and for the ceiling. A young model's unsolved problem is mostly one whose wrong
+    prediction explodes: on InvertedDoublePendulum under 20x damping (a fresh controller, seed
+    1100) the first transition was read as added armature (the three-parameter rival fits one
+    small step best), the condensed Hessian's diagonal spanned 2e2 to 2e13, OSQP stopped at
+    its iteration bound, and the LQR plan's push of +1.15 (the problem's true optimum: OSQP
+    reached it in 118625 iterations) sent the poles over, where the pretrained action let the
+    next step show the damping. A right model's can be the robot's own: the ceiling on one of
+    IDP's randomised robots (seed 8) met 40 unsolved problems as ill-conditioned (diagonals
+    spanning 1e9-1e12) and held with the LQR plan, but fell at step 59 with ``gain``
+    everywhere. Measured with ``auto`` (MPC, fresh controllers, 1000 OSQP iterations): IDP 20x
+    damping, seeds 1100-1109, 8 -> 9 of 10 held (seed 1109 is lost by the ceiling too)."""
     twin: Literal["simulator", "learned"] = "simulator"
     """What the reference and the prediction are rolled through: the nominal MuJoCo simulator
     with its physical parameters identified (default), or a learned
@@ -236,6 +254,8 @@ class ResidualConfig:
             raise ValueError(f"config field 'terminal_value' must be >= 0, got {self.terminal_value}")
         if self.effort <= 0 or self.fd_step <= 0 or self.time_limit <= 0 or self.process_std <= 0:
             raise ValueError("config fields 'effort', 'fd_step', 'time_limit' and 'process_std' must be positive")
+        if self.fallback not in ("auto", "lqr", "gain"):
+            raise ValueError(f"config field 'fallback' must be auto, lqr or gain, got {self.fallback!r}")
         if self.feedforward not in ("auto", "gears", "input-matrix", "none"):
             raise ValueError(
                 f"config field 'feedforward' must be auto, gears, input-matrix or none, got {self.feedforward!r}"

@@ -98,12 +98,14 @@ class ResidualDiagnostics:
     solver: str
     status: str
     """What gave the residual: the solver's status (``solved``, or OSQP's reason where it fell
-    back; ``lqr`` for the LQR plan), ``reused`` (the last plan's next residual,
+    back, :attr:`~dimctrl.controllers.config.ResidualConfig.fallback`; ``lqr`` for the LQR
+    plan), ``reused`` (the last plan's next residual,
     :attr:`~dimctrl.controllers.config.ResidualConfig.replan`), ``off`` (modes none and gain),
     ``cautious`` (an episode's first action), ``gain`` / ``supervised`` (the gain correction),
     ``singular`` or ``non-finite`` (no residual)."""
     fallback: bool
-    """True when the MPC did not report solved and the LQR solution was used."""
+    """True when the MPC did not report solved and its fallback acted (the LQR plan, or no
+    residual: :attr:`~dimctrl.controllers.config.ResidualConfig.fallback`)."""
     clipped: bool
     """True when the actuator range cut the residual."""
     timings_us: dict[str, float]

@@ -22,9 +22,10 @@ Each control step, from the measured observation :math:`s_k`:
    :math:`F_j = \partial \pi / \partial x` (for the constraints on the applied action).
 5. **Solve** for the residual sequence that brings the prediction onto the reference
    (:mod:`~dimctrl.controllers.solvers`: OSQP MPC with the applied actions inside the
-   actuator range and an optional slew limit, falling back to the LQR plan unless OSQP
-   reports "solved"; or the time-varying Riccati recursion with the range handled by
-   clamping); apply :math:`a_k = \mathrm{clip}(\pi(s_k) + u_0)`.
+   actuator range and an optional slew limit; where OSQP does not report "solved", the LQR
+   plan or, where no contact can occur, no residual (``ResidualConfig.fallback``); or the
+   time-varying Riccati recursion with the range handled by clamping); apply
+   :math:`a_k = \mathrm{clip}(\pi(s_k) + u_0)`.
 
 With a known action delay of :math:`d` steps (:class:`~dimctrl.controllers.facts.RobotFacts`)
 the measured state is first rolled through the :math:`d` actions sent but not yet applied,

@@ -504,6 +504,47 @@ def test_masses_are_identified_per_body_by_default_where_a_contact_can_occur(env
     )
 
 
+@pytest.mark.parametrize(("env_id", "young"), [("InvertedDoublePendulum-v5", "gain"), ("Hopper-v5", "lqr")])
+def test_the_automatic_fallback_is_no_residual_while_a_model_of_a_robot_without_contacts_is_young(env_id, young):
+    ctrl = ResidualController.from_artifact(f"dim-sac-{env_id}")
+    env = make_env(env_id, scenario=None, seed=0)
+    obs, _ = env.reset(seed=0)
+    ctrl.reset(obs)
+    assert ctrl.loop.fallback == young  # no update yet
+    rival_steps = ctrl.model.identifier.config.rival_steps
+    for _ in range(rival_steps + 2):
+        obs, *_ = env.step(ctrl.compute(obs))
+    assert ctrl.model.identifier.updates > rival_steps and ctrl.loop.fallback == "lqr"
+    oracle = ResidualController.from_artifact(f"dim-sac-{env_id}", ceiling=True)
+    oracle.reset(obs)
+    assert oracle.loop.fallback == "lqr"
+
+
+@pytest.mark.parametrize("fallback", ["gain", "lqr"])
+def test_an_unsolved_mpc_problem_acts_by_its_fallback(fallback):
+    # One OSQP iteration solves nothing but a trivial problem: the plans fall back. With ``gain`` the action is the
+    # pretrained one through the gears' feed-forward, no residual; with ``lqr`` the LQR plan's.
+    config = ResidualConfig(max_iter=1, replan=1, fallback=fallback)
+    ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", config=config)
+    env = make_env("InvertedDoublePendulum-v5", scenario="idp-weak-actuator", seed=0)
+    obs, _ = env.reset(seed=0)
+    ctrl.reset(obs)
+    residuals = []
+    for _ in range(20):
+        action = ctrl.compute(obs)
+        d = ctrl.diagnostics
+        assert d is not None and np.all(np.isfinite(action))
+        if d.fallback:
+            assert d.status == "maximum iterations reached"
+            residuals.append(float(np.max(np.abs(d.residual))))
+        obs, *_ = env.step(action)
+    assert len(residuals) >= 15  # all but the cautious first step and a trivial problem or two
+    if fallback == "gain":
+        assert max(residuals) == 0.0
+    else:
+        assert max(residuals) > 1e-3
+
+
 def test_a_diverging_identification_falls_back_to_the_pretrained_action():
     # Without the gears' feed-forward, which would divide the actions by the wild gear instead.
     ctrl = ResidualController.from_artifact(
@@ -729,6 +770,7 @@ def test_bad_actuator_limits_are_refused_where_they_are_set(ip_mpc, low, high, s
         ("linearize", 2.5),
         ("initial_gain", 0.0),
         ("initial_gain", float("nan")),
+        ("fallback", "none"),
     ],
 )
 def test_a_bad_residual_config_is_refused_at_construction(field, value):
