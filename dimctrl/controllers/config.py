@@ -49,7 +49,8 @@ class ResidualConfig:
     plans at every step. 1: a plan at every step (setting ``h-mpc-each-step``). None (the
     default): 3 where the predictor is a simulator on which no contact can occur, 1 elsewhere
     (Hopper: setting ``h-mpc-replan3``; ten episodes moved its cells both ways, the lighter
-    torso kept 1.31 -> 1.90, the stronger motors kept 0.18 -> 0.05). Measured with 3 (MPC, seeds 0-9,
+    torso kept 1.31 -> 1.90, and at 20 episodes the stronger motors kept fell 0.04 -> -0.29,
+    below the gain correction's 0.43 by -0.72 +- 0.28). Measured with 3 (MPC, seeds 0-9,
     1000 OSQP iterations, kept / fresh): InvertedDoublePendulum under 20x damping 0.90 / 0.90
     -> 1.00 / 1.00, its other cells and InvertedPendulum's unchanged, Reacher's within 0.02 by
     the distance; the median call (``dimctrl bench controller-latency``, side by side with
