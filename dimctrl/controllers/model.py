@@ -220,7 +220,7 @@ class RobotModel:
             nominal_next = self.nominal.step_one(x_last, applied)
             # From a state put in a glitch's place, or a step the delay bank says the action may
             # not have reached yet: the gate only.
-            learn = not st.predicted_last and not self.delays.unsettled
+            learn = not st.predicted_last and not self.delays.unsettled and self._learns(st.steps)
             self.identifier.observe(
                 self.predictor, self.physical, x_last, applied, x, self.weight, nominal_next, learn, measured
             )
@@ -239,6 +239,15 @@ class RobotModel:
             if self.adaptation.observe(x_last, gained, x):
                 self._adapted()
         return False
+
+    def _learns(self, step: int) -> bool:
+        """Whether the identification learns from the step ending at the episode's step ``step``
+        (:attr:`PhysicsConfig.learn_every`), not only judges it."""
+        physics = self.identifier.config
+        every = physics.learn_every or 1
+        if every == 1 or step <= physics.learn_settle:
+            return True
+        return self.identifier.rivals_compete or step % every == 0
 
     def filtered(self, st: ResidualState, measured: np.ndarray, s: np.ndarray, sensor_var: np.ndarray) -> np.ndarray:
         """The Kalman filter's state from a noisy measurement (observation ``s``)."""

@@ -217,6 +217,23 @@ class PhysicsConfig:
     were lost (MPC, identification kept, seeds 0-9, 1000 OSQP iterations); with it 10 of 10
     held, and the constant scenarios of IDP were unchanged."""
 
+    learn_every: int | None = None
+    """Once a model is settled, learn from one step in this many; the others are judged by the
+    innovation gate alone (no sensitivities, no update: ``observe(..., learn=False)``). Every
+    step is learned from in an episode's first :attr:`learn_settle` steps and while the model
+    is young (its rivals still compete: on a fresh robot and after a detected change). None
+    (the default): every step. A speed knob with a measured cost: the sensitivities and the
+    update are about half of an identification step (320 of 640 µs on InvertedDoublePendulum),
+    and with 2 IDP's median call fell 2270 -> 1700-1930 µs (side by side, on a busy machine)
+    with every IDP cell of both protocols unchanged (seeds 0-9; Reacher's 50-step episodes
+    never pass the settling steps); but on InvertedPendulum's weaker motor (a fresh
+    controller, seed 0) the estimate settled on another point of its ridge of gear, damping
+    and mass (gear 0.28 against 0.34), whose feed-forward set the loop oscillating: the
+    tracking error 0.013 -> 0.20, the nominal model's one-step error there 0.04 -> 2.5, and
+    no plan kept after step 200 (61% before), so the calls were slower, not faster. Learning
+    from a random half of the steps did the same."""
+    learn_settle: int = 50
+    """Steps of each episode in which every step is learned from (see :attr:`learn_every`)."""
     retrust: bool | None = None
     """An estimate carried over from earlier episodes earns trust again on the new episode's
     own steps: at an episode's start the trust test's window starts empty and the nominal
@@ -238,6 +255,8 @@ class PhysicsConfig:
 
     def __post_init__(self) -> None:
         check_types(self)
+        if (self.learn_every is not None and self.learn_every < 1) or self.learn_settle < 0:
+            raise ValueError("config fields need learn_every >= 1 (or None) and learn_settle >= 0")
         if self.trust_cap is not None and not (self.trust_cap == 0 or self.trust_cap >= 1):
             raise ValueError(f"config field 'trust_cap' must be 0 (off), at least 1 or None, got {self.trust_cap}")
         if not (self.gate > 0 and self.gate_spread > 0) or self.gate_run < 0:

@@ -785,6 +785,10 @@ def test_nested_configs_refuse_nan_too():
         PhysicsConfig(window=2.5)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="bound"):
         CorrectionConfig(bound=float("nan"))
+    with pytest.raises(ValueError, match="learn_every"):
+        PhysicsConfig(learn_every=0)
+    with pytest.raises(ValueError, match="learn_settle"):
+        PhysicsConfig(learn_settle=-1)
 
 
 @pytest.mark.parametrize(("steps", "message"), [(1.7, "whole number"), (float("nan"), "whole number"),
@@ -877,6 +881,27 @@ def test_a_sensor_glitch_is_gated_and_the_episode_holds_as_without_it():
     np.testing.assert_allclose(scales[49], scales[51])  # nothing learned from the glitch
     np.testing.assert_allclose(scales[-1], clean_scales[-1], rtol=0.02)
     assert glitched > 0.999 * clean
+
+
+def test_after_the_settling_steps_one_step_in_learn_every_is_learned_from_and_every_one_is_gated():
+    physics = PhysicsConfig(learn_every=2, learn_settle=40)
+    config = ResidualConfig(physics=physics, time_limit=3600.0, max_iter=1000)
+    ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", config=config)
+    env = make_env("InvertedDoublePendulum-v5", scenario="idp-weak-actuator", seed=0)
+    obs, _ = env.reset(seed=0)
+    ctrl.reset(obs)
+    identifier, updates = ctrl.model.identifier, []
+    for k in range(81):
+        seen = np.full_like(obs, 1e3) if k == 61 else obs  # a glitch on a step not learned from
+        a = ctrl.compute(seen)
+        assert ctrl.diagnostics.gated == (k == 61)
+        updates.append(identifier.updates)
+        obs, _, terminated, _, _ = env.step(a)
+        assert not terminated
+    assert updates[40] == 40 and not identifier.rivals_compete  # every step learned from until then
+    assert updates[60] - updates[40] == 10  # steps 42, 44, ..., 60
+    assert updates[80] - updates[60] == 9  # 62 follows the glitch: judged from a predicted state, not learned from
+    assert identifier.rejected == 1
 
 
 def test_the_gate_refuses_isolated_outliers_but_learns_a_persistent_error():
