@@ -228,7 +228,7 @@ _ALL = [
     ),
     _horizon(
         "h-mpc-lqr-fallback",
-        "h-mpc falling back to the LQR plan where OSQP does not solve (by default no residual where nothing touches)",
+        "h-mpc falling back to the LQR plan where OSQP does not solve (by default no residual while a model is young)",
         lambda: ResidualConfig(fallback="lqr"),
     ),
     _horizon(

@@ -23,8 +23,9 @@ Each control step, from the measured observation :math:`s_k`:
 5. **Solve** for the residual sequence that brings the prediction onto the reference
    (:mod:`~dimctrl.controllers.solvers`: OSQP MPC with the applied actions inside the
    actuator range and an optional slew limit; where OSQP does not report "solved", the LQR
-   plan or, where no contact can occur, no residual (``ResidualConfig.fallback``); or the
-   time-varying Riccati recursion with the range handled by clamping); apply
+   plan or, while a contact-free robot's identification is young, no residual
+   (``ResidualConfig.fallback``); or the time-varying Riccati recursion with the range
+   handled by clamping); apply
    :math:`a_k = \mathrm{clip}(\pi(s_k) + u_0)`.
 
 With a known action delay of :math:`d` steps (:class:`~dimctrl.controllers.facts.RobotFacts`)
