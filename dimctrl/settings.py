@@ -223,8 +223,8 @@ _ALL = [
     ),
     _horizon(
         "h-mpc-replan3",
-        "h-mpc solving a plan at most every third step (the last one's residuals between, while it predicts the state)",
-        lambda: ResidualConfig(replan=3),
+        "h-mpc keeping a plan's residuals as solved between plans, without the LQR correction of the deviation",
+        lambda: ResidualConfig(replan=3, replan_feedback=False),
     ),
     _horizon(
         "h-mpc-lqr-fallback",

@@ -12,6 +12,7 @@ plan alone). See
 from __future__ import annotations
 
 import time
+from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Any
 
@@ -22,7 +23,7 @@ from dimctrl.controllers.config import ResidualConfig
 from dimctrl.controllers.diagnostics import ResidualState
 from dimctrl.controllers.facts import Actuators
 from dimctrl.controllers.model import RobotModel
-from dimctrl.controllers.solvers import HorizonMPC, plan_clamped_lqr
+from dimctrl.controllers.solvers import HorizonMPC, feedback_gains, plan_clamped_lqr
 from dimctrl.controllers.tracking import first_push_departs
 from dimctrl.frozen import FrozenPolicy
 from dimctrl.robot.simulator import BatchSimulator
@@ -55,6 +56,22 @@ class _Plan:
     B: list[np.ndarray]
     gain: np.ndarray
     age: int = 0
+    gains: list[np.ndarray] | Future[list[np.ndarray]] | None = None
+    """The LQR feedback gains (``replan_feedback``): made at the first kept step, or on the
+    helper thread meanwhile where it is in use."""
+
+    def feedback(self, Q: np.ndarray, R: np.ndarray) -> list[np.ndarray]:
+        """The plan's LQR feedback gains (:func:`~dimctrl.controllers.solvers.feedback_gains`)."""
+        if isinstance(self.gains, Future):
+            self.gains = self.gains.result()
+        elif self.gains is None:
+            self.gains = feedback_gains(self.A, self.B, Q, R)
+        return self.gains
+
+    def drop(self) -> None:
+        """The plan is done with: gains not yet started on the helper thread are not made."""
+        if isinstance(self.gains, Future):
+            self.gains.cancel()
 
 
 class ClosedLoop:
@@ -80,8 +97,7 @@ class ClosedLoop:
         else:
             self.kind = config.feedforward
         self.feedforward = self.kind != "none"
-        replan = config.replan if config.replan is not None else 3 if model.contact_free else 1
-        self.replan = 1 if self.incremental else replan
+        self.replan = 1 if self.incremental else config.replan
         """Steps a plan is used at most (``ResidualConfig.replan``, resolved)."""
         self.n, self.m, self.nx = model.robot.obs_dim, model.robot.action_dim, model.robot.state_dim
         self._held: tuple[tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]], np.ndarray, int] | None = None
@@ -117,7 +133,8 @@ class ClosedLoop:
     def set_actuators(self, act: Actuators) -> None:
         """The MPC for the actuators' range and slew."""
         cfg = self.config
-        self._held = self._plan = None
+        self._drop_plan()
+        self._held = None
         self.mpc = HorizonMPC(cfg.horizon, self.m, act.low, act.high, act.slew, cfg.time_limit, max_iter=cfg.max_iter)
 
     def plan(
@@ -149,11 +166,14 @@ class ClosedLoop:
         except np.linalg.LinAlgError:  # a predictor gone stiff
             status = "singular"
         u0 = u[0]
-        self._plan = None
+        self._drop_plan()
         if self.cautious(st):  # nothing learned yet: the gain correction's prior, not the full push
             u0, status, fallback = actions[0] / self.first_gain - actions[0], "cautious", False
         elif self.replan > 1 and not fallback and np.isfinite(u).all():
             self._plan = _Plan(u, xb, ref, A, B, gain)
+            if self.config.replan_feedback and (self._side_rollouts or self._side_probes):
+                # Made on the helper thread while the robot moves and the next step identifies.
+                self._plan.gains = helper().submit(feedback_gains, A, B, self.Q, self.R)
         return actions[0], u0, ref[1], status, fallback, [t_roll, t_jac, time.perf_counter()]
 
     def plan_step(
@@ -173,9 +193,11 @@ class ClosedLoop:
         ``x`` within ``replan_tolerance`` (root mean square, weighted by the typical one-step
         changes) of where the plan predicted it, the residuals' effect included. Returns the
         pretrained action at ``x`` (observation ``s``; the plan's feed-forward), the residual
-        and the reference's next state, or None: plan again."""
+        (with ``replan_feedback`` corrected by the plan's LQR gain for the state's distance
+        from the prediction) and the reference's next state, or None: plan again."""
         plan, cfg = self._plan, self.config
         if plan is None or st.pending or plan.age + 1 >= min(self.replan, cfg.horizon):
+            self._drop_plan()
             return None
         k = plan.age + 1
         delta = np.zeros(self.nx)  # the residuals' effect on the predicted state, to first order
@@ -183,12 +205,15 @@ class ClosedLoop:
             delta = plan.A[j] @ delta + plan.B[j] @ plan.u[j]
         off = self.model.weight * (x - plan.xb[k] - delta)
         if not float(np.sqrt(np.mean(off * off))) <= cfg.replan_tolerance:
-            self._plan = None
+            self._drop_plan()
             return None
         plan.age = k
+        u = plan.u[k]
+        if cfg.replan_feedback:  # the plan's LQR correction of the measured deviation from it
+            u = u - plan.feedback(self.Q, self.R)[k] @ (x - plan.xb[k] - delta)
         command = self.policy_actions(s[None], None)[0]
         pretrained = act.one(command / plan.gain if self.feedforward else command, st.last_action)
-        return pretrained, plan.u[k], plan.ref[k + 1]
+        return pretrained, u, plan.ref[k + 1]
 
     @property
     def fallback(self) -> str:
@@ -233,8 +258,15 @@ class ClosedLoop:
 
     def reset(self) -> None:
         """An episode's start: no linearisation held, the MPC without a warm start."""
-        self._held = self._plan = None
+        self._drop_plan()
+        self._held = None
         self.mpc.reset()
+
+    def _drop_plan(self) -> None:
+        """No plan kept from now on."""
+        if self._plan is not None:
+            self._plan.drop()
+        self._plan = None
 
     def input_gain(self, st: ResidualState) -> np.ndarray:
         """``feedforward``: the robot's input gain per actuator (the identified gears, or the last

@@ -41,21 +41,42 @@ class ResidualConfig:
     bind: the narrow range 0.50 / 0.25 against 0.50 / 0.00, the slew limit 0.17 / 0.17
     against 0.17 / 0.00, and added armature 0.98 / 0.67 against 0.85 / 0.70; every second
     step lost the same two fresh cells."""
-    replan: int | None = None
+    replan: int = 3
     """Solve a new plan at most every this many steps: between, the last plan's residuals are
     applied on top of the pretrained action at the measured state (whose feedback the plan's
-    closed-loop linearisation holds) while the state stays within ``replan_tolerance`` of the
-    plan's prediction, the residuals' effect included to first order; an incremental policy
-    plans at every step. 1: a plan at every step (setting ``h-mpc-each-step``). None (the
-    default): 3 where the predictor is a simulator on which no contact can occur, 1 elsewhere
-    (Hopper: setting ``h-mpc-replan3``; ten episodes moved its cells both ways, the lighter
-    torso kept 1.31 -> 1.90, and at 20 episodes the stronger motors kept fell 0.04 -> -0.29,
-    below the gain correction's 0.43 by -0.72 +- 0.28). Measured with 3 (MPC, seeds 0-9,
-    1000 OSQP iterations, kept / fresh): InvertedDoublePendulum under 20x damping 0.90 / 0.90
-    -> 1.00 / 1.00, its other cells and InvertedPendulum's unchanged, Reacher's within 0.02 by
-    the distance; the median call (``dimctrl bench controller-latency``, side by side with
-    every step) Reacher 3498 -> 1893 µs, InvertedPendulum 2056 -> 987, InvertedDoublePendulum
-    2544 -> 2405 (48% of its calls keep a plan)."""
+    closed-loop linearisation holds), corrected for the state's distance from the plan's
+    prediction (``replan_feedback``), while that distance stays within ``replan_tolerance``,
+    the residuals' effect included to first order; an incremental policy plans at every step.
+    1: a plan at every step (setting ``h-mpc-each-step``). Measured with 3 before the
+    feedback (MPC, seeds 0-9, 1000 OSQP iterations, kept / fresh): InvertedDoublePendulum
+    under 20x damping 0.90 / 0.90 -> 1.00 / 1.00, its other cells and InvertedPendulum's
+    unchanged, Reacher's within 0.02 by the distance; the median call (``dimctrl bench
+    controller-latency``, side by side with every step) Reacher 3498 -> 1893 µs,
+    InvertedPendulum 2056 -> 987, InvertedDoublePendulum 2544 -> 2405 (48% of its calls keep
+    a plan). On Hopper only with the feedback: without it (setting ``h-mpc-replan3``) the
+    stronger motors kept fell 0.04 -> -0.29 at 20 episodes, below the gain correction's 0.43
+    by -0.72 +- 0.28; with it see ``replan_feedback``."""
+    replan_feedback: bool = True
+    """Between plans (``replan``), correct the kept residual for where the robot is: ``u_k -
+    K_k e_k``, with ``e_k`` the measured state's distance from the plan's prediction (the
+    residuals' effect included, to first order) and ``K_k`` the time-varying LQR gains of the
+    plan's own linearisation and weights (:func:`~dimctrl.controllers.solvers.feedback_gains`,
+    made at the plan's first kept step); the ancillary feedback of a tube MPC. False: the
+    plan's residual as it is, the pretrained policy's own feedback at the measured state alone
+    answering the difference (setting ``h-mpc-replan3``). On the nominal robot it answers the
+    copies' Euler steps missing the robot's RK4 ones (InvertedDoublePendulum: residuals up to
+    4e-4 where there were none). Measured (MPC, 1000 OSQP iterations, recovery kept / fresh;
+    ``docs/results/horizon``): Hopper, planning every step before, at 20 episodes (seeds 0-19)
+    the stronger motors 0.04 / 0.06 -> -0.08 / 0.47 (without the feedback -0.29 / 0.21), the
+    slew limit 0.26 / 0.01 -> 0.21 / 0.23, the randomised robot -0.04 / 0.12 -> 0.10 / 0.01,
+    the three changes within an episode within 0.07, the heavy torso -0.07 / -0.05 and the
+    weaker motors 0.01 / 0.04 (the gain correction 0.01 and 0.06; the heavy torso passing the
+    bar by its interval alone, -0.08 +- 0.03); at 10 episodes the lighter torso 1.31 / 1.44
+    -> 1.72 / 1.22, the vertical damper 0.00 / 0.00 -> 0.41 / 0.44, the nominal robot +3.4%;
+    and the median call 5734 -> 3832 µs (59% of the calls keep a plan). InvertedDoublePendulum: every
+    episode held or fell as before (returns within 1.2, 9 with sensor noise); InvertedPendulum's
+    returns to the step; Reacher within 0.01 by the distance but for the exempt stronger motors
+    kept (a summed distance of 3.47 -> 4.30, the pretrained policy's 3.77)."""
     replan_tolerance: float = 0.05
     """Largest root-mean-square distance, in typical one-step changes, of the measured state
     from the plan's prediction at which the plan is kept (``replan``). Measured: 0.1 and 0.2
@@ -240,12 +261,7 @@ class ResidualConfig:
             raise ValueError("config field 'adaptation' adapts the learned twin's network: it needs twin='learned'")
         if self.mode not in ("lqr", "mpc", "none", "gain"):
             raise ValueError(f"config field 'mode' must be lqr, mpc, none or gain, got {self.mode!r}")
-        if (
-            self.horizon < 1
-            or self.max_iter < 1
-            or self.relinearize < 1
-            or (self.replan is not None and self.replan < 1)
-        ):
+        if self.horizon < 1 or self.max_iter < 1 or self.relinearize < 1 or self.replan < 1:
             raise ValueError("config fields 'horizon', 'max_iter', 'relinearize' and 'replan' must be >= 1")
         if not self.replan_tolerance >= 0:
             raise ValueError(f"config field 'replan_tolerance' must be >= 0, got {self.replan_tolerance}")

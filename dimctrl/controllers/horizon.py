@@ -26,7 +26,11 @@ Each control step, from the measured observation :math:`s_k`:
    plan or, while a contact-free robot's identification is young, no residual
    (``ResidualConfig.fallback``); or the time-varying Riccati recursion with the range
    handled by clamping); apply
-   :math:`a_k = \mathrm{clip}(\pi(s_k) + u_0)`.
+   :math:`a_k = \mathrm{clip}(\pi(s_k) + u_0)`. For the next two steps at most the plan is
+   kept while the robot goes where it predicted (``ResidualConfig.replan``): the pretrained
+   action at the measured state plus the plan's next residual, corrected by the plan's
+   time-varying LQR gain for the state's distance from the prediction
+   (``ResidualConfig.replan_feedback``).
 
 With a known action delay of :math:`d` steps (:class:`~dimctrl.controllers.facts.RobotFacts`)
 the measured state is first rolled through the :math:`d` actions sent but not yet applied,

@@ -69,29 +69,51 @@ def plan_lqr(
         ``(n,)`` a linear term ``g' delta x_H`` added to the cost (a terminal value's negative
         gradient at the predicted last state).
     """
-    H = len(A)
+    plan = _riccati(A, B, Q, R, P_terminal, d, terminal_gradient)
+    u = np.empty((len(A), B[0].shape[1]))
+    dx = np.zeros(A[0].shape[0])
+    for j, (K, ff) in enumerate(plan):
+        u[j] = ff - K @ dx
+        dx = A[j] @ dx + B[j] @ u[j]
+    return u
+
+
+def feedback_gains(
+    A: list[np.ndarray], B: list[np.ndarray], Q: np.ndarray, R: np.ndarray, P_terminal: np.ndarray | None = None
+) -> list[np.ndarray]:
+    """The time-varying LQR gains ``K_j`` ``(m, n)`` of the problem in the module docstring:
+    the optimal residual at stage ``j`` moves by ``-K_j e`` for a deviation ``e`` of the state
+    from the plan's (the gains do not depend on the predicted deviations ``d``)."""
+    return [K for K, _ in _riccati(A, B, Q, R, P_terminal)]
+
+
+def _riccati(
+    A: list[np.ndarray], B: list[np.ndarray], Q: np.ndarray, R: np.ndarray, P_terminal: np.ndarray | None = None,
+    d: list[np.ndarray] | None = None, terminal_gradient: np.ndarray | None = None,
+) -> list[tuple[np.ndarray, np.ndarray]]:  # fmt: skip
+    """The backward Riccati recursion of :func:`plan_lqr`: per stage the gain ``K_j`` and the
+    feed-forward ``k_j`` (zeros without ``d``)."""
+    H, m = len(A), B[0].shape[1]
     P = Q + (P_terminal if P_terminal is not None else 0.0)
-    p = P @ d[H - 1] + (0.0 if terminal_gradient is None else 0.5 * terminal_gradient)
+    p = None
+    if d is not None:
+        p = P @ d[H - 1] + (0.0 if terminal_gradient is None else 0.5 * terminal_gradient)
     plan: list[tuple[np.ndarray, np.ndarray]] = []
     for j in range(H - 1, -1, -1):
         Aj, Bj = A[j], B[j]
         PB = P @ Bj
         S = R + Bj.T @ PB
         K = np.linalg.solve(S, PB.T @ Aj)
-        ff = -np.linalg.solve(S, Bj.T @ p)
+        ff = np.zeros(m) if p is None else -np.linalg.solve(S, Bj.T @ p)
         plan.append((K, ff))
         if j > 0:
             closed = Aj - Bj @ K
             P = Q + closed.T @ P @ closed + K.T @ R @ K
             P = 0.5 * (P + P.T)
-            p = Q @ d[j - 1] + closed.T @ (PB @ ff + p) - K.T @ R @ ff
+            if p is not None and d is not None:
+                p = Q @ d[j - 1] + closed.T @ (PB @ ff + p) - K.T @ R @ ff
     plan.reverse()
-    u = np.empty((H, B[0].shape[1]))
-    dx = np.zeros(A[0].shape[0])
-    for j, (K, ff) in enumerate(plan):
-        u[j] = ff - K @ dx
-        dx = A[j] @ dx + B[j] @ u[j]
-    return u
+    return plan
 
 
 def plan_clamped_lqr(

@@ -100,8 +100,9 @@ def test_a_plan_is_kept_for_replan_steps_at_most_and_with_replan_1_never():
     assert all(status != "reused" for status, _, _ in _statuses(every, 30, scenario="idp-weak-actuator"))
 
 
-def test_a_kept_plans_action_is_the_policys_at_the_measured_state_plus_the_planned_residual():
-    ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", config=_REPLAN)
+def test_without_feedback_a_kept_plans_action_is_the_policys_at_the_measured_state_plus_the_planned_residual():
+    config = replace(_REPLAN, replan_feedback=False)
+    ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", config=config)
     env = make_env("InvertedDoublePendulum-v5", scenario="idp-weak-actuator", seed=0)
     obs, _ = env.reset(seed=0)
     ctrl.reset(obs)
@@ -117,6 +118,30 @@ def test_a_kept_plans_action_is_the_policys_at_the_measured_state_plus_the_plann
             checked += 1
         obs, *_ = env.step(action)
     assert checked >= 10
+
+
+def test_with_replan_feedback_a_kept_residual_is_corrected_by_the_plans_lqr_gain():
+    ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", config=_REPLAN)  # the default
+    env = make_env("InvertedDoublePendulum-v5", scenario="idp-weak-actuator", seed=0)
+    obs, _ = env.reset(seed=0)
+    ctrl.reset(obs)
+    corrections = []
+    for _ in range(60):
+        plan = ctrl.loop._plan
+        action = ctrl.compute(obs)
+        if ctrl.diagnostics.status == "reused":
+            k = plan.age
+            delta = np.zeros(ctrl.nx)  # the plan's residuals' effect on its prediction
+            for j in range(k):
+                delta = plan.A[j] @ delta + plan.B[j] @ plan.u[j]
+            off = ctrl.nominal.state_of(obs)[0] - plan.xb[k] - delta
+            u = plan.u[k] - plan.gains[k] @ off
+            pretrained = ctrl.loop.policy_actions(obs[None], None)[0] / plan.gain
+            np.testing.assert_allclose(action, np.clip(pretrained + u, -1.0, 1.0), atol=1e-12)
+            corrections.append(float(np.abs(plan.gains[k] @ off).max()))
+        obs, _, terminated, truncated, _ = env.step(action)
+        assert not (terminated or truncated)
+    assert len(corrections) >= 10 and max(corrections) > 1e-4  # kept plans, and corrected ones
 
 
 def test_a_state_off_the_plans_prediction_is_planned_for_anew():
@@ -207,10 +232,10 @@ class _Inline(Executor):
 
 
 def test_the_helper_thread_changes_no_action_on_hopper(monkeypatch):
-    """The reference on the helper thread and half the probes there give the same actions as
-    the same work on this thread (OSQP's time limit lifted: the solves then run to the same
-    iterate)."""
-    actions = {}
+    """The reference on the helper thread, half the probes and a kept plan's feedback gains
+    there give the same actions as the same work on this thread (OSQP's time limit lifted: the
+    solves then run to the same iterate)."""
+    actions, kept = {}, {}
     for where in ("helper", "inline"):
         if where == "inline":
             monkeypatch.setattr("dimctrl.controllers.closed_loop.helper", _Inline)
@@ -220,11 +245,14 @@ def test_the_helper_thread_changes_no_action_on_hopper(monkeypatch):
         obs, _ = env.reset(seed=3)
         ctrl.reset(obs)
         actions[where] = []
+        kept[where] = 0
         for _ in range(25):
             actions[where].append(ctrl.compute(obs))
+            kept[where] += ctrl.diagnostics.status == "reused"
             obs, _, terminated, truncated, _ = env.step(actions[where][-1])
             assert not (terminated or truncated)
     assert all((a == b).all() for a, b in zip(actions["helper"], actions["inline"], strict=True))
+    assert kept["helper"] == kept["inline"] >= 5  # kept plans, corrected by gains made on either thread
 
 
 @pytest.mark.parametrize(("env_id", "side", "used"), [

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from dimctrl.controllers.facts import RobotFacts
 from dimctrl.controllers.horizon import ResidualConfig, ResidualController
-from dimctrl.controllers.solvers import HorizonMPC, condense, plan_clamped_lqr, plan_lqr
+from dimctrl.controllers.solvers import HorizonMPC, condense, feedback_gains, plan_clamped_lqr, plan_lqr
 from dimctrl.envs import make_env
 from dimctrl.errors import ControllerError, ObservationError
 from dimctrl.estimators.correction import CorrectionConfig, TwinCorrection
@@ -201,6 +201,29 @@ def test_the_riccati_recursion_is_the_least_squares_optimum():
     w = np.tile(np.diag(Q), H)
     U = np.linalg.solve(G.T @ (w[:, None] * G) + np.kron(np.eye(H), R), -G.T @ (w * np.concatenate(d)))
     np.testing.assert_allclose(plan_lqr(A, B, d, Q, R), U.reshape(H, m), atol=1e-10)
+
+
+def test_the_feedback_gains_answer_a_deviation_as_the_plan_made_from_it_does():
+    # A deviation e of the first state moves the later predicted deviations by the free response
+    # A_{l-1} .. A_0 e; the plan made for those is the plan for d with -K_0 e added at stage 0.
+    A, B, d, Q, R = _problem(5)
+    e = np.random.default_rng(6).normal(size=A[0].shape[0])
+    moved, free = [], e
+    for j in range(len(A)):
+        free = A[j] @ free
+        moved.append(d[j] + free)
+    K = feedback_gains(A, B, Q, R)
+    np.testing.assert_allclose(plan_lqr(A, B, moved, Q, R)[0], plan_lqr(A, B, d, Q, R)[0] - K[0] @ e, atol=1e-10)
+
+
+def test_the_feedback_gains_of_a_long_horizon_are_the_stationary_lqr_gain():
+    import control
+
+    A, B, _, Q, R = _problem(7, H=1)
+    K = feedback_gains([A[0]] * 200, [B[0]] * 200, Q, R)
+    # python-control's dlqr: cost sum x'Qx + u'Ru from x_0, here Q weighs x_1 .. x_H (the same gain)
+    stationary, _, _ = control.dlqr(A[0], B[0], Q, R)
+    np.testing.assert_allclose(K[0], stationary, rtol=1e-6, atol=1e-8)
 
 
 def _feedback(seed, n=4, m=2, H=6):
@@ -567,15 +590,19 @@ def test_a_diverging_identification_falls_back_to_the_pretrained_action():
     env = make_env("InvertedDoublePendulum-v5", seed=4)  # the nominal robot: every scale is 1
     obs, _ = env.reset(seed=4)
     ctrl.reset(obs)
-    residuals = []
+    residuals, kept = [], []
     for _ in range(40):
         a = ctrl.compute(obs)
         residuals.append(float(np.abs(ctrl.diagnostics.residual).max()))
+        kept.append(ctrl.diagnostics.status == "reused")
         obs, _, terminated, _, _ = env.step(a)
         assert not terminated
     assert residuals[0] > 0.01  # the wild estimate was used at first
     assert not ctrl.model.identifier.trusted  # it predicts worse than nominal: dropped
-    assert max(residuals[-10:]) < 1e-9  # the nominal predictor: the pretrained action itself
+    # The nominal predictor: a plan is the pretrained action itself; between plans the kept
+    # plan's feedback answers only the copies' Euler steps missing the robot's RK4 ones.
+    planned = [r for r, k in zip(residuals[-10:], kept[-10:], strict=True) if not k]
+    assert planned and max(planned) < 1e-9 and max(residuals[-10:]) < 1e-3
 
 
 @settings(max_examples=20, deadline=None)
@@ -1175,7 +1202,7 @@ def test_an_estimate_earns_trust_again_each_episode_where_contacts_keep_change_d
         physics = ctrl.model.identifier.config
         assert physics.retrust is contacts and (physics.change_ratio == 0.0) is contacts
         assert physics.rivals == (() if contacts else ("joint_damping", "joint_armature"))  # their defaults alike
-        assert ctrl.loop.replan == (1 if contacts else 3)  # and a plan kept for up to three steps
+        assert ctrl.loop.replan == 3  # and a plan kept for up to three steps
 
 
 def test_a_quantity_the_nominal_model_lacks_is_identified_from_zero():
