@@ -73,7 +73,7 @@ class ResidualConfig:
     weaker motors 0.01 / 0.04 (the gain correction 0.01 and 0.06; the heavy torso passing the
     bar by its interval alone, -0.08 +- 0.03); at 10 episodes the lighter torso 1.31 / 1.44
     -> 1.72 / 1.22, the vertical damper 0.00 / 0.00 -> 0.41 / 0.44, the nominal robot +3.4%;
-    and the median call 5734 -> 3832 µs (59% of the calls keep a plan). InvertedDoublePendulum: every
+    and the median call 7134 -> 3107 µs (59% of the calls keep a plan). InvertedDoublePendulum: every
     episode held or fell as before (returns within 1.2, 9 with sensor noise); InvertedPendulum's
     returns to the step; Reacher within 0.01 by the distance but for the exempt stronger motors
     kept (a summed distance of 3.47 -> 4.30, the pretrained policy's 3.77)."""
