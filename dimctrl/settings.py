@@ -212,6 +212,11 @@ _ALL = [
         lambda: ResidualConfig(physics=PhysicsConfig(additive=("joint_frictionloss",))),
     ),
     _horizon(
+        "h-mpc-learn-half",
+        "h-mpc learning from every second step once the model is settled (the others judged by the gate alone)",
+        lambda: ResidualConfig(physics=PhysicsConfig(learn_every=2)),
+    ),
+    _horizon(
         "h-mpc-held",
         "h-mpc linearising every third step (the linearisation and the MPC's matrices held between)",
         lambda: ResidualConfig(relinearize=3),

@@ -16,7 +16,6 @@ from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Any
 
-import mujoco
 import numpy as np
 
 from dimctrl.controllers.config import ResidualConfig
@@ -33,15 +32,6 @@ CAUTIOUS_GAIN = 1.5
 """The actuator gain a robot's first action assumes where a strong first push would topple it
 (``ResidualConfig.initial_gain=None``): the plain gain correction's cautious prior
 (:attr:`~dimctrl.baselines.identification.IdentificationConfig.initial_gain`)."""
-
-
-RK4 = int(mujoco.mjtIntegrator.mjINT_RK4)
-"""``side_thread="auto"`` uses the helper thread where the copies plan with RK4 (four
-evaluations of the dynamics a physics step). Measured side by side (MPC, 600 calls, median,
-one thread / the reference and half the probes on the helper): Hopper (RK4 through contacts,
-about 60 µs a control step) 6418 / 5007 µs; InvertedDoublePendulum (Euler copies, about
-15 µs) 3004 / 3235 µs, where the interpreter's work between the steps outweighs the physics
-the threads overlap."""
 
 
 @dataclass
@@ -103,17 +93,13 @@ class ClosedLoop:
         self._held: tuple[tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]], np.ndarray, int] | None = None
         self._plan: _Plan | None = None  # the last plan solved (replan)
         self.first_gain = 1.0  # the first action's gain, set by prepare
-        side, predictor = config.side_thread, model.predictor
+        side, predictor = model.side_thread, model.predictor
         simulators = isinstance(model.nominal, BatchSimulator) and isinstance(predictor, BatchSimulator)
-        if side == "auto":  # where the physics outweighs the threads' handing over (not a timing: the
-            # numbers differ in their last digits with and without, and must not depend on the machine)
-            rk4 = isinstance(predictor, BatchSimulator) and predictor.planned_integrator == RK4
-            side = "auto" if simulators and rk4 else "off"
         # The reference on the helper thread: the policy called from two threads (dimctrl's own
         # is plain NumPy; another only where asked), the prediction's observations off MjData.
         safe = side == "on" or (side == "auto" and isinstance(policy, FrozenPolicy))
         self._side_rollouts = simulators and safe and model.nominal.has_layout
-        self._side_probes = side != "off" and isinstance(predictor, BatchSimulator)
+        self._side_probes = model.side_physics
 
     def prepare(self, weight: np.ndarray, seed: int = 0) -> None:
         """The tracking and effort weights (the closed loop's state: x, and for an incremental

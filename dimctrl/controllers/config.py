@@ -101,7 +101,10 @@ class ResidualConfig:
     side_thread: Literal["auto", "on", "off"] = "auto"
     """Use a second core (:func:`~dimctrl.threads.helper`, one persistent thread): the
     reference rolls there while this thread rolls the prediction, each a chain of one-row
-    policy calls, and half the Jacobians' probes step there on a second ``MjData``. ``auto``:
+    policy calls, half the Jacobians' probes step there on a second ``MjData``, and half the
+    identification's probes and the delay bank's candidates on a second copy of the predictor
+    (its own model, each probe's parameters written there; Hopper's kept calls about 450 µs
+    faster, ``docs/controller.md``). ``auto``:
     where the simulator copies plan with RK4 (Hopper: median 6.0 -> 4.9 ms), the reference
     only where the policy is a dimctrl policy (plain NumPy, safe to call from two threads) and
     the observation needs no ``MjData`` (a layout's robot); ``on``: on any simulator copies
@@ -109,9 +112,11 @@ class ResidualConfig:
     at once) where the observation needs no ``MjData``; ``off``:
     one thread, the reference and the prediction in one two-row batch of the policy per step
     (where a step is cheap, the Euler copies of InvertedDoublePendulum, 15 µs, the threads'
-    handing over costs more than they overlap: 3.0 -> 3.2 ms). The threads change no number
-    (each chain and each half of the probes steps on its own ``MjData``); the two ways of
-    batching the policy differ in the float32 network's last digits."""
+    handing over costs more than they overlap: 3.0 -> 3.2 ms). The threads' timing changes no
+    number (each chain and each half of the probes steps on its own ``MjData``); the two ways of
+    batching the policy differ in the float32 network's last digits, and through contacts a
+    probe stepped on another ``MjData`` differs at the constraint solver's tolerance (its warm
+    start is that ``MjData``'s own)."""
     fast_probes: tuple[str, ...] = ()
     """Which finite-difference probes step by semi-implicit Euler where the simulator copies
     integrate by RK4 (with ``integrator="auto"``: the robots where a contact can occur, Hopper),

@@ -15,6 +15,7 @@ from collections.abc import Mapping
 from dataclasses import replace
 from typing import Any
 
+import mujoco
 import numpy as np
 
 from dimctrl.controllers.config import ResidualConfig
@@ -24,10 +25,19 @@ from dimctrl.estimators.adaptation import NetworkAdaptation
 from dimctrl.estimators.correction import TwinCorrection
 from dimctrl.estimators.delay import DelayEstimator
 from dimctrl.estimators.model_selection import SelectedIdentifier
+from dimctrl.estimators.physics_id import ProbeTwin
 from dimctrl.estimators.state_filter import StateFilter
 from dimctrl.robot.learned_simulator import InputGains, LearnedSimulator, gain_parameters
-from dimctrl.robot.physics import PhysicalModel, parameters_of
+from dimctrl.robot.physics import PhysicalModel, drives_hinges, parameters_of
 from dimctrl.robot.simulator import BatchSimulator
+
+RK4 = int(mujoco.mjtIntegrator.mjINT_RK4)
+"""``side_thread="auto"`` uses the helper thread where the copies plan with RK4 (four
+evaluations of the dynamics a physics step). Measured side by side (MPC, 600 calls, median,
+one thread / the reference and half the probes on the helper): Hopper (RK4 through contacts,
+about 60 µs a control step) 6418 / 5007 µs; InvertedDoublePendulum (Euler copies, about
+15 µs) 3004 / 3235 µs, where the interpreter's work between the steps outweighs the physics
+the threads overlap."""
 
 
 class RobotModel:
@@ -65,6 +75,18 @@ class RobotModel:
             self.predictor = BatchSimulator(robot, model=true_model, integrator=integrator)
         self.exact = true_model is not None
         self.m, self.nx = robot.action_dim, robot.state_dim
+        side, predictor = config.side_thread, self.predictor
+        if side == "auto":  # where the physics outweighs the threads' handing over (not a timing: the
+            # numbers differ in their last digits with and without, and must not depend on the machine)
+            simulators = isinstance(self.nominal, BatchSimulator) and isinstance(predictor, BatchSimulator)
+            rk4 = isinstance(predictor, BatchSimulator) and predictor.planned_integrator == RK4
+            side = "auto" if simulators and rk4 else "off"
+        self.side_thread = side
+        """``ResidualConfig.side_thread`` with ``auto`` resolved: ``off`` where it means one thread."""
+        self.side_physics = side != "off" and isinstance(predictor, BatchSimulator)
+        """Whether half of each batch of probes (the Jacobians', the identification's) steps on
+        the helper thread (:func:`~dimctrl.threads.helper`)."""
+        self._twin: ProbeTwin | None = None  # the identification's second copy, where side_physics
         self.adaptation = NetworkAdaptation(state_twin, config.adaptation, seed) if config.adaptation.enabled else None
         self.delays = DelayEstimator(config.delay)
         self.ready = False
@@ -82,18 +104,24 @@ class RobotModel:
             self.physical = InputGains(self.predictor, params)
         else:
             additive = cfg.physics.additive
-            if additive is None:  # added armature where nothing touches (IDP's added armature)
-                additive = ("joint_armature",) if self.contact_free else ()
+            if additive is None:  # where nothing touches: added armature (IDP's), and dry friction
+                # where the motors turn hinges (Reacher's; on IDP's cart it cost a randomised robot)
+                friction = ("joint_frictionloss",) if drives_hinges(self.predictor.model) else ()
+                additive = ("joint_armature", *friction) if self.contact_free else ()
             grouped, apart = cfg.physics.grouped, cfg.physics.apart
             if apart is None:  # one mass per body where a contact can occur (Hopper's lighter torso)
                 apart = ("joint_armature+",) if self.contact_free else ("body_mass",)
             params = parameters_of(self.predictor.model, quantities, grouped, additive, apart) if identify else []
             self.physical = PhysicalModel(self.predictor.model, params)
+            if params and self.side_physics:  # a second nominal copy for half the sensitivities' probes
+                twin = BatchSimulator(self.robot, integrator=cfg.integrator)
+                self._twin = ProbeTwin(twin, PhysicalModel(twin.model, params))
         physics = cfg.physics
         if physics.change_ratio is None:  # change detection where nothing touches (Hopper's contacts trip it)
             physics = replace(physics, change_ratio=10.0 if self.contact_free else 0.0)
         if physics.rivals is None:  # damped joints told from a weak motor at the first step, where nothing touches
-            physics = replace(physics, rivals=("joint_damping", "joint_armature") if self.contact_free else ())
+            rivals = ("joint_damping", "joint_armature", "joint_frictionloss")  # each where identified
+            physics = replace(physics, rivals=rivals if self.contact_free else ())
         if physics.trust_cap is None:  # measured where nothing touches
             physics = replace(physics, trust_cap=3.0 if self.contact_free else 0.0)
         if physics.retrust is None:  # trust earned again each episode where that detection is off
@@ -198,7 +226,9 @@ class RobotModel:
         self.delays.unsettled = False
         if st.last_state is None or st.predicted_last or not st.sent or not self.delays.due(st.steps):
             return False
-        step = getattr(self.predictor, "step_apart", self.predictor.step)  # the simulator's warm start untouched
+        # The predictor's own warm start untouched (on Hopper half the candidates on the twin).
+        apart = getattr(self.predictor, "step_apart", self.predictor.step)
+        step = self._step_apart if self._twin is not None else apart
         exactly = self.predictor.exactly() if isinstance(self.predictor, BatchSimulator) else contextlib.nullcontext()
         with exactly:  # the candidates judged by the model's own physics, its integrator's error no evidence
             moved = self.delays.observe(st.last_state, x, st.sent, rest, step, self.weight)
@@ -207,6 +237,27 @@ class RobotModel:
         st.retime(self.delays.delay, rest)
         self.identifier.restart_simpler()
         return True
+
+    def _step_apart(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """The delay bank's candidates stepped with the parameters in use, leaving the
+        predictor's own warm start untouched: the first half on its side ``MjData``
+        (:meth:`BatchSimulator.step_apart`), the second on the identification's twin
+        meanwhile (set to the same parameters, stepping with the predictor's integrator now)."""
+        twin, predictor = self._twin, self.predictor
+        assert twin is not None and isinstance(predictor, BatchSimulator)
+        half, integrator = (len(states) + 1) // 2, int(predictor.model.opt.integrator)
+
+        def second() -> np.ndarray:
+            twin.physical.apply(self.identifier.used_scales)
+            with twin.sim.integrating(integrator):
+                return twin.sim.step(states[half:], actions[half:])
+
+        task = twin.pool.submit(second)
+        try:
+            first = predictor.step_apart(states[:half], actions[:half])
+        finally:  # the twin is free again only once its half has ended
+            rest = task.result()
+        return np.concatenate([first, rest])
 
     def learn(self, st: ResidualState, x: np.ndarray, measured: np.ndarray | None = None) -> bool:
         """Learn from the last step, ending at the measured state ``x`` (with noisy sensors the
@@ -222,7 +273,16 @@ class RobotModel:
             # not have reached yet: the gate only.
             learn = not st.predicted_last and not self.delays.unsettled and self._learns(st.steps)
             self.identifier.observe(
-                self.predictor, self.physical, x_last, applied, x, self.weight, nominal_next, learn, measured
+                self.predictor,
+                self.physical,
+                x_last,
+                applied,
+                x,
+                self.weight,
+                nominal_next,
+                learn,
+                measured,
+                self._twin,
             )
             if self.identifier.last_rejected or not learn:
                 return self.identifier.last_rejected

@@ -26,12 +26,13 @@ InvertedDoublePendulum as a motor at 0.92x, the damping alone as 12x.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import replace
 from typing import Any
 
 import numpy as np
 
-from dimctrl.estimators.physics_id import PhysicsConfig, PhysicsIdentifier
+from dimctrl.estimators.physics_id import PhysicsConfig, PhysicsIdentifier, ProbeTwin
 from dimctrl.robot.physics import Parameter
 
 
@@ -173,17 +174,19 @@ class SelectedIdentifier:
     def observe(
         self, sim: Any, physical: Any, x: np.ndarray, a: np.ndarray, x_next: np.ndarray,
         weight: np.ndarray, nominal_next: np.ndarray, learn: bool = True, measured: np.ndarray | None = None,
+        twin: ProbeTwin | None = None,
     ) -> None:  # fmt: skip
-        """Both models learn from one real transition (see :meth:`PhysicsIdentifier.observe`);
-        then the selection, and ``physical`` is left at :attr:`used_scales`."""
+        """Both models learn from one real transition (see :meth:`PhysicsIdentifier.observe`,
+        ``twin`` too); then the selection, and ``physical`` is left at :attr:`used_scales`."""
         active, rivals = self.active, self.rivals_compete
         if active:
             for k, (index, model) in enumerate(self.candidates):
                 if rivals or k == self.lead:
-                    subset = _Subset(physical, index, self.p)
-                    model.observe(sim, subset, x, a, x_next, weight, nominal_next, learn, measured)
+                    subset = functools.partial(_Subset, index=index, p=self.p)
+                    sub_twin = None if twin is None else twin.subset(subset)
+                    model.observe(sim, subset(physical), x, a, x_next, weight, nominal_next, learn, measured, sub_twin)
         changes = self.full.changes
-        self.full.observe(sim, physical, x, a, x_next, weight, nominal_next, learn, measured)
+        self.full.observe(sim, physical, x, a, x_next, weight, nominal_next, learn, measured, twin)
         if self.full.changes != changes and self.simpler is not None:
             # A changed robot: the full model restarts from few data, which placed damping at its
             # bound from two transitions (InvertedDoublePendulum, poles and motor randomised per

@@ -25,6 +25,8 @@ from __future__ import annotations
 import contextlib
 import statistics
 from collections import deque
+from collections.abc import Callable
+from concurrent.futures import Executor
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,6 +35,67 @@ import numpy as np
 from dimctrl.config import check_types
 from dimctrl.robot.physics import JOINT_QUANTITIES, QUANTITIES, Parameter
 from dimctrl.small_linalg import solve
+from dimctrl.threads import helper
+
+
+@dataclass(frozen=True)
+class ProbeTwin:
+    """A second simulator copy for half of an identification's probes: its own model (each
+    probe writes its own parameters there), its physical model and the thread it steps on."""
+
+    sim: Any
+    """A :class:`~dimctrl.robot.simulator.BatchSimulator` of the same robot, nominal at first."""
+    physical: Any
+    """The :class:`~dimctrl.robot.physics.PhysicalModel` on ``sim``'s model (or a subset of it)."""
+    executor: Executor | None = None
+    """The thread the twin's half steps on; None: the process's helper thread, looked up at
+    each use (:func:`~dimctrl.threads.helper`, which a forked child starts anew)."""
+
+    @property
+    def pool(self) -> Executor:
+        """The thread the twin's half steps on now."""
+        return self.executor if self.executor is not None else helper()
+
+    def subset(self, wrap: Callable[[Any], Any]) -> ProbeTwin:
+        """The same twin, its physical model wrapped (a simpler model's subset of the parameters)."""
+        return ProbeTwin(self.sim, wrap(self.physical), self.executor)
+
+
+def stepped_at(
+    sim: Any, physical: Any, x: np.ndarray, a: np.ndarray, scales: list[np.ndarray], twin: ProbeTwin | None = None
+) -> np.ndarray:
+    """One step of ``(x, a)`` under each parameter vector of ``scales``: ``(len(scales), nx)``.
+
+    In order on ``sim`` (``physical`` writing each vector into its model), or with a ``twin``
+    the second half on the twin's copy, on its thread meanwhile (MuJoCo's step releases the
+    interpreter lock), with the integrator ``sim`` steps with now. Each half steps on its own
+    ``MjData``, so the numbers do not depend on the threads' timing. Measured on Hopper, where
+    a probe's RK4 step through the contacts takes 150-180 µs: see ``docs/controller.md``.
+    """
+    out = np.empty((len(scales), len(x)))
+    half = len(scales) if twin is None else (len(scales) + 1) // 2
+    task = None
+    if half < len(scales) and twin is not None:
+        integrator = int(sim.model.opt.integrator)
+        task = twin.pool.submit(_stepped_in_order, twin.sim, twin.physical, x, a, scales[half:], out[half:], integrator)
+    try:
+        _stepped_in_order(sim, physical, x, a, scales[:half], out[:half])
+    finally:  # the twin's copy is free again only once its half has ended
+        if task is not None:
+            task.result()
+    return out
+
+
+def _stepped_in_order(
+    sim: Any, physical: Any, x: np.ndarray, a: np.ndarray, scales: list[np.ndarray], out: np.ndarray,
+    integrator: int | None = None,
+) -> None:  # fmt: skip
+    """Each vector of ``scales`` written and ``(x, a)`` stepped under it, into the rows of ``out``
+    (``integrator``: as another copy steps now)."""
+    with sim.integrating(integrator) if integrator is not None else contextlib.nullcontext():
+        for i, scale in enumerate(scales):
+            physical.apply(scale)
+            out[i] = sim.step_one(x, a)
 
 
 @dataclass(frozen=True)
@@ -46,9 +109,17 @@ class PhysicsConfig:
     additive: tuple[str, ...] | None = None
     """Quantities (``joint_damping``, ``joint_armature``, ``joint_frictionloss``) also identified
     where the nominal model has none of them, as an amount added (:func:`~dimctrl.robot.physics.parameters_of`).
-    None (the default): ``("joint_armature",)`` in a
-    :class:`~dimctrl.controllers.horizon.ResidualController` whose simulator no contact can
-    touch, ``()`` elsewhere. Measured on InvertedDoublePendulum before the feed-forward (MPC,
+    None (the default): in a :class:`~dimctrl.controllers.horizon.ResidualController` whose
+    simulator no contact can touch ``("joint_armature",)``, and ``joint_frictionloss`` too
+    where every motor turns a hinge (:func:`~dimctrl.robot.physics.drives_hinges`: Reacher,
+    not a cart's slide joint); ``()`` elsewhere. The dry friction, measured on Reacher with 20
+    N m in both joints (MPC, seeds 0-9, 1000 OSQP iterations, recovery by the distance, kept /
+    fresh; with its rival, :attr:`rivals`): 0.95 / 0.71 -> 0.88 / 0.92 (the oracle 0.90),
+    Reacher's other cells within 0.05 (the damped arm 0.97 / 0.97 -> 0.92 / 0.96); its return,
+    which charges the squared command, falls as the motors push through the friction. On
+    InvertedDoublePendulum's cart as well it lost one episode of ten on the randomised robot
+    (kept, seed 4, at step 21: 1.00 -> 0.51), every other IDP cell unchanged; hence hinges
+    only. Measured on InvertedDoublePendulum before the feed-forward (MPC,
     seeds 0-9, identification kept, 1000 OSQP iterations; mean return without / with damping
     and armature): armature 0.05 added to the pole joints (``idp-added-armature``) 3889 / 8430
     (the oracle 9357), 20x damping 8440 / 8441, the motor at 0.3x 8431 / 8431, at 2x 1187 /
@@ -186,9 +257,15 @@ class PhysicsConfig:
     smallest, the first (:attr:`simpler`'s) where none is trusted. One transition tells a
     weak motor from damped joints where each model fits it with its one quantity, so the first
     steps of a fresh controller act on the right one. None (the default):
-    ``("joint_damping", "joint_armature")`` in a :class:`~dimctrl.controllers.horizon.ResidualController`
-    whose simulator no contact can touch, ``()`` where one can and for an identifier used
-    alone."""
+    ``("joint_damping", "joint_armature", "joint_frictionloss")`` in a
+    :class:`~dimctrl.controllers.horizon.ResidualController` whose simulator no contact can
+    touch (each where the full model has it: the friction alone on Reacher), ``()`` where one
+    can and for an identifier used alone. A stuck joint, held by dry friction, reads to the
+    gears alone as a motor of 0.07x (then, sliding, of 9x); the friction alone places it
+    within a fresh episode's 50 steps (see :attr:`additive`). Each rival costs its step at
+    the estimate and its probes while the rivals compete: Reacher's friction rival about 400
+    µs on those steps (``reacher-weak-actuators``, the planning calls' identification 1605 ->
+    2033 µs, median, side by side)."""
     rival_steps: int = 25
     """The rivals compete over the full model's first this many updates (and as many after a
     detected change); then only the simpler model that leads goes on (each model costs a
@@ -231,7 +308,10 @@ class PhysicsConfig:
     and mass (gear 0.28 against 0.34), whose feed-forward set the loop oscillating: the
     tracking error 0.013 -> 0.20, the nominal model's one-step error there 0.04 -> 2.5, and
     no plan kept after step 200 (61% before), so the calls were slower, not faster. Learning
-    from a random half of the steps did the same."""
+    from a random half of the steps did the same. On Hopper (2, setting ``h-mpc-learn-half``,
+    seeds 0-9, kept / fresh) most cells moved within their spread, but the stronger motors
+    kept fell 0.25 -> 0.03 (the gain correction 0.41), the heavy torso -0.05 -> -0.09 and the
+    low friction 0.07 -> -0.04 (``docs/results/horizon/learn_half_Hopper-v5.md``)."""
     learn_settle: int = 50
     """Steps of each episode in which every step is learned from (see :attr:`learn_every`)."""
     retrust: bool | None = None
@@ -379,6 +459,7 @@ class PhysicsIdentifier:
     def observe(
         self, sim: Any, physical: Any, x: np.ndarray, a: np.ndarray, x_next: np.ndarray,
         weight: np.ndarray, nominal_next: np.ndarray, learn: bool = True, measured: np.ndarray | None = None,
+        twin: ProbeTwin | None = None,
     ) -> None:  # fmt: skip
         """Learn from one real transition ``(x, a) -> x_next``.
 
@@ -388,7 +469,8 @@ class PhysicsIdentifier:
         ``learn=False``: only the innovation gate judges ``x_next`` (:attr:`last_rejected`), for a
         transition from a state that was not measured. ``measured``: with noisy sensors, the
         raw measurement whose filtered state ``x_next`` is; the trust and change tests judge
-        the predictions against it (see :meth:`update`). Leaves ``physical`` set to
+        the predictions against it (see :meth:`update`). ``twin``: half the sensitivities'
+        probes step there meanwhile (:func:`stepped_at`). Leaves ``physical`` set to
         :attr:`used_scales`.
         """
         if self.p:
@@ -402,9 +484,8 @@ class PhysicsIdentifier:
                 up = h * np.eye(self.p)
                 with sim.probing() if fast else contextlib.nullcontext():
                     stepped[0] = sim.step_one(x, a) if fast else at_estimate
-                    for i in range(self.p):
-                        physical.apply(self._at(self.theta + up[i]))
-                        stepped[i + 1] = sim.step_one(x, a)
+                    probes = [self._at(self.theta + up[i]) for i in range(self.p)]
+                    stepped[1:] = stepped_at(sim, physical, x, a, probes, twin)
                 J = weight[:, None] * (stepped[1:] - stepped[:1]).T / h
             judged = None  # with noisy sensors: the predictions against the raw measurement
             if measured is not None:

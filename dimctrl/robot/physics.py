@@ -107,6 +107,16 @@ def parameters_of(
     return out
 
 
+def drives_hinges(model: mujoco.MjModel) -> bool:
+    """Whether every actuator of ``model`` turns a hinge joint itself (a robot arm's motors, as
+    Reacher's; not a cart's slide joint, nor a tendon or a site)."""
+    joint, hinge = int(mujoco.mjtTrn.mjTRN_JOINT), int(mujoco.mjtJoint.mjJNT_HINGE)
+    return model.nu > 0 and all(
+        int(model.actuator_trntype[a]) == joint and int(model.jnt_type[int(model.actuator_trnid[a, 0])]) == hinge
+        for a in range(model.nu)
+    )
+
+
 def _joint_inertia(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
     """The joint-space inertia matrix ``(nv, nv)`` at ``data``'s pose (the model's reference pose
     for a fresh ``MjData``)."""

@@ -179,8 +179,8 @@ class BatchSimulator:
     # -- stepping --------------------------------------------------------------------------
 
     @contextlib.contextmanager
-    def _integrating(self, integrator: int | None) -> Iterator[None]:
-        """Within the block, step with ``integrator`` (None: as the copy does)."""
+    def integrating(self, integrator: int | None) -> Iterator[None]:
+        """Within the block, step with the MuJoCo ``integrator`` (None: as the copy does)."""
         planned = self.model.opt.integrator
         if integrator is not None:
             self.model.opt.integrator = integrator
@@ -192,7 +192,7 @@ class BatchSimulator:
     def exactly(self) -> contextlib.AbstractContextManager[None]:
         """Within the block, step with the model's own integrator (the identification judges
         the robot's steps against the model's physics, not against a cheaper integration)."""
-        return self._integrating(self._own_integrator)
+        return self.integrating(self._own_integrator)
 
     @property
     def cheaper(self) -> bool:
@@ -210,7 +210,7 @@ class BatchSimulator:
     def probing(self) -> contextlib.AbstractContextManager[None]:
         """Within the block, :meth:`step_one` steps as ``step(..., fast=True)`` does (by
         semi-implicit Euler where :attr:`fast_probes`): a run of probes set up once, not per step."""
-        return self._integrating(int(mujoco.mjtIntegrator.mjINT_EULER) if self.fast_probes else None)
+        return self.integrating(int(mujoco.mjtIntegrator.mjINT_EULER) if self.fast_probes else None)
 
     def step(self, x: np.ndarray, action: np.ndarray, fast: bool = False) -> np.ndarray:
         """Next states of a batch: ``(B, nx)`` states, ``(B, m)`` actions -> ``(B, nx)``.
@@ -222,7 +222,7 @@ class BatchSimulator:
         action = np.atleast_2d(action)
         out = np.empty_like(x)
         probe = int(mujoco.mjtIntegrator.mjINT_EULER) if fast and self.fast_probes else None
-        with self._integrating(probe):
+        with self.integrating(probe):
             self._run(self._data, self._ctrl, x, action, out)
         return out
 
@@ -240,7 +240,7 @@ class BatchSimulator:
             self._side = mujoco.MjData(self.model)
         half, side = (x.shape[0] + 1) // 2, self._side
         probe = int(mujoco.mjtIntegrator.mjINT_EULER) if fast and self.fast_probes else None
-        with self._integrating(probe):
+        with self.integrating(probe):
             if pool is None:
                 self._run(self._data, self._ctrl, x[:half], action[:half], out[:half])
                 self._run(side, side.ctrl, x[half:], action[half:], out[half:])

@@ -232,15 +232,18 @@ class _Inline(Executor):
 
 
 def test_the_helper_thread_changes_no_action_on_hopper(monkeypatch):
-    """The reference on the helper thread, half the probes and a kept plan's feedback gains
-    there give the same actions as the same work on this thread (OSQP's time limit lifted: the
-    solves then run to the same iterate)."""
+    """The reference on the helper thread, half the probes (the Jacobians', the identification's
+    on its twin copy, the delay bank's candidates) and a kept plan's feedback gains there give
+    the same actions as the same work on this thread (OSQP's time limit lifted: the solves
+    then run to the same iterate)."""
     actions, kept = {}, {}
     for where in ("helper", "inline"):
         if where == "inline":
             monkeypatch.setattr("dimctrl.controllers.closed_loop.helper", _Inline)
+            monkeypatch.setattr("dimctrl.estimators.physics_id.helper", _Inline)
         ctrl = ResidualController.from_artifact("dim-sac-Hopper-v5", mode="mpc", config=ResidualConfig(time_limit=1.0))
         assert ctrl.loop._side_rollouts and ctrl.loop._side_probes  # auto: Hopper's copies plan with RK4
+        assert ctrl.model._twin is not None and isinstance(ctrl.model._twin.pool, _Inline) == (where == "inline")
         env = make_env("Hopper-v5", scenario="hopper-weak-actuators", seed=3)
         obs, _ = env.reset(seed=3)
         ctrl.reset(obs)
@@ -262,6 +265,7 @@ def test_the_helper_thread_changes_no_action_on_hopper(monkeypatch):
 def test_auto_uses_the_helper_thread_where_the_copies_plan_with_rk4(env_id, side, used):
     ctrl = ResidualController.from_artifact(f"dim-sac-{env_id}", mode="mpc", config=ResidualConfig(side_thread=side))
     assert ctrl.loop._side_rollouts == used and ctrl.loop._side_probes == used
+    assert ctrl.model.side_physics == used and (ctrl.model._twin is not None) == used  # the identification's twin
 
 
 def test_an_unknown_side_thread_setting_is_refused_by_name():

@@ -115,7 +115,11 @@ def test_armature_is_identified_from_zero_by_default_where_nothing_touches():
     assert [name for name, is_added in idp.items() if is_added] == added
     assert "joint_damping[*]" in idp and "body_mass[*]" in idp  # what the model has, grouped as before
     reacher = quantities(ResidualController.from_artifact("dim-sac-Reacher-v5"))
-    assert "joint_armature[*]" in reacher and not any(reacher.values())  # its target's joints: no actuator moves them
+    # Its arm's joints have armature (a scale), its target's none (no actuator moves them); the
+    # motors turn hinges, so dry friction is added there (IDP's cart, a slide, gets none).
+    assert "joint_armature[*]" in reacher and [name for name, is_added in reacher.items() if is_added] == [
+        "joint_frictionloss+[*]"
+    ]
     hopper = quantities(ResidualController.from_artifact("dim-sac-Hopper-v5"))
     assert not any(hopper.values())
     off = ResidualConfig(physics=PhysicsConfig(additive=()))
@@ -1201,7 +1205,8 @@ def test_an_estimate_earns_trust_again_each_episode_where_contacts_keep_change_d
         ctrl = ResidualController.from_artifact(f"dim-sac-{env_id}")
         physics = ctrl.model.identifier.config
         assert physics.retrust is contacts and (physics.change_ratio == 0.0) is contacts
-        assert physics.rivals == (() if contacts else ("joint_damping", "joint_armature"))  # their defaults alike
+        rivals = ("joint_damping", "joint_armature", "joint_frictionloss")  # each where the full model has it
+        assert physics.rivals == (() if contacts else rivals)  # their defaults alike
         assert ctrl.loop.replan == 3  # and a plan kept for up to three steps
 
 
@@ -1238,3 +1243,36 @@ def test_a_quantity_the_nominal_model_lacks_is_identified_from_zero():
         x, a, nxt = transition()
         errors += [np.sum((predictor.step(x, a)[0] - nxt) ** 2), np.sum((nominal.step(x, a)[0] - nxt) ** 2)]
     assert errors[0] < 0.2 * errors[1]
+
+
+def test_a_fresh_controller_identifies_the_dry_friction_of_an_arm_within_one_episode():
+    # Reacher's motors turn hinges without friction loss in the nominal model; the robot's have
+    # 20 N m. By default the full model carries it as an additive parameter and a rival of its
+    # own (the friction alone) competes with the gears: within the 50 steps of a fresh
+    # controller's first episode the predictor uses the friction, at its value, and predicts
+    # the robot's steps far better than the nominal model.
+    ctrl = ResidualController.from_artifact("dim-sac-Reacher-v5", config=ResidualConfig(max_iter=1000, time_limit=10.0))
+    env = make_env("Reacher-v5", scenario="reacher-friction-loss", seed=0)
+    obs, _ = env.reset(seed=0)
+    ctrl.reset(obs)
+    x, errors, done, t = ctrl.robot.measure(env, obs), [], False, 0
+    while not done:
+        a = ctrl.compute(obs)
+        obs, _, terminated, truncated, _ = env.step(a)
+        done, t, after = terminated or truncated, t + 1, ctrl.robot.measure(env, obs)
+        if t > 30:  # the model in use now, against the nominal one, on this step
+            w = ctrl.model.weight
+            errors.append(
+                [
+                    np.sum((w * (ctrl.model.step(x, a) - after)) ** 2),
+                    np.sum((w * (ctrl.nominal.step_one(x, a) - after)) ** 2),
+                ]
+            )
+        x = after
+    identifier = ctrl.model.identifier
+    friction = [p.quantity for p in identifier.parameters].index("joint_frictionloss")
+    assert (
+        abs(identifier.used_scales[friction] - 2.0) < 0.1
+    )  # 20 N m: twice its reference of a tenth of the peak torque
+    ours, nominal = np.mean(errors, axis=0)
+    assert ours < 0.1 * nominal

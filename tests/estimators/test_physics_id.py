@@ -178,3 +178,40 @@ def test_dry_friction_is_identified_from_zero_on_a_moving_arm():
         x, a, nxt = transition()
         errors += [np.sum((predictor.step(x, a)[0] - nxt) ** 2), np.sum((nominal.step(x, a)[0] - nxt) ** 2)]
     assert errors[0] < 0.01 * errors[1]
+
+
+@pytest.mark.parametrize("env_id", ["Reacher-v5", "Hopper-v5"])
+def test_half_the_probes_on_a_twin_identify_as_the_probes_in_order(env_id):
+    # The twin's half steps the same parameters on its own model copy (and MjData) on the helper
+    # thread. Where nothing touches the steps are the same to the bit; through Hopper's contacts
+    # its own constraint solver's warm start moves the steps at the solver's tolerance only.
+    from concurrent.futures import ThreadPoolExecutor
+
+    from dimctrl.estimators.physics_id import ProbeTwin
+    from dimctrl.robot.physics import PhysicalModel, parameters_of
+    from dimctrl.robot.simulator import BatchSimulator
+
+    real, nominal = BatchSimulator(env_id), BatchSimulator(env_id)
+    real.model.actuator_gear[:, 0] *= 0.6
+    real.model.dof_damping[:] += 0.5
+    runs = []
+    with ThreadPoolExecutor(1) as pool:
+        for use_twin in (False, True):
+            predictor, twin_sim = BatchSimulator(env_id), BatchSimulator(env_id)
+            params = parameters_of(predictor.model, ("actuator_gear", "joint_damping", "body_mass"), True)
+            physical = PhysicalModel(predictor.model, params)
+            twin = ProbeTwin(twin_sim, PhysicalModel(twin_sim.model, params), executor=pool) if use_twin else None
+            ident = PhysicsIdentifier(params, PhysicsConfig())
+            rng = np.random.default_rng(0)
+            x = np.concatenate([real.model.qpos0, np.zeros(real.nv + real.na)])
+            for _ in range(60):
+                a = rng.uniform(-1, 1, real.action_dim)
+                nxt = real.step_one(x, a)
+                ident.observe(predictor, physical, x, a, nxt, np.ones(len(x)), nominal.step_one(x, a), twin=twin)
+                x = nxt
+            runs.append(ident.scales)
+    assert len(params) >= 3 and not np.allclose(runs[0], 1.0)  # it identified something, both ways
+    if env_id == "Reacher-v5":
+        np.testing.assert_array_equal(runs[1], runs[0])
+    else:
+        np.testing.assert_allclose(runs[1], runs[0], rtol=1e-8)

@@ -98,3 +98,12 @@ def test_added_armature_goes_where_an_actuator_moves_the_joint_and_apart_with_a_
     assert PhysicsConfig(apart=("joint_armature+",)).apart == ("joint_armature+",)
     with pytest.raises(ValueError, match="apart"):
         PhysicsConfig(apart=("body_mass+",))
+
+
+def test_an_arm_s_motors_turn_hinges_and_a_cart_s_does_not():
+    from dimctrl.robot.physics import drives_hinges
+    from dimctrl.robot.simulator import BatchSimulator
+
+    assert drives_hinges(BatchSimulator("Reacher-v5").model) and drives_hinges(BatchSimulator("Hopper-v5").model)
+    assert not drives_hinges(BatchSimulator("InvertedDoublePendulum-v5").model)  # the cart's slide joint
+    assert not drives_hinges(BatchSimulator("InvertedPendulum-v5").model)
