@@ -1,5 +1,6 @@
 """One BLAS thread for a control step's linear algebra (:class:`OneBlasThread`), and one
-helper thread for the physics a control step can do side by side (:func:`helper`).
+helper thread for the physics a control step can do side by side (:func:`helper`,
+:func:`side_by_side`).
 
 A control step's matrices are small (tens to a few hundred rows), but OpenBLAS splits the
 larger of its products over every core from about 260 thousand multiply-adds on (on Hopper the
@@ -21,7 +22,8 @@ process's, so one shared block serves every controller (:func:`on_one_blas_threa
 MuJoCo's ``mj_step`` releases the interpreter lock, so two chains of simulator steps on two
 ``MjData`` run on two cores at once (Hopper, 400 control steps on each of two: 61 ms one after
 the other, 32 ms side by side). :func:`helper` is the process's one persistent helper thread
-for that; handing it a task and waiting for the result costs about 20 µs.
+for that; handing it a task and waiting for the result costs about 20 µs. :func:`side_by_side`
+runs one task there while this thread runs another.
 """
 
 from __future__ import annotations
@@ -30,11 +32,13 @@ import functools
 import os
 import threading
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor, ThreadPoolExecutor
 from types import TracebackType
 from typing import Any, TypeVar
 
 _F = TypeVar("_F", bound=Callable[..., Any])
+_T = TypeVar("_T")
+_U = TypeVar("_U")
 
 
 class OneBlasThread:
@@ -106,3 +110,14 @@ def helper() -> ThreadPoolExecutor:
         if _HELPER is None or _HELPER[0] != os.getpid():
             _HELPER = (os.getpid(), ThreadPoolExecutor(max_workers=1, thread_name_prefix="dimctrl-helper"))
         return _HELPER[1]
+
+
+def side_by_side(pool: Executor, here: Callable[[], _T], there: Callable[[], _U]) -> tuple[_T, _U]:
+    """``there`` on ``pool``'s thread while ``here`` runs on this one; both results. The pool's
+    task is waited for even where ``here`` raises: what it works on is free again only then."""
+    task = pool.submit(there)
+    try:
+        mine = here()
+    finally:
+        theirs = task.result()
+    return mine, theirs

@@ -28,3 +28,29 @@ def test_the_blas_libraries_run_one_thread_inside_and_get_their_count_back_after
         with pytest.raises(RuntimeError), one:  # an error inside gives the count back too
             raise RuntimeError("inside")
         assert _counts() == outside
+
+
+def test_side_by_side_returns_both_results_and_waits_for_the_pool_where_this_side_raises():
+    import threading
+    import time
+    from concurrent.futures import ThreadPoolExecutor
+
+    from dimctrl.threads import side_by_side
+
+    with ThreadPoolExecutor(1) as pool:
+        assert side_by_side(pool, lambda: 1, lambda: threading.current_thread().name) == (
+            1,
+            pool.submit(lambda: threading.current_thread().name).result(),
+        )
+        ended = []
+
+        def slow() -> None:
+            time.sleep(0.05)
+            ended.append(True)
+
+        def fails() -> None:
+            raise RuntimeError("this side failed")
+
+        with pytest.raises(RuntimeError, match="this side failed"):
+            side_by_side(pool, fails, slow)
+        assert ended == [True]  # the pool's half had ended before the error came through

@@ -11,6 +11,7 @@ plan alone). See
 
 from __future__ import annotations
 
+import functools
 import time
 from concurrent.futures import Future
 from dataclasses import dataclass
@@ -26,7 +27,7 @@ from dimctrl.controllers.solvers import HorizonMPC, feedback_gains, plan_clamped
 from dimctrl.controllers.tracking import first_push_departs
 from dimctrl.frozen import FrozenPolicy
 from dimctrl.robot.simulator import BatchSimulator
-from dimctrl.threads import helper
+from dimctrl.threads import helper, side_by_side
 
 CAUTIOUS_GAIN = 1.5
 """The actuator gain a robot's first action assumes where a strong first push would topple it
@@ -286,11 +287,11 @@ class ClosedLoop:
         divide = (self.input_gain(st) if gain is None else gain) if self.feedforward else None
         if self._side_rollouts:  # two chains: the reference on the helper thread meanwhile
             first = self.policy_actions(s[None], prev[None])[0]  # where the two start together
-            task = helper().submit(self._reference, x, s, prev, first)
-            try:
-                xb, actions, outputs = self._prediction(st, act, x, first, divide)
-            finally:  # the nominal copy is free again only once its chain has ended
-                ref, ref_outputs = task.result()
+            # The nominal copy is free again only once its chain has ended.
+            prediction = functools.partial(self._prediction, st, act, x, first, divide)
+            reference = functools.partial(self._reference, x, s, prev, first)
+            predicted, referenced = side_by_side(helper(), prediction, reference)
+            (xb, actions, outputs), (ref, ref_outputs) = predicted, referenced
             return ref, xb, actions, outputs, ref_outputs
         H = self.config.horizon
         ref, xb = [x], [x]

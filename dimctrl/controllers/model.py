@@ -30,6 +30,7 @@ from dimctrl.estimators.state_filter import StateFilter
 from dimctrl.robot.learned_simulator import InputGains, LearnedSimulator, gain_parameters
 from dimctrl.robot.physics import PhysicalModel, drives_hinges, parameters_of
 from dimctrl.robot.simulator import BatchSimulator
+from dimctrl.threads import side_by_side
 
 RK4 = int(mujoco.mjtIntegrator.mjINT_RK4)
 """``side_thread="auto"`` uses the helper thread where the copies plan with RK4 (four
@@ -252,11 +253,7 @@ class RobotModel:
             with twin.sim.integrating(integrator):
                 return twin.sim.step(states[half:], actions[half:])
 
-        task = twin.pool.submit(second)
-        try:
-            first = predictor.step_apart(states[:half], actions[:half])
-        finally:  # the twin is free again only once its half has ended
-            rest = task.result()
+        first, rest = side_by_side(twin.pool, lambda: predictor.step_apart(states[:half], actions[:half]), second)
         return np.concatenate([first, rest])
 
     def learn(self, st: ResidualState, x: np.ndarray, measured: np.ndarray | None = None) -> bool:

@@ -35,7 +35,7 @@ import numpy as np
 from dimctrl.config import check_types
 from dimctrl.robot.physics import JOINT_QUANTITIES, QUANTITIES, Parameter
 from dimctrl.small_linalg import solve
-from dimctrl.threads import helper
+from dimctrl.threads import helper, side_by_side
 
 
 @dataclass(frozen=True)
@@ -73,16 +73,16 @@ def stepped_at(
     a probe's RK4 step through the contacts takes 150-180 µs: see ``docs/controller.md``.
     """
     out = np.empty((len(scales), len(x)))
-    half = len(scales) if twin is None else (len(scales) + 1) // 2
-    task = None
-    if half < len(scales) and twin is not None:
-        integrator = int(sim.model.opt.integrator)
-        task = twin.pool.submit(_stepped_in_order, twin.sim, twin.physical, x, a, scales[half:], out[half:], integrator)
-    try:
-        _stepped_in_order(sim, physical, x, a, scales[:half], out[:half])
-    finally:  # the twin's copy is free again only once its half has ended
-        if task is not None:
-            task.result()
+    half = (len(scales) + 1) // 2
+    if twin is None or half == len(scales):
+        _stepped_in_order(sim, physical, x, a, scales, out)
+        return out
+    integrator = int(sim.model.opt.integrator)
+    side_by_side(
+        twin.pool,
+        lambda: _stepped_in_order(sim, physical, x, a, scales[:half], out[:half]),
+        lambda: _stepped_in_order(twin.sim, twin.physical, x, a, scales[half:], out[half:], integrator),
+    )
     return out
 
 

@@ -28,6 +28,7 @@ import numpy as np
 
 from dimctrl.errors import ControllerError
 from dimctrl.robot.description import STATE_SPEC, Robot
+from dimctrl.threads import side_by_side
 
 
 def can_collide(model: mujoco.MjModel) -> bool:
@@ -244,12 +245,12 @@ class BatchSimulator:
             if pool is None:
                 self._run(self._data, self._ctrl, x[:half], action[:half], out[:half])
                 self._run(side, side.ctrl, x[half:], action[half:], out[half:])
-            else:
-                task = pool.submit(self._run, side, side.ctrl, x[half:], action[half:], out[half:])
-                try:
-                    self._run(self._data, self._ctrl, x[:half], action[:half], out[:half])
-                finally:  # the second MjData is free again only once its half has ended
-                    task.result()
+            else:  # the second MjData is free again only once its half has ended
+                side_by_side(
+                    pool,
+                    lambda: self._run(self._data, self._ctrl, x[:half], action[:half], out[:half]),
+                    lambda: self._run(side, side.ctrl, x[half:], action[half:], out[half:]),
+                )
         return out
 
     def _run(self, data: mujoco.MjData, ctrl: np.ndarray, x: np.ndarray, action: np.ndarray, out: np.ndarray) -> None:
