@@ -1,6 +1,6 @@
 """One BLAS thread for a control step's linear algebra (:class:`OneBlasThread`), and one
 helper thread for the physics a control step can do side by side (:func:`helper`,
-:func:`side_by_side`).
+:func:`side_by_side`, :func:`resolved`).
 
 A control step's matrices are small (tens to a few hundred rows), but OpenBLAS splits the
 larger of its products over every core from about 260 thousand multiply-adds on (on Hopper the
@@ -32,7 +32,7 @@ import functools
 import os
 import threading
 from collections.abc import Callable
-from concurrent.futures import Executor, ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from types import TracebackType
 from typing import Any, TypeVar
 
@@ -121,3 +121,8 @@ def side_by_side(pool: Executor, here: Callable[[], _T], there: Callable[[], _U]
     finally:
         theirs = task.result()
     return mine, theirs
+
+
+def resolved(value: _T | Future[_T]) -> _T:
+    """``value``, or where it is being made on another thread (a future), its result."""
+    return value.result() if isinstance(value, Future) else value

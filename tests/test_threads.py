@@ -54,3 +54,13 @@ def test_side_by_side_returns_both_results_and_waits_for_the_pool_where_this_sid
         with pytest.raises(RuntimeError, match="this side failed"):
             side_by_side(pool, fails, slow)
         assert ended == [True]  # the pool's half had ended before the error came through
+
+
+def test_resolved_gives_a_value_or_its_futures_result():
+    from concurrent.futures import Future
+
+    from dimctrl.threads import resolved
+
+    done = Future()
+    done.set_result(3)
+    assert resolved(done) == 3 and resolved(4) == 4

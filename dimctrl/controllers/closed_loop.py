@@ -27,7 +27,7 @@ from dimctrl.controllers.solvers import HorizonMPC, feedback_gains, plan_clamped
 from dimctrl.controllers.tracking import first_push_departs
 from dimctrl.frozen import FrozenPolicy
 from dimctrl.robot.simulator import BatchSimulator
-from dimctrl.threads import helper, side_by_side
+from dimctrl.threads import helper, resolved, side_by_side
 
 CAUTIOUS_GAIN = 1.5
 """The actuator gain a robot's first action assumes where a strong first push would topple it
@@ -53,11 +53,9 @@ class _Plan:
 
     def feedback(self, Q: np.ndarray, R: np.ndarray) -> list[np.ndarray]:
         """The plan's LQR feedback gains (:func:`~dimctrl.controllers.solvers.feedback_gains`)."""
-        if isinstance(self.gains, Future):
-            self.gains = self.gains.result()
-        elif self.gains is None:
-            self.gains = feedback_gains(self.A, self.B, Q, R)
-        return self.gains
+        gains = feedback_gains(self.A, self.B, Q, R) if self.gains is None else resolved(self.gains)
+        self.gains = gains
+        return gains
 
     def drop(self) -> None:
         """The plan is done with: gains not yet started on the helper thread are not made."""

@@ -317,8 +317,8 @@ class ResidualController:
         tracking error."""
         st, (measured, err) = self.state, acted
         action = self.actuators(command[None], st.last_action)[0]
-        clipped = bool(np.any(np.abs(action - command) > 1e-12))
-        if not np.all(np.isfinite(action)):  # never emit NaN: the pretrained action, else the last one sent
+        clipped = bool((np.abs(action - command) > 1e-12).any())
+        if not np.isfinite(action).all():  # never emit NaN: the pretrained action, else the last one sent
             action = self.actuators.safe((pretrained, st.last_action), st.last_action)
             status, fallback = "non-finite", True
         st.pending.append(action)

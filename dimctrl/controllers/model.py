@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Mapping
+from concurrent.futures import Future
 from dataclasses import replace
 from typing import Any
 
@@ -30,7 +31,7 @@ from dimctrl.estimators.state_filter import StateFilter
 from dimctrl.robot.learned_simulator import InputGains, LearnedSimulator, gain_parameters
 from dimctrl.robot.physics import PhysicalModel, drives_hinges, parameters_of
 from dimctrl.robot.simulator import BatchSimulator
-from dimctrl.threads import side_by_side
+from dimctrl.threads import resolved, side_by_side
 
 RK4 = int(mujoco.mjtIntegrator.mjINT_RK4)
 """``side_thread="auto"`` uses the helper thread where the copies plan with RK4 (four
@@ -157,7 +158,7 @@ class RobotModel:
         """Whether the predictor is the nominal robot (then one rollout serves both)."""
         return (
             not self.exact
-            and bool(np.all(self.identifier.used_scales == 1.0))
+            and bool((self.identifier.used_scales == 1.0).all())
             and not self.correction.trusted
             and (self.adaptation is None or self.adaptation.rounds == 0)
         )
@@ -265,22 +266,21 @@ class RobotModel:
             return False
         x_last, applied = st.last_state, st.applied
         if self.identifier.p:
-            nominal_next = self.nominal.step_one(x_last, applied)
+            nominal_next: np.ndarray | Future[np.ndarray]
+            if self._twin is not None:  # on the helper thread, ahead of the twin's half of the probes
+                nominal_next = self._twin.pool.submit(self.nominal.step_one, x_last, applied)
+            else:
+                nominal_next = self.nominal.step_one(x_last, applied)
             # From a state put in a glitch's place, or a step the delay bank says the action may
             # not have reached yet: the gate only.
             learn = not st.predicted_last and not self.delays.unsettled and self._learns(st.steps)
-            self.identifier.observe(
-                self.predictor,
-                self.physical,
-                x_last,
-                applied,
-                x,
-                self.weight,
-                nominal_next,
-                learn,
-                measured,
-                self._twin,
-            )
+            try:
+                self.identifier.observe(
+                    self.predictor, self.physical, x_last, applied, x, self.weight, nominal_next, learn, measured,
+                    self._twin,
+                )  # fmt: skip
+            finally:  # the nominal copy is free again only once its step has ended
+                resolved(nominal_next)
             if self.identifier.last_rejected or not learn:
                 return self.identifier.last_rejected
             used = self.identifier.used_scales

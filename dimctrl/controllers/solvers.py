@@ -370,7 +370,7 @@ class HorizonMPC:
             return HorizonMPCResult(np.zeros((H, m)), f"setup failed ({exc})", False, 0, time.perf_counter() - start)
         elapsed = time.perf_counter() - start
         status = str(res.info.status)
-        ok = status in _SOLVED and res.x is not None and bool(np.all(np.isfinite(res.x)))
+        ok = status in _SOLVED and res.x is not None and bool(np.isfinite(res.x).all())
         u = np.asarray(res.x, float).reshape(H, m).copy() if ok else np.zeros((H, m))
         return HorizonMPCResult(u, status, ok, int(res.info.iter), elapsed)
 

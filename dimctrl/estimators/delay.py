@@ -178,17 +178,17 @@ class DelayEstimator:
         predicted = step(np.repeat(last_state[None], len(actions), 0), actions)
         effect = weight * (predicted[1:] - predicted[0])
         measured = weight * (x - predicted[0])
-        if not (np.all(np.isfinite(effect)) and np.all(np.isfinite(measured))):
+        if not (np.isfinite(effect).all() and np.isfinite(measured).all()):
             return False
         lam = cfg.memory
         self._s_rr = lam * self._s_rr + float(measured @ measured)
         self._s_rd = lam * self._s_rd + effect @ measured
-        self._s_dd = lam * self._s_dd + np.sum(effect**2, axis=1)
+        self._s_dd = lam * self._s_dd + (effect**2).sum(axis=1)
         # The gain's least squares with a pull to 1 of gain_prior times the effect's own weight:
         # min_g S_rr - 2 g S_rd + g^2 S_dd + p S_dd (g - 1)^2, over 0 <= g <= max_gain (the
         # error is a parabola in g, so the clipped optimum is the bounded one).
         p, dd = cfg.gain_prior, self._s_dd
-        g = np.clip((self._s_rd + p * dd) / np.maximum((1 + p) * dd, 1e-300), 0.0, cfg.max_gain)
+        g = np.minimum(np.maximum((self._s_rd + p * dd) / np.maximum((1 + p) * dd, 1e-300), 0.0), cfg.max_gain)
         self.errors = np.maximum(self._s_rr - 2 * g * self._s_rd + g**2 * dd + p * dd * (g - 1) ** 2, 0.0)
         self.steps += 1
         best = int(np.argmin(self.errors))
@@ -209,7 +209,7 @@ class DelayEstimator:
         if d >= sent or np.array_equal(candidates[d], rest):
             return  # the action in use is the rest itself
         # The candidates from ``sent`` on say nothing has arrived (none once every one's has).
-        self.unsettled = bool(np.any(errors[d] >= self.config.margin * errors[sent:]))
+        self.unsettled = bool((errors[d] >= self.config.margin * errors[sent:]).any())
 
     def state_dict(self) -> dict[str, int]:
         """The delay identified (the evidence is per episode)."""

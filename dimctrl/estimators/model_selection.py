@@ -27,6 +27,7 @@ InvertedDoublePendulum as a motor at 0.92x, the damping alone as 12x.
 from __future__ import annotations
 
 import functools
+from concurrent.futures import Future
 from dataclasses import replace
 from typing import Any
 
@@ -173,8 +174,8 @@ class SelectedIdentifier:
 
     def observe(
         self, sim: Any, physical: Any, x: np.ndarray, a: np.ndarray, x_next: np.ndarray,
-        weight: np.ndarray, nominal_next: np.ndarray, learn: bool = True, measured: np.ndarray | None = None,
-        twin: ProbeTwin | None = None,
+        weight: np.ndarray, nominal_next: np.ndarray | Future[np.ndarray], learn: bool = True,
+        measured: np.ndarray | None = None, twin: ProbeTwin | None = None,
     ) -> None:  # fmt: skip
         """Both models learn from one real transition (see :meth:`PhysicsIdentifier.observe`,
         ``twin`` too); then the selection, and ``physical`` is left at :attr:`used_scales`."""

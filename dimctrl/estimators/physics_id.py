@@ -26,7 +26,7 @@ import contextlib
 import statistics
 from collections import deque
 from collections.abc import Callable
-from concurrent.futures import Executor
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass
 from typing import Any
 
@@ -35,7 +35,7 @@ import numpy as np
 from dimctrl.config import check_types
 from dimctrl.robot.physics import JOINT_QUANTITIES, QUANTITIES, Parameter
 from dimctrl.small_linalg import solve
-from dimctrl.threads import helper, side_by_side
+from dimctrl.threads import helper, resolved, side_by_side
 
 
 @dataclass(frozen=True)
@@ -458,16 +458,17 @@ class PhysicsIdentifier:
 
     def observe(
         self, sim: Any, physical: Any, x: np.ndarray, a: np.ndarray, x_next: np.ndarray,
-        weight: np.ndarray, nominal_next: np.ndarray, learn: bool = True, measured: np.ndarray | None = None,
-        twin: ProbeTwin | None = None,
+        weight: np.ndarray, nominal_next: np.ndarray | Future[np.ndarray], learn: bool = True,
+        measured: np.ndarray | None = None, twin: ProbeTwin | None = None,
     ) -> None:  # fmt: skip
         """Learn from one real transition ``(x, a) -> x_next``.
 
         ``sim`` steps states with ``physical``'s model (a
         :class:`~dimctrl.robot.simulator.BatchSimulator`); ``nominal_next`` is the nominal
-        robot's prediction (for the trust test); ``weight`` scales each state coordinate.
-        ``learn=False``: only the innovation gate judges ``x_next`` (:attr:`last_rejected`), for a
-        transition from a state that was not measured. ``measured``: with noisy sensors, the
+        robot's prediction (for the trust test; or its future, where it steps on another
+        thread meanwhile); ``weight`` scales each state coordinate. ``learn=False``: only the
+        innovation gate judges ``x_next`` (:attr:`last_rejected`), for a transition from a
+        state that was not measured. ``measured``: with noisy sensors, the
         raw measurement whose filtered state ``x_next`` is; the trust and change tests judge
         the predictions against it (see :meth:`update`). ``twin``: half the sensitivities'
         probes step there meanwhile (:func:`stepped_at`). Leaves ``physical`` set to
@@ -481,12 +482,12 @@ class PhysicsIdentifier:
             if learn:  # the sensitivities: one step up per parameter, from a base stepped alike
                 fast = self.fast_probes and getattr(sim, "fast_probes", False)
                 stepped = np.empty((self.p + 1, len(x)))
-                up = h * np.eye(self.p)
+                probes = list(self._at(self.theta[None] + h * np.eye(self.p)))  # one coordinate up each
                 with sim.probing() if fast else contextlib.nullcontext():
                     stepped[0] = sim.step_one(x, a) if fast else at_estimate
-                    probes = [self._at(self.theta + up[i]) for i in range(self.p)]
                     stepped[1:] = stepped_at(sim, physical, x, a, probes, twin)
                 J = weight[:, None] * (stepped[1:] - stepped[:1]).T / h
+            nominal_next = resolved(nominal_next)
             judged = None  # with noisy sensors: the predictions against the raw measurement
             if measured is not None:
                 judged = (weight * (measured - at_estimate), weight * (measured - nominal_next))
@@ -519,7 +520,7 @@ class PhysicsIdentifier:
         cfg = self.config
         checked = (residual, nominal_residual, jacobian) if learn else (residual, nominal_residual)
         finite = all(np.isfinite(a).all() for a in checked)
-        worst = min(np.max(np.abs(residual)), np.max(np.abs(nominal_residual))) if finite else np.inf
+        worst = min(np.abs(residual).max(), np.abs(nominal_residual).max()) if finite else np.inf
         level = max(cfg.gate, cfg.gate_spread * statistics.median(self._recent)) if self._recent else cfg.gate
         beyond = worst > level
         self._run = self._run + 1 if beyond else 0
@@ -540,7 +541,7 @@ class PhysicsIdentifier:
         target = residual + J @ self.theta  # the data's coordinates, linearised
         self._info = lam * self._info + J.T @ J
         self._moment = lam * self._moment + J.T @ target
-        self._energy = lam * self._energy + np.sum(J * J, axis=0)
+        self._energy = lam * self._energy + (J * J).sum(axis=0)
         self._steps = lam * self._steps + 1.0
         self.updates += 1
         # One step's information per parameter: the energy over the steps it sums (after k steps

@@ -183,6 +183,14 @@ def _massive(model: mujoco.MjModel, share: float = 0.01) -> list[int]:
     return keep
 
 
+def _index(rows: np.ndarray) -> slice | np.ndarray:
+    """``rows`` as a slice where they are consecutive (a slice's write costs less than an
+    index array's; the entries written are the same)."""
+    if rows.size and np.array_equal(rows, np.arange(rows[0], rows[0] + rows.size)):
+        return slice(int(rows[0]), int(rows[0]) + int(rows.size))
+    return rows
+
+
 class PhysicalModel:
     """Sets a simulator model's parameters to nominal times per-parameter scales.
 
@@ -202,34 +210,37 @@ class PhysicalModel:
         arrays = {"actuator_gear": model.actuator_gear[:, 0], "body_mass": model.body_mass,
                   "geom_friction": model.geom_friction[:, 0],
                   **{q: getattr(model, attr) for q, attr in JOINT_QUANTITIES.items()}}  # fmt: skip
-        self._writes: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]] = []
+        self._writes: list[tuple[np.ndarray, np.ndarray, slice | np.ndarray, np.ndarray | None, np.ndarray | None]] = []
         self._additive: list[np.ndarray | None] = []
         for p in parameters:
             rows = np.array(p.rows)
             inertia = p.quantity == "body_mass"
             self._writes.append((
-                arrays[p.quantity], self._nominal[p.quantity][rows], rows,
+                arrays[p.quantity], self._nominal[p.quantity][rows], _index(rows),
                 model.body_inertia if inertia else None, self._nominal["body_inertia"][rows] if inertia else None,
             ))  # fmt: skip
             self._additive.append(None if p.reference is None else np.asarray(p.reference, float))
-        self._written = [np.nan] * len(parameters)  # the scale each parameter was last written at (none yet)
+        self._written = np.full(len(parameters), np.nan)  # the scale each parameter was last written at (none yet)
 
     def apply(self, scales: np.ndarray) -> None:
         """Nominal values times ``scales`` (one per parameter; 1 everywhere is the nominal robot).
 
         Only the parameters' own entries are written, and only those whose scale differs from
         the one this wrote last (the identification's finite differences call this once per
-        parameter and step, each probe moving one scale). Body inertia scales with mass.
-        ``mj_setConst`` is not run: the quantities it derives (subtree masses, solver
-        scalings) do not enter the smooth dynamics of a step.
+        parameter and step, each probe moving one scale: one comparison of the vectors finds
+        it). Body inertia scales with mass. ``mj_setConst`` is not run: the quantities it
+        derives (subtree masses, solver scalings) do not enter the smooth dynamics of a step.
         """
-        for k, ((target, nominal, rows, twin, twin_nominal), added, value) in enumerate(
-            zip(self._writes, self._additive, scales, strict=True)
-        ):
-            scale = float(value)
-            if scale == self._written[k]:
-                continue
-            self._written[k] = scale
+        scales = np.asarray(scales, float)
+        if scales.shape != self._written.shape:
+            raise ValueError(f"apply takes {len(self._written)} scales, got shape {scales.shape}")
+        moved = np.flatnonzero(scales != self._written)  # NaN (never written) differs from all
+        if moved.size == 0:
+            return
+        self._written[moved] = scales[moved]
+        for k in moved.tolist():
+            target, nominal, rows, twin, twin_nominal = self._writes[k]
+            added, scale = self._additive[k], float(scales[k])
             if added is not None:  # zero in the nominal model: an amount added above scale 1
                 target[rows] = nominal + added * max(scale - 1.0, 0.0)
                 continue

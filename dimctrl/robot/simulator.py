@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import contextlib
 import copy
-from collections.abc import Iterator
 from concurrent.futures import Executor
 
 import mujoco
@@ -39,6 +38,27 @@ def can_collide(model: mujoco.MjModel) -> bool:
     contype, conaffinity, body = model.geom_contype, model.geom_conaffinity, model.geom_bodyid
     passes = (contype[:, None] & conaffinity[None, :]) | (contype[None, :] & conaffinity[:, None])
     return bool(np.any((passes != 0) & (body[:, None] != body[None, :])))
+
+
+_RK4, _EULER = int(mujoco.mjtIntegrator.mjINT_RK4), int(mujoco.mjtIntegrator.mjINT_EULER)
+_UNCHANGED = contextlib.nullcontext()
+
+
+class _Integrating:
+    """Steps with another MuJoCo integrator within a block, the planned one restored after (a
+    plain context manager: this runs on every batch of probes)."""
+
+    __slots__ = ("_integrator", "_option", "_planned")
+
+    def __init__(self, option: mujoco.MjOption, integrator: int) -> None:
+        self._option, self._integrator, self._planned = option, integrator, 0
+
+    def __enter__(self) -> None:
+        self._planned = self._option.integrator
+        self._option.integrator = self._integrator
+
+    def __exit__(self, *exc: object) -> None:
+        self._option.integrator = self._planned
 
 
 INTEGRATORS: dict[str, mujoco.mjtIntegrator | None] = {
@@ -179,16 +199,11 @@ class BatchSimulator:
 
     # -- stepping --------------------------------------------------------------------------
 
-    @contextlib.contextmanager
-    def integrating(self, integrator: int | None) -> Iterator[None]:
+    def integrating(self, integrator: int | None) -> contextlib.AbstractContextManager[None]:
         """Within the block, step with the MuJoCo ``integrator`` (None: as the copy does)."""
-        planned = self.model.opt.integrator
-        if integrator is not None:
-            self.model.opt.integrator = integrator
-        try:
-            yield
-        finally:
-            self.model.opt.integrator = planned
+        if integrator is None:  # the common case, on every batch stepped: nothing to switch
+            return _UNCHANGED
+        return _Integrating(self.model.opt, integrator)
 
     def exactly(self) -> contextlib.AbstractContextManager[None]:
         """Within the block, step with the model's own integrator (the identification judges
@@ -206,12 +221,12 @@ class BatchSimulator:
         """Whether ``fast=True`` steps differently: this copy integrates by RK4 now (as it
         plans, or within :meth:`exactly`), and its probes can step by semi-implicit Euler, a
         quarter of the work."""
-        return self.model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
+        return int(self.model.opt.integrator) == _RK4
 
     def probing(self) -> contextlib.AbstractContextManager[None]:
         """Within the block, :meth:`step_one` steps as ``step(..., fast=True)`` does (by
         semi-implicit Euler where :attr:`fast_probes`): a run of probes set up once, not per step."""
-        return self.integrating(int(mujoco.mjtIntegrator.mjINT_EULER) if self.fast_probes else None)
+        return self.integrating(_EULER if self.fast_probes else None)
 
     def step(self, x: np.ndarray, action: np.ndarray, fast: bool = False) -> np.ndarray:
         """Next states of a batch: ``(B, nx)`` states, ``(B, m)`` actions -> ``(B, nx)``.
@@ -222,7 +237,7 @@ class BatchSimulator:
         x = np.atleast_2d(x)
         action = np.atleast_2d(action)
         out = np.empty_like(x)
-        probe = int(mujoco.mjtIntegrator.mjINT_EULER) if fast and self.fast_probes else None
+        probe = _EULER if fast and self.fast_probes else None
         with self.integrating(probe):
             self._run(self._data, self._ctrl, x, action, out)
         return out
@@ -240,7 +255,7 @@ class BatchSimulator:
         if self._side is None:
             self._side = mujoco.MjData(self.model)
         half, side = (x.shape[0] + 1) // 2, self._side
-        probe = int(mujoco.mjtIntegrator.mjINT_EULER) if fast and self.fast_probes else None
+        probe = _EULER if fast and self.fast_probes else None
         with self.integrating(probe):
             if pool is None:
                 self._run(self._data, self._ctrl, x[:half], action[:half], out[:half])

@@ -233,7 +233,8 @@ class _Inline(Executor):
 
 def test_the_helper_thread_changes_no_action_on_hopper(monkeypatch):
     """The reference on the helper thread, half the probes (the Jacobians', the identification's
-    on its twin copy, the delay bank's candidates) and a kept plan's feedback gains there give
+    on its twin copy, the delay bank's candidates), the identification's nominal prediction and
+    a kept plan's feedback gains there give
     the same actions as the same work on this thread (OSQP's time limit lifted: the solves
     then run to the same iterate)."""
     actions, kept = {}, {}
