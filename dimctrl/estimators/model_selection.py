@@ -14,8 +14,9 @@ two trusted ones the one whose errors over the trust window, each step judged be
 learning from it, are smaller: the simpler one unless the full one's are below
 ``simpler_ratio`` times its own. A
 prequential model selection: a model with parameters the data cannot pin predicts its next
-step worse, so the data must earn the full model its place. After the full model's first
-``simpler_steps`` updates the selection ends and the full model is used alone.
+step worse, so the data must earn the full model its place, and keeps earning it: by default
+the selection goes on for as long as the identification runs (``simpler_steps=None``); with a
+number it ends after the full model's first that many updates and the full model is used alone.
 
 Rivals (:attr:`PhysicsConfig.rivals`): further simpler models of one quantity each, the
 damping alone or the added armature alone, identified beside the gears alike. The simpler
@@ -135,9 +136,10 @@ class SelectedIdentifier:
 
     @property
     def active(self) -> bool:
-        """Whether the simpler model still competes: over the full model's first
-        ``simpler_steps`` updates, and as many after each change it detects."""
-        return self.simpler is not None and self.full.updates - self.young_from < self.config.simpler_steps
+        """Whether the simpler model still competes: always (``simpler_steps=None``), or over the
+        full model's first ``simpler_steps`` updates, and as many after each change it detects."""
+        steps = self.config.simpler_steps
+        return self.simpler is not None and (steps is None or self.full.updates - self.young_from < steps)
 
     @property
     def rivals_compete(self) -> bool:

@@ -275,8 +275,22 @@ class PhysicsConfig:
     ``prior_weight``): one transition places a gear, so the prior need barely hold it."""
     simpler_ratio: float = 0.8
     """How much better (in windowed squared error) the full model must predict to be used."""
-    simpler_steps: int = 100
-    """The selection runs over the full model's first this many updates."""
+    simpler_steps: int | None = None
+    """The selection runs over the full model's first this many updates (and as many after a
+    detected change), then the full model is used alone; None, the default: for as long as the
+    identification runs, the leading simpler model (after :attr:`rival_steps`) learning beside
+    the full one at every step and used wherever the full one does not predict better by
+    :attr:`simpler_ratio`. A full model can explain a change by parameters that did not
+    change: kept over Hopper's episodes it read motors at 1.5x as 1.24-1.33x with the leg at
+    0.7x and the torso at 0.8x of their masses, and with the selection ended after 100 updates
+    that estimate predicted; going on, the gears alone are chosen there (10 of 10 episodes)
+    and the full model on the lighter torso (9 of 10). Measured (MPC, 1000 OSQP iterations,
+    both protocols, all four tasks; 100 -> None): at 20 episodes Hopper's stronger motors kept
+    -0.06 -> 0.09 (the gain correction 0.43; the bar met by its interval only with None), the
+    load at step 200 -0.06 -> 0.23, the other cells within their spread, IDP, IP and Reacher
+    within 0.02 (``docs/results/horizon/README.md``). Its cost: the leading simpler model's
+    step at its estimate and one per scale at every call (Hopper's median call 1262 -> 1616
+    µs side by side, IDP's 1272 -> 1441)."""
     change_steps: int = 1
     """Steps of the recent error the change test averages."""
     change_floor: float = 0.01
@@ -362,7 +376,7 @@ class PhysicsConfig:
             raise ValueError(f"config field 'rival_steps' must be >= 0, got {self.rival_steps}")
         if set(self.rivals or ()) - set(QUANTITIES):
             raise ValueError(f"config field 'rivals': unknown {sorted(set(self.rivals or ()) - set(QUANTITIES))}")
-        if set(self.simpler) - set(QUANTITIES) or not 0 < self.simpler_ratio <= 1 or self.simpler_steps < 0:
+        if set(self.simpler) - set(QUANTITIES) or not 0 < self.simpler_ratio <= 1 or (self.simpler_steps or 0) < 0:
             raise ValueError(
                 "config fields need simpler among the quantities, simpler_ratio in (0, 1], simpler_steps >= 0"
             )

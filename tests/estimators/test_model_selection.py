@@ -153,6 +153,17 @@ def test_the_selection_ends_after_its_steps_and_its_state_round_trips():
     assert other.selected == "full" and other.simpler.updates == 0
 
 
+def test_by_default_the_selection_goes_on_and_keeps_the_gears_where_they_alone_changed():
+    params, learn = _setup(_weak)
+    ident = SelectedIdentifier(params, GEARS)  # simpler_steps=None
+    for _ in range(120):  # past the 100 updates the selection used to end after
+        learn(ident)
+    assert ident.active and ident.simpler is not None and ident.simpler.updates == 120
+    assert ident.selected == "simpler"  # the full model's extra parameters predict no better
+    gear = next(i for i, p in enumerate(params) if p.quantity == "actuator_gear")
+    assert abs(ident.used_scales[gear] - 0.3) < 0.03
+
+
 def test_no_simpler_model_where_it_would_be_the_full_one():
     params = parameters_of(BatchSimulator(ENV).model, ("actuator_gear",))
     ident = SelectedIdentifier(params, GEARS)
