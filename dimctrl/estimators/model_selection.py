@@ -182,14 +182,29 @@ class SelectedIdentifier:
         """Both models learn from one real transition (see :meth:`PhysicsIdentifier.observe`,
         ``twin`` too); then the selection, and ``physical`` is left at :attr:`used_scales`."""
         active, rivals = self.active, self.rivals_compete
+        turns: list[tuple[PhysicsIdentifier, Any, ProbeTwin | None]] = []  # who learns, in order
         if active:
             for k, (index, model) in enumerate(self.candidates):
                 if rivals or k == self.lead:
                     subset = functools.partial(_Subset, index=index, p=self.p)
-                    sub_twin = None if twin is None else twin.subset(subset)
-                    model.observe(sim, subset(physical), x, a, x_next, weight, nominal_next, learn, measured, sub_twin)
+                    turns.append((model, subset(physical), None if twin is None else twin.subset(subset)))
+        turns.append((self.full, physical, twin))
+        # Every twin half started at once, in this order: the twin steps the next model's half
+        # while this thread still works on the model before (the same steps on each MjData).
+        ahead: list[Future[np.ndarray] | None] = []
         changes = self.full.changes
-        self.full.observe(sim, physical, x, a, x_next, weight, nominal_next, learn, measured, twin)
+        try:
+            if len(turns) > 1:
+                ahead = [model.start_twin_half(sim, x, a, its_twin, learn) for model, _, its_twin in turns]
+            for k, (model, its_physical, its_twin) in enumerate(turns):
+                started = ahead[k] if ahead else None
+                model.observe(
+                    sim, its_physical, x, a, x_next, weight, nominal_next, learn, measured, its_twin, started
+                )  # fmt: skip
+        finally:  # the twin's MjData is free again only once every half has ended
+            for started in ahead:
+                if started is not None:
+                    started.result()
         if self.full.changes != changes and self.simpler is not None:
             # A changed robot: the full model restarts from few data, which placed damping at its
             # bound from two transitions (InvertedDoublePendulum, poles and motor randomised per

@@ -86,6 +86,41 @@ def stepped_at(
     return out
 
 
+def twin_half(sim: Any, x: np.ndarray, a: np.ndarray, scales: list[np.ndarray], twin: ProbeTwin) -> Future[np.ndarray]:
+    """The twin's half of :func:`stepped_at`'s batch, started on its thread now (with the
+    integrator ``sim`` steps with now): where several identifications learn from one step in
+    turn, the twin steps the next one's half while this thread still works on the one before
+    (the same steps on each ``MjData``, in the same order). Only where the batch splits:
+    :func:`splits`."""
+    half, integrator = (len(scales) + 1) // 2, int(sim.model.opt.integrator)
+    out = np.empty((len(scales) - half, len(x)))
+
+    def step() -> np.ndarray:
+        _stepped_in_order(twin.sim, twin.physical, x, a, scales[half:], out, integrator)
+        return out
+
+    return twin.pool.submit(step)
+
+
+def splits(scales: list[np.ndarray]) -> bool:
+    """Whether :func:`stepped_at` gives a twin a half of ``scales``."""
+    return (len(scales) + 1) // 2 != len(scales)
+
+
+def _stepped_with_half(
+    sim: Any, physical: Any, x: np.ndarray, a: np.ndarray, scales: list[np.ndarray], there: Future[np.ndarray]
+) -> np.ndarray:
+    """:func:`stepped_at` whose twin half was started already (:func:`twin_half`)."""
+    out = np.empty((len(scales), len(x)))
+    half = (len(scales) + 1) // 2
+    try:
+        _stepped_in_order(sim, physical, x, a, scales[:half], out[:half])
+    finally:  # the twin's MjData is free again only once its half has ended
+        rest = there.result()
+    out[half:] = rest
+    return out
+
+
 def _stepped_in_order(
     sim: Any, physical: Any, x: np.ndarray, a: np.ndarray, scales: list[np.ndarray], out: np.ndarray,
     integrator: int | None = None,
@@ -474,6 +509,7 @@ class PhysicsIdentifier:
         self, sim: Any, physical: Any, x: np.ndarray, a: np.ndarray, x_next: np.ndarray,
         weight: np.ndarray, nominal_next: np.ndarray | Future[np.ndarray], learn: bool = True,
         measured: np.ndarray | None = None, twin: ProbeTwin | None = None,
+        ahead: Future[np.ndarray] | None = None,
     ) -> None:  # fmt: skip
         """Learn from one real transition ``(x, a) -> x_next``.
 
@@ -485,7 +521,8 @@ class PhysicsIdentifier:
         state that was not measured. ``measured``: with noisy sensors, the
         raw measurement whose filtered state ``x_next`` is; the trust and change tests judge
         the predictions against it (see :meth:`update`). ``twin``: half the sensitivities'
-        probes step there meanwhile (:func:`stepped_at`). Leaves ``physical`` set to
+        probes step there meanwhile (:func:`stepped_at`); ``ahead``: that half started already
+        (:meth:`start_twin_half`), waited for here. Leaves ``physical`` set to
         :attr:`used_scales`.
         """
         if self.p:
@@ -496,10 +533,13 @@ class PhysicsIdentifier:
             if learn:  # the sensitivities: one step up per parameter, from a base stepped alike
                 fast = self.fast_probes and getattr(sim, "fast_probes", False)
                 stepped = np.empty((self.p + 1, len(x)))
-                probes = list(self._at(self.theta[None] + h * np.eye(self.p)))  # one coordinate up each
+                probes = self.probes()
                 with sim.probing() if fast else contextlib.nullcontext():
                     stepped[0] = sim.step_one(x, a) if fast else at_estimate
-                    stepped[1:] = stepped_at(sim, physical, x, a, probes, twin)
+                    if ahead is not None:  # its twin half started already
+                        stepped[1:] = _stepped_with_half(sim, physical, x, a, probes, ahead)
+                    else:
+                        stepped[1:] = stepped_at(sim, physical, x, a, probes, twin)
                 J = weight[:, None] * (stepped[1:] - stepped[:1]).T / h
             nominal_next = resolved(nominal_next)
             judged = None  # with noisy sensors: the predictions against the raw measurement
@@ -507,6 +547,22 @@ class PhysicsIdentifier:
                 judged = (weight * (measured - at_estimate), weight * (measured - nominal_next))
             self.update(weight * (x_next - at_estimate), J, weight * (x_next - nominal_next), learn, judged)
         physical.apply(self.used_scales)
+
+    def probes(self) -> list[np.ndarray]:
+        """The scales of the sensitivities' probes at the estimate: one coordinate up each."""
+        return list(self._at(self.theta[None] + self.config.fd_step * np.eye(self.p)))
+
+    def start_twin_half(
+        self, sim: Any, x: np.ndarray, a: np.ndarray, twin: ProbeTwin | None, learn: bool = True
+    ) -> Future[np.ndarray] | None:
+        """The twin's half of the next :meth:`observe`'s probes of ``(x, a)``, started on its
+        thread now (:func:`twin_half`), or None where that observe would not split them (no
+        twin, nothing to learn, too few parameters, or probes stepped by Euler)."""
+        fast = self.fast_probes and getattr(sim, "fast_probes", False)
+        if twin is None or not learn or not self.p or fast:
+            return None
+        probes = self.probes()
+        return twin_half(sim, x, a, probes, twin) if splits(probes) else None
 
     def update(
         self, residual: np.ndarray, jacobian: np.ndarray, nominal_residual: np.ndarray, learn: bool = True,

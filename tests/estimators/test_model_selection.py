@@ -241,3 +241,40 @@ def test_a_change_undone_at_the_next_start_leaves_the_full_model_as_it_was_befor
     assert ident.begin_episode()  # the next episode: back to the estimate from before the change
     assert ident.young_from == 0 and not ident.active and ident.selected == "full"
     np.testing.assert_allclose(ident.used_scales, settled)
+
+
+def test_the_twin_halves_started_ahead_identify_as_each_model_in_turn(monkeypatch):
+    # With a twin, every learning model's twin half is started at once (the helper steps the full
+    # model's half while this thread still works on the gears model's); each MjData steps the
+    # same probes in the same order as when each model splits its probes in its own turn, so
+    # the estimates are the same to the bit.
+    from concurrent.futures import ThreadPoolExecutor
+
+    from dimctrl.estimators.physics_id import ProbeTwin
+
+    real, nominal = BatchSimulator(ENV), BatchSimulator(ENV)
+    real.model.actuator_gear[:, 0] *= 0.4
+    runs = []
+    with ThreadPoolExecutor(1) as pool:
+        for mode in ("in turn", "ahead"):
+            if mode == "in turn":  # no half started ahead: each model's observe splits its own
+                monkeypatch.setattr(PhysicsIdentifier, "start_twin_half", lambda *args, **kwargs: None)
+            else:
+                monkeypatch.undo()
+            predictor, twin_sim = BatchSimulator(ENV), BatchSimulator(ENV)
+            params = parameters_of(predictor.model, QUANTITIES, grouped=True)
+            physical = PhysicalModel(predictor.model, params)
+            twin = ProbeTwin(twin_sim, PhysicalModel(twin_sim.model, params), executor=pool)
+            ident = SelectedIdentifier(params, PhysicsConfig(simpler=("actuator_gear",), rivals=("joint_damping",)))
+            rng = np.random.default_rng(1)
+            for _ in range(40):
+                x = np.concatenate([rng.normal(0, 0.1, 3), rng.normal(0, 0.5, 3)])
+                a = rng.uniform(-1, 1, (1, 1))
+                nxt, nominal_next = real.step(x, a)[0], nominal.step(x, a)[0]
+                ident.observe(predictor, physical, x, a, nxt, np.ones(6), nominal_next, twin=twin)
+            runs.append((ident.full.scales, [m.scales for _, m in ident.candidates], ident.selected))
+    assert len(runs[0][1]) == 2 and not np.allclose(runs[0][0], 1.0)  # the gears, damping's rival, the full model
+    np.testing.assert_array_equal(runs[1][0], runs[0][0])
+    for ours, theirs in zip(runs[1][1], runs[0][1], strict=True):
+        np.testing.assert_array_equal(ours, theirs)
+    assert runs[1][2] == runs[0][2]
