@@ -35,7 +35,7 @@ import numpy as np
 from dimctrl.config import check_types
 from dimctrl.robot.physics import JOINT_QUANTITIES, QUANTITIES, Parameter
 from dimctrl.small_linalg import solve
-from dimctrl.threads import helper, resolved, side_by_side
+from dimctrl.threads import helper, resolved
 
 
 @dataclass(frozen=True)
@@ -72,18 +72,11 @@ def stepped_at(
     ``MjData``, so the numbers do not depend on the threads' timing. Measured on Hopper, where
     a probe's RK4 step through the contacts takes 150-180 µs: see ``docs/controller.md``.
     """
-    out = np.empty((len(scales), len(x)))
-    half = (len(scales) + 1) // 2
-    if twin is None or half == len(scales):
+    if twin is None or not splits(scales):
+        out = np.empty((len(scales), len(x)))
         _stepped_in_order(sim, physical, x, a, scales, out)
         return out
-    integrator = int(sim.model.opt.integrator)
-    side_by_side(
-        twin.pool,
-        lambda: _stepped_in_order(sim, physical, x, a, scales[:half], out[:half]),
-        lambda: _stepped_in_order(twin.sim, twin.physical, x, a, scales[half:], out[half:], integrator),
-    )
-    return out
+    return _stepped_with_half(sim, physical, x, a, scales, twin_half(sim, x, a, scales, twin))
 
 
 def twin_half(sim: Any, x: np.ndarray, a: np.ndarray, scales: list[np.ndarray], twin: ProbeTwin) -> Future[np.ndarray]:
