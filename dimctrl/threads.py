@@ -1,6 +1,6 @@
 """One BLAS thread for a control step's linear algebra (:class:`OneBlasThread`), and one
 helper thread for the physics a control step can do side by side (:func:`helper`,
-:func:`side_by_side`, :func:`resolved`).
+:func:`side_by_side`, :func:`alongside`, :func:`resolved`).
 
 A control step's matrices are small (tens to a few hundred rows), but OpenBLAS splits the
 larger of its products over every core from about 260 thousand multiply-adds on (on Hopper the
@@ -115,7 +115,12 @@ def helper() -> ThreadPoolExecutor:
 def side_by_side(pool: Executor, here: Callable[[], _T], there: Callable[[], _U]) -> tuple[_T, _U]:
     """``there`` on ``pool``'s thread while ``here`` runs on this one; both results. The pool's
     task is waited for even where ``here`` raises: what it works on is free again only then."""
-    task = pool.submit(there)
+    return alongside(pool.submit(there), here)
+
+
+def alongside(task: Future[_U], here: Callable[[], _T]) -> tuple[_T, _U]:
+    """``here`` on this thread while ``task`` (started already) runs on its own; both results.
+    The task is waited for even where ``here`` raises (:func:`side_by_side`)."""
     try:
         mine = here()
     finally:

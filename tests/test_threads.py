@@ -64,3 +64,28 @@ def test_resolved_gives_a_value_or_its_futures_result():
     done = Future()
     done.set_result(3)
     assert resolved(done) == 3 and resolved(4) == 4
+
+
+def test_alongside_waits_for_a_task_started_before_even_where_this_side_fails():
+    import time
+    from concurrent.futures import ThreadPoolExecutor
+
+    from dimctrl.threads import alongside
+
+    with ThreadPoolExecutor(1) as pool:
+        ended = []
+
+        def slow() -> int:
+            time.sleep(0.05)
+            ended.append(True)
+            return 7
+
+        assert alongside(pool.submit(slow), lambda: 2) == (2, 7)
+
+        def fails() -> None:
+            raise RuntimeError("this side failed")
+
+        ended.clear()
+        with pytest.raises(RuntimeError, match="this side failed"):
+            alongside(pool.submit(slow), fails)
+        assert ended == [True]

@@ -35,7 +35,7 @@ import numpy as np
 from dimctrl.config import check_types
 from dimctrl.robot.physics import JOINT_QUANTITIES, QUANTITIES, Parameter
 from dimctrl.small_linalg import solve
-from dimctrl.threads import helper, resolved
+from dimctrl.threads import alongside, helper, resolved
 
 
 @dataclass(frozen=True)
@@ -106,11 +106,7 @@ def _stepped_with_half(
     """:func:`stepped_at` whose twin half was started already (:func:`twin_half`)."""
     out = np.empty((len(scales), len(x)))
     half = (len(scales) + 1) // 2
-    try:
-        _stepped_in_order(sim, physical, x, a, scales[:half], out[:half])
-    finally:  # the twin's MjData is free again only once its half has ended
-        rest = there.result()
-    out[half:] = rest
+    _, out[half:] = alongside(there, lambda: _stepped_in_order(sim, physical, x, a, scales[:half], out[:half]))
     return out
 
 
