@@ -151,6 +151,16 @@ _ALL = [
         lambda: ResidualConfig(side_thread="off"),
     ),
     _horizon(
+        "h-mpc-inline",
+        "h-mpc learning from each step before its action (by default after it where a step is dear: Hopper)",
+        lambda: ResidualConfig(deferred_learning="off"),
+    ),
+    _horizon(
+        "h-mpc-deferred",
+        "h-mpc learning from each step after its action, on every robot (by default where a step is dear)",
+        lambda: ResidualConfig(deferred_learning="on"),
+    ),
+    _horizon(
         "h-mpc-exact-probes",
         "h-mpc with every finite-difference probe integrated as the predictions are (RK4 on Hopper)",
         lambda: ResidualConfig(fast_probes=()),

@@ -1,6 +1,7 @@
 """One BLAS thread for a control step's linear algebra (:class:`OneBlasThread`), and one
 helper thread for the physics a control step can do side by side (:func:`helper`,
-:func:`side_by_side`, :func:`alongside`, :func:`resolved`).
+:func:`side_by_side`, :func:`alongside`, :func:`resolved`), and one worker thread for what a
+control step leaves for after its action (:func:`worker`).
 
 A control step's matrices are small (tens to a few hundred rows), but OpenBLAS splits the
 larger of its products over every core from about 260 thousand multiply-adds on (on Hopper the
@@ -110,6 +111,22 @@ def helper() -> ThreadPoolExecutor:
         if _HELPER is None or _HELPER[0] != os.getpid():
             _HELPER = (os.getpid(), ThreadPoolExecutor(max_workers=1, thread_name_prefix="dimctrl-helper"))
         return _HELPER[1]
+
+
+_WORKER: tuple[int, ThreadPoolExecutor] | None = None
+_WORKER_LOCK = threading.Lock()
+
+
+def worker() -> ThreadPoolExecutor:
+    """The process's one thread for work a control step leaves for after its action (the
+    identification learning from the step: ``ResidualConfig.deferred_learning``), started at
+    the first call (a forked child starts its own). Apart from :func:`helper`, so that its tasks
+    may hand the helper their physics and wait for it."""
+    global _WORKER
+    with _WORKER_LOCK:
+        if _WORKER is None or _WORKER[0] != os.getpid():
+            _WORKER = (os.getpid(), ThreadPoolExecutor(max_workers=1, thread_name_prefix="dimctrl-worker"))
+        return _WORKER[1]
 
 
 def side_by_side(pool: Executor, here: Callable[[], _T], there: Callable[[], _U]) -> tuple[_T, _U]:

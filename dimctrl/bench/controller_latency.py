@@ -55,12 +55,17 @@ SCENARIOS = {
 HORIZON_SETTINGS = (
     "horizon lqr", "horizon mpc", "horizon lqr learned", "horizon mpc learned", "horizon mpc adapted",
     "horizon mpc value", "horizon mpc held", "horizon mpc one-thread", "horizon mpc each-step",
+    "horizon mpc inline", "horizon mpc deferred",
 )  # fmt: skip
 """The horizon residual's settings; the ``learned`` and ``adapted`` ones (the learned state twin,
 identified or with its network adapted) run where the shipped artifact carries one; ``held``
 linearises every third step (``h-mpc-held``); ``one-thread`` uses no helper thread
 (``h-mpc-one-thread``); ``each-step`` solves a plan at every step (``h-mpc-each-step``; by
-default a plan is kept for up to three steps where nothing touches)."""
+default a plan is kept for up to three steps where nothing touches); ``inline`` learns from
+each step before its action, ``deferred`` after it on every robot (``h-mpc-inline``,
+``h-mpc-deferred``; by default after it on Hopper alone). Deferred learning is waited for
+between the calls, outside their time, and reported apart (``deferred_us``, and the sum
+``call_and_deferred_us`` against ``control_period_us``)."""
 
 
 @dataclass(frozen=True)
@@ -234,12 +239,17 @@ def time_horizon(env_id: str, name: str, cfg: LatencyConfig) -> dict[str, Any]:
     parts: list[dict[str, float]] = []
     planned: list[tuple[float, dict[str, float]]] = []  # the calls that solved a plan (not those that kept the last)
     counts = {"fallbacks": 0, "episodes": 0, "reused": 0}
+    deferred: list[float] = []  # each call's work left for after its action, in seconds (0: none)
 
     def record(k: int, obs: np.ndarray, elapsed: float, began: bool) -> None:
         d = ctrl.diagnostics
         assert d is not None
+        # The learning left for after the action, waited for here, outside the call's time: on a
+        # robot it runs while the robot moves, within the control period (the sum is reported).
+        later = ctrl.settle()
         if k >= cfg.warmup:
             compute.append(elapsed)
+            deferred.append(0.0 if later is None else later * 1e-6)
             parts.append(d.timings_us)
             counts["fallbacks"] += int(d.fallback)
             counts["reused"] += int(d.status == "reused")
@@ -262,6 +272,10 @@ def time_horizon(env_id: str, name: str, cfg: LatencyConfig) -> dict[str, Any]:
         "compute_us": _stats(compute),
         "split_us": split,
         "solve_us": {"median": split["solve"], "p99": None, "mean": None},
+        "deferred_learning": ctrl.model.deferred,
+        "deferred_us": _stats(deferred),
+        "call_and_deferred_us": _stats([c + d for c, d in zip(compute, deferred, strict=True)]),
+        "control_period_us": float(ctrl.robot.model.opt.timestep * ctrl.robot.frame_skip) * 1e6,
         "fallbacks": counts["fallbacks"],
         "plans_kept_share": counts["reused"] / len(compute),
         "planning_compute_us": _stats([t for t, _ in planned]),

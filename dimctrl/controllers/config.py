@@ -117,6 +117,19 @@ class ResidualConfig:
     batching the policy differ in the float32 network's last digits, and through contacts a
     probe stepped on another ``MjData`` differs at the constraint solver's tolerance (its warm
     start is that ``MjData``'s own)."""
+    deferred_learning: Literal["auto", "on", "off"] = "auto"
+    """Learn from a step after its action is sent: each call judges the measured state by the
+    innovation gate (and the delay bank) at once, acts, and leaves the identification's
+    sensitivities, its update and the model selection to a worker thread
+    (:func:`~dimctrl.threads.worker`) while the robot moves; the next call waits for them
+    first (:meth:`ResidualController.settle`), so the numbers do not depend on the threads'
+    timing. The plan of step :math:`k` then uses the estimate learned from the steps up to
+    :math:`k - 1`'s, one step older, as real-time MPC prepares during the control period what
+    it can (the action's latency is what the robot waits for; the work of a period still has
+    to fit in it). ``auto``: where the identification steps through contacts with RK4 and the
+    helper thread is in use (``side_thread``: Hopper, whose identification is most of a kept
+    call); ``on``: wherever physical parameters are identified; ``off``: within the call, as
+    before the action."""
     fast_probes: tuple[str, ...] = ()
     """Which finite-difference probes step by semi-implicit Euler where the simulator copies
     integrate by RK4 (with ``integrator="auto"``: the robots where a contact can occur, Hopper),
@@ -285,6 +298,10 @@ class ResidualConfig:
         if self.integrator not in ("auto", "model", "euler", "implicitfast"):
             raise ValueError(
                 f"config field 'integrator' must be auto, model, euler or implicitfast, got {self.integrator!r}"
+            )
+        if self.deferred_learning not in ("auto", "on", "off"):
+            raise ValueError(
+                f"config field 'deferred_learning' must be auto, on or off, got {self.deferred_learning!r}"
             )
         if self.side_thread not in ("auto", "on", "off"):
             raise ValueError(f"config field 'side_thread' must be auto, on or off, got {self.side_thread!r}")

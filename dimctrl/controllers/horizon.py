@@ -184,6 +184,7 @@ class ResidualController:
         """
         if not isinstance(facts, RobotFacts):
             raise ControllerError(f"the robot's facts are a RobotFacts, got {type(facts).__name__}")
+        self._model.settle()
         within = (self.policy_low, self.policy_high)
         act, delay, var = facts.resolve(self.m, self.n, within, self.config.slew, self.nominal.has_layout)
         self.facts, self.actuators, self.delay, self._sensor_var = facts, act, delay, var
@@ -226,8 +227,18 @@ class ResidualController:
         """What the controller knows of the robot, built on the tracking weights at first use."""
         return self._ready()
 
+    def settle(self) -> float | None:
+        """Wait for the identification still learning from the last step, where learning is
+        deferred (``ResidualConfig.deferred_learning``: it runs on a worker thread after
+        :meth:`compute` has returned the action, while the robot moves); an error it raised is
+        raised here. Every method that uses what the controller learned waits for it first, so
+        a control loop need not call this; a loop that times its calls may, between them.
+        Returns how long the learning took, in µs (None: none was in flight)."""
+        return self._model.settle()
+
     @on_one_blas_thread  # the tracking weights' nominal run
     def _ready(self) -> RobotModel:
+        self._model.settle()
         if not self._model.ready:
             scale, weight, contacts = tracking_weights(self.nominal, self.policy, self.seed)
             self._model.prepare(scale, weight, contacts)
@@ -281,12 +292,15 @@ class ResidualController:
             pretrained = loop.policy_actions(s[None], prev)[0]
             st.policy_output = pretrained if self.incremental else None
             status = "gain" if cfg.mode == "gain" else "supervised"
-            return self._send(pretrained, pretrained / model.gain, acted, None, status, False, gated, [start, t_id])
-        filtered = self._sensor_var is not None
-        pretrained, u0, ref1, status, fallback, times = loop.plan_step(st, self.actuators, x, s, filtered)
-        expected = ref1 if len(st.pending) == 0 else None
-        command = self.supervisor.blend(pretrained + u0, pretrained / model.gain)  # the gain correction to fall back to
-        return self._send(pretrained, command, acted, expected, status, fallback, gated, [start, t_id, *times])
+            action = self._send(pretrained, pretrained / model.gain, acted, None, status, False, gated, [start, t_id])
+        else:
+            filtered = self._sensor_var is not None
+            pretrained, u0, ref1, status, fallback, times = loop.plan_step(st, self.actuators, x, s, filtered)
+            expected = ref1 if len(st.pending) == 0 else None
+            command = self.supervisor.blend(pretrained + u0, pretrained / model.gain)  # the gain correction's
+            action = self._send(pretrained, command, acted, expected, status, fallback, gated, [start, t_id, *times])
+        model.start_learning()  # where it is deferred: the identification learns while the robot moves
+        return action
 
     act = compute
 

@@ -11,9 +11,10 @@ restores what it learned as one state (:meth:`RobotModel.state_dict`).
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Mapping
+import time
+from collections.abc import Iterator, Mapping
 from concurrent.futures import Future
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import mujoco
@@ -31,7 +32,7 @@ from dimctrl.estimators.state_filter import StateFilter
 from dimctrl.robot.learned_simulator import InputGains, LearnedSimulator, gain_parameters
 from dimctrl.robot.physics import PhysicalModel, drives_hinges, parameters_of
 from dimctrl.robot.simulator import BatchSimulator
-from dimctrl.threads import resolved, side_by_side
+from dimctrl.threads import on_one_blas_thread, resolved, side_by_side, worker
 
 RK4 = int(mujoco.mjtIntegrator.mjINT_RK4)
 """``side_thread="auto"`` uses the helper thread where the copies plan with RK4 (four
@@ -40,6 +41,21 @@ one thread / the reference and half the probes on the helper): Hopper (RK4 throu
 about 60 µs a control step) 6418 / 5007 µs; InvertedDoublePendulum (Euler copies, about
 15 µs) 3004 / 3235 µs, where the interpreter's work between the steps outweighs the physics
 the threads overlap."""
+
+
+@dataclass
+class _Step:
+    """One transition to learn from: the last state, the action applied, the state it reached,
+    the raw measurement (noisy sensors), whether to learn or only judge it; where learning is
+    deferred, the nominal robot's step and the full model's step at its estimate, judged."""
+
+    x_last: np.ndarray
+    applied: np.ndarray
+    x: np.ndarray
+    measured: np.ndarray | None
+    learn: bool
+    nominal_next: np.ndarray | None = None
+    judged: np.ndarray | None = None
 
 
 class RobotModel:
@@ -91,6 +107,13 @@ class RobotModel:
         self._twin: ProbeTwin | None = None  # the identification's second copy, where side_physics
         self.adaptation = NetworkAdaptation(state_twin, config.adaptation, seed) if config.adaptation.enabled else None
         self.delays = DelayEstimator(config.delay)
+        self.deferred = False
+        """Whether the identification learns from a step after its action
+        (``ResidualConfig.deferred_learning`` resolved, at :meth:`prepare`)."""
+        self._later: _Step | None = None  # the step the deferred learning is to learn from
+        self._learning: Future[float] | None = None  # that learning, in flight
+        self.deferred_us: float | None = None
+        """How long the last deferred learning took, in µs."""
         self.ready = False
 
     def prepare(self, scale: np.ndarray, weight: np.ndarray, contacts: bool) -> None:
@@ -134,6 +157,8 @@ class RobotModel:
         fast = "identification" in cfg.fast_probes or judged
         self.identifier = SelectedIdentifier(params, physics, fast_probes=fast)
         self._gears = [i for i, p in enumerate(params) if p.quantity == "actuator_gear"]
+        deferred = cfg.deferred_learning  # "auto": where the identification's RK4 probes use the twin (Hopper)
+        self.deferred = bool(params) and (deferred == "on" or (deferred == "auto" and self._twin is not None))
         correction = cfg.correction if not self.exact else replace(cfg.correction, enabled=False)
         self.correction = TwinCorrection(self.nx, self.m, scale, correction)
         self.correction.reset(basis=self.identifier.used_scales)  # what it is fitted on top of
@@ -186,6 +211,7 @@ class RobotModel:
         retired too), then the physics (:meth:`learn`).
         Returns the state to act on (``x`` itself, or where the innovation gate refused it, a
         glitch, the state predicted from the last step) and whether the gate refused it."""
+        self.settle()
         with self._identifying():
             if not noisy:
                 self.identify_delay(st, x, rest)
@@ -261,26 +287,75 @@ class RobotModel:
         """Learn from the last step, ending at the measured state ``x`` (with noisy sensors the
         filtered one, ``measured`` the raw measurement the identification's trust is judged
         by); returns whether the innovation gate refused ``x`` (a glitch: nothing learns from
-        it)."""
+        it). Where learning is :attr:`deferred`, only the gate judges ``x`` here and the rest
+        waits for :meth:`start_learning`."""
         if st.last_state is None or st.applied is None:
             return False
-        x_last, applied = st.last_state, st.applied
+        # From a state put in a glitch's place, or a step the delay bank says the action may
+        # not have reached yet: the gate only.
+        learn = not st.predicted_last and not self.delays.unsettled and self._learns(st.steps)
+        step = _Step(st.last_state, st.applied, x, measured, learn)
+        if not self.deferred:
+            return self._learn(step)
+        with self._nominal_next(step) as nominal_next:
+            step.nominal_next = resolved(nominal_next)
+            step.judged = self.identifier.judge(
+                self.predictor, self.physical, step.x_last, step.applied, x, self.weight, step.nominal_next
+            )  # fmt: skip
+        self._later = step
+        return self.identifier.last_rejected
+
+    @contextlib.contextmanager
+    def _nominal_next(self, step: _Step) -> Iterator[np.ndarray | Future[np.ndarray]]:
+        """The nominal robot's step from the last state (for the trust test), on the helper
+        thread where the twin is in use (ahead of the twin's half of the probes); the nominal
+        copy is free again only once it has ended."""
+        nominal_next: np.ndarray | Future[np.ndarray]
+        if self._twin is not None:
+            nominal_next = self._twin.pool.submit(self.nominal.step_one, step.x_last, step.applied)
+        else:
+            nominal_next = self.nominal.step_one(step.x_last, step.applied)
+        try:
+            yield nominal_next
+        finally:
+            resolved(nominal_next)
+
+    def start_learning(self) -> None:
+        """The deferred part of the last :meth:`learn` (the sensitivities, the update, the model
+        selection, the correction), started on the worker thread; :meth:`settle` waits for it."""
+        step, self._later = self._later, None
+        if step is None:
+            return
+
+        @on_one_blas_thread
+        def work() -> float:
+            start = time.perf_counter()
+            with self._identifying():
+                self._learn(step)
+            return (time.perf_counter() - start) * 1e6
+
+        self._learning = worker().submit(work)
+
+    def settle(self) -> float | None:
+        """Wait for the deferred learning in flight, if any (its error, if it raised, is raised
+        here); returns how long it took, in µs (None: none was in flight)."""
+        learning, self._learning = self._learning, None
+        if learning is None:
+            return None
+        self.deferred_us = learning.result()
+        return self.deferred_us
+
+    def _learn(self, step: _Step) -> bool:
+        """:meth:`learn` on one step; with ``step.judged``, its gate passed already."""
+        x_last, applied, x, measured, learn = step.x_last, step.applied, step.x, step.measured, step.learn
         if self.identifier.p:
-            nominal_next: np.ndarray | Future[np.ndarray]
-            if self._twin is not None:  # on the helper thread, ahead of the twin's half of the probes
-                nominal_next = self._twin.pool.submit(self.nominal.step_one, x_last, applied)
-            else:
-                nominal_next = self.nominal.step_one(x_last, applied)
-            # From a state put in a glitch's place, or a step the delay bank says the action may
-            # not have reached yet: the gate only.
-            learn = not st.predicted_last and not self.delays.unsettled and self._learns(st.steps)
-            try:
+            judged = step.nominal_next is not None and step.judged is not None
+            with contextlib.nullcontext(step.nominal_next) if judged else self._nominal_next(step) as nominal_next:
+                assert nominal_next is not None
                 self.identifier.observe(
                     self.predictor, self.physical, x_last, applied, x, self.weight, nominal_next, learn, measured,
-                    self._twin,
+                    self._twin, step.judged,
                 )  # fmt: skip
-            finally:  # the nominal copy is free again only once its step has ended
-                resolved(nominal_next)
             if self.identifier.last_rejected or not learn:
                 return self.identifier.last_rejected
             used = self.identifier.used_scales
@@ -324,6 +399,7 @@ class RobotModel:
 
     def set_true_model(self, model: Any) -> None:
         """Predict with a copy of ``model`` from now on (the ceiling only)."""
+        self.settle()
         if not self.exact or not isinstance(self.predictor, BatchSimulator):
             raise ControllerError("set_true_model is for the ceiling: build the controller with true_model=...")
         self.predictor.load_model(model)
@@ -334,6 +410,8 @@ class RobotModel:
         """Start an episode: the filter anew, the identification kept unless asked otherwise
         (where it detected a change in the last episode, as it stood before that:
         :attr:`PhysicsConfig.revert_changes`)."""
+        self.settle()
+        self._later = None
         if keep_identification and self.ready:
             if self.identifier.begin_episode():
                 self.correction.reset(basis=self.identifier.used_scales)
@@ -354,6 +432,7 @@ class RobotModel:
 
     def state_dict(self) -> dict[str, Any]:
         """The physical scales' recursive estimate, the correction's and the adaptation's."""
+        self.settle()
         return {
             "parameters": [p.name for p in self.identifier.parameters],
             **self.identifier.state_dict(),
@@ -371,6 +450,7 @@ class RobotModel:
         ControllerError
             If it is not a dict or names other parameters.
         """
+        self.settle()
         if not isinstance(state, Mapping):
             raise ControllerError(f"an identification state is a dict (identification_state()), got {type(state)}")
         names = [p.name for p in self.identifier.parameters]

@@ -177,10 +177,11 @@ class SelectedIdentifier:
     def observe(
         self, sim: Any, physical: Any, x: np.ndarray, a: np.ndarray, x_next: np.ndarray,
         weight: np.ndarray, nominal_next: np.ndarray | Future[np.ndarray], learn: bool = True,
-        measured: np.ndarray | None = None, twin: ProbeTwin | None = None,
+        measured: np.ndarray | None = None, twin: ProbeTwin | None = None, judged: np.ndarray | None = None,
     ) -> None:  # fmt: skip
         """Both models learn from one real transition (see :meth:`PhysicsIdentifier.observe`,
-        ``twin`` too); then the selection, and ``physical`` is left at :attr:`used_scales`."""
+        ``twin`` and ``judged`` too, the full model's); then the selection, and ``physical`` is
+        left at :attr:`used_scales`."""
         active, rivals = self.active, self.rivals_compete
         turns: list[tuple[PhysicsIdentifier, Any, ProbeTwin | None]] = []  # who learns, in order
         if active:
@@ -198,8 +199,10 @@ class SelectedIdentifier:
                 ahead = [model.start_twin_half(sim, x, a, its_twin, learn) for model, _, its_twin in turns]
             for k, (model, its_physical, its_twin) in enumerate(turns):
                 started = ahead[k] if ahead else None
+                its_judged = judged if model is self.full else None
                 model.observe(
-                    sim, its_physical, x, a, x_next, weight, nominal_next, learn, measured, its_twin, started
+                    sim, its_physical, x, a, x_next, weight, nominal_next, learn, measured, its_twin, started,
+                    its_judged,
                 )  # fmt: skip
         finally:  # the twin's MjData is free again only once every half has ended
             for started in ahead:
@@ -217,6 +220,18 @@ class SelectedIdentifier:
         self._choose(active)
         if self.simpler is not None:  # the full model's observe applied its own scales already
             physical.apply(self.used_scales)
+
+    def judge(
+        self, sim: Any, physical: Any, x: np.ndarray, a: np.ndarray, x_next: np.ndarray, weight: np.ndarray,
+        nominal_next: np.ndarray,
+    ) -> np.ndarray:  # fmt: skip
+        """The full model's innovation gate alone, ahead of :meth:`observe` (given the returned
+        step as ``judged``): see :meth:`PhysicsIdentifier.judge`; ``physical`` is left at
+        :attr:`used_scales`."""
+        at_estimate = self.full.judge(sim, physical, x, a, x_next, weight, nominal_next)
+        if self.simpler is not None:
+            physical.apply(self.used_scales)
+        return at_estimate
 
     def _reset_candidates(self) -> None:
         for _, model in self.candidates:

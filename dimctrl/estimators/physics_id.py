@@ -454,6 +454,7 @@ class PhysicsIdentifier:
         self.last_rejected = False
         """Whether the last step was kept out."""
         self._run = 0  # consecutive steps beyond the gate
+        self._worst = 0.0  # the last step's error the gate judged
         self._recent: deque[float] = deque(maxlen=self.config.window)  # the learned steps' errors
         self._history: deque[tuple[float, float]] = deque(maxlen=self.config.window + self.config.change_steps)
         self.changes = 0
@@ -498,7 +499,7 @@ class PhysicsIdentifier:
         self, sim: Any, physical: Any, x: np.ndarray, a: np.ndarray, x_next: np.ndarray,
         weight: np.ndarray, nominal_next: np.ndarray | Future[np.ndarray], learn: bool = True,
         measured: np.ndarray | None = None, twin: ProbeTwin | None = None,
-        ahead: Future[np.ndarray] | None = None,
+        ahead: Future[np.ndarray] | None = None, judged: np.ndarray | None = None,
     ) -> None:  # fmt: skip
         """Learn from one real transition ``(x, a) -> x_next``.
 
@@ -511,13 +512,14 @@ class PhysicsIdentifier:
         raw measurement whose filtered state ``x_next`` is; the trust and change tests judge
         the predictions against it (see :meth:`update`). ``twin``: half the sensitivities'
         probes step there meanwhile (:func:`stepped_at`); ``ahead``: that half started already
-        (:meth:`start_twin_half`), waited for here. Leaves ``physical`` set to
-        :attr:`used_scales`.
+        (:meth:`start_twin_half`), waited for here. ``judged``: the step at the estimate that
+        :meth:`judge` made, its gate passed already (not judged again). Leaves ``physical`` set
+        to :attr:`used_scales`.
         """
         if self.p:
             h = self.config.fd_step
             physical.apply(self.scales)
-            at_estimate = sim.step_one(x, a)
+            at_estimate = sim.step_one(x, a) if judged is None else judged
             J = np.zeros((len(x), self.p))
             if learn:  # the sensitivities: one step up per parameter, from a base stepped alike
                 fast = self.fast_probes and getattr(sim, "fast_probes", False)
@@ -531,11 +533,28 @@ class PhysicsIdentifier:
                         stepped[1:] = stepped_at(sim, physical, x, a, probes, twin)
                 J = weight[:, None] * (stepped[1:] - stepped[:1]).T / h
             nominal_next = resolved(nominal_next)
-            judged = None  # with noisy sensors: the predictions against the raw measurement
+            against = None  # with noisy sensors: the predictions against the raw measurement
             if measured is not None:
-                judged = (weight * (measured - at_estimate), weight * (measured - nominal_next))
-            self.update(weight * (x_next - at_estimate), J, weight * (x_next - nominal_next), learn, judged)
+                against = (weight * (measured - at_estimate), weight * (measured - nominal_next))
+            residuals = weight * (x_next - at_estimate), weight * (x_next - nominal_next)
+            self.update(residuals[0], J, residuals[1], learn, against, gated=judged is not None)
         physical.apply(self.used_scales)
+
+    def judge(
+        self, sim: Any, physical: Any, x: np.ndarray, a: np.ndarray, x_next: np.ndarray, weight: np.ndarray,
+        nominal_next: np.ndarray,
+    ) -> np.ndarray:  # fmt: skip
+        """The innovation gate alone on one real transition, ahead of learning from it: whether
+        ``x_next`` is a glitch (:attr:`last_rejected`) is known before the sensitivities' probes
+        and the update, which :meth:`observe` given the returned step at the estimate
+        (``judged``) then makes, later and perhaps on another thread. Leaves ``physical`` set to
+        :attr:`used_scales`."""
+        physical.apply(self.scales)
+        at_estimate = sim.step_one(x, a)
+        if self.p:
+            self.gate(weight * (x_next - at_estimate), weight * (x_next - nominal_next))
+        physical.apply(self.used_scales)
+        return at_estimate
 
     def probes(self) -> list[np.ndarray]:
         """The scales of the sensitivities' probes at the estimate: one coordinate up each."""
@@ -555,7 +574,7 @@ class PhysicsIdentifier:
 
     def update(
         self, residual: np.ndarray, jacobian: np.ndarray, nominal_residual: np.ndarray, learn: bool = True,
-        judged: tuple[np.ndarray, np.ndarray] | None = None,
+        judged: tuple[np.ndarray, np.ndarray] | None = None, gated: bool = False,
     ) -> None:  # fmt: skip
         """One step of data, all weighted: the error at the estimate ``(n,)``, its Jacobian in the
         log-scales ``(n, p)``, and the error with the nominal parameters ``(n,)``.
@@ -573,23 +592,19 @@ class PhysicsIdentifier:
         larger, as with sensor noise), the step is refused (:attr:`last_rejected`), unless
         ``gate_run`` steps in a row were refused already (a persistent error is the robot). A
         refused or a non-finite step, or one with ``learn=False``, changes no estimate.
+        ``gated``: :meth:`gate` judged this step already.
         """
         if self.p == 0:
             return
         cfg = self.config
-        checked = (residual, nominal_residual, jacobian) if learn else (residual, nominal_residual)
-        finite = all(np.isfinite(a).all() for a in checked)
-        worst = min(np.abs(residual).max(), np.abs(nominal_residual).max()) if finite else np.inf
-        level = max(cfg.gate, cfg.gate_spread * statistics.median(self._recent)) if self._recent else cfg.gate
-        beyond = worst > level
-        self._run = self._run + 1 if beyond else 0
-        self.last_rejected = not finite or (beyond and self._run <= cfg.gate_run)
-        if self.last_rejected:  # a glitch: neither the estimate nor the nominal robot explains it
-            self.rejected += 1
+        if not gated and self.gate(residual, nominal_residual, jacobian if learn else None):
             return
-        if not learn:
+        if self.last_rejected or not learn:
             return
-        self._recent.append(float(worst))
+        if gated and not np.isfinite(jacobian).all():  # judged before its sensitivities were made
+            self.last_rejected, self.rejected = True, self.rejected + 1
+            return
+        self._recent.append(self._worst)
         error, nominal_error = judged if judged is not None else (residual, nominal_residual)
         self._detect_change(float(error @ error), float(nominal_error @ nominal_error))
         J = jacobian
@@ -620,6 +635,23 @@ class PhysicsIdentifier:
             fitted = error - J @ (self.theta - before)
             self._first_fit = float(error @ error) - float(fitted @ fitted)
             self.trusted = float(fitted @ fitted) < cfg.trust_ratio * float(nominal_error @ nominal_error)
+
+    def gate(self, residual: np.ndarray, nominal_residual: np.ndarray, jacobian: np.ndarray | None = None) -> bool:
+        """The innovation gate of :meth:`update` on one step's weighted errors (and, where
+        given, the finiteness of its Jacobian); returns whether the step is refused
+        (:attr:`last_rejected`)."""
+        cfg = self.config
+        checked = (residual, nominal_residual) if jacobian is None else (residual, nominal_residual, jacobian)
+        finite = all(np.isfinite(a).all() for a in checked)
+        worst = min(np.abs(residual).max(), np.abs(nominal_residual).max()) if finite else np.inf
+        level = max(cfg.gate, cfg.gate_spread * statistics.median(self._recent)) if self._recent else cfg.gate
+        beyond = worst > level
+        self._run = self._run + 1 if beyond else 0
+        self._worst = float(worst)
+        self.last_rejected = not finite or (beyond and self._run <= cfg.gate_run)
+        if self.last_rejected:  # a glitch: neither the estimate nor the nominal robot explains it
+            self.rejected += 1
+        return self.last_rejected
 
     def _detect_change(self, identified: float, nominal: float) -> None:
         """The change test (``change_ratio``) on this step's errors with the estimate and with

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import math
 
+import pytest
+
 from dimctrl.bench.controller_latency import LatencyConfig, plot, run_benchmark
 from dimctrl.cli import main
 
@@ -50,5 +52,14 @@ def test_tasks_without_a_sac_policy_get_the_horizon_settings(tmp_path):
         ("InvertedDoublePendulum-v5", "horizon mpc held", "simulator"),
         ("InvertedDoublePendulum-v5", "horizon mpc one-thread", "simulator"),
         ("InvertedDoublePendulum-v5", "horizon mpc each-step", "simulator"),
+        ("InvertedDoublePendulum-v5", "horizon mpc inline", "simulator"),
+        ("InvertedDoublePendulum-v5", "horizon mpc deferred", "simulator"),
     ]
     assert set(rows[0]["split_us"]) == {"identification", "rollouts", "jacobians", "solve"}
+    # IDP learns within its calls by default; the deferred setting's learning is timed apart.
+    by_name = {r["setting"]: r for r in rows}
+    assert not by_name["horizon mpc"]["deferred_learning"] and by_name["horizon mpc"]["deferred_us"]["median"] == 0
+    deferred = by_name["horizon mpc deferred"]
+    assert deferred["deferred_learning"] and deferred["deferred_us"]["median"] > 0
+    assert deferred["call_and_deferred_us"]["median"] > deferred["compute_us"]["median"]
+    assert deferred["control_period_us"] == pytest.approx(50_000)

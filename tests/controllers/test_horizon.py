@@ -1276,3 +1276,77 @@ def test_a_fresh_controller_identifies_the_dry_friction_of_an_arm_within_one_epi
     )  # 20 N m: twice its reference of a tenth of the peak torque
     ours, nominal = np.mean(errors, axis=0)
     assert ours < 0.1 * nominal
+
+
+# -- learning after the action ----------------------------------------------------------------
+
+
+def _fed(config: ResidualConfig, steps: int = 30) -> dict:
+    """The identification after the same random transitions of an IDP whose motor is at 0.4x,
+    fed to the controller's model step by step (the deferred learning waited for after each)."""
+    from dimctrl.controllers.diagnostics import ResidualState
+
+    ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", config=config)
+    model, real = ctrl.model, BatchSimulator(ctrl.robot)
+    real.model.actuator_gear[:, 0] *= 0.4
+    rng, st = np.random.default_rng(3), ResidualState()
+    x = np.concatenate([rng.normal(0, 0.05, 3), rng.normal(0, 0.2, 3)])
+    for k in range(steps):
+        a = rng.uniform(-0.5, 0.5, 1)
+        st.last_state, st.applied, st.sent, st.steps = x, a, [*st.sent, a], k + 1
+        x = real.step_one(x, a)
+        model.observe(st, x, np.zeros(1))
+        model.start_learning()
+        assert (model.settle() is not None) == model.deferred
+    return model.identifier.state_dict()
+
+
+def test_learning_after_the_action_learns_what_learning_before_it_does():
+    # Deferred, the gate judges the step at once and the rest learns on the worker thread; on
+    # the same transitions it reaches the same estimate as learning within the call.
+    inline, deferred = _fed(ResidualConfig(deferred_learning="off")), _fed(ResidualConfig(deferred_learning="on"))
+    assert inline["updates"] == deferred["updates"] == 30
+    assert abs(np.exp(inline["simpler"]["log_scale"][0]) - 0.4) < 0.01  # the gears model placed the weak motor
+    np.testing.assert_allclose(deferred["log_scale"], inline["log_scale"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(deferred["simpler"]["log_scale"], inline["simpler"]["log_scale"], rtol=0, atol=1e-9)
+    assert deferred["selected"] == inline["selected"]
+
+
+def test_on_hopper_the_identification_learns_after_the_action_and_readers_wait_for_it():
+    ctrl = ResidualController.from_artifact("dim-sac-Hopper-v5")
+    env = make_env("Hopper-v5", scenario="hopper-weak-actuators", seed=0)
+    obs, _ = env.reset(seed=0)
+    ctrl.reset(obs)
+    assert ctrl.model.deferred  # by default where the identification's RK4 probes use the twin
+    for k in range(6):
+        obs, *_ = env.step(ctrl.compute(obs))
+        if k > 0:  # from the second call on, a step to learn from: in flight once the action is out
+            assert ctrl._model._learning is not None
+    assert ctrl.identification_state()["updates"] == 5  # waited for: every transition learned from
+    assert ctrl._model._learning is None and ctrl.settle() is None
+    assert ctrl.model.deferred_us is not None and ctrl.model.deferred_us > 0
+
+
+def test_an_error_of_the_deferred_learning_is_raised_by_the_next_call(monkeypatch):
+    ctrl = ResidualController.from_artifact("dim-sac-Hopper-v5")
+    env = make_env("Hopper-v5", seed=0)
+    obs, _ = env.reset(seed=0)
+    ctrl.reset(obs)
+    obs, *_ = env.step(ctrl.compute(obs))
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("the identification broke")
+
+    monkeypatch.setattr(ctrl.model.identifier, "observe", broken)
+    action = ctrl.compute(obs)  # its action is out; the learning fails on the worker meanwhile
+    assert np.isfinite(action).all()
+    obs, *_ = env.step(action)
+    with pytest.raises(RuntimeError, match="the identification broke"):
+        ctrl.compute(obs)
+    monkeypatch.undo()
+    assert np.isfinite(ctrl.compute(obs)).all()  # nothing left in flight: the next call goes on
+
+
+def test_deferred_learning_is_checked():
+    with pytest.raises(ValueError, match="deferred_learning"):
+        ResidualConfig(deferred_learning="later")  # type: ignore[arg-type]
