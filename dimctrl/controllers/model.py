@@ -32,7 +32,7 @@ from dimctrl.estimators.state_filter import StateFilter
 from dimctrl.robot.learned_simulator import InputGains, LearnedSimulator, gain_parameters
 from dimctrl.robot.physics import PhysicalModel, drives_hinges, parameters_of
 from dimctrl.robot.simulator import BatchSimulator
-from dimctrl.threads import on_one_blas_thread, resolved, side_by_side, worker
+from dimctrl.threads import resolved, side_by_side, worker
 
 RK4 = int(mujoco.mjtIntegrator.mjINT_RK4)
 """``side_thread="auto"`` uses the helper thread where the copies plan with RK4 (four
@@ -327,8 +327,10 @@ class RobotModel:
         if step is None:
             return
 
-        @on_one_blas_thread
         def work() -> float:
+            # Not inside the one-BLAS-thread block (its products are small): entered from this
+            # thread as well, the next call's linearisation ran with two BLAS threads now and
+            # then and Hopper's actions varied from run to run (measured at the 7th-29th step).
             start = time.perf_counter()
             with self._identifying():
                 self._learn(step)
