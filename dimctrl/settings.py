@@ -99,7 +99,7 @@ _ALL = [
     _horizon("h-oracle", "the MPC predicting with the true robot (the ceiling)", ceiling=True, default=True),
     _horizon(
         "h-mpc-ff",
-        "h-mpc with the identified gears' feed-forward whatever the robot (by default not where contacts can occur)",
+        "h-mpc with the identified gears' feed-forward whatever the twin (by default where a simulator predicts)",
         lambda: ResidualConfig(feedforward="gears"),
     ),
     _horizon(

@@ -81,8 +81,8 @@ class ClosedLoop:
     def __init__(self, policy: Any, model: RobotModel, config: ResidualConfig, value: Any = None) -> None:
         self.policy, self.model, self.config, self.value = policy, model, config, value
         self.incremental = bool(getattr(policy, "incremental", False))
-        if config.feedforward == "auto":  # the gears where nothing touches (Hopper measured worse)
-            self.kind = "gears" if model.contact_free else "none"
+        if config.feedforward == "auto":  # the gears wherever a simulator predicts (not a learned twin)
+            self.kind = "gears" if isinstance(model.predictor, BatchSimulator) else "none"
         else:
             self.kind = config.feedforward
         self.feedforward = self.kind != "none"

@@ -164,16 +164,27 @@ class ResidualConfig:
     residual corrects what it leaves. ``gears``: the identified gear scales (the ceiling: the
     true robot's gears over the nominal ones); ``input-matrix``: the input matrix of the last
     step's linearisation projected on the nominal one; ``none``: the policy's actions as they
-    are; ``auto`` (the default): ``gears`` where the predictor is a simulator on which no
-    contact can occur, ``none`` otherwise (a learned twin; Hopper). Measured earlier (MPC,
+    are; ``auto`` (the default): ``gears`` where the predictor is a simulator, ``none`` for a
+    learned twin. Measured earlier (MPC,
     seeds 0-9, identification kept, 1000 OSQP iterations; mean return, none / input-matrix /
     gears): InvertedDoublePendulum with the motor at 2x 1187 / 8435 / 9357 (the gain
     correction 9357), 20x damping 8440 / 7519 / 8441 (input-matrix divides by the response of
     a damped joint, which is not a gain), motor 0.3x 8431 in all three, heavy poles 9357 /
-    8432 / 9357. Not on Hopper, where (none / gears) stronger motors gave 597 / 449 and the
-    lighter torso 810 / 398: the identification takes a lighter torso partly for stronger
-    motors, and the feedforward then divides by gears the robot does not have (with the true
-    robot, the ceiling, gears helped there: 873 / 1028 and 1030 / 1030)."""
+    8432 / 9357. On Hopper it was off until the model selection went on for as long as the
+    identification runs (``PhysicsConfig.simpler_steps``): before, (none / gears) stronger
+    motors gave 597 / 449 and the lighter torso 810 / 398, the full model taking a lighter
+    torso partly for stronger motors and the feed-forward dividing by gears the robot did not
+    have (with the true robot, the ceiling, gears helped there: 873 / 1028 and 1030 / 1030).
+    With the selection going on the gears alone are chosen on the stronger motors and the full
+    model on the lighter torso, and measured again (MPC, seeds 0-19 where a scenario is run at
+    20 episodes, 0-9 elsewhere, 1000 OSQP iterations, recovery kept / fresh, none -> gears):
+    the stronger motors -0.23 / 0.39 -> 0.27 / 1.27 at 20 episodes (the gain correction 0.43;
+    without the feed-forward the one cell of Hopper's to miss the bar), the load at step 200
+    0.16 / 0.27 -> -0.10 / 1.92, the motors weakening at step 200 -0.02 / -0.00 -> -0.05 /
+    0.56, the vertical damper -0.08 / 0.05 -> -0.32 / -0.42 (the gain correction -0.69), the
+    lighter torso at 10 episodes 1.38 / 1.37 -> 1.08 / 1.24, the low friction 0.07 / 0.04 ->
+    0.47 / 0.07; the nominal robot -0.6% -> -1.9% of the pretrained policy's return at 20
+    episodes, +1.9% -> -0.7% at 10 (``docs/results/horizon/README.md``)."""
     initial_gain: float | None = None
     """The actuator gain assumed for the first action on a robot nothing has been learned of
     (an episode's first step before the identification's first update; not for the ceiling):

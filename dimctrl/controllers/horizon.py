@@ -8,7 +8,11 @@ Each control step, from the measured observation :math:`s_k`:
    armature, masses, friction; :class:`~dimctrl.estimators.physics_id.PhysicsIdentifier`);
    one scale per quantity by default; optionally a correction :math:`\Theta [x; a; 1]` of
    what they leave
-   (:class:`~dimctrl.estimators.correction.TwinCorrection`, off by default).
+   (:class:`~dimctrl.estimators.correction.TwinCorrection`, off by default). On Hopper only
+   the innovation gate (and the delay bank) judge the step here; the sensitivities, the
+   update and the model selection run after the action is sent, on a worker thread while the
+   robot moves, and the next call waits for them (``ResidualConfig.deferred_learning``): the
+   plan then uses the estimate learned up to the step before.
 2. **Reference**: the nominal closed loop :math:`r_0 = x_k`, :math:`r_{j+1} = f(r_j, \pi(r_j))`,
    the nominal simulator rolled :math:`H` steps with the pretrained policy in the loop.
 3. **Prediction**: the real robot's closed loop without residual,

@@ -175,7 +175,7 @@ class RobotModel:
     @property
     def contact_free(self) -> bool:
         """Whether the predictor is a simulator on which no contact can occur (the ``auto``
-        settings' test: the gears' feed-forward and change detection there, not on Hopper)."""
+        settings' test: change detection and the rivals there, not on Hopper)."""
         return isinstance(self.predictor, BatchSimulator) and not self.predictor.contacts_possible
 
     @property

@@ -24,8 +24,17 @@ def tracking_weights(
     robot = sim.robot if isinstance(sim, BatchSimulator) else sim._map.robot
     key = ("state_scale", policy_key(policy), seed, type(sim).__name__)
     if key not in robot.cache:
-        robot.cache[key] = state_scale(sim, policy, seed)
+        robot.cache[key] = state_scale(_scratch(sim), policy, seed)
     return robot.cache[key]
+
+
+def _scratch(sim: Any) -> Any:
+    """A copy of a simulator to measure on, so that the controller's own copy starts its episodes
+    from a fresh ``MjData`` whether or not the measurement ran in its process: through Hopper's
+    contacts the constraint solver warm-starts from the last step, and the first controller of a
+    process (where the measurement stepped its nominal copy) ran other episodes than the ones
+    after it (hopper-combined, identification kept: from the 95th step on)."""
+    return BatchSimulator(sim.robot, integrator=sim.integrator) if isinstance(sim, BatchSimulator) else sim
 
 
 def state_scale(
@@ -104,7 +113,7 @@ def first_push_departs(sim: BatchSimulator, policy: Any, weight: np.ndarray, see
     """:func:`push_departs` of ``policy`` on ``sim``'s robot, computed on first use and cached."""
     key = ("first_push", policy_key(policy), seed)
     if key not in sim.robot.cache:
-        sim.robot.cache[key] = push_departs(sim, policy, weight, seed)
+        sim.robot.cache[key] = push_departs(_scratch(sim), policy, weight, seed)
     return bool(sim.robot.cache[key])
 
 

@@ -510,9 +510,9 @@ def test_with_the_gears_feedforward_the_gain_correction_is_the_horizons_nominal(
 
 
 @pytest.mark.parametrize("env_id", TASKS)
-def test_the_automatic_feedforward_uses_the_gears_where_nothing_can_touch(env_id):
+def test_the_automatic_feedforward_uses_the_gears_wherever_a_simulator_predicts(env_id):
     ctrl = ResidualController.from_artifact(f"dim-sac-{env_id}", config=ResidualConfig(feedforward="auto"))
-    assert ctrl.loop.kind == ("none" if env_id == "Hopper-v5" else "gears")
+    assert ctrl.loop.kind == "gears"
     assert ResidualController.from_artifact(f"dim-sac-{env_id}").loop.kind == ctrl.loop.kind  # the default
 
 
