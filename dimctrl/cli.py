@@ -858,12 +858,14 @@ def _bench_controller_latency(args: argparse.Namespace) -> int:
         parts = (
             "" if split is None else " / ".join(f"{split[k]:.0f}" for k in ("identification", "rollouts", "jacobians"))
         )
+        later = (r.get("deferred_us") or {}).get("median")
         rows.append(
             [r["env"], r["setting"], f"{c['median']:.0f}", f"{c['p99']:.0f}", "-" if solve is None else f"{solve:.0f}",
-             "" if ratio is None else f"{ratio:.1f}", str(r["fallbacks"]), parts]
+             "" if ratio is None else f"{ratio:.1f}", str(r["fallbacks"]), parts,
+             f"{later:.0f}" if r.get("deferred_learning") and later is not None else "-"]
         )  # fmt: skip
     columns = ["env", "setting", "compute median us", "p99 us", "solve median us", "ratio_vs_cvxpy", "fallbacks",
-               "identify / rollouts / jacobians us"]  # fmt: skip
+               "identify / rollouts / jacobians us", "learning after the action us"]  # fmt: skip
     _results_table("OneStepController.compute() per call", columns, rows)
     return 0
 
