@@ -281,7 +281,8 @@ class ResidualController:
         s = check_single_observation(obs, self.n, "ResidualController")
         model, loop, cfg, st = self._ready(), self.loop, self.config, self.state
         start = time.perf_counter()
-        measured, s, gated = self._measure(s, state)
+        measured, s, gated = model.measure(st, s, state, self.actuators.rest, self._sensor_var)
+        self.delay = model.delays.delay
         x = measured
         for a in st.pending:  # where the robot will be when this action reaches it
             x = model.step(x, a)
@@ -307,24 +308,6 @@ class ResidualController:
         return action
 
     act = compute
-
-    def _measure(self, s: np.ndarray, state: Any) -> tuple[np.ndarray, np.ndarray, bool]:
-        """The state of this step (measured, filtered, or predicted in a glitch's place), its
-        observation, and whether the innovation gate refused the measurement."""
-        st, model = self.state, self.model
-        raw = None  # with noisy sensors, the raw measurement beside the filtered state
-        if state is not None:
-            measured = self.robot.as_state(state)
-        else:
-            measured = self.nominal.state_of(s)[0]
-            if st.last_state is not None:
-                measured = self.nominal.unwrap(measured, st.last_state)
-            if self._sensor_var is not None:
-                raw, measured = measured, model.filtered(st, measured, s, self._sensor_var)
-                s = self.nominal.obs_of(measured)[0]
-        acted, gated = model.observe(st, measured, self.actuators.rest, self._sensor_var is not None, raw)
-        self.delay = model.delays.delay
-        return acted, (s if acted is measured else self.nominal.obs_of(acted)[0]), gated
 
     def _send(
         self, pretrained: np.ndarray, command: np.ndarray, acted: tuple[np.ndarray, float],

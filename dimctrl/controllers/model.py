@@ -224,6 +224,28 @@ class RobotModel:
             return self.step(st.last_state, st.applied), True
         return x, gated
 
+    def measure(
+        self, st: ResidualState, s: np.ndarray, state: Any, rest: np.ndarray, sensor_var: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray, bool]:
+        """This step's state from observation ``s`` (or the robot's measured ``state``), with
+        noisy sensors (``sensor_var``) filtered, after everything learned from the step ending
+        there (:meth:`observe`; ``rest``: what the robot applies before the first action): the
+        state to act on (measured, filtered, or predicted in a glitch's place), its observation,
+        and whether the innovation gate refused the measurement."""
+        self.settle()  # the filter's prior is the predictor: as the last step's learning left it
+        raw = None  # with noisy sensors, the raw measurement beside the filtered state
+        if state is not None:
+            measured = self.robot.as_state(state)
+        else:
+            measured = self.nominal.state_of(s)[0]
+            if st.last_state is not None:
+                measured = self.nominal.unwrap(measured, st.last_state)
+            if sensor_var is not None:
+                raw, measured = measured, self.filtered(st, measured, s, sensor_var)
+                s = self.nominal.obs_of(measured)[0]
+        acted, gated = self.observe(st, measured, rest, sensor_var is not None, raw)
+        return acted, (s if acted is measured else self.nominal.obs_of(acted)[0]), gated
+
     def _identifying(self) -> contextlib.AbstractContextManager[Any]:
         """The simulator copies stepping with the model's own integrator, where
         ``identify_integrator`` asks for it (the copies may plan with a cheaper one)."""
