@@ -151,6 +151,11 @@ _ALL = [
         lambda: ResidualConfig(side_thread="off"),
     ),
     _horizon(
+        "h-mpc-short-gears",
+        "h-mpc whose simpler models (the gears) forget at 0.99 a step instead of the full model's 0.999",
+        lambda: ResidualConfig(physics=PhysicsConfig(simpler_forgetting=0.99)),
+    ),
+    _horizon(
         "h-mpc-inline",
         "h-mpc learning from each step before its action (by default after it where a step is dear: Hopper)",
         lambda: ResidualConfig(deferred_learning="off"),

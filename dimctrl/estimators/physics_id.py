@@ -297,6 +297,21 @@ class PhysicsConfig:
     simpler_prior: float = 0.01
     """The simpler model's pull towards nominal, in units of one step's information (its
     ``prior_weight``): one transition places a gear, so the prior need barely hold it."""
+    simpler_forgetting: float | None = None
+    """The simpler models' forgetting per step (their ``forgetting``); None (the default): the
+    full model's. One transition places a gear, so a short memory costs the simpler model
+    little, and on Hopper a long one carries what the falls read into the next episode: kept
+    over the episodes, the foot's gear of the stronger motors (1.5x) read 1.16-1.36 at an
+    episode's end and 1.28-1.40 at the next one's start with 0.999 (1.45-1.47 within 100 steps
+    with 0.99). Measured on Hopper with 0.99 (setting ``h-mpc-short-gears``; MPC, seeds 0-9,
+    1000 OSQP iterations, kept / fresh, against the default): the stronger motors 0.58 / 0.50
+    -> 0.76 / 0.52 (0.90 kept over seeds 0-19 in a probe, against 0.27), the lighter torso 1.08
+    / 1.24 -> 1.35 / 1.15, the nominal robot -0.7% -> +0.9%, but the slew limit 0.21 / 0.24 ->
+    0.10 / 0.05 and the heavy torso kept -0.01 -> -0.05, the others within 0.05; at 20 episodes
+    (seeds 0-19) the stronger motors 0.27 / 1.27 -> 0.90 / 1.47 (the oracle 1.25 / 1.19), the
+    slew limit 0.25 / 0.20 -> 0.19 / 0.14, the load at step 200 -0.10 / 1.92 -> 0.04 / 1.97,
+    the randomised robot -0.05 / 0.03 -> -0.14 / 0.05, every cell passing the bar (five kept and
+    one fresh by their intervals). Not yet the default: measured once, after the tables."""
     simpler_ratio: float = 0.8
     """How much better (in windowed squared error) the full model must predict to be used."""
     simpler_steps: int | None = None
@@ -404,8 +419,8 @@ class PhysicsConfig:
             raise ValueError(
                 "config fields need simpler among the quantities, simpler_ratio in (0, 1], simpler_steps >= 0"
             )
-        if not 0.0 < self.forgetting <= 1.0:
-            raise ValueError("config field 'forgetting' must be in (0, 1]")
+        if not 0.0 < self.forgetting <= 1.0 or not 0.0 < (self.simpler_forgetting or 1.0) <= 1.0:
+            raise ValueError("config fields 'forgetting' and 'simpler_forgetting' must be in (0, 1]")
         if not 0.0 < self.bounds[0] < 1.0 < self.bounds[1]:
             raise ValueError("config field 'bounds' must satisfy 0 < low < 1 < high")
         if min(self.prior_weight, self.simpler_prior) < 0 or self.window < 1 or self.fd_step <= 0:

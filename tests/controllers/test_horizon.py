@@ -1350,3 +1350,14 @@ def test_an_error_of_the_deferred_learning_is_raised_by_the_next_call(monkeypatc
 def test_deferred_learning_is_checked():
     with pytest.raises(ValueError, match="deferred_learning"):
         ResidualConfig(deferred_learning="later")  # type: ignore[arg-type]
+
+
+def test_the_simpler_models_forget_as_told_and_by_default_as_the_full_one():
+    from dimctrl.settings import get_setting
+
+    for config, memory in ((ResidualConfig(), 0.999), (get_setting("h-mpc-short-gears").residual_config(), 0.99)):
+        identifier = ResidualController.from_artifact("dim-sac-Hopper-v5", config=config).model.identifier
+        assert identifier.full.config.forgetting == 0.999
+        assert [model.config.forgetting for _, model in identifier.candidates] == [memory]
+    with pytest.raises(ValueError, match="simpler_forgetting"):
+        PhysicsConfig(simpler_forgetting=1.5)
