@@ -151,9 +151,9 @@ _ALL = [
         lambda: ResidualConfig(side_thread="off"),
     ),
     _horizon(
-        "h-mpc-short-gears",
-        "h-mpc whose simpler models (the gears) forget at 0.99 a step instead of the full model's 0.999",
-        lambda: ResidualConfig(physics=PhysicsConfig(simpler_forgetting=0.99)),
+        "h-mpc-long-gears",
+        "h-mpc whose simpler models (the gears) keep the full model's memory (0.999 a step) where a contact can occur",
+        lambda: ResidualConfig(physics=PhysicsConfig(simpler_forgetting=0.999)),
     ),
     _horizon(
         "h-mpc-inline",

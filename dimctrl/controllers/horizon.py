@@ -282,30 +282,31 @@ class ResidualController:
         model, loop, cfg, st = self._ready(), self.loop, self.config, self.state
         start = time.perf_counter()
         measured, s, gated = model.measure(st, s, state, self.actuators.rest, self._sensor_var)
-        self.delay = model.delays.delay
-        x = measured
-        for a in st.pending:  # where the robot will be when this action reaches it
-            x = model.step(x, a)
-        if st.pending:
-            s = self.nominal.obs_of(x)[0]
-        t_id = time.perf_counter()
-        err = 0.0 if st.expected is None else float(np.sqrt(np.mean((model.weight * (measured - st.expected)) ** 2)))
-        clipped, acted = self.diagnostics is not None and self.diagnostics.clipped, (measured, err)
-        weight = self.supervisor.update(err, None, None, clipped) if cfg.mode in ("lqr", "mpc") else 1.0
-        if cfg.mode == "gain" or weight <= 0.0:  # the plain gain correction
-            prev = loop.previous(st)[None] if self.incremental else None
-            pretrained = loop.policy_actions(s[None], prev)[0]
-            st.policy_output = pretrained if self.incremental else None
-            status = "gain" if cfg.mode == "gain" else "supervised"
-            action = self._send(pretrained, pretrained / model.gain, acted, None, status, False, gated, [start, t_id])
-        else:
-            filtered = self._sensor_var is not None
-            pretrained, u0, ref1, status, fallback, times = loop.plan_step(st, self.actuators, x, s, filtered)
-            expected = ref1 if len(st.pending) == 0 else None
-            command = self.supervisor.blend(pretrained + u0, pretrained / model.gain)  # the gain correction's
-            action = self._send(pretrained, command, acted, expected, status, fallback, gated, [start, t_id, *times])
-        model.start_learning()  # where it is deferred: the identification learns while the robot moves
-        return action
+        try:
+            self.delay = model.delays.delay
+            x = measured
+            for a in st.pending:  # where the robot will be when this action reaches it
+                x = model.step(x, a)
+            if st.pending:
+                s = self.nominal.obs_of(x)[0]
+            t_id = time.perf_counter()
+            err = model.tracking_error(measured, st.expected)
+            clipped, acted = self.diagnostics is not None and self.diagnostics.clipped, (measured, err)
+            weight = self.supervisor.update(err, None, None, clipped) if cfg.mode in ("lqr", "mpc") else 1.0
+            if cfg.mode == "gain" or weight <= 0.0:  # the plain gain correction
+                prev = loop.previous(st)[None] if self.incremental else None
+                pretrained = loop.policy_actions(s[None], prev)[0]
+                st.policy_output = pretrained if self.incremental else None
+                command, expected, fallback, times = pretrained / model.gain, None, False, []
+                status = "gain" if cfg.mode == "gain" else "supervised"
+            else:
+                filtered = self._sensor_var is not None
+                pretrained, u0, ref1, status, fallback, times = loop.plan_step(st, self.actuators, x, s, filtered)
+                expected = ref1 if len(st.pending) == 0 else None
+                command = self.supervisor.blend(pretrained + u0, pretrained / model.gain)  # the gain correction's
+            return self._send(pretrained, command, acted, expected, status, fallback, gated, [start, t_id, *times])
+        finally:  # where it is deferred, the learning from this step runs while the robot moves (on an error too)
+            model.start_learning()
 
     act = compute
 

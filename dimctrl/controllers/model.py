@@ -151,6 +151,9 @@ class RobotModel:
             physics = replace(physics, trust_cap=3.0 if self.contact_free else 0.0)
         if physics.retrust is None:  # trust earned again each episode where that detection is off
             physics = replace(physics, retrust=not self.contact_free)
+        if physics.simpler_forgetting is None:  # a shorter memory for the gears where a contact can occur
+            short = physics.forgetting if self.contact_free else min(physics.forgetting, 0.99)
+            physics = replace(physics, simpler_forgetting=short)
         # Judged in the model's own integrator, the sensitivities stepped as the copies plan.
         predictor = self.predictor
         judged = cfg.identify_integrator == "judged" and isinstance(predictor, BatchSimulator) and predictor.cheaper
@@ -200,6 +203,11 @@ class RobotModel:
         for k, i in enumerate(self._gears):
             gains[k] = used[i]
         return gains
+
+    def tracking_error(self, measured: np.ndarray, expected: np.ndarray | None) -> float:
+        """The RMS, in typical one-step changes, of the ``measured`` state minus the ``expected``
+        one (the reference's first step planned at the last call; 0 where there is none)."""
+        return 0.0 if expected is None else float(np.sqrt(np.mean((self.weight * (measured - expected)) ** 2)))
 
     def observe(
         self, st: ResidualState, x: np.ndarray, rest: np.ndarray, noisy: bool = False,

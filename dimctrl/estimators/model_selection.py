@@ -230,9 +230,10 @@ class SelectedIdentifier:
         """The full model's innovation gate alone, ahead of :meth:`observe` (given the returned
         step as ``judged``): see :meth:`PhysicsIdentifier.judge`; ``physical`` is left at
         :attr:`used_scales`."""
-        at_estimate = self.full.judge(sim, physical, x, a, x_next, weight, nominal_next)
-        if self.simpler is not None:
-            physical.apply(self.used_scales)
+        if self.simpler is None:
+            return self.full.judge(sim, physical, x, a, x_next, weight, nominal_next)
+        at_estimate = self.full.judge(sim, physical, x, a, x_next, weight, nominal_next, restore=False)
+        physical.apply(self.used_scales)  # the selection's, once
         return at_estimate
 
     def _reset_candidates(self) -> None:

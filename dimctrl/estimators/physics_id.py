@@ -298,20 +298,22 @@ class PhysicsConfig:
     """The simpler model's pull towards nominal, in units of one step's information (its
     ``prior_weight``): one transition places a gear, so the prior need barely hold it."""
     simpler_forgetting: float | None = None
-    """The simpler models' forgetting per step (their ``forgetting``); None (the default): the
-    full model's. One transition places a gear, so a short memory costs the simpler model
-    little, and on Hopper a long one carries what the falls read into the next episode: kept
-    over the episodes, the foot's gear of the stronger motors (1.5x) read 1.16-1.36 at an
-    episode's end and 1.28-1.40 at the next one's start with 0.999 (1.45-1.47 within 100 steps
-    with 0.99). Measured on Hopper with 0.99 (setting ``h-mpc-short-gears``; MPC, seeds 0-9,
-    1000 OSQP iterations, kept / fresh, against the default): the stronger motors 0.58 / 0.50
-    -> 0.76 / 0.52 (0.90 kept over seeds 0-19 in a probe, against 0.27), the lighter torso 1.08
-    / 1.24 -> 1.35 / 1.15, the nominal robot -0.7% -> +0.9%, but the slew limit 0.21 / 0.24 ->
-    0.10 / 0.05 and the heavy torso kept -0.01 -> -0.05, the others within 0.05; at 20 episodes
-    (seeds 0-19) the stronger motors 0.27 / 1.27 -> 0.90 / 1.47 (the oracle 1.25 / 1.19), the
-    slew limit 0.25 / 0.20 -> 0.19 / 0.14, the load at step 200 -0.10 / 1.92 -> 0.04 / 1.97,
-    the randomised robot -0.05 / 0.03 -> -0.14 / 0.05, every cell passing the bar (five kept and
-    one fresh by their intervals). Not yet the default: measured once, after the tables."""
+    """The simpler models' forgetting per step (their ``forgetting``); None (the default): 0.99
+    in a :class:`~dimctrl.controllers.horizon.ResidualController` whose simulator a contact can
+    touch (Hopper), else the full model's (and the full model's for an identifier used alone).
+    One transition places a gear, so a short memory costs the simpler model little, and on
+    Hopper a long one carries what the falls read into the next episode: kept over the
+    episodes, the foot's gear of the stronger motors (1.5x) read 1.16-1.36 at an episode's end
+    and 1.28-1.40 at the next one's start with 0.999, 1.45-1.47 within 100 steps with 0.99.
+    Measured on Hopper (MPC, 1000 OSQP iterations, kept / fresh; 0.999 -> 0.99, setting
+    ``h-mpc-long-gears`` for the former): seeds 0-9, the stronger motors 0.58 / 0.50 -> 0.76 /
+    0.52, the lighter torso 1.08 / 1.24 -> 1.35 / 1.15, the nominal robot -0.7% -> +0.9%, but
+    the slew limit 0.21 / 0.24 -> 0.10 / 0.05 and the heavy torso kept -0.01 -> -0.05, the
+    others within 0.05; seeds 0-19, the stronger motors 0.27 / 1.27 -> 0.90 / 1.47 (the oracle
+    1.25 / 1.19), the slew limit 0.25 / 0.20 -> 0.19 / 0.14, the load at step 200 -0.10 / 1.92
+    -> 0.04 / 1.97, the randomised robot -0.05 / 0.03 -> -0.14 / 0.05
+    (``docs/results/horizon/README.md``). The contact-free tasks keep the full model's: there
+    the simpler models include the rivals (damping, armature, friction), not measured shorter."""
     simpler_ratio: float = 0.8
     """How much better (in windowed squared error) the full model must predict to be used."""
     simpler_steps: int | None = None
@@ -557,18 +559,19 @@ class PhysicsIdentifier:
 
     def judge(
         self, sim: Any, physical: Any, x: np.ndarray, a: np.ndarray, x_next: np.ndarray, weight: np.ndarray,
-        nominal_next: np.ndarray,
+        nominal_next: np.ndarray, restore: bool = True,
     ) -> np.ndarray:  # fmt: skip
         """The innovation gate alone on one real transition, ahead of learning from it: whether
         ``x_next`` is a glitch (:attr:`last_rejected`) is known before the sensitivities' probes
         and the update, which :meth:`observe` given the returned step at the estimate
         (``judged``) then makes, later and perhaps on another thread. Leaves ``physical`` set to
-        :attr:`used_scales`."""
+        :attr:`used_scales` (``restore=False``: at the estimate, for a caller that sets it)."""
         physical.apply(self.scales)
         at_estimate = sim.step_one(x, a)
         if self.p:
             self.gate(weight * (x_next - at_estimate), weight * (x_next - nominal_next))
-        physical.apply(self.used_scales)
+        if restore:
+            physical.apply(self.used_scales)
         return at_estimate
 
     def probes(self) -> list[np.ndarray]:

@@ -1347,17 +1347,43 @@ def test_an_error_of_the_deferred_learning_is_raised_by_the_next_call(monkeypatc
     assert np.isfinite(ctrl.compute(obs)).all()  # nothing left in flight: the next call goes on
 
 
+@pytest.mark.parametrize("deferred", ["on", "off"])
+def test_a_call_that_fails_after_measuring_its_step_still_learns_from_it(monkeypatch, deferred):
+    # Inline the step is learned from before the plan; deferred, the learning starts even where
+    # the plan raises, so the two agree on what was learned.
+    ctrl = ResidualController.from_artifact("dim-sac-Hopper-v5", config=ResidualConfig(deferred_learning=deferred))
+    env = make_env("Hopper-v5", scenario="hopper-weak-actuators", seed=0)
+    obs, _ = env.reset(seed=0)
+    ctrl.reset(obs)
+    for _ in range(3):
+        obs, *_ = env.step(ctrl.compute(obs))
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("the plan broke")
+
+    monkeypatch.setattr(ctrl.loop, "plan_step", broken)
+    with pytest.raises(RuntimeError, match="the plan broke"):
+        ctrl.compute(obs)
+    assert ctrl.identification_state()["updates"] == 3  # the three transitions, the last one too
+
+
 def test_deferred_learning_is_checked():
     with pytest.raises(ValueError, match="deferred_learning"):
         ResidualConfig(deferred_learning="later")  # type: ignore[arg-type]
 
 
-def test_the_simpler_models_forget_as_told_and_by_default_as_the_full_one():
+def test_the_simpler_models_forget_faster_where_a_contact_can_occur_and_as_told():
     from dimctrl.settings import get_setting
 
-    for config, memory in ((ResidualConfig(), 0.999), (get_setting("h-mpc-short-gears").residual_config(), 0.99)):
-        identifier = ResidualController.from_artifact("dim-sac-Hopper-v5", config=config).model.identifier
+    cases = (
+        ("Hopper-v5", ResidualConfig(), 0.99),  # a contact can occur: the gears' shorter memory
+        ("Hopper-v5", get_setting("h-mpc-long-gears").residual_config(), 0.999),
+        ("InvertedDoublePendulum-v5", ResidualConfig(), 0.999),  # nothing touches: the full model's
+    )
+    for env_id, config, memory in cases:
+        identifier = ResidualController.from_artifact(f"dim-sac-{env_id}", config=config).model.identifier
         assert identifier.full.config.forgetting == 0.999
-        assert [model.config.forgetting for _, model in identifier.candidates] == [memory]
+        assert identifier.candidates
+        assert [model.config.forgetting for _, model in identifier.candidates] == [memory] * len(identifier.candidates)
     with pytest.raises(ValueError, match="simpler_forgetting"):
         PhysicsConfig(simpler_forgetting=1.5)
