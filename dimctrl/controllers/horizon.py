@@ -297,7 +297,7 @@ class ResidualController:
                 prev = loop.previous(st)[None] if self.incremental else None
                 pretrained = loop.policy_actions(s[None], prev)[0]
                 st.policy_output = pretrained if self.incremental else None
-                command, expected, fallback, times = pretrained / model.gain, None, False, []
+                command, expected, fallback, times = pretrained / model.gain, None, False, list[float]()
                 status = "gain" if cfg.mode == "gain" else "supervised"
             else:
                 filtered = self._sensor_var is not None
