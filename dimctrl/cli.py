@@ -843,6 +843,7 @@ def _bench_controller_latency(args: argparse.Namespace) -> int:
             data_steps=args.data_steps,
             only=args.only,
             seed=args.seed,
+            turn=args.turn,
         )
     except ValueError as exc:
         raise DimctrlError(str(exc)) from exc
@@ -1048,6 +1049,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--data-steps", type=int, default=4000, help="transitions the benchmark's model is fitted on")
     q.add_argument("--only", default="", metavar="TEXT", help="time only settings whose name contains TEXT")
     q.add_argument("--seed", type=int, default=0)
+    q.add_argument(
+        "--turn", type=_positive_int, default=100, help="a task's horizon settings take turns of this many calls"
+    )
     q.add_argument("--plot", metavar="PNG", help="write a bar chart (default: beside --json)")
     q.add_argument("--json", metavar="PATH", help="write the result as JSON")
     q.set_defaults(plot_default="controller_latency.png")

@@ -14,7 +14,8 @@ controller solved is re-solved by the cvxpy formulation
 The horizon residual (``horizon lqr``, ``horizon mpc``,
 :class:`~dimctrl.controllers.horizon.ResidualController`) is timed with the shipped DIM-SAC
 policy of each task and its defaults, with the split of each call into identification,
-rollouts, Jacobians and solve (``split_us``, medians). Tasks without a shipped SAC policy
+rollouts, Jacobians and solve (``split_us``, medians); a task's horizon settings take turns
+of ``turn`` calls, so that their rows compare side by side. Tasks without a shipped SAC policy
 (InvertedDoublePendulum, Reacher) get the horizon settings only.
 
     dimctrl bench controller-latency --json latency.json
@@ -84,11 +85,15 @@ class LatencyConfig:
     only: str = ""
     """Time only the settings whose name contains this text (empty: all)."""
     seed: int = 0
+    turn: int = 100
+    """The horizon settings of a task take turns of this many calls (:func:`time_horizons`)."""
 
     def __post_init__(self) -> None:
         check_types(self)
-        if self.steps < 1 or self.warmup < 0 or self.cvxpy_samples < 0 or self.data_steps < 1:
-            raise ValueError("config fields need steps >= 1, warmup >= 0, cvxpy_samples >= 0 and data_steps >= 1")
+        if self.steps < 1 or self.warmup < 0 or self.cvxpy_samples < 0 or self.data_steps < 1 or self.turn < 1:
+            raise ValueError(
+                "config fields need steps >= 1, warmup >= 0, cvxpy_samples >= 0, data_steps >= 1 and turn >= 1"
+            )
         if not self.envs:
             raise ValueError("config field 'envs' must name at least one environment")
 
@@ -226,64 +231,111 @@ def _has_part(env_id: str, part: str) -> bool:
     return part in read_metadata(shipped_policies()[f"dim-sac-{env_id}"])
 
 
-def time_horizon(env_id: str, name: str, cfg: LatencyConfig) -> dict[str, Any]:
-    """Closed loop of the horizon residual (shipped DIM-SAC policy) on the perturbed task."""
-    from dimctrl.controllers.horizon import ResidualController
-    from dimctrl.settings import get_setting
+class _HorizonTimer:
+    """One horizon setting (shipped DIM-SAC policy) in closed loop on its own copy of the
+    perturbed task, stepped :meth:`advance` calls at a time so that settings can take turns;
+    each call timed, its split and what it did recorded; :meth:`result` the row."""
 
-    words = name.split()  # "horizon mpc learned": the setting h-mpc-learned of dimctrl finetune
-    config = get_setting("-".join(["h", *words[1:]])).residual_config()
-    ctrl = ResidualController.from_artifact(f"dim-sac-{env_id}", env_id=env_id, config=config)
-    env = make_env(env_id, scenario=SCENARIOS.get(env_id), seed=cfg.seed)
-    compute: list[float] = []
-    parts: list[dict[str, float]] = []
-    planned: list[tuple[float, dict[str, float]]] = []  # the calls that solved a plan (not those that kept the last)
-    counts = {"fallbacks": 0, "episodes": 0, "reused": 0}
-    deferred: list[float] = []  # each call's work left for after its action, in seconds (0: none)
+    def __init__(self, env_id: str, name: str, cfg: LatencyConfig) -> None:
+        from dimctrl.controllers.horizon import ResidualController
+        from dimctrl.settings import get_setting
 
-    def record(k: int, obs: np.ndarray, elapsed: float, began: bool) -> None:
-        d = ctrl.diagnostics
+        words = name.split()  # "horizon mpc learned": the setting h-mpc-learned of dimctrl finetune
+        config = get_setting("-".join(["h", *words[1:]])).residual_config()
+        self.env_id, self.name, self.words, self.cfg = env_id, name, words, cfg
+        self.ctrl = ResidualController.from_artifact(f"dim-sac-{env_id}", env_id=env_id, config=config)
+        self.env = make_env(env_id, scenario=SCENARIOS.get(env_id), seed=cfg.seed)
+        self.calls, self.episodes = 0, 0
+        self._obs: np.ndarray | None = None  # None: an episode starts at the next call
+        self.compute: list[float] = []
+        self.parts: list[dict[str, float]] = []
+        self.planned: list[tuple[float, dict[str, float]]] = []  # the calls that solved a plan
+        self.deferred: list[float] = []  # each call's work left for after its action, in seconds (0: none)
+        self.fallbacks = self.reused = 0
+
+    @property
+    def done(self) -> bool:
+        return self.calls >= self.cfg.warmup + self.cfg.steps
+
+    def advance(self, calls: int) -> None:
+        """At most ``calls`` more calls (episodes seeded ``cfg.seed + n``, cut where the turn ends
+        and taken up again at the next); closes the task once all are made."""
+        ctrl = self.ctrl
+        for _ in range(calls):
+            if self.done:
+                break
+            began = self._obs is None
+            if self._obs is None:
+                self._obs, _ = self.env.reset(seed=self.cfg.seed + self.episodes)
+                ctrl.reset(self._obs)
+                self.episodes += 1
+            start = time.perf_counter()
+            action = ctrl.compute(self._obs)
+            elapsed = time.perf_counter() - start
+            self._record(elapsed, began)
+            self._obs, _, terminated, truncated, _ = self.env.step(action)
+            if terminated or truncated:
+                self._obs = None
+        if self.done:
+            self.env.close()
+
+    def _record(self, elapsed: float, began: bool) -> None:
+        d = self.ctrl.diagnostics
         assert d is not None
         # The learning left for after the action, waited for here, outside the call's time: on a
         # robot it runs while the robot moves, within the control period (the sum is reported).
-        later = ctrl.settle()
-        if k >= cfg.warmup:
-            compute.append(elapsed)
-            deferred.append(0.0 if later is None else later * 1e-6)
-            parts.append(d.timings_us)
-            counts["fallbacks"] += int(d.fallback)
-            counts["reused"] += int(d.status == "reused")
-            if d.status != "reused":
-                planned.append((elapsed, d.timings_us))
-        counts["episodes"] += int(began)
+        later = self.ctrl.settle()
+        k, self.calls = self.calls, self.calls + 1
+        if k < self.cfg.warmup:
+            return
+        self.compute.append(elapsed)
+        self.deferred.append(0.0 if later is None else later * 1e-6)
+        self.parts.append(d.timings_us)
+        self.fallbacks += int(d.fallback)
+        self.reused += int(d.status == "reused")
+        if d.status != "reused":
+            self.planned.append((elapsed, d.timings_us))
 
-    _closed_loop(ctrl, env, cfg, record)
-    split = {key: float(np.median([p[key] for p in parts])) for key in parts[0] if key != "total"}
-    return {
-        "env": env_id,
-        "setting": name,
-        "mode": f"horizon-{words[1]}",
-        "twin": ctrl.config.twin,
-        "horizon": ctrl.config.horizon,
-        "obs_dim": ctrl.n,
-        "action_dim": ctrl.m,
-        "calls": len(compute),
-        "episodes": counts["episodes"],
-        "compute_us": _stats(compute),
-        "split_us": split,
-        "solve_us": {"median": split["solve"], "p99": None, "mean": None},
-        "deferred_learning": ctrl.model.deferred,
-        "deferred_us": _stats(deferred),
-        "call_and_deferred_us": _stats([c + d for c, d in zip(compute, deferred, strict=True)]),
-        "control_period_us": float(ctrl.robot.model.opt.timestep * ctrl.robot.frame_skip) * 1e6,
-        "fallbacks": counts["fallbacks"],
-        "plans_kept_share": counts["reused"] / len(compute),
-        "planning_compute_us": _stats([t for t, _ in planned]),
-        "planning_split_us": {key: float(np.median([p[key] for _, p in planned])) for key in split}
-        if planned
-        else None,
-        "identified_scales": len(ctrl.model.identifier.parameters),
-    }
+    def result(self) -> dict[str, Any]:
+        ctrl, compute, parts, planned = self.ctrl, self.compute, self.parts, self.planned
+        split = {key: float(np.median([p[key] for p in parts])) for key in parts[0] if key != "total"}
+        return {
+            "env": self.env_id,
+            "setting": self.name,
+            "mode": f"horizon-{self.words[1]}",
+            "twin": ctrl.config.twin,
+            "horizon": ctrl.config.horizon,
+            "obs_dim": ctrl.n,
+            "action_dim": ctrl.m,
+            "calls": len(compute),
+            "episodes": self.episodes,
+            "compute_us": _stats(compute),
+            "split_us": split,
+            "solve_us": {"median": split["solve"], "p99": None, "mean": None},
+            "deferred_learning": ctrl.model.deferred,
+            "deferred_us": _stats(self.deferred),
+            "call_and_deferred_us": _stats([c + d for c, d in zip(compute, self.deferred, strict=True)]),
+            "control_period_us": float(ctrl.robot.model.opt.timestep * ctrl.robot.frame_skip) * 1e6,
+            "fallbacks": self.fallbacks,
+            "plans_kept_share": self.reused / len(compute),
+            "planning_compute_us": _stats([t for t, _ in planned]),
+            "planning_split_us": {key: float(np.median([p[key] for _, p in planned])) for key in split}
+            if planned
+            else None,
+            "identified_scales": len(ctrl.model.identifier.parameters),
+        }
+
+
+def time_horizons(env_id: str, names: list[str], cfg: LatencyConfig) -> list[dict[str, Any]]:
+    """The horizon settings ``names`` on ``env_id``, side by side: they take turns of
+    ``cfg.turn`` calls each until every one has made its calls, so that a machine that slows
+    or speeds up meanwhile (a shared one drifted 1784-2529 µs on four runs of one setting in a
+    row) weighs on every setting alike. One row per setting, in the order of ``names``."""
+    timers = [_HorizonTimer(env_id, name, cfg) for name in names]
+    while not all(t.done for t in timers):
+        for timer in timers:
+            timer.advance(cfg.turn)
+    return [t.result() for t in timers]
 
 
 def _replay(ctrl: OneStepController, trace: list[tuple[np.ndarray, bool]], warmup: int) -> list[float]:
@@ -378,9 +430,9 @@ def run_benchmark(cfg: LatencyConfig, progress: Callable[[str], None] | None = N
             for setting in one_step:
                 say(f"{env_id}: {setting.name}")
                 rows.append(time_setting(env_id, policy, model, setting, cfg))
-        for name in horizon:
-            say(f"{env_id}: {name}")
-            rows.append(time_horizon(env_id, name, cfg))
+        if horizon:
+            say(f"{env_id}: {', '.join(horizon)}, side by side")
+            rows.extend(time_horizons(env_id, horizon, cfg))
     return {
         "benchmark": "controller-latency",
         "machine": {

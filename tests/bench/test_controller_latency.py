@@ -63,3 +63,28 @@ def test_tasks_without_a_sac_policy_get_the_horizon_settings(tmp_path):
     assert deferred["deferred_learning"] and deferred["deferred_us"]["median"] > 0
     assert deferred["call_and_deferred_us"]["median"] > deferred["compute_us"]["median"]
     assert deferred["control_period_us"] == pytest.approx(50_000)
+
+
+def test_a_tasks_horizon_settings_take_turns_and_each_turn_goes_on_with_its_episode(monkeypatch):
+    from dimctrl.bench import controller_latency as bench
+
+    turns = []
+    advance = bench._HorizonTimer.advance
+
+    def logged(self, calls):
+        turns.append((self.name, self.calls))
+        advance(self, calls)
+
+    monkeypatch.setattr(bench._HorizonTimer, "advance", logged)
+    cfg = LatencyConfig(envs=("InvertedDoublePendulum-v5",), steps=20, warmup=4, turn=8)
+    rows = bench.time_horizons("InvertedDoublePendulum-v5", ["horizon mpc", "horizon mpc inline"], cfg)
+    assert turns == [
+        ("horizon mpc", 0), ("horizon mpc inline", 0), ("horizon mpc", 8), ("horizon mpc inline", 8),
+        ("horizon mpc", 16), ("horizon mpc inline", 16),
+    ]  # fmt: skip
+    # IDP's damped episode outlasts the 24 calls: one episode, taken up again at each turn.
+    assert [(r["setting"], r["calls"], r["episodes"]) for r in rows] == [
+        ("horizon mpc", 20, 1), ("horizon mpc inline", 20, 1),
+    ]  # fmt: skip
+    with pytest.raises(ValueError, match="turn"):
+        LatencyConfig(turn=0)
