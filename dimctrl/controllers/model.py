@@ -211,15 +211,19 @@ class RobotModel:
 
     def observe(
         self, st: ResidualState, x: np.ndarray, rest: np.ndarray, noisy: bool = False,
-        measured: np.ndarray | None = None,
+        measured: np.ndarray | None = None, censored: bool = False,
     ) -> tuple[np.ndarray, bool]:  # fmt: skip
         """Everything learns from the last step, ending at the measured ``x``: the delay first
         (:meth:`identify_delay`; not where the sensors are ``noisy``: on Hopper with noise 0.2
         the bank took a filtered robot for a delayed one, and there the gears-only model is
-        retired too), then the physics (:meth:`learn`).
+        retired too), then the physics (:meth:`learn`); nothing where ``x`` is partly
+        ``censored`` (see :meth:`measure`), nor from the step after it.
         Returns the state to act on (``x`` itself, or where the innovation gate refused it, a
         glitch, the state predicted from the last step) and whether the gate refused it."""
         self.settle()
+        if censored:  # neither this step nor the next, which starts from it, is known
+            st.predicted_last = True
+            return x, False
         with self._identifying():
             if not noisy:
                 self.identify_delay(st, x, rest)
@@ -241,7 +245,7 @@ class RobotModel:
         state to act on (measured, filtered, or predicted in a glitch's place), its observation,
         and whether the innovation gate refused the measurement."""
         self.settle()  # the filter's prior is the predictor: as the last step's learning left it
-        raw = None  # with noisy sensors, the raw measurement beside the filtered state
+        raw, censored = None, None  # with noisy sensors, the raw measurement beside the filtered state
         if state is not None:
             measured = self.robot.as_state(state)
         else:
@@ -251,8 +255,25 @@ class RobotModel:
             if sensor_var is not None:
                 raw, measured = measured, self.filtered(st, measured, s, sensor_var)
                 s = self.nominal.obs_of(measured)[0]
-        acted, gated = self.observe(st, measured, rest, sensor_var is not None, raw)
+            elif (censored := self.nominal.censored(s)) is not None:
+                measured = self.past_the_clip(st, measured, censored)
+        acted, gated = self.observe(st, measured, rest, sensor_var is not None, raw, censored is not None)
         return acted, (s if acted is measured else self.nominal.obs_of(acted)[0]), gated
+
+    def past_the_clip(self, st: ResidualState, x: np.ndarray, censored: np.ndarray) -> np.ndarray:
+        """``x`` read from an observation that clips some velocities at the clip (``censored``,
+        :meth:`~dimctrl.robot.simulator.BatchSimulator.censored`): there the truth lies at or
+        past the clip, so those coordinates are the last step's prediction where it lies past
+        the clip on the same side, else the clip. Read as they are, Hopper's foot at -15 rad/s
+        seen at -10 on the stronger motors (1.5x) took the gears model from 1.50 to 1.28 within
+        eight steps, while the true model predicted those steps exactly."""
+        if st.last_state is None or st.applied is None:
+            return x
+        predicted = self.step(st.last_state, st.applied)
+        out = x.copy()
+        side = np.sign(x[censored])
+        out[censored] = side * np.maximum(np.abs(x[censored]), side * predicted[censored])
+        return out
 
     def _identifying(self) -> contextlib.AbstractContextManager[Any]:
         """The simulator copies stepping with the model's own integrator, where

@@ -38,11 +38,19 @@ class Layout:
     """qpos, qvel -> (B, n) observations."""
     angles: tuple[int, ...] = ()
     """qpos coordinates the observation gives as cos/sin (recovered modulo 2 pi)."""
+    clipped: tuple[tuple[int, int], ...] = ()
+    """``(observation index, state index)`` of the velocities the observation clips at
+    :data:`CLIP`: where one sits at the clip, the state read from it is only a bound (Hopper's
+    foot turns past 10 rad/s on 5-8% of its steps)."""
+
+
+CLIP = 10.0
+"""The velocity clip of the tasks' observations."""
 
 
 def _clip10(v: np.ndarray, out: np.ndarray) -> None:
     """``out[:] = clip(v, -10, 10)``, the velocity clip of the tasks' observations."""
-    np.minimum(np.maximum(v, -10.0), 10.0, out=out)
+    np.minimum(np.maximum(v, -CLIP), CLIP, out=out)
 
 
 def _ip() -> Layout:
@@ -62,7 +70,7 @@ def _idp() -> Layout:
         _clip10(v, out[:, 5:8])
         return out
 
-    return Layout(to_state, to_obs, angles=(1, 2))
+    return Layout(to_state, to_obs, angles=(1, 2), clipped=tuple((5 + i, 3 + i) for i in range(3)))
 
 
 def _hopper() -> Layout:
@@ -75,7 +83,7 @@ def _hopper() -> Layout:
         _clip10(v, out[:, 5:])
         return out
 
-    return Layout(to_state, to_obs)
+    return Layout(to_state, to_obs, clipped=tuple((5 + i, 6 + i) for i in range(6)))
 
 
 def _reacher() -> Layout:

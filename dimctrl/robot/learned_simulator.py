@@ -35,6 +35,7 @@ class LearnedSimulator:
         if not self._map.has_layout:
             raise ValueError(f"no observation layout for {self.env_id}: the learned twin needs one")
         self.state_of, self.obs_of, self.unwrap = self._map.state_of, self._map.obs_of, self._map.unwrap
+        self.censored = self._map.censored
         self.state_jacobian, self.obs_jacobian = self._map.state_jacobian, self._map.obs_jacobian
         self.has_layout = True
         self.obs_dim, self.action_dim = int(twin.obs_dim), int(twin.action_dim)

@@ -27,6 +27,7 @@ import numpy as np
 
 from dimctrl.errors import ControllerError
 from dimctrl.robot.description import STATE_SPEC, Robot
+from dimctrl.robot.layouts import CLIP
 from dimctrl.threads import side_by_side
 
 
@@ -173,6 +174,20 @@ class BatchSimulator:
         if self._layout is not None:
             return self._layout.to_obs(x[:, : self.nq], x[:, self.nq : self.nq + self.nv])
         return np.stack([self._observer.observe(row) for row in x])
+
+    def censored(self, obs: np.ndarray) -> np.ndarray | None:
+        """``(nx,)`` which coordinates of the state read from one observation ``obs`` are only a
+        bound: velocities the observation clips, at the clip (None: none is; a robot without a
+        layout gives its state itself). A value past the clip is no clipped reading (a glitch,
+        for the innovation gate)."""
+        if self._layout is None or not self._layout.clipped:
+            return None
+        at = [(i, j) for i, j in self._layout.clipped if abs(obs[i]) == CLIP]  # past it: no clipped reading
+        if not at:
+            return None
+        mask = np.zeros(self.state_dim, dtype=bool)
+        mask[[j for _, j in at]] = True
+        return mask
 
     def unwrap(self, x: np.ndarray, near: np.ndarray) -> np.ndarray:
         """``x`` ``(nx,)`` with the angles that observations give modulo 2 pi moved to within pi

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from dimctrl.controllers.facts import RobotFacts
 from dimctrl.controllers.horizon import ResidualConfig, ResidualController
 from dimctrl.controllers.solvers import HorizonMPC, condense, feedback_gains, plan_clamped_lqr, plan_lqr
-from dimctrl.envs import make_env
+from dimctrl.envs import make_env, mujoco_handles
 from dimctrl.errors import ControllerError, ObservationError
 from dimctrl.estimators.correction import CorrectionConfig, TwinCorrection
 from dimctrl.estimators.physics_id import PhysicsConfig, PhysicsIdentifier
@@ -1387,3 +1387,27 @@ def test_the_simpler_models_forget_faster_where_a_contact_can_occur_and_as_told(
         assert [model.config.forgetting for _, model in identifier.candidates] == [memory] * len(identifier.candidates)
     with pytest.raises(ValueError, match="simpler_forgetting"):
         PhysicsConfig(simpler_forgetting=1.5)
+
+
+def test_a_velocity_past_the_observations_clip_is_acted_on_as_predicted_and_not_learned_from():
+    # Hopper's foot turns past 10 rad/s on the stronger motors (1.5x); read as the clipped -10,
+    # those steps took the gears model from 1.50 to 1.28 within eight steps (seed 100).
+    ctrl = ResidualController.from_artifact("dim-sac-Hopper-v5", config=ResidualConfig(max_iter=1000, time_limit=10.0))
+    env = make_env("Hopper-v5", scenario="hopper-strong-actuators", seed=100)
+    obs, _ = env.reset(seed=100)
+    ctrl.reset(obs)
+    _, data = mujoco_handles(env)
+    censored_steps, updates = 0, []
+    for _ in range(92):
+        true, before = data.qvel.copy(), ctrl.identification_state()["updates"]
+        action = ctrl.compute(obs)
+        past = np.abs(true) >= 10.0
+        if past.any():
+            censored_steps += 1
+            acted = ctrl.state.last_state[6:]  # the state acted on: past the clip, nearer the truth
+            assert (np.abs(acted[past]) > 10.0).all()
+            assert (np.abs(acted[past] - true[past]) < np.abs(np.clip(true[past], -10, 10) - true[past])).all()
+            updates.append(ctrl.identification_state()["updates"] - before)
+        obs, *_ = env.step(action)
+    assert censored_steps >= 3 and updates == [0] * len(updates)  # nothing learned from those steps
+    np.testing.assert_allclose(ctrl.gain, 1.5, atol=0.02)  # the foot's gear too

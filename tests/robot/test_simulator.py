@@ -27,3 +27,19 @@ def test_a_split_batch_gives_the_same_states_on_one_thread_and_on_two(env_id):
     # Each half is a plain step: where nothing touches, the batch stepped in one piece.
     if env_id != "Hopper-v5":
         np.testing.assert_allclose(alone, BatchSimulator(env_id).step(x, a), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize(("env_id", "first"), [("Hopper-v5", 6), ("InvertedDoublePendulum-v5", 3)])
+def test_a_velocity_at_the_observations_clip_is_reported_as_only_a_bound(env_id, first):
+    sim = BatchSimulator(env_id)
+    x = np.concatenate([sim.model.qpos0, np.zeros(sim.nv + sim.na)])
+    assert sim.censored(sim.obs_of(x)[0]) is None
+    x[first] = -15.0  # past the clip: the observation says -10
+    x[first + 2] = 9.9  # within it
+    obs = sim.obs_of(x)[0]
+    assert sim.state_of(obs[None])[0][first] == -10.0
+    censored = sim.censored(obs)
+    assert censored is not None and np.flatnonzero(censored).tolist() == [first]
+    obs[5] = -1e3  # the same velocity past the clip: a glitch, not a clipped reading
+    assert sim.censored(obs) is None
+    assert BatchSimulator("InvertedPendulum-v5").censored(np.full(4, 10.0)) is None  # its observation clips nothing
