@@ -301,19 +301,17 @@ class PhysicsConfig:
     """The simpler models' forgetting per step (their ``forgetting``); None (the default): 0.99
     in a :class:`~dimctrl.controllers.horizon.ResidualController` whose simulator a contact can
     touch (Hopper), else the full model's (and the full model's for an identifier used alone).
-    One transition places a gear, so a short memory costs the simpler model little, and on
-    Hopper a long one carries what the falls read into the next episode: kept over the
-    episodes, the foot's gear of the stronger motors (1.5x) read 1.16-1.36 at an episode's end
-    and 1.28-1.40 at the next one's start with 0.999, 1.45-1.47 within 100 steps with 0.99.
-    Measured on Hopper (MPC, 1000 OSQP iterations, kept / fresh; 0.999 -> 0.99, setting
-    ``h-mpc-long-gears`` for the former): seeds 0-9, the stronger motors 0.58 / 0.50 -> 0.76 /
-    0.52, the lighter torso 1.08 / 1.24 -> 1.35 / 1.15, the nominal robot -0.7% -> +0.9%, but
-    the slew limit 0.21 / 0.24 -> 0.10 / 0.05 and the heavy torso kept -0.01 -> -0.05, the
-    others within 0.05; seeds 0-19, the stronger motors 0.27 / 1.27 -> 0.90 / 1.47 (the oracle
-    1.25 / 1.19), the slew limit 0.25 / 0.20 -> 0.19 / 0.14, the load at step 200 -0.10 / 1.92
-    -> 0.04 / 1.97, the randomised robot -0.05 / 0.03 -> -0.14 / 0.05
-    (``docs/results/horizon/README.md``). The contact-free tasks keep the full model's: there
-    the simpler models include the rivals (damping, armature, friction), not measured shorter."""
+    One transition places a gear, so a short memory costs the simpler model little. Measured on
+    Hopper (MPC, 1000 OSQP iterations, kept / fresh, 0.99 against 0.999, the latter the setting
+    ``h-mpc-long-gears``; velocities at the observation's clip handled, see
+    :meth:`~dimctrl.controllers.model.RobotModel.past_the_clip`): seeds 0-9, the stronger
+    motors 1.07 / 1.12 against 1.05 / 0.82, the low friction 0.23 / 0.18 against 0.06 / 0.03,
+    the randomised robot -0.01 / 0.36 against -0.03 / 0.21, the slew limit 0.41 / 0.02 against
+    0.23 / 0.28, the nominal robot -0.6% against -1.0%; seeds 0-19, the stronger motors 1.07 /
+    1.43 against 1.02 / 1.11, the slew limit 0.42 / 0.10 against 0.30 / 0.28, the randomised
+    robot -0.09 / 0.18 against 0.08 / 0.09 (``docs/results/horizon/README.md``). The
+    contact-free tasks keep the full model's: there the simpler models include the rivals
+    (damping, armature, friction), not measured with a shorter memory."""
     simpler_ratio: float = 0.8
     """How much better (in windowed squared error) the full model must predict to be used."""
     simpler_steps: int | None = None
