@@ -1411,3 +1411,24 @@ def test_a_velocity_past_the_observations_clip_is_acted_on_as_predicted_and_not_
         obs, *_ = env.step(action)
     assert censored_steps >= 3 and updates == [0] * len(updates)  # nothing learned from those steps
     np.testing.assert_allclose(ctrl.gain, 1.5, atol=0.02)  # the foot's gear too
+
+
+def test_past_the_clip_takes_the_prediction_only_where_it_lies_beyond_the_clip_on_its_side():
+    from dimctrl.controllers.diagnostics import ResidualState
+
+    model = ResidualController.from_artifact("dim-sac-Hopper-v5").model
+    x = np.concatenate([model.nominal.model.qpos0, np.zeros(model.nominal.nv)])
+    st = ResidualState()
+    censored = np.zeros_like(x, dtype=bool)
+    censored[[6, 11]] = True
+    read = x.copy()
+    read[6], read[11] = 10.0, -10.0
+    np.testing.assert_array_equal(model.past_the_clip(st, read, censored), read)  # no last step: as read
+    st.last_state, st.applied = x, np.zeros(3)
+    predicted = model.step(x, np.zeros(3))
+    predicted_past = predicted.copy()
+    predicted_past[6], predicted_past[11] = 14.0, 3.0  # past the clip on its side; on the other side
+    model.step = lambda *_: predicted_past  # type: ignore[method-assign]
+    out = model.past_the_clip(st, read, censored)
+    assert out[6] == 14.0 and out[11] == -10.0  # the prediction past the clip, else the clip itself
+    np.testing.assert_array_equal(np.delete(out, [6, 11]), np.delete(read, [6, 11]))
