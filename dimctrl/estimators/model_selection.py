@@ -75,9 +75,8 @@ class SelectedIdentifier:
         # The gears in linear scale: the step is affine in a gear, so one transition places
         # it; a log-scale's linearisation falls short (0.3 read as 0.5 from the nominal 1),
         # and the normal equations keep that short first reading for a hundred steps and more.
-        own = replace(
-            config, prior_weight=config.simpler_prior, forgetting=config.simpler_forgetting or config.forgetting
-        )
+        memory = config.forgetting if config.simpler_forgetting is None else config.simpler_forgetting
+        own = replace(config, prior_weight=config.simpler_prior, forgetting=memory)
         self.candidates: list[tuple[list[int], PhysicsIdentifier]] = []
         """The simpler models: the parameters each scales and its identification."""
         kinds = (config.simpler, *((q,) for q in config.rivals or ())) if config.simpler else ()

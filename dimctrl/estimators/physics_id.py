@@ -419,7 +419,8 @@ class PhysicsConfig:
             raise ValueError(
                 "config fields need simpler among the quantities, simpler_ratio in (0, 1], simpler_steps >= 0"
             )
-        if not 0.0 < self.forgetting <= 1.0 or not 0.0 < (self.simpler_forgetting or 1.0) <= 1.0:
+        simpler = self.forgetting if self.simpler_forgetting is None else self.simpler_forgetting
+        if not 0.0 < self.forgetting <= 1.0 or not 0.0 < simpler <= 1.0:
             raise ValueError("config fields 'forgetting' and 'simpler_forgetting' must be in (0, 1]")
         if not 0.0 < self.bounds[0] < 1.0 < self.bounds[1]:
             raise ValueError("config field 'bounds' must satisfy 0 < low < 1 < high")

@@ -1385,8 +1385,9 @@ def test_the_simpler_models_forget_faster_where_a_contact_can_occur_and_as_told(
         assert identifier.full.config.forgetting == 0.999
         assert identifier.candidates
         assert [model.config.forgetting for _, model in identifier.candidates] == [memory] * len(identifier.candidates)
-    with pytest.raises(ValueError, match="simpler_forgetting"):
-        PhysicsConfig(simpler_forgetting=1.5)
+    for bad in (1.5, 0.0):
+        with pytest.raises(ValueError, match="simpler_forgetting"):
+            PhysicsConfig(simpler_forgetting=bad)
 
 
 def test_a_velocity_past_the_observations_clip_is_acted_on_as_predicted_and_not_learned_from():
