@@ -26,3 +26,11 @@ def cholesky_upper(A: np.ndarray) -> np.ndarray:
     if info != 0:
         raise np.linalg.LinAlgError(f"matrix not positive definite (LAPACK dpotrf info {info})")
     return np.asarray(U)
+
+
+def cholesky_solve(U: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``x`` with ``U' U x = b`` for the upper-triangular factor ``U`` of :func:`cholesky_upper`."""
+    x, info = lapack.dpotrs(U, b, lower=0)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"bad Cholesky factor (LAPACK dpotrs info {info})")
+    return np.asarray(x)

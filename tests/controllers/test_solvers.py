@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dimctrl.controllers.solvers import HorizonMPC
+from dimctrl.controllers.solvers import HorizonMPC, condense
 
 
 def _problem(seed, n=4, m=2, H=6):
@@ -37,3 +37,40 @@ def test_a_held_linearisation_solves_as_a_new_solver_would():
     want = _solver(H, m).solve(A2, B2, d, Q, R, F2, actions, previous)
     np.testing.assert_allclose(got.u, want.u, atol=1e-6)
     assert not np.allclose(got.u, held.solve(A, B, d, Q, R, F, actions, previous).u, atol=1e-3)
+
+
+def test_where_no_bound_binds_the_unconstrained_optimum_is_returned_without_osqp():
+    A, B, F, Q, R = _problem(3)
+    H, n, m = len(A), A[0].shape[0], B[0].shape[1]
+    rng = np.random.default_rng(3)
+    d = [0.01 * rng.normal(size=n) for _ in range(H)]  # small deviations: small residuals
+    actions, previous = np.zeros((H, m)), np.zeros(m)
+    mpc = _solver(H, m)
+    got = mpc.solve(A, B, d, Q, R, F, actions, previous)
+    assert got.solved and got.status == "unconstrained" and got.iterations == 0
+    # The least-squares optimum of the condensed cost, straight from its normal equations.
+    G = condense(A, B)
+    w = np.tile(np.diag(Q), H)
+    want = np.linalg.solve(G.T @ (w[:, None] * G) + np.kron(np.eye(H), R), -G.T @ (w * np.concatenate(d)))
+    np.testing.assert_allclose(got.u.reshape(-1), want, atol=1e-10)
+
+
+def test_a_bound_that_binds_goes_to_osqp_with_the_matrices_of_its_own_problem():
+    # A solve that skipped OSQP must not leave it holding the matrices of an older problem.
+    A, B, F, Q, R = _problem(4)
+    A2, B2, F2, _, _ = _problem(5)
+    H, n, m = len(A), A[0].shape[0], B[0].shape[1]
+    rng = np.random.default_rng(4)
+    large = [5.0 * rng.normal(size=n) for _ in range(H)]
+    small = [0.01 * x for x in large]
+    actions, previous = np.zeros((H, m)), np.zeros(m)
+    mpc = _solver(H, m)
+    first = mpc.solve(A, B, large, Q, R, F, actions, previous)  # OSQP, given A, B, F
+    middle = mpc.solve(A2, B2, small, Q, R, F2, actions, previous)  # new matrices, no OSQP
+    last = mpc.solve(A2, B2, large, Q, R, F2, actions, previous)  # the new matrices, binding
+    assert first.status == "solved" and middle.status == "unconstrained" and last.status == "solved"
+    want = _solver(H, m).solve(A2, B2, large, Q, R, F2, actions, previous)
+    np.testing.assert_allclose(last.u, want.u, atol=1e-6)
+    dx = (condense(A2, B2) @ last.u.reshape(-1)).reshape(H, n)  # delta x_1 .. delta x_H
+    applied = actions + last.u + np.vstack([np.zeros((1, m)), dx[:-1] @ F2[0].T])  # the policy's feedback too
+    assert np.abs(applied).max() > 1 - 1e-4 and np.abs(applied).max() < 1 + 1e-4  # at the range, within it
