@@ -156,6 +156,11 @@ _ALL = [
         lambda: ResidualConfig(physics=PhysicsConfig(simpler_forgetting=0.999)),
     ),
     _horizon(
+        "h-mpc-osqp",
+        "h-mpc whose constrained problems OSQP alone solves (by default DAQP's active-set method first)",
+        lambda: ResidualConfig(qp_solver="osqp"),
+    ),
+    _horizon(
         "h-mpc-inline",
         "h-mpc learning from each step before its action (by default after it where a step is dear: Hopper)",
         lambda: ResidualConfig(deferred_learning="off"),

@@ -56,7 +56,7 @@ SCENARIOS = {
 HORIZON_SETTINGS = (
     "horizon lqr", "horizon mpc", "horizon lqr learned", "horizon mpc learned", "horizon mpc adapted",
     "horizon mpc value", "horizon mpc held", "horizon mpc one-thread", "horizon mpc each-step",
-    "horizon mpc inline", "horizon mpc deferred",
+    "horizon mpc inline", "horizon mpc deferred", "horizon mpc osqp",
 )  # fmt: skip
 """The horizon residual's settings; the ``learned`` and ``adapted`` ones (the learned state twin,
 identified or with its network adapted) run where the shipped artifact carries one; ``held``
@@ -64,7 +64,9 @@ linearises every third step (``h-mpc-held``); ``one-thread`` uses no helper thre
 (``h-mpc-one-thread``); ``each-step`` solves a plan at every step (``h-mpc-each-step``; by
 default a plan is kept for up to three steps where nothing touches); ``inline`` learns from
 each step before its action, ``deferred`` after it on every robot (``h-mpc-inline``,
-``h-mpc-deferred``; by default after it on Hopper alone). Deferred learning is waited for
+``h-mpc-deferred``; by default after it on Hopper alone); ``osqp`` solves the constrained
+problems by OSQP alone (``h-mpc-osqp``; by default DAQP's active-set method first). Deferred
+learning is waited for
 between the calls, outside their time, and reported apart (``deferred_us``, and the sum
 ``call_and_deferred_us`` against ``control_period_us``)."""
 

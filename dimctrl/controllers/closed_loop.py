@@ -120,7 +120,16 @@ class ClosedLoop:
         cfg = self.config
         self._drop_plan()
         self._held = None
-        self.mpc = HorizonMPC(cfg.horizon, self.m, act.low, act.high, act.slew, cfg.time_limit, max_iter=cfg.max_iter)
+        self.mpc = HorizonMPC(
+            cfg.horizon,
+            self.m,
+            act.low,
+            act.high,
+            act.slew,
+            cfg.time_limit,
+            max_iter=cfg.max_iter,
+            active_set=cfg.qp_solver == "active-set",
+        )
 
     def plan(
         self, st: ResidualState, act: Actuators, x: np.ndarray, s: np.ndarray, filtered: bool

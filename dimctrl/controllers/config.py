@@ -207,6 +207,13 @@ class ResidualConfig:
     0.92 -> 0.78 by distance, combined 0.82 -> 0.75), hence not there."""
     slew: float | None = None
     """MPC: largest change of the applied action per step, as a share of the actuator range."""
+    qp_solver: Literal["active-set", "osqp"] = "active-set"
+    """MPC: what solves the constrained problem where the unconstrained optimum breaks a
+    constraint: ``active-set``, DAQP's dual active-set method (exact in a few iterations on
+    these small dense problems), then OSQP where it does not end within its iteration limit;
+    ``osqp``, OSQP alone. Measured on Hopper's constrained solves (280, the default
+    controller on three scenarios): DAQP 50 µs at the median, 290 at the 99th percentile,
+    against OSQP's 1.4 ms and 20 ms, and the exact optimum where OSQP stops at its tolerance."""
     time_limit: float = 0.005
     """MPC: seconds per OSQP solve; past it the fallback acts. Where it binds, the result
     depends on how busy the machine is: about 1% of Hopper's solves need 2-18 ms, and its
@@ -216,8 +223,9 @@ class ResidualConfig:
     """MPC: most OSQP iterations per solve (then the fallback), a bound that does not depend on
     the machine's speed."""
     fallback: Literal["auto", "lqr", "gain"] = "auto"
-    """MPC: what acts where OSQP does not report "solved" (its iterations or time spent, or its
-    set-up failed): ``lqr``, the clamped LQR plan of the same problem; ``gain``, no residual,
+    """MPC: what acts where the problem is not solved (neither exactly nor by the active-set
+    method, and OSQP does not report "solved": its iterations or time spent, or its set-up
+    failed): ``lqr``, the clamped LQR plan of the same problem; ``gain``, no residual,
     i.e. the pretrained action through the gears' feed-forward (the plain gain correction where
     that feed-forward is on). ``auto`` (the default): ``gain`` while the identification is
     young where no contact can occur (its rival models still compete: the full model's first
@@ -300,6 +308,8 @@ class ResidualConfig:
             raise ValueError(f"config field 'terminal_value' must be >= 0, got {self.terminal_value}")
         if self.effort <= 0 or self.fd_step <= 0 or self.time_limit <= 0 or self.process_std <= 0:
             raise ValueError("config fields 'effort', 'fd_step', 'time_limit' and 'process_std' must be positive")
+        if self.qp_solver not in ("active-set", "osqp"):
+            raise ValueError(f"config field 'qp_solver' must be active-set or osqp, got {self.qp_solver!r}")
         if self.fallback not in ("auto", "lqr", "gain"):
             raise ValueError(f"config field 'fallback' must be auto, lqr or gain, got {self.fallback!r}")
         if self.feedforward not in ("auto", "gears", "input-matrix", "none"):

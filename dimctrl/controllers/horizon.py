@@ -25,8 +25,9 @@ Each control step, from the measured observation :math:`s_k`:
    (forward differences), and from the same probes the policy's Jacobian
    :math:`F_j = \partial \pi / \partial x` (for the constraints on the applied action).
 5. **Solve** for the residual sequence that brings the prediction onto the reference
-   (:mod:`~dimctrl.controllers.solvers`: OSQP MPC with the applied actions inside the
-   actuator range and an optional slew limit; where OSQP does not report "solved", the LQR
+   (:mod:`~dimctrl.controllers.solvers`: MPC with the applied actions inside the actuator
+   range and an optional slew limit, solved exactly where the unconstrained optimum keeps
+   them or by DAQP's active-set method, else by OSQP; where none of them solves, the LQR
    plan or, while a contact-free robot's identification is young, no residual
    (``ResidualConfig.fallback``); or the time-varying Riccati recursion with the range
    handled by clamping); apply

@@ -29,10 +29,15 @@ gradient, :class:`~dimctrl.models.value.ValueFunction`).
 * :class:`HorizonMPC`: the same cost over the condensed variables :math:`U` (the
   deviations are :math:`\delta X = G U`), with the applied action
   :math:`\bar a_j + F_j \delta x_j + u_j` (:math:`F_j` the policy's Jacobian) kept inside
-  the actuator range and, optionally, within a slew limit of the previous one; solved by
-  OSQP, warm-started, with a time limit. Unconstrained, it equals :func:`plan_lqr`. Where
-  the unconstrained minimiser already keeps every constraint it is the problem's optimum
-  (the problem is convex), and OSQP is not called: one Cholesky factorisation instead.
+  the actuator range and, optionally, within a slew limit of the previous one. Unconstrained,
+  it equals :func:`plan_lqr`. Where the unconstrained minimiser already keeps every
+  constraint it is the problem's optimum (the problem is convex): one Cholesky factorisation.
+  Elsewhere DAQP's dual active-set method (Arnström, Bemporad and Axehill 2022), made for the
+  small dense QPs of MPC, finds the optimum exactly in a few iterations. Where it does not
+  within its iteration limit (the worst-conditioned linearisations) the problem is left to the
+  caller's fallback, the clamped LQR plan, which is the box-constrained optimum where it
+  converges; with a slew limit, which that plan does not know, OSQP (warm-started, with a time
+  limit) comes first. With ``active_set=False``, OSQP alone, then the fallback.
 """
 
 from __future__ import annotations
@@ -42,6 +47,7 @@ from dataclasses import dataclass
 from functools import cache
 from typing import Any
 
+import daqp
 import numpy as np
 import osqp
 import scipy.sparse as sp
@@ -49,6 +55,13 @@ import scipy.sparse as sp
 from dimctrl.small_linalg import cholesky_solve, cholesky_upper, solve
 
 _SOLVED = ("solved",)
+
+ACTIVE_SET_ITERATIONS = 300
+"""Most iterations of DAQP's active-set method per solve. On Hopper's constrained solves (the
+default controller, 280 of them, three scenarios) it needed 10 at the median, 90 at the 99th
+percentile; the two it did not finish within 10000 OSQP did not finish within 4000 either
+(condensed Hessians of condition 5e11 and 2e13), while the clamped LQR plan (a Riccati
+recursion, which never forms that Hessian) reached OSQP's best cost on them to 1e-9."""
 
 
 def plan_lqr(
@@ -303,14 +316,19 @@ class HorizonMPC:
     slew : ndarray, optional
         Largest change of the applied action per step ``(m,)`` (None: no slew limit).
     time_limit : float
-        Seconds per solve.
+        Seconds per OSQP solve.
+    eps, max_iter
+        OSQP's tolerances and most iterations per solve.
+    active_set : bool
+        Try DAQP's active-set method before OSQP (False: OSQP alone, as before it).
     """
 
     def __init__(
         self, horizon: int, m: int, low: np.ndarray, high: np.ndarray, slew: np.ndarray | None = None,
-        time_limit: float = 0.005, eps: float = 1e-5, max_iter: int = 4000,
+        time_limit: float = 0.005, eps: float = 1e-5, max_iter: int = 4000, active_set: bool = True,
     ) -> None:  # fmt: skip
         self.H, self.m = horizon, m
+        self.active_set = active_set
         self.low, self.high = np.asarray(low, float), np.asarray(high, float)
         self.slew = None if slew is None else np.asarray(slew, float)
         self.time_limit, self.eps, self.max_iter = time_limit, eps, max_iter
@@ -355,9 +373,17 @@ class HorizonMPC:
         start = time.perf_counter()
         free = self.unconstrained(q, C, lo, hi)
         if free is not None:  # no constraint binds: the optimum itself, OSQP warm-started from it
-            if self._solver is not None:
-                self._solver.warm_start(x=free, y=np.zeros(len(lo)))
+            self._hand_to_osqp(free, len(lo))
             return HorizonMPCResult(free.reshape(H, m), "unconstrained", True, 0, time.perf_counter() - start)
+        if self.active_set:
+            exact, iterations = self.active_set_optimum(q, C, lo, hi)
+            if exact is not None:
+                self._hand_to_osqp(exact, len(lo))
+                elapsed = time.perf_counter() - start
+                return HorizonMPCResult(exact.reshape(H, m), "active set", True, iterations, elapsed)
+            if self.slew is None:  # the caller's clamped LQR solves this box-constrained problem
+                elapsed = time.perf_counter() - start
+                return HorizonMPCResult(np.zeros((H, m)), "active set unfinished", False, iterations, elapsed)
         held, ax = self._given == key, C.T.reshape(-1)
         self._given = key
         try:
@@ -467,6 +493,31 @@ class HorizonMPC:
             return None
         z = C @ U
         return U if bool((z >= lo).all() and (z <= hi).all()) else None
+
+    def active_set_optimum(
+        self, q: np.ndarray, C: np.ndarray, lo: np.ndarray, hi: np.ndarray
+    ) -> tuple[np.ndarray | None, int]:  # fmt: skip
+        """The last problem's constrained optimum by DAQP's dual active-set method, and its
+        iterations; None where it reports no optimum within :data:`ACTIVE_SET_ITERATIONS` or
+        returns anything non-finite. The method adds and drops one constraint at a time,
+        updating a factorisation of the active set: exact (to rounding) where it ends, and on
+        these problems (30-60 constraints) far cheaper than OSQP's first-order iterations. On
+        Hopper's constrained solves it returned the optimum OSQP reached at tolerance 1e-10
+        to within 2e-9 of the available cost reduction, in 50 µs at the median against OSQP's
+        1.4 ms."""
+        assert self._matrices is not None
+        hess = self._matrices[2][4]
+        # DAQP reads the bounds as (upper, lower) and may write into its arrays: copies.
+        x, _, flag, info = daqp.solve(hess, q, C, hi.copy(), lo.copy(), iter_limit=ACTIVE_SET_ITERATIONS)
+        x = np.asarray(x, float)
+        if flag != 1 or not np.isfinite(x).all():
+            return None, int(info["iterations"])
+        return x, int(info["iterations"])
+
+    def _hand_to_osqp(self, U: np.ndarray, rows: int) -> None:
+        """OSQP, where it holds a problem, warm-started from ``U`` for its next solve."""
+        if self._solver is not None:
+            self._solver.warm_start(x=U, y=np.zeros(rows))
 
     @staticmethod
     def _key(*matrices: Any) -> tuple[int, ...]:

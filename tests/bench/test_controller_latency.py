@@ -54,6 +54,7 @@ def test_tasks_without_a_sac_policy_get_the_horizon_settings(tmp_path):
         ("InvertedDoublePendulum-v5", "horizon mpc each-step", "simulator"),
         ("InvertedDoublePendulum-v5", "horizon mpc inline", "simulator"),
         ("InvertedDoublePendulum-v5", "horizon mpc deferred", "simulator"),
+        ("InvertedDoublePendulum-v5", "horizon mpc osqp", "simulator"),
     ]
     assert set(rows[0]["split_us"]) == {"identification", "rollouts", "jacobians", "solve"}
     # IDP learns within its calls by default; the deferred setting's learning is timed apart.

@@ -52,7 +52,7 @@ def test_the_linearisation_is_made_every_relinearize_steps_on_a_steady_robot(eve
     assert calls[0] == 0 and all(0 < b - a <= every for a, b in itertools.pairwise(calls))
     assert len(calls) == 30 if every == 1 else len(calls) <= 30 // every + 2
     assert total > 0.99 * 30 * 9.35
-    assert ctrl.diagnostics.status in ("solved", "unconstrained")
+    assert ctrl.diagnostics.status in ("solved", "unconstrained", "active set")
 
 
 def test_a_move_of_the_parameters_in_use_makes_a_new_linearisation():
@@ -154,7 +154,7 @@ def test_a_state_off_the_plans_prediction_is_planned_for_anew():
     quiet = run()
     k = next(k for k in range(40, 60) if quiet[k] == "reused")
     kicked = run((k, 0.3))
-    assert kicked[:k] == quiet[:k] and kicked[k] in ("solved", "unconstrained")
+    assert kicked[:k] == quiet[:k] and kicked[k] in ("solved", "unconstrained", "active set")
 
 
 def test_replan_settings_are_checked():

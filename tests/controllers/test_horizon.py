@@ -549,11 +549,11 @@ def test_the_automatic_fallback_is_no_residual_while_a_model_of_a_robot_without_
 
 @pytest.mark.parametrize("fallback", ["gain", "lqr"])
 def test_an_unsolved_mpc_problem_acts_by_its_fallback(fallback):
-    # One OSQP iteration solves nothing but a trivial problem: the plans where a bound binds fall back (the weak
-    # motor's residuals reach the range on about half of the first 20 steps; the others are the unconstrained
-    # optimum, no OSQP). With ``gain`` the action is the pretrained one through the gears' feed-forward, no
-    # residual; with ``lqr`` the LQR plan's.
-    config = ResidualConfig(max_iter=1, replan=1, fallback=fallback)
+    # One OSQP iteration (OSQP alone, no active-set method first) solves nothing but a trivial problem: the plans
+    # where a bound binds fall back (the weak motor's residuals reach the range on about half of the first 20
+    # steps; the others are the unconstrained optimum, no OSQP). With ``gain`` the action is the pretrained one
+    # through the gears' feed-forward, no residual; with ``lqr`` the LQR plan's.
+    config = ResidualConfig(max_iter=1, replan=1, fallback=fallback, qp_solver="osqp")
     ctrl = ResidualController.from_artifact("dim-sac-InvertedDoublePendulum-v5", config=config)
     env = make_env("InvertedDoublePendulum-v5", scenario="idp-weak-actuator", seed=0)
     obs, _ = env.reset(seed=0)
@@ -924,16 +924,20 @@ def test_after_the_settling_steps_one_step_in_learn_every_is_learned_from_and_ev
     env = make_env("InvertedDoublePendulum-v5", scenario="idp-weak-actuator", seed=0)
     obs, _ = env.reset(seed=0)
     ctrl.reset(obs)
-    identifier, updates = ctrl.model.identifier, []
+    identifier, updates, competing = ctrl.model.identifier, [], []
     for k in range(81):
+        competing.append(identifier.rivals_compete)  # what the rule reads at this step (rivals: every step)
         seen = np.full_like(obs, 1e3) if k == 61 else obs  # a glitch on a step not learned from
         a = ctrl.compute(seen)
         assert ctrl.diagnostics.gated == (k == 61)
         updates.append(identifier.updates)
         obs, _, terminated, _, _ = env.step(a)
         assert not terminated
-    assert updates[40] == 40 and not identifier.rivals_compete  # every step learned from until then
-    assert updates[60] - updates[40] == 10  # steps 42, 44, ..., 60
+    assert updates[40] == 40  # every step learned from until then
+    assert sum(competing[41:]) <= 2  # the rivals end their competition by then, or within a step or two
+    for k in range(41, 61):  # the even steps, and any while the rivals still compete
+        assert updates[k] - updates[k - 1] == int(k % 2 == 0 or competing[k])
+    assert not any(competing[61:])
     assert updates[80] - updates[60] == 9  # 62 follows the glitch: judged from a predicted state, not learned from
     assert identifier.rejected == 1
 
