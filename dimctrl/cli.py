@@ -1005,7 +1005,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="episode i starts from seed + i (default: 0)")
     p.add_argument("--horizon", type=int, default=10, help="the residual's horizon in steps (default: 10)")
     p.add_argument(
-        "--solve-iterations", type=int, default=1000, help="OSQP iterations per solve, no time limit (default: 1000)"
+        "--solve-iterations",
+        type=int,
+        default=1000,
+        help="OSQP iterations per solve where OSQP solves (the active set stops at 300), no time limit (default: 1000)",
     )
     p.add_argument("--max-steps", type=int, default=None, help="step limit per episode (default: the env's)")
     p.add_argument("--markdown", metavar="PATH", help="write the markdown table here")
