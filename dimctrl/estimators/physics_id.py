@@ -332,6 +332,18 @@ class PhysicsConfig:
     µs side by side, IDP's 1272 -> 1441)."""
     change_steps: int = 1
     """Steps of the recent error the change test averages."""
+    change_history: int = 3
+    """Fewest steps before the recent ones whose median the change test compares with (one
+    above ``window`` counts as ``window``): the test runs from then on, not only once the window is full, so a change in
+    a fresh robot's first steps, while the estimate is still the nominal one and both errors
+    are equal, is detected too. Measured on Reacher whose joints take 20x damping at step 5
+    of its 50 (``reacher-damped-at-5``, MPC, seeds 0-9, recovery by distance): with the full
+    window (26 steps) the change went undetected, the estimate fitted the nominal steps and
+    the damped ones together (damping 7x, armature 0.6x, the gears 0.9x and 1.1x) and a fresh
+    controller recovered 0.55; with 3 it is detected within two steps, the damping read as 16x
+    at step 8 and 19x at step 13, 0.83 both protocols (the oracle 0.96). Both protocols' other cells:
+    Reacher's within 0.02, InvertedDoublePendulum's recoveries the same (returns within 0.6),
+    InvertedPendulum's returns the same."""
     change_floor: float = 0.01
     """Least mean squared weighted error (typical one-step changes squared, summed over the
     state) that counts as a change."""
@@ -402,11 +414,13 @@ class PhysicsConfig:
         if (
             (self.change_ratio is not None and self.change_ratio < 0)
             or self.change_steps < 1
+            or self.change_history < 1
             or self.change_floor < 0
             or not 0 < self.change_keep <= 1
         ):
             raise ValueError(
-                "config fields need change_ratio >= 0, change_steps >= 1, change_floor >= 0, change_keep in (0, 1]"
+                "config fields need change_ratio >= 0, change_steps >= 1, change_history >= 1, change_floor >= 0,"
+                " change_keep in (0, 1]"
             )
         known = {*QUANTITIES, *(f"{q}+" for q in JOINT_QUANTITIES)}
         if self.apart is not None and set(self.apart) - known:
@@ -684,7 +698,7 @@ class PhysicsIdentifier:
         now = sum(recent) / k
         before = statistics.median(e for e, _ in list(self._history)[:-k])
         near = sum(e for _, e in list(self._history)[-k:]) / k
-        grew = len(self._history) == self._history.maxlen and now > cfg.change_ratio * before
+        grew = len(self._history) >= k + min(cfg.change_history, cfg.window) and now > cfg.change_ratio * before
         if now > cfg.change_floor and (grew or now > cfg.change_ratio * near):
             if self._before is None and cfg.revert_changes:
                 self._before = self.state_dict()

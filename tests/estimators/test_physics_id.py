@@ -122,6 +122,31 @@ def test_a_change_within_an_episode_is_undone_at_the_next_start_only_where_asked
     assert ident.begin_episode() is False  # once: no change since
 
 
+@pytest.mark.parametrize("history", [3, 25, 100])
+def test_a_change_in_a_fresh_robots_first_steps_is_detected_before_the_window_fills(history):
+    # Five steps of a nominal robot (both errors a little noise, the estimate nominal), then a
+    # change to the log-scale 1.5. With a short history the test runs at the sixth step and
+    # sees it; with the full window (25, or more, which counts as the window) nothing is
+    # detected for the next 20 steps, and the estimate is fitted to both robots at once.
+    rng = np.random.default_rng(0)
+    ident = _identifier(1, gate=1e9, change_ratio=10.0, change_history=history, window=25)
+    jacobian = np.array([[1.0]])
+    for k in range(25):
+        truth = 0.0 if k < 5 else 1.5
+        noise = 1e-3 * rng.standard_normal(1)
+        ident.update(
+            jacobian @ (np.array([truth]) - ident.theta) + noise, jacobian, jacobian @ np.array([truth]) + noise
+        )
+        if k == 5:
+            assert ident.changes == (1 if history == 3 else 0)
+    assert ident.changes == (1 if history == 3 else 0)
+
+
+def test_a_change_history_of_zero_is_refused():
+    with pytest.raises(ValueError, match="change_history >= 1"):
+        PhysicsConfig(change_history=0)
+
+
 @pytest.mark.parametrize("back", [True, False])
 def test_an_estimate_kept_from_an_earlier_episode_earns_trust_again_on_the_new_ones_steps(back):
     # 40 steps of a robot at log-scale 0.5 earn the estimate trust. With retrust the next
