@@ -96,13 +96,20 @@ def _applied(A, B, F, actions, u):
     return actions + u + np.vstack([np.zeros((1, m)), dx[:-1] @ F[0].T])
 
 
+def _binding(seed):
+    """A problem of :func:`_problem` with drifts large enough that its bounds bind, and the
+    generator that drew them (for the caller's further draws)."""
+    A, B, F, Q, R = _problem(seed)
+    rng = np.random.default_rng(seed)
+    d = [5.0 * rng.normal(size=A[0].shape[0]) for _ in range(len(A))]
+    return A, B, F, Q, R, d, rng
+
+
 def test_the_active_set_method_finds_the_constrained_optimum_osqp_reaches():
     # Binding problems (range and slew), seeds apart: the exact optimum against OSQP at 1e-9.
     for seed in range(6, 12):
-        A, B, F, Q, R = _problem(seed)
-        H, n, m = len(A), A[0].shape[0], B[0].shape[1]
-        rng = np.random.default_rng(seed)
-        d = [5.0 * rng.normal(size=n) for _ in range(H)]
+        A, B, F, Q, R, d, rng = _binding(seed)
+        H, m = len(A), B[0].shape[1]
         actions, previous = rng.uniform(-0.5, 0.5, (H, m)), rng.uniform(-0.5, 0.5, m)
         got = _solver(H, m, active_set=True).solve(A, B, d, Q, R, F, actions, previous)
         want = _solver(H, m).solve(A, B, d, Q, R, F, actions, previous)
@@ -115,10 +122,8 @@ def test_the_active_set_method_finds_the_constrained_optimum_osqp_reaches():
 
 
 def test_where_the_active_set_method_does_not_finish_osqp_solves(monkeypatch):
-    A, B, F, Q, R = _problem(7)
-    H, n, m = len(A), A[0].shape[0], B[0].shape[1]
-    rng = np.random.default_rng(7)
-    d = [5.0 * rng.normal(size=n) for _ in range(H)]
+    A, B, F, Q, R, d, _ = _binding(7)
+    H, m = len(A), B[0].shape[1]
     actions, previous = np.zeros((H, m)), np.zeros(m)
     exact = _solver(H, m, active_set=True).solve(A, B, d, Q, R, F, actions, previous)
     assert exact.status == "active set" and exact.iterations > 1
@@ -130,10 +135,8 @@ def test_where_the_active_set_method_does_not_finish_osqp_solves(monkeypatch):
 
 def test_without_a_slew_limit_an_unfinished_active_set_solve_is_left_to_the_fallback(monkeypatch):
     # The box alone: the caller's clamped LQR plan solves what the active-set method did not finish.
-    A, B, F, Q, R = _problem(8)
-    H, n, m = len(A), A[0].shape[0], B[0].shape[1]
-    rng = np.random.default_rng(8)
-    d = [5.0 * rng.normal(size=n) for _ in range(H)]
+    A, B, F, Q, R, d, _ = _binding(8)
+    H, m = len(A), B[0].shape[1]
     actions, previous = np.zeros((H, m)), np.zeros(m)
     monkeypatch.setattr(solvers, "ACTIVE_SET_ITERATIONS", 1)
     box = HorizonMPC(H, m, -np.ones(m), np.ones(m), eps=1e-9, max_iter=100000, time_limit=10.0)
