@@ -210,10 +210,12 @@ class ResidualConfig:
     qp_solver: Literal["active-set", "osqp"] = "active-set"
     """MPC: what solves the constrained problem where the unconstrained optimum breaks a
     constraint: ``active-set``, DAQP's dual active-set method (exact in a few iterations on
-    these small dense problems), then OSQP where it does not end within its iteration limit;
-    ``osqp``, OSQP alone. Measured on Hopper's constrained solves (280, the default
-    controller on three scenarios): DAQP 50 µs at the median, 290 at the 99th percentile,
-    against OSQP's 1.4 ms and 20 ms, and the exact optimum where OSQP stops at its tolerance."""
+    these small dense problems); where it does not end within its iteration limit, the
+    :attr:`fallback` (whose clamped LQR plan solves the box-constrained problem), or OSQP
+    first where a slew limit is set; ``osqp``, OSQP alone, then the fallback. Measured on
+    Hopper's constrained solves (280, the default controller on three scenarios): DAQP 50 µs
+    at the median, 290 at the 99th percentile, against OSQP's 1.4 ms and 20 ms, and the exact
+    optimum where OSQP stops at its tolerance."""
     time_limit: float = 0.005
     """MPC: seconds per OSQP solve; past it the fallback acts. Where it binds, the result
     depends on how busy the machine is: about 1% of Hopper's solves need 2-18 ms, and its
